@@ -1,0 +1,21 @@
+//! Everything of the visual sensor network problem that is not networking: the scene simulator, the observation
+//! and relation encoding, the baseline policies and the evaluation metric.
+//!
+//! # Layout
+//! - [`config`]: the scenario config (TOML), its calibrated defaults and its validation.
+//! - [`sim`]: the abstract scene: objects that move, stop, turn, reverse, enter and leave; sensors with narrow views
+//!   that take one of 5 actions per agent step; captures and the team reward.
+//! - [`observe`]: entity vectors stacked over 4 agent steps, and relation rows batched for one matrix product.
+//! - [`policy`]: the paper's baselines (`random`, `random-no-stay`, `lawn-mower`) and `greedy`.
+//! - [`eval`]: runs policies on shared seeds in parallel; per-episode capture ratios, the summary table, traces.
+//!
+//! Architecture invariant: this crate knows nothing of gRPC, prost or any wire format.
+
+pub mod config;
+pub mod eval;
+pub mod observe;
+pub mod policy;
+pub mod sim;
+
+pub use config::{ConfigError, ScenarioConfig};
+pub use sim::{Action, Episode};
