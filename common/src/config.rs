@@ -179,6 +179,15 @@ pub enum ConfigError {
         /// The parser's message, which names the key and line.
         message: String,
     },
+    /// A file whose contents parsed but failed validation; the source says which field.
+    #[error("invalid config {origin}")]
+    Invalid {
+        /// The file.
+        origin: String,
+        /// The field at fault.
+        #[source]
+        source: Box<ConfigError>,
+    },
     /// A range whose minimum lies above its maximum.
     #[error("{field}: min {min} is above max {max}")]
     InvertedRange {
@@ -211,7 +220,11 @@ impl ScenarioConfig {
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path)
             .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
-        Self::parse(&text, &path.display().to_string())
+        let origin = path.display().to_string();
+        Self::parse(&text, &origin).map_err(|error| match error {
+            ConfigError::Parse { .. } => error,
+            other => ConfigError::Invalid { origin, source: Box::new(other) },
+        })
     }
 
     fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
@@ -346,6 +359,12 @@ mod tests {
         config.validate().unwrap();
         let text = config.to_toml_string();
         assert_eq!(ScenarioConfig::from_toml_str(&text).unwrap(), config);
+    }
+
+    #[test]
+    fn shipped_default_file_is_the_built_in_default() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/default.toml");
+        assert_eq!(ScenarioConfig::from_file(&path).unwrap(), ScenarioConfig::default());
     }
 
     #[test]

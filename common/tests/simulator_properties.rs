@@ -76,7 +76,7 @@ fn run_checked(config: &ScenarioConfig, seed: u64, script: &[u8]) -> Vec<String>
                         "object {id} reported captured but no view holds it"
                     );
                 }
-                assert!(!(captured_before[id] && !object.captured), "object {id} lost its capture mark");
+                assert!(!captured_before[id] || object.captured, "object {id} lost its capture mark");
                 captured_before[id] = object.captured;
             }
             for object in episode.visible_objects() {
