@@ -7,15 +7,22 @@
 //!   that take one of 5 actions per agent step; captures and the team reward.
 //! - [`observe`]: entity vectors stacked over 4 agent steps, and relation rows batched for one matrix product.
 //! - [`policy`]: the paper's baselines (`random`, `random-no-stay`, `lawn-mower`) and `greedy`.
+//! - [`model`]: the relational network on burn, and its flat parameter vector in a fixed order.
+//! - [`training`]: A3C settings and the optimizers for flat parameters.
+//! - [`a3c`]: the A3C worker (rollouts over several environments, n-step returns, the loss and its gradient)
+//!   and the learned policy for evaluation.
 //! - [`eval`]: runs policies on shared seeds in parallel; per-episode capture ratios, the summary table, traces.
 //!
 //! Architecture invariant: this crate knows nothing of gRPC, prost or any wire format.
 
+pub mod a3c;
 pub mod config;
 pub mod eval;
+pub mod model;
 pub mod observe;
 pub mod policy;
 pub mod sim;
+pub mod training;
 
 pub use config::{ConfigError, ScenarioConfig};
 pub use sim::{Action, Episode};

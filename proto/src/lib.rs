@@ -1,4 +1,16 @@
 //! gRPC wire types of the `vsn.v1` package, shared by the learner and the actors.
 //!
-//! This crate is a skeleton: the `Learner` service (Register, PushGradients, SubscribeWeights, Status) and its
-//! prost/tonic code arrive with distributed training. Nothing here pretends to speak the protocol yet.
+//! Generated at build time from `proto/vsn/v1/learner.proto` by tonic-prost-build. Only `learner` and `actor`
+//! use this crate; `common` never sees a wire type.
+
+pub mod codec;
+
+/// Package `vsn.v1`, generated; the .proto file documents the messages.
+#[allow(missing_docs)]
+pub mod v1 {
+    tonic::include_proto!("vsn.v1");
+}
+
+/// The largest message either side accepts. A gradient of the paper's network is about 0.7 MB in f32; the
+/// margin leaves room for larger layouts while refusing absurd ones.
+pub const MAX_MESSAGE_BYTES: usize = 16 * 1024 * 1024;

@@ -1,0 +1,68 @@
+//! Single-process A3C loop for quick experiments: one worker, the optimizer applied in place, no network.
+//! `cargo run --release -p vsn-common --example local_a3c -- SECONDS [KEY=VALUE ...]` with training keys
+//! (lr, entropy_beta, t_max, envs_per_actor, train_all_sensors, optimizer, max_grad_norm, value_coef, gamma).
+
+use std::time::Instant;
+
+use vsn_common::a3c::{A3cWorker, NetworkPolicy};
+use vsn_common::eval::{NamedPolicy, evaluate, format_table};
+use vsn_common::policy::Baseline;
+use vsn_common::training::{OptimizerState, TrainingConfig, clip_global_norm};
+use vsn_common::{ScenarioConfig, model::PARAMETER_COUNT};
+
+fn main() {
+    let mut args = std::env::args().skip(1);
+    let seconds: f64 = args.next().map_or(60.0, |s| s.parse().unwrap());
+    let mut text = String::new();
+    for kv in args {
+        let (k, v) = kv.split_once('=').unwrap();
+        let quoted = if v.parse::<f64>().is_ok() || v == "true" || v == "false" { v.to_owned() } else { format!("{v:?}") };
+        text.push_str(&format!("{k} = {quoted}\n"));
+    }
+    let training: TrainingConfig = toml::from_str(&text).unwrap();
+    let scenario = ScenarioConfig::default();
+    let mut worker = A3cWorker::new(scenario.clone(), training.clone(), 7);
+    let mut params = worker.weights();
+    let mut optimizer = OptimizerState::new(training.optimizer, PARAMETER_COUNT);
+    let start = Instant::now();
+    let (mut updates, mut steps, mut episodes, mut captured, mut appeared) = (0u64, 0u64, 0u64, 0u64, 0u64);
+    let mut last_print = 0.0;
+    while start.elapsed().as_secs_f64() < seconds {
+        let mut result = worker.rollout();
+        let norm = clip_global_norm(&mut result.gradient, training.max_grad_norm);
+        optimizer.apply(&training, training.lr_at(updates), &mut params, &result.gradient);
+        worker.set_weights(&params).unwrap();
+        updates += 1;
+        steps += result.stats.agent_steps;
+        episodes += result.stats.episodes;
+        captured += result.stats.captured;
+        appeared += result.stats.appeared;
+        let t = start.elapsed().as_secs_f64();
+        if t - last_print > 10.0 {
+            last_print = t;
+            let s = result.stats;
+            println!(
+                "t={t:.0}s updates={updates} steps/s={:.0} capture={:.1}% ent={:.3} |g|={norm:.2} live={:.2} sum={:.1} vloss={:.3}",
+                steps as f64 / t,
+                100.0 * captured as f64 / appeared.max(1) as f64,
+                s.entropy,
+                s.live_g_fraction,
+                s.summed_feature_norm,
+                s.value_loss
+            );
+            (captured, appeared) = (0, 0);
+        }
+    }
+    println!("episodes {episodes}");
+    let weights = params.clone();
+    let w2 = params.clone();
+    let mut policies: Vec<NamedPolicy> = vec![
+        NamedPolicy { name: "rl-deterministic".into(), factory: Box::new(move || Box::new(NetworkPolicy::new(&weights, true).unwrap())) },
+        NamedPolicy { name: "rl-stochastic".into(), factory: Box::new(move || Box::new(NetworkPolicy::new(&w2, false).unwrap())) },
+    ];
+    for b in [Baseline::Random, Baseline::LawnMower] {
+        policies.push(NamedPolicy { name: b.name().into(), factory: Box::new(move || b.build()) });
+    }
+    let seeds: Vec<u64> = (1..=100).collect();
+    print!("{}", format_table(&evaluate(&scenario, &policies, &seeds, None).unwrap()));
+}

@@ -1,0 +1,265 @@
+//! A3C settings and the optimizers that apply gradients to the flat global parameters.
+//!
+//! The optimizers work on flat `f32` slices in the model's fixed parameter order rather than on burn modules:
+//! the learner holds the global parameters as one vector (that is what crosses the wire), and A3C's RMSProp with
+//! shared statistics is `g ← α·g + (1−α)·Δ²; θ ← θ − lr·Δ/√(g + ε)`, with ε inside the root and no momentum, which
+//! is not what burn's `RmsProp` computes (momentum 0.9 by default, ε added outside the root).
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// Which optimizer the learner applies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OptimizerKind {
+    /// A3C's RMSProp with statistics shared by all actors.
+    Rmsprop,
+    /// Adam with bias correction.
+    Adam,
+}
+
+/// The A3C settings: rollouts, losses and the optimizer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainingConfig {
+    /// Learning rate at the start.
+    pub lr: f64,
+    /// Learning rate reached at `lr_anneal_updates`, linearly; equal to `lr` for no annealing.
+    pub lr_final: f64,
+    /// Updates over which the learning rate anneals; 0 for none.
+    pub lr_anneal_updates: u64,
+    /// Entropy regularisation weight β.
+    pub entropy_beta: f64,
+    /// Reward discount γ.
+    pub gamma: f64,
+    /// Agent steps per rollout.
+    pub t_max: u32,
+    /// Weight of the value loss c_v.
+    pub value_coef: f64,
+    /// Global-norm clip applied to each gradient before it is applied; 0 for none.
+    pub max_grad_norm: f64,
+    /// The optimizer.
+    pub optimizer: OptimizerKind,
+    /// RMSProp decay α.
+    pub rmsprop_alpha: f64,
+    /// RMSProp ε, inside the square root.
+    pub rmsprop_eps: f64,
+    /// Adam β₁.
+    pub adam_beta1: f64,
+    /// Adam β₂.
+    pub adam_beta2: f64,
+    /// Adam ε.
+    pub adam_eps: f64,
+    /// Train on the transitions of every sensor instead of the paper's one main agent per environment.
+    pub train_all_sensors: bool,
+    /// Environments simulated by each actor.
+    pub envs_per_actor: u32,
+}
+
+impl Default for TrainingConfig {
+    fn default() -> Self {
+        Self {
+            lr: 7e-4,
+            lr_final: 7e-4,
+            lr_anneal_updates: 0,
+            entropy_beta: 0.01,
+            gamma: 0.99,
+            t_max: 20,
+            value_coef: 0.5,
+            max_grad_norm: 40.0,
+            optimizer: OptimizerKind::Rmsprop,
+            rmsprop_alpha: 0.99,
+            rmsprop_eps: 0.1,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_eps: 1e-8,
+            train_all_sensors: false,
+            envs_per_actor: 8,
+        }
+    }
+}
+
+/// A training setting out of range.
+#[derive(Debug, Error)]
+#[error("training.{field}: {value} is out of range: {expected}")]
+pub struct TrainingConfigError {
+    /// The field.
+    pub field: &'static str,
+    /// Its value.
+    pub value: String,
+    /// What it allows.
+    pub expected: &'static str,
+}
+
+impl TrainingConfig {
+    /// Checks every value; the error names the first field at fault.
+    pub fn validate(&self) -> Result<(), TrainingConfigError> {
+        let err = |field, value: f64, expected| TrainingConfigError { field, value: value.to_string(), expected };
+        let positive = [("lr", self.lr), ("rmsprop_eps", self.rmsprop_eps), ("adam_eps", self.adam_eps)];
+        for (field, value) in positive {
+            if !(value > 0.0 && value.is_finite()) {
+                return Err(err(field, value, "a finite value above 0"));
+            }
+        }
+        let non_negative = [
+            ("lr_final", self.lr_final),
+            ("entropy_beta", self.entropy_beta),
+            ("value_coef", self.value_coef),
+            ("max_grad_norm", self.max_grad_norm),
+        ];
+        for (field, value) in non_negative {
+            if !(value >= 0.0 && value.is_finite()) {
+                return Err(err(field, value, "a finite value of at least 0"));
+            }
+        }
+        let unit = [
+            ("gamma", self.gamma),
+            ("rmsprop_alpha", self.rmsprop_alpha),
+            ("adam_beta1", self.adam_beta1),
+            ("adam_beta2", self.adam_beta2),
+        ];
+        for (field, value) in unit {
+            if !(0.0..1.0).contains(&value) && !(field == "gamma" && value == 1.0) {
+                return Err(err(field, value, "between 0 and 1"));
+            }
+        }
+        if self.t_max == 0 {
+            return Err(err("t_max", 0.0, "at least 1"));
+        }
+        if self.envs_per_actor == 0 {
+            return Err(err("envs_per_actor", 0.0, "at least 1"));
+        }
+        Ok(())
+    }
+
+    /// The learning rate for the update that follows `updates` applied ones.
+    pub fn lr_at(&self, updates: u64) -> f64 {
+        if self.lr_anneal_updates == 0 {
+            return self.lr;
+        }
+        let progress = (updates as f64 / self.lr_anneal_updates as f64).min(1.0);
+        self.lr + (self.lr_final - self.lr) * progress
+    }
+}
+
+/// The optimizer state for the flat global parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub enum OptimizerState {
+    /// Running mean of squared gradients.
+    Rmsprop {
+        /// g, one per parameter.
+        square_avg: Vec<f32>,
+    },
+    /// Adam moments.
+    Adam {
+        /// First moment.
+        m: Vec<f32>,
+        /// Second moment.
+        v: Vec<f32>,
+        /// Steps taken, for bias correction.
+        steps: u64,
+    },
+}
+
+impl OptimizerState {
+    /// A zero state for `len` parameters.
+    pub fn new(kind: OptimizerKind, len: usize) -> Self {
+        match kind {
+            OptimizerKind::Rmsprop => OptimizerState::Rmsprop { square_avg: vec![0.0; len] },
+            OptimizerKind::Adam => OptimizerState::Adam { m: vec![0.0; len], v: vec![0.0; len], steps: 0 },
+        }
+    }
+
+    /// The kind of this state.
+    pub fn kind(&self) -> OptimizerKind {
+        match self {
+            OptimizerState::Rmsprop { .. } => OptimizerKind::Rmsprop,
+            OptimizerState::Adam { .. } => OptimizerKind::Adam,
+        }
+    }
+
+    /// Applies one gradient in place.
+    pub fn apply(&mut self, config: &TrainingConfig, lr: f64, params: &mut [f32], gradient: &[f32]) {
+        assert_eq!(params.len(), gradient.len(), "gradient length");
+        let lr = lr as f32;
+        match self {
+            OptimizerState::Rmsprop { square_avg } => {
+                let alpha = config.rmsprop_alpha as f32;
+                let eps = config.rmsprop_eps as f32;
+                for ((p, &d), g) in params.iter_mut().zip(gradient).zip(square_avg.iter_mut()) {
+                    *g = alpha * *g + (1.0 - alpha) * d * d;
+                    *p -= lr * d / (*g + eps).sqrt();
+                }
+            }
+            OptimizerState::Adam { m, v, steps } => {
+                *steps += 1;
+                let (b1, b2) = (config.adam_beta1 as f32, config.adam_beta2 as f32);
+                let eps = config.adam_eps as f32;
+                let c1 = 1.0 - b1.powi(i32::try_from(*steps).unwrap_or(i32::MAX));
+                let c2 = 1.0 - b2.powi(i32::try_from(*steps).unwrap_or(i32::MAX));
+                for (((p, &d), m), v) in params.iter_mut().zip(gradient).zip(m.iter_mut()).zip(v.iter_mut()) {
+                    *m = b1 * *m + (1.0 - b1) * d;
+                    *v = b2 * *v + (1.0 - b2) * d * d;
+                    *p -= lr * (*m / c1) / ((*v / c2).sqrt() + eps);
+                }
+            }
+        }
+    }
+}
+
+/// The L2 norm of a flat vector, accumulated in f64.
+pub fn global_norm(values: &[f32]) -> f64 {
+    values.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>().sqrt()
+}
+
+/// Scales `gradient` in place so that its global norm is at most `max_norm` (0 disables); returns the norm before.
+pub fn clip_global_norm(gradient: &mut [f32], max_norm: f64) -> f64 {
+    let norm = global_norm(gradient);
+    if max_norm > 0.0 && norm > max_norm {
+        let scale = (max_norm / norm) as f32;
+        gradient.iter_mut().for_each(|g| *g *= scale);
+    }
+    norm
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rmsprop_matches_the_a3c_formula() {
+        let config = TrainingConfig::default();
+        let mut state = OptimizerState::new(OptimizerKind::Rmsprop, 2);
+        let mut params = vec![1.0f32, -1.0];
+        state.apply(&config, 0.1, &mut params, &[2.0, 0.0]);
+        // g = 0.01 · 4 = 0.04; step = 0.1 · 2 / √(0.04 + 0.1).
+        let expected = 1.0 - 0.1 * 2.0 / (0.04f32 + 0.1).sqrt();
+        assert!((params[0] - expected).abs() < 1e-6, "{params:?}");
+        assert_eq!(params[1], -1.0);
+    }
+
+    #[test]
+    fn adam_first_step_moves_by_lr() {
+        let mut config = TrainingConfig { optimizer: OptimizerKind::Adam, ..TrainingConfig::default() };
+        config.adam_eps = 1e-12;
+        let mut state = OptimizerState::new(OptimizerKind::Adam, 1);
+        let mut params = vec![0.0f32];
+        state.apply(&config, 0.01, &mut params, &[5.0]);
+        assert!((params[0] + 0.01).abs() < 1e-6, "{params:?}");
+    }
+
+    #[test]
+    fn clip_scales_to_the_bound() {
+        let mut g = vec![3.0f32, 4.0];
+        assert_eq!(clip_global_norm(&mut g, 1.0), 5.0);
+        assert!((global_norm(&g) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn lr_anneals_linearly() {
+        let config = TrainingConfig { lr: 1.0, lr_final: 0.0, lr_anneal_updates: 10, ..TrainingConfig::default() };
+        assert_eq!(config.lr_at(0), 1.0);
+        assert!((config.lr_at(5) - 0.5).abs() < 1e-12);
+        assert_eq!(config.lr_at(20), 0.0);
+    }
+}
