@@ -2,10 +2,11 @@
 //! binary vendored so that a fresh machine needs no system protoc.
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protoc = protoc_bin_vendored::protoc_bin_path()?;
-    // SAFETY of intent: build scripts are single-threaded; the variable tells prost-build where protoc is.
-    unsafe { std::env::set_var("PROTOC", protoc) };
-    tonic_prost_build::configure().compile_protos(&["proto/vsn/v1/learner.proto"], &["proto"])?;
+    let mut config = prost_build::Config::new();
+    config.protoc_executable(protoc_bin_vendored::protoc_bin_path()?);
+    // Payloads stay `bytes::Bytes` so a weight broadcast is shared, not copied, across subscribers.
+    config.bytes(["."]);
+    tonic_prost_build::configure().compile_with_config(config, &["proto/vsn/v1/learner.proto"], &["proto"])?;
     println!("cargo:rerun-if-changed=proto/vsn/v1/learner.proto");
     Ok(())
 }

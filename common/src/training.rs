@@ -142,6 +142,82 @@ impl TrainingConfig {
     }
 }
 
+/// Everything a training run is configured by: the scenario the actors simulate and the A3C settings. A run dir
+/// records it as `config.toml`; the learner hands it to every actor that registers.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// The scenario.
+    pub scenario: crate::config::ScenarioConfig,
+    /// The A3C settings.
+    pub training: TrainingConfig,
+}
+
+/// A run config that could not be read.
+#[derive(Debug, Error)]
+pub enum RunConfigError {
+    /// Unreadable file.
+    #[error("cannot read {path}: {source}")]
+    Read {
+        /// The file.
+        path: String,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+    /// Bad TOML or unknown key.
+    #[error("invalid run config {origin}: {message}")]
+    Parse {
+        /// The file.
+        origin: String,
+        /// The parser's message.
+        message: String,
+    },
+    /// A bad scenario value.
+    #[error("invalid run config {origin}: scenario.{source}")]
+    Scenario {
+        /// The file.
+        origin: String,
+        /// The field at fault.
+        source: crate::config::ConfigError,
+    },
+    /// A bad training value.
+    #[error("invalid run config {origin}: {source}")]
+    Training {
+        /// The file.
+        origin: String,
+        /// The field at fault.
+        source: TrainingConfigError,
+    },
+}
+
+impl RunConfig {
+    /// Parses and validates TOML; `origin` names the text in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, RunConfigError> {
+        let config: Self = toml::from_str(text)
+            .map_err(|e| RunConfigError::Parse { origin: origin.to_owned(), message: e.to_string().trim_end().to_owned() })?;
+        config.validate(origin)?;
+        Ok(config)
+    }
+
+    /// Reads and validates a TOML file.
+    pub fn from_file(path: &std::path::Path) -> Result<Self, RunConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| RunConfigError::Read { path: path.display().to_string(), source })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Checks both parts.
+    pub fn validate(&self, origin: &str) -> Result<(), RunConfigError> {
+        self.scenario.validate().map_err(|source| RunConfigError::Scenario { origin: origin.to_owned(), source })?;
+        self.training.validate().map_err(|source| RunConfigError::Training { origin: origin.to_owned(), source })
+    }
+
+    /// The config as TOML.
+    pub fn to_toml_string(&self) -> String {
+        toml::to_string(self).expect("a run config always serialises")
+    }
+}
+
 /// The optimizer state for the flat global parameters.
 #[derive(Debug, Clone, PartialEq)]
 pub enum OptimizerState {

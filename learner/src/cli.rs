@@ -5,8 +5,10 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 use crate::eval_cmd::EvalArgs;
+use crate::serve_cmd::ServeArgs;
+use crate::train_cmd::TrainArgs;
 
-/// The learner of the visual sensor network: evaluates policies (and, later, trains and serves them).
+/// The learner of the visual sensor network: trains, serves and evaluates the relational A3C policy.
 #[derive(Debug, Parser)]
 #[command(name = "learner", version, about)]
 pub struct Cli {
@@ -18,6 +20,10 @@ pub struct Cli {
 /// The subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Trains locally: a learner and actor processes on loopback, then the evaluation against the baselines.
+    Train(TrainArgs),
+    /// Serves the global parameters to actors over gRPC.
+    Serve(ServeArgs),
     /// Runs policies on the same episode seeds and prints the paper's Table 1 layout.
     Eval(EvalArgs),
 }
@@ -25,8 +31,15 @@ pub enum Command {
 /// Parses the process arguments, runs the command, and maps errors to a message and a non-zero exit code.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .init();
+    let mut stdout = std::io::stdout().lock();
     let result = match cli.command {
-        Command::Eval(args) => crate::eval_cmd::run(&args, &mut std::io::stdout().lock()),
+        Command::Train(args) => crate::train_cmd::run(&args, &mut stdout).map(|_| ()),
+        Command::Serve(args) => crate::serve_cmd::run(&args),
+        Command::Eval(args) => crate::eval_cmd::run(&args, &mut stdout),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

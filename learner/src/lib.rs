@@ -1,8 +1,16 @@
 //! The learner: the process that holds the global policy, and the home of the project's commands.
 //!
 //! # Layout
-//! - [`cli`]: the `learner` command line (`eval` today).
-//! - [`eval_cmd`]: `learner eval`, the Table 1 evaluation of baselines on shared seeds.
+//! - [`cli`]: the `learner` command line.
+//! - [`eval_cmd`]: `learner eval`, the Table 1 evaluation of baselines and learned policies on shared seeds.
+//! - [`serve_cmd`]: `learner serve` and the run-config options it shares with `train`.
+//! - [`server`]: the gRPC service, the single apply thread, weight broadcast, metrics.
+//! - [`checkpoint`]: safetensors checkpoints, written atomically, resumed from the newest valid one.
+//! - [`train_cmd`]: `learner train`, a learner and actor processes on loopback, then the evaluation.
 
+pub mod checkpoint;
 pub mod cli;
 pub mod eval_cmd;
+pub mod serve_cmd;
+pub mod server;
+pub mod train_cmd;

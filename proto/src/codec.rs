@@ -5,7 +5,7 @@ use thiserror::Error;
 use crate::v1::Codec;
 
 /// Why a byte payload could not be decoded into parameters.
-#[derive(Debug, Error, PartialEq, Eq)]
+#[derive(Debug, Error, PartialEq)]
 pub enum DecodeError {
     /// The codec is unset or unknown.
     #[error("unsupported codec {0}")]

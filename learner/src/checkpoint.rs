@@ -1,0 +1,308 @@
+//! Checkpoints: the global parameters, the optimizer state and the version, in one safetensors file.
+//!
+//! Each parameter is stored under its layer name (`g1.weight` as `[60, 128]`, …, burn's `[d_input, d_output]`
+//! layout), so PyTorch (`safetensors.torch.load_file`) or numpy (`safetensors.numpy.load_file`) read the weights
+//! directly. The optimizer state is stored flat (`optimizer.square_avg`, or `optimizer.adam_m` and
+//! `optimizer.adam_v`). The header metadata holds the version, the update count, the architecture and a CRC-32 of
+//! all tensor bytes, so a corrupted file is refused even when it still parses.
+//!
+//! Writes are atomic: a temporary file in the same folder, fsync, rename, fsync of the folder. A crash leaves
+//! either the old set of checkpoints or the new one, never a torn file under a checkpoint's name.
+
+use std::collections::HashMap;
+use std::fs::{self, File};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use thiserror::Error;
+use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT, parameter_layout};
+use vsn_common::training::OptimizerState;
+
+/// File name prefix and suffix: `checkpoint-000000001234.safetensors`.
+const PREFIX: &str = "checkpoint-";
+const SUFFIX: &str = ".safetensors";
+/// The format tag in the metadata.
+const FORMAT: &str = "vsn-checkpoint-v1";
+
+/// Everything needed to resume training.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Checkpoint {
+    /// The weight version.
+    pub version: u64,
+    /// Updates applied so far (the learning rate schedule follows it).
+    pub updates: u64,
+    /// The flat parameters.
+    pub params: Vec<f32>,
+    /// The optimizer state.
+    pub optimizer: OptimizerState,
+}
+
+/// Why a checkpoint could not be read or written.
+#[derive(Debug, Error)]
+pub enum CheckpointError {
+    /// The file system refused.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+    /// The file is not a valid safetensors file (truncated, garbage).
+    #[error("{path}: not a readable safetensors file: {message}")]
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// The parser's message.
+        message: String,
+    },
+    /// The file parsed but its content is wrong or does not fit this model.
+    #[error("{path}: {message}")]
+    Content {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+fn f32_bytes(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+fn f32_values(bytes: &[u8]) -> Vec<f32> {
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+/// The named tensors of a checkpoint, in a fixed order, as (name, shape, bytes).
+fn tensors(checkpoint: &Checkpoint) -> Vec<(String, Vec<usize>, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut offset = 0;
+    for (name, shape) in parameter_layout() {
+        let n: usize = shape.iter().product();
+        out.push((name, shape, f32_bytes(&checkpoint.params[offset..offset + n])));
+        offset += n;
+    }
+    match &checkpoint.optimizer {
+        OptimizerState::Rmsprop { square_avg } => {
+            out.push(("optimizer.square_avg".into(), vec![square_avg.len()], f32_bytes(square_avg)));
+        }
+        OptimizerState::Adam { m, v, .. } => {
+            out.push(("optimizer.adam_m".into(), vec![m.len()], f32_bytes(m)));
+            out.push(("optimizer.adam_v".into(), vec![v.len()], f32_bytes(v)));
+        }
+    }
+    out
+}
+
+fn checksum<'a>(chunks: impl IntoIterator<Item = &'a [u8]>) -> String {
+    let mut hasher = crc32fast::Hasher::new();
+    for chunk in chunks {
+        hasher.update(chunk);
+    }
+    format!("{:08x}", hasher.finalize())
+}
+
+/// The checkpoint as safetensors bytes.
+pub fn encode(checkpoint: &Checkpoint) -> Vec<u8> {
+    assert_eq!(checkpoint.params.len(), PARAMETER_COUNT, "checkpoint of the wrong model");
+    let tensors = tensors(checkpoint);
+    let (optimizer, adam_steps) = match &checkpoint.optimizer {
+        OptimizerState::Rmsprop { .. } => ("rmsprop", 0),
+        OptimizerState::Adam { steps, .. } => ("adam", *steps),
+    };
+    // The CRC covers the tensors in name order, the order safetensors lays them out in.
+    let mut sorted: Vec<&(String, Vec<usize>, Vec<u8>)> = tensors.iter().collect();
+    sorted.sort_by(|a, b| a.0.cmp(&b.0));
+    let metadata = HashMap::from([
+        ("format".to_owned(), FORMAT.to_owned()),
+        ("architecture".to_owned(), ARCHITECTURE.to_owned()),
+        ("version".to_owned(), checkpoint.version.to_string()),
+        ("updates".to_owned(), checkpoint.updates.to_string()),
+        ("optimizer".to_owned(), optimizer.to_owned()),
+        ("adam_steps".to_owned(), adam_steps.to_string()),
+        ("crc32".to_owned(), checksum(sorted.iter().map(|t| t.2.as_slice()))),
+    ]);
+    let views: Vec<(String, TensorView<'_>)> = tensors
+        .iter()
+        .map(|(name, shape, bytes)| {
+            (name.clone(), TensorView::new(Dtype::F32, shape.clone(), bytes).expect("shape matches the bytes"))
+        })
+        .collect();
+    safetensors::serialize(views, Some(metadata)).expect("checkpoint tensors serialise")
+}
+
+/// Reads a checkpoint from safetensors bytes, checking the format, the architecture, every shape and the CRC.
+pub fn decode(bytes: &[u8], path: &Path) -> Result<Checkpoint, CheckpointError> {
+    let format_err = |message: String| CheckpointError::Format { path: path.to_owned(), message };
+    let content_err = |message: String| CheckpointError::Content { path: path.to_owned(), message };
+    let (_, metadata) = SafeTensors::read_metadata(bytes).map_err(|e| format_err(e.to_string()))?;
+    let file = SafeTensors::deserialize(bytes).map_err(|e| format_err(e.to_string()))?;
+    let meta = metadata.metadata().clone().ok_or_else(|| content_err("no metadata".into()))?;
+    let field = |key: &str| meta.get(key).cloned().ok_or_else(|| content_err(format!("metadata lacks {key:?}")));
+    let number = |key: &str| -> Result<u64, CheckpointError> {
+        field(key)?.parse().map_err(|_| content_err(format!("metadata {key:?} is not a number")))
+    };
+    if field("format")? != FORMAT {
+        return Err(content_err(format!("format {:?}, expected {FORMAT:?}", field("format")?)));
+    }
+    if field("architecture")? != ARCHITECTURE {
+        return Err(content_err(format!(
+            "architecture {:?} differs from this build's {ARCHITECTURE:?}",
+            field("architecture")?
+        )));
+    }
+    let mut names: Vec<String> = file.names().into_iter().map(ToString::to_string).collect();
+    names.sort();
+    let expected_crc = checksum(
+        names.iter().map(|name| file.tensor(name).map(|t| t.data()).unwrap_or_default()).collect::<Vec<_>>(),
+    );
+    if field("crc32")? != expected_crc {
+        return Err(content_err(format!(
+            "checksum mismatch (stored {}, computed {expected_crc}): the file is corrupted",
+            field("crc32")?
+        )));
+    }
+    let read = |name: &str, shape: &[usize]| -> Result<Vec<f32>, CheckpointError> {
+        let tensor = file.tensor(name).map_err(|_| content_err(format!("tensor {name:?} is missing")))?;
+        if tensor.dtype() != Dtype::F32 || tensor.shape() != shape {
+            return Err(content_err(format!(
+                "tensor {name:?} is {:?} {:?}, expected F32 {shape:?}",
+                tensor.dtype(),
+                tensor.shape()
+            )));
+        }
+        Ok(f32_values(tensor.data()))
+    };
+    let mut params = Vec::with_capacity(PARAMETER_COUNT);
+    for (name, shape) in parameter_layout() {
+        params.extend(read(&name, &shape)?);
+    }
+    let optimizer = match field("optimizer")?.as_str() {
+        "rmsprop" => OptimizerState::Rmsprop { square_avg: read("optimizer.square_avg", &[PARAMETER_COUNT])? },
+        "adam" => OptimizerState::Adam {
+            m: read("optimizer.adam_m", &[PARAMETER_COUNT])?,
+            v: read("optimizer.adam_v", &[PARAMETER_COUNT])?,
+            steps: number("adam_steps")?,
+        },
+        other => return Err(content_err(format!("unknown optimizer {other:?}"))),
+    };
+    if let Some(index) = params.iter().position(|v| !v.is_finite()) {
+        return Err(content_err(format!("parameter {index} is not finite")));
+    }
+    Ok(Checkpoint { version: number("version")?, updates: number("updates")?, params, optimizer })
+}
+
+/// Reads one checkpoint file.
+pub fn load(path: &Path) -> Result<Checkpoint, CheckpointError> {
+    let bytes = fs::read(path).map_err(|source| CheckpointError::Io { path: path.to_owned(), source })?;
+    decode(&bytes, path)
+}
+
+/// The checkpoint files of a folder, newest version first.
+pub fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>, CheckpointError> {
+    let entries = match fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(source) => return Err(CheckpointError::Io { path: dir.to_owned(), source }),
+    };
+    let mut found = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|source| CheckpointError::Io { path: dir.to_owned(), source })?;
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if let Some(version) = name.strip_prefix(PREFIX).and_then(|r| r.strip_suffix(SUFFIX))
+            && let Ok(version) = version.parse::<u64>()
+        {
+            found.push((version, entry.path()));
+        }
+    }
+    found.sort_by(|a, b| b.0.cmp(&a.0));
+    Ok(found)
+}
+
+/// The newest checkpoint of `dir` that reads back whole, and the newer ones refused on the way, with why.
+pub fn load_newest_valid(dir: &Path) -> Result<(Option<(PathBuf, Checkpoint)>, Vec<CheckpointError>), CheckpointError> {
+    let mut refused = Vec::new();
+    for (_, path) in list(dir)? {
+        match load(&path) {
+            Ok(checkpoint) => return Ok((Some((path, checkpoint)), refused)),
+            Err(error) => refused.push(error),
+        }
+    }
+    Ok((None, refused))
+}
+
+/// Writes a checkpoint atomically into `dir` and keeps only the newest `keep`; returns its path.
+pub fn save(dir: &Path, checkpoint: &Checkpoint, keep: usize) -> Result<PathBuf, CheckpointError> {
+    let io = |path: &Path| {
+        let path = path.to_owned();
+        move |source| CheckpointError::Io { path, source }
+    };
+    fs::create_dir_all(dir).map_err(io(dir))?;
+    let path = dir.join(format!("{PREFIX}{:012}{SUFFIX}", checkpoint.version));
+    let temp = dir.join(format!(".{PREFIX}{:012}{SUFFIX}.tmp", checkpoint.version));
+    let bytes = encode(checkpoint);
+    {
+        let mut file = File::create(&temp).map_err(io(&temp))?;
+        file.write_all(&bytes).map_err(io(&temp))?;
+        file.sync_all().map_err(io(&temp))?;
+    }
+    fs::rename(&temp, &path).map_err(io(&path))?;
+    File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))?;
+    for (_, old) in list(dir)?.into_iter().skip(keep.max(1)) {
+        // A checkpoint that cannot be pruned only costs disk space.
+        let _ = fs::remove_file(old);
+    }
+    Ok(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vsn_common::training::OptimizerKind;
+
+    fn sample(version: u64) -> Checkpoint {
+        let params: Vec<f32> = (0..PARAMETER_COUNT).map(|i| (i as f32 * 0.001).sin()).collect();
+        let mut optimizer = OptimizerState::new(OptimizerKind::Rmsprop, PARAMETER_COUNT);
+        if let OptimizerState::Rmsprop { square_avg } = &mut optimizer {
+            square_avg[7] = 0.5;
+        }
+        Checkpoint { version, updates: version * 2, params, optimizer }
+    }
+
+    #[test]
+    fn round_trip_and_newest_first() {
+        let dir = tempfile::tempdir().unwrap();
+        for version in [3, 10, 7] {
+            save(dir.path(), &sample(version), 2).unwrap();
+        }
+        let listed: Vec<u64> = list(dir.path()).unwrap().into_iter().map(|(v, _)| v).collect();
+        assert_eq!(listed, vec![10, 7], "keeps the newest two");
+        let (found, refused) = load_newest_valid(dir.path()).unwrap();
+        assert!(refused.is_empty());
+        assert_eq!(found.unwrap().1, sample(10));
+    }
+
+    #[test]
+    fn corrupt_and_truncated_files_are_refused_and_skipped() {
+        let dir = tempfile::tempdir().unwrap();
+        save(dir.path(), &sample(1), 5).unwrap();
+        let flipped = save(dir.path(), &sample(2), 5).unwrap();
+        let truncated = save(dir.path(), &sample(3), 5).unwrap();
+        let mut bytes = fs::read(&flipped).unwrap();
+        let last = bytes.len() - 1;
+        bytes[last] ^= 0x40;
+        fs::write(&flipped, bytes).unwrap();
+        let bytes = fs::read(&truncated).unwrap();
+        fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+
+        let (found, refused) = load_newest_valid(dir.path()).unwrap();
+        assert_eq!(found.unwrap().1.version, 1);
+        let messages: Vec<String> = refused.iter().map(ToString::to_string).collect();
+        assert_eq!(messages.len(), 2, "{messages:?}");
+        assert!(messages[0].contains("not a readable safetensors file"), "{messages:?}");
+        assert!(messages[1].contains("checksum mismatch"), "{messages:?}");
+    }
+}

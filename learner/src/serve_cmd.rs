@@ -1,0 +1,197 @@
+//! `learner serve` and the options it shares with `learner train`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use vsn_common::ScenarioConfig;
+use vsn_common::training::{OptimizerKind, RunConfig};
+use vsn_proto::v1::Codec;
+
+use crate::server::{self, ServeOptions};
+
+/// The codec for gradients and weights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum CodecArg {
+    /// Little-endian f32.
+    F32,
+    /// bfloat16, half the bytes.
+    Bf16,
+}
+
+impl From<CodecArg> for Codec {
+    fn from(value: CodecArg) -> Self {
+        match value {
+            CodecArg::F32 => Codec::F32Le,
+            CodecArg::Bf16 => Codec::Bf16Le,
+        }
+    }
+}
+
+/// The optimizer, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum OptimizerArg {
+    /// A3C's RMSProp with shared statistics.
+    Rmsprop,
+    /// Adam.
+    Adam,
+}
+
+/// Command-line overrides of the run config's A3C settings.
+#[derive(Debug, Clone, Default, Args)]
+pub struct TrainingOverrides {
+    /// Learning rate.
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Learning rate at the end of annealing.
+    #[arg(long)]
+    pub lr_final: Option<f64>,
+    /// Updates over which the learning rate anneals linearly to --lr-final.
+    #[arg(long)]
+    pub lr_anneal_updates: Option<u64>,
+    /// Entropy regularisation β.
+    #[arg(long)]
+    pub entropy_beta: Option<f64>,
+    /// Discount γ.
+    #[arg(long)]
+    pub gamma: Option<f64>,
+    /// Agent steps per rollout.
+    #[arg(long)]
+    pub t_max: Option<u32>,
+    /// Value loss weight c_v.
+    #[arg(long)]
+    pub value_coef: Option<f64>,
+    /// Global-norm gradient clip (0 for none).
+    #[arg(long)]
+    pub max_grad_norm: Option<f64>,
+    /// The optimizer.
+    #[arg(long, value_enum)]
+    pub optimizer: Option<OptimizerArg>,
+    /// Environments per actor.
+    #[arg(long)]
+    pub envs_per_actor: Option<u32>,
+    /// Train on every sensor's transitions (beyond the paper's one main agent per environment).
+    #[arg(long)]
+    pub train_all_sensors: Option<bool>,
+}
+
+impl TrainingOverrides {
+    /// Applies the given overrides to `config`.
+    pub fn apply(&self, config: &mut RunConfig) {
+        let t = &mut config.training;
+        macro_rules! set {
+            ($($field:ident),*) => { $(if let Some(v) = self.$field { t.$field = v; })* };
+        }
+        set!(lr, lr_final, lr_anneal_updates, entropy_beta, gamma, t_max, value_coef, max_grad_norm);
+        set!(envs_per_actor, train_all_sensors);
+        if let Some(optimizer) = self.optimizer {
+            t.optimizer = match optimizer {
+                OptimizerArg::Rmsprop => OptimizerKind::Rmsprop,
+                OptimizerArg::Adam => OptimizerKind::Adam,
+            };
+        }
+        if self.lr.is_some() && self.lr_final.is_none() && t.lr_anneal_updates == 0 {
+            t.lr_final = t.lr;
+        }
+    }
+}
+
+/// Options of `learner serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Address to listen on; 127.0.0.1 unless asked otherwise.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub listen: String,
+    /// Run dir for the config, checkpoints and metrics.
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// Run config (TOML with [scenario] and [training]); otherwise the run dir's config.toml, else the defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Scenario config (TOML) replacing the run config's scenario.
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Gradients older than this many versions are dropped.
+    #[arg(long, default_value_t = 16)]
+    pub max_staleness: u64,
+    /// Updates between checkpoints.
+    #[arg(long, default_value_t = 500)]
+    pub checkpoint_every: u64,
+    /// Checkpoints kept in the run dir.
+    #[arg(long, default_value_t = 3)]
+    pub keep_checkpoints: usize,
+    /// Codec of gradients (actors must match).
+    #[arg(long, value_enum, default_value = "f32")]
+    pub codec: CodecArg,
+    /// Start from fresh weights even when the run dir holds checkpoints.
+    #[arg(long)]
+    pub fresh: bool,
+    /// Seed of the initial weights.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// A3C settings.
+    #[command(flatten)]
+    pub training: TrainingOverrides,
+}
+
+/// The run config from `--config`, else the run dir's `config.toml`, else the defaults; then `--scenario` and
+/// the overrides.
+pub fn resolve_run_config(
+    config: Option<&Path>,
+    scenario: Option<&Path>,
+    run_dir: &Path,
+    overrides: &TrainingOverrides,
+) -> Result<RunConfig> {
+    let recorded = run_dir.join("config.toml");
+    let mut run_config = match config {
+        Some(path) => RunConfig::from_file(path)?,
+        None if recorded.is_file() => RunConfig::from_file(&recorded)?,
+        None => RunConfig::default(),
+    };
+    if let Some(path) = scenario {
+        run_config.scenario = ScenarioConfig::from_file(path)?;
+    }
+    overrides.apply(&mut run_config);
+    run_config.validate("the command line")?;
+    Ok(run_config)
+}
+
+/// A future that completes on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut term = signal(SignalKind::terminate()).expect("SIGTERM handler");
+    let mut int = signal(SignalKind::interrupt()).expect("SIGINT handler");
+    tokio::select! {
+        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+        _ = int.recv() => tracing::info!("SIGINT: shutting down"),
+    }
+}
+
+/// Runs `learner serve`.
+pub fn run(args: &ServeArgs) -> Result<()> {
+    let config = resolve_run_config(args.config.as_deref(), args.scenario.as_deref(), &args.run_dir, &args.training)?;
+    let options = ServeOptions {
+        run_dir: args.run_dir.clone(),
+        config,
+        max_staleness: args.max_staleness,
+        checkpoint_every: args.checkpoint_every,
+        keep_checkpoints: args.keep_checkpoints,
+        codec: args.codec.into(),
+        fresh: args.fresh,
+        seed: args.seed,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind(&args.listen)
+            .await
+            .with_context(|| format!("cannot listen on {}", args.listen))?;
+        let address = listener.local_addr()?;
+        let prepared = server::prepare(options)?;
+        // One line on stdout, so that a parent process can learn the port when listening on port 0.
+        println!("listening on {address}");
+        tracing::info!(%address, "learner serving");
+        let last = prepared.serve(listener, shutdown_signal()).await?;
+        tracing::info!(version = last.version, "learner stopped");
+        Ok(())
+    })
+}

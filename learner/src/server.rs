@@ -1,0 +1,547 @@
+//! `learner serve`: the gRPC `vsn.v1.Learner` service over the global parameters.
+//!
+//! Pushes are validated in the request handlers (fingerprint, codec, length, finite values, version), so a bad
+//! message is refused with INVALID_ARGUMENT before it reaches the parameters. Valid gradients go, in order of
+//! arrival, to one apply thread that owns the parameters and the optimizer: it drops gradients more than
+//! `max_staleness` versions old, clips, applies, bumps the version and publishes the new weights on a
+//! `tokio::sync::watch` channel, which gives every subscriber the latest weights without queueing stale ones. It
+//! checkpoints every `checkpoint_every` updates and once more at shutdown.
+
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use bytes::Bytes;
+use tokio::net::TcpListener;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tonic::{Request, Response, Status};
+use vsn_common::a3c::RolloutStats;
+use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT, RelationalNet};
+use vsn_common::training::{OptimizerState, RunConfig, clip_global_norm};
+use vsn_proto::MAX_MESSAGE_BYTES;
+use vsn_proto::codec;
+use vsn_proto::v1::learner_server::{Learner, LearnerServer};
+use vsn_proto::v1::{
+    Codec, GradientPush, ModelFingerprint, PushReply, RegisterReply, RegisterRequest, StatusReply, StatusRequest,
+    SubscribeRequest, Weights,
+};
+
+use crate::checkpoint::{self, Checkpoint};
+
+/// The fingerprint this build's model has with `codec`.
+pub fn fingerprint(codec: Codec) -> ModelFingerprint {
+    ModelFingerprint {
+        architecture: ARCHITECTURE.to_owned(),
+        parameter_count: PARAMETER_COUNT as u64,
+        codec: codec as i32,
+    }
+}
+
+/// What differs between two fingerprints, or `None` when they match.
+pub fn fingerprint_mismatch(ours: &ModelFingerprint, theirs: Option<&ModelFingerprint>) -> Option<String> {
+    let Some(theirs) = theirs else { return Some("no model fingerprint given".to_owned()) };
+    let mut differences = Vec::new();
+    if theirs.architecture != ours.architecture {
+        differences.push(format!("architecture {:?} (learner: {:?})", theirs.architecture, ours.architecture));
+    }
+    if theirs.parameter_count != ours.parameter_count {
+        differences.push(format!(
+            "parameter count {} (learner: {})",
+            theirs.parameter_count, ours.parameter_count
+        ));
+    }
+    if theirs.codec != ours.codec {
+        let name = |c: i32| Codec::try_from(c).map_or_else(|_| format!("unknown ({c})"), |c| c.as_str_name().to_owned());
+        differences.push(format!("codec {} (learner: {})", name(theirs.codec), name(ours.codec)));
+    }
+    (!differences.is_empty()).then(|| format!("model fingerprint mismatch: {}", differences.join("; ")))
+}
+
+/// How `learner serve` runs.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    /// Where checkpoints and metrics go.
+    pub run_dir: PathBuf,
+    /// The scenario and A3C settings handed to actors.
+    pub config: RunConfig,
+    /// Gradients computed from weights more than this many versions old are dropped.
+    pub max_staleness: u64,
+    /// Updates between checkpoints.
+    pub checkpoint_every: u64,
+    /// Checkpoints kept.
+    pub keep_checkpoints: usize,
+    /// The gradient codec the actors must use.
+    pub codec: Codec,
+    /// Start from fresh weights even when the run dir holds checkpoints.
+    pub fresh: bool,
+    /// Seed of the initial weights.
+    pub seed: u64,
+}
+
+/// The counters of a running learner, shared with the train command's progress display.
+#[derive(Debug, Default)]
+pub struct Counters {
+    /// Current weight version.
+    pub version: AtomicU64,
+    /// Gradients applied.
+    pub updates_applied: AtomicU64,
+    /// Gradients dropped for staleness.
+    pub stale_dropped: AtomicU64,
+    /// Messages refused, all reasons.
+    pub rejected: AtomicU64,
+    /// Open weight streams.
+    pub subscribers: AtomicUsize,
+    /// Agent steps reported by actors.
+    pub agent_steps: AtomicU64,
+    /// Episodes reported by actors.
+    pub episodes: AtomicU64,
+    /// Captures reported by actors.
+    pub captured: AtomicU64,
+    /// Appearances reported by actors.
+    pub appeared: AtomicU64,
+    /// Refusals by reason.
+    pub rejected_by_reason: Mutex<BTreeMap<&'static str, u64>>,
+    /// The latest vital signs.
+    pub vitals: Mutex<Vitals>,
+}
+
+/// Vital signs of the latest applied gradient.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Vitals {
+    /// Mean policy entropy.
+    pub entropy: f64,
+    /// Pre-clip gradient norm.
+    pub grad_norm: f64,
+    /// Fraction of live g units.
+    pub live_g_fraction: f64,
+    /// Norm of the summed relation features.
+    pub summed_feature_norm: f64,
+    /// Value loss.
+    pub value_loss: f64,
+    /// Staleness of the gradient, in versions.
+    pub staleness: u64,
+}
+
+impl Counters {
+    fn reject(&self, reason: &'static str) {
+        self.rejected.fetch_add(1, Ordering::Relaxed);
+        *self.rejected_by_reason.lock().expect("counters lock").entry(reason).or_default() += 1;
+    }
+}
+
+/// The weights of one version, encoded once and shared by every subscriber.
+struct WeightSnapshot {
+    version: u64,
+    params: Arc<Vec<f32>>,
+    f32_bytes: Bytes,
+    bf16_bytes: OnceLock<Bytes>,
+}
+
+impl WeightSnapshot {
+    fn new(version: u64, params: Vec<f32>) -> Self {
+        let f32_bytes = Bytes::from(codec::encode(&params, Codec::F32Le));
+        Self { version, params: Arc::new(params), f32_bytes, bf16_bytes: OnceLock::new() }
+    }
+
+    fn message(&self, codec: Codec) -> Weights {
+        let parameters = match codec {
+            Codec::Bf16Le => {
+                self.bf16_bytes.get_or_init(|| Bytes::from(codec::encode(&self.params, Codec::Bf16Le))).clone()
+            }
+            _ => self.f32_bytes.clone(),
+        };
+        Weights { version: self.version, codec: codec as i32, parameters }
+    }
+}
+
+struct ApplyRequest {
+    gradient: Vec<f32>,
+    base_version: u64,
+    stats: RolloutStats,
+    reply: oneshot::Sender<PushReply>,
+}
+
+struct Service {
+    fingerprint: ModelFingerprint,
+    config_toml: (String, String),
+    counters: Arc<Counters>,
+    apply: mpsc::Sender<ApplyRequest>,
+    weights: watch::Receiver<Arc<WeightSnapshot>>,
+    shutdown: watch::Receiver<bool>,
+}
+
+/// Completes once the shutdown flag is set (or its sender is gone).
+async fn stopped(shutdown: &mut watch::Receiver<bool>) {
+    let _ = shutdown.wait_for(|&stop| stop).await;
+}
+
+type WeightStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<Weights, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Learner for Service {
+    async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
+        let request = request.into_inner();
+        if let Some(mismatch) = fingerprint_mismatch(&self.fingerprint, request.fingerprint.as_ref()) {
+            self.counters.reject("fingerprint");
+            tracing::warn!(actor = %request.actor_id, %mismatch, "registration refused");
+            return Err(Status::invalid_argument(mismatch));
+        }
+        tracing::info!(actor = %request.actor_id, "actor registered");
+        Ok(Response::new(RegisterReply {
+            version: self.weights.borrow().version,
+            scenario_toml: self.config_toml.0.clone(),
+            training_toml: self.config_toml.1.clone(),
+        }))
+    }
+
+    async fn push_gradients(&self, request: Request<GradientPush>) -> Result<Response<PushReply>, Status> {
+        let push = request.into_inner();
+        if let Some(mismatch) = fingerprint_mismatch(&self.fingerprint, push.fingerprint.as_ref()) {
+            self.counters.reject("fingerprint");
+            return Err(Status::invalid_argument(mismatch));
+        }
+        let gradient = match codec::decode(&push.gradient, self.fingerprint.codec, PARAMETER_COUNT) {
+            Ok(gradient) => gradient,
+            Err(error) => {
+                self.counters.reject(match error {
+                    codec::DecodeError::WrongLength { .. } => "length",
+                    codec::DecodeError::NotFinite { .. } => "not_finite",
+                    codec::DecodeError::UnsupportedCodec(_) => "codec",
+                });
+                return Err(Status::invalid_argument(format!("gradient refused: {error}")));
+            }
+        };
+        let current = self.weights.borrow().version;
+        if push.base_version > current {
+            self.counters.reject("future_version");
+            return Err(Status::invalid_argument(format!(
+                "gradient refused: base version {} is newer than the learner's {current}",
+                push.base_version
+            )));
+        }
+        let stats = push.stats.unwrap_or_default();
+        let stats = RolloutStats {
+            agent_steps: stats.agent_steps,
+            episodes: stats.episodes,
+            captured: stats.captured,
+            appeared: stats.appeared,
+            entropy: stats.entropy,
+            live_g_fraction: stats.live_g_fraction,
+            summed_feature_norm: stats.summed_feature_norm,
+            value_loss: stats.value_loss,
+        };
+        if stats.captured > stats.appeared {
+            self.counters.reject("stats");
+            return Err(Status::invalid_argument("rollout stats refused: more captures than appearances"));
+        }
+        let (reply, answer) = oneshot::channel();
+        self.apply
+            .send(ApplyRequest { gradient, base_version: push.base_version, stats, reply })
+            .await
+            .map_err(|_| Status::unavailable("the learner is shutting down"))?;
+        let reply = answer.await.map_err(|_| Status::unavailable("the learner is shutting down"))?;
+        Ok(Response::new(reply))
+    }
+
+    type SubscribeWeightsStream = WeightStream;
+
+    async fn subscribe_weights(
+        &self,
+        request: Request<SubscribeRequest>,
+    ) -> Result<Response<Self::SubscribeWeightsStream>, Status> {
+        let request = request.into_inner();
+        let codec = match Codec::try_from(request.codec) {
+            Ok(Codec::Unspecified) => Codec::F32Le,
+            Ok(codec) => codec,
+            Err(_) => {
+                self.counters.reject("codec");
+                return Err(Status::invalid_argument(format!("unknown codec {}", request.codec)));
+            }
+        };
+        let mut weights = self.weights.clone();
+        let mut shutdown = self.shutdown.clone();
+        let counters = self.counters.clone();
+        // One slot: while a slow subscriber has not taken the last message, newer versions replace each other in
+        // the watch channel instead of queueing.
+        let (tx, rx) = mpsc::channel(1);
+        tokio::spawn(async move {
+            counters.subscribers.fetch_add(1, Ordering::Relaxed);
+            weights.mark_changed();
+            loop {
+                tokio::select! {
+                    changed = weights.changed() => {
+                        if changed.is_err() { break; }
+                        let message = weights.borrow_and_update().message(codec);
+                        tokio::select! {
+                            sent = tx.send(Ok(message)) => if sent.is_err() { break },
+                            _ = stopped(&mut shutdown) => break,
+                        }
+                    }
+                    _ = stopped(&mut shutdown) => break,
+                }
+            }
+            counters.subscribers.fetch_sub(1, Ordering::Relaxed);
+            tracing::debug!(actor = %request.actor_id, "weight stream ended");
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn status(&self, _request: Request<StatusRequest>) -> Result<Response<StatusReply>, Status> {
+        let c = &self.counters;
+        Ok(Response::new(StatusReply {
+            version: c.version.load(Ordering::Relaxed),
+            updates_applied: c.updates_applied.load(Ordering::Relaxed),
+            stale_dropped: c.stale_dropped.load(Ordering::Relaxed),
+            rejected: c.rejected.load(Ordering::Relaxed),
+            actors_connected: c.subscribers.load(Ordering::Relaxed) as u32,
+            agent_steps: c.agent_steps.load(Ordering::Relaxed),
+            episodes: c.episodes.load(Ordering::Relaxed),
+            captured: c.captured.load(Ordering::Relaxed),
+            appeared: c.appeared.load(Ordering::Relaxed),
+        }))
+    }
+}
+
+/// The state the apply thread owns.
+struct Global {
+    checkpoint: Checkpoint,
+}
+
+/// Loads the newest valid checkpoint of the run dir, or fresh weights when there is none (or `fresh`).
+///
+/// Checkpoints that exist but none of which reads back are an error, never a silent fresh start.
+fn initial_state(options: &ServeOptions) -> Result<Checkpoint> {
+    let dir = options.run_dir.join("checkpoints");
+    let kind = options.config.training.optimizer;
+    let fresh = || {
+        let device = burn::tensor::Device::flex();
+        device.seed(options.seed);
+        Checkpoint {
+            version: 0,
+            updates: 0,
+            params: RelationalNet::new(&device).to_flat(),
+            optimizer: OptimizerState::new(kind, PARAMETER_COUNT),
+        }
+    };
+    if options.fresh {
+        tracing::info!("starting from fresh weights (--fresh)");
+        return Ok(fresh());
+    }
+    let (found, refused) = checkpoint::load_newest_valid(&dir)?;
+    for error in &refused {
+        tracing::warn!(%error, "checkpoint refused");
+    }
+    match found {
+        Some((path, checkpoint)) => {
+            if checkpoint.optimizer.kind() != kind {
+                bail!(
+                    "{} holds {:?} optimizer state but the config asks for {:?}; use --fresh to start over",
+                    path.display(),
+                    checkpoint.optimizer.kind(),
+                    kind
+                );
+            }
+            tracing::info!(path = %path.display(), version = checkpoint.version, "resumed from checkpoint");
+            Ok(checkpoint)
+        }
+        None if refused.is_empty() => Ok(fresh()),
+        None => bail!(
+            "{} holds checkpoints but none is readable (newest: {}); use --fresh to start over",
+            dir.display(),
+            refused[0]
+        ),
+    }
+}
+
+/// Applies gradients one at a time until the channel closes; then writes the final checkpoint.
+fn apply_loop(
+    mut global: Global,
+    options: ServeOptions,
+    mut requests: mpsc::Receiver<ApplyRequest>,
+    publish: watch::Sender<Arc<WeightSnapshot>>,
+    counters: Arc<Counters>,
+) -> Result<Checkpoint> {
+    let training = options.config.training.clone();
+    let dir = options.run_dir.join("checkpoints");
+    let mut last_saved = global.checkpoint.version;
+    while let Some(mut request) = requests.blocking_recv() {
+        let state = &mut global.checkpoint;
+        let staleness = state.version - request.base_version.min(state.version);
+        if staleness > options.max_staleness {
+            counters.stale_dropped.fetch_add(1, Ordering::Relaxed);
+            let _ = request.reply.send(PushReply { applied: false, version: state.version });
+            continue;
+        }
+        let norm = clip_global_norm(&mut request.gradient, training.max_grad_norm);
+        let lr = training.lr_at(state.updates);
+        state.optimizer.apply(&training, lr, &mut state.params, &request.gradient);
+        state.version += 1;
+        state.updates += 1;
+        publish.send_replace(Arc::new(WeightSnapshot::new(state.version, state.params.clone())));
+
+        let s = request.stats;
+        counters.version.store(state.version, Ordering::Relaxed);
+        counters.updates_applied.fetch_add(1, Ordering::Relaxed);
+        counters.agent_steps.fetch_add(s.agent_steps, Ordering::Relaxed);
+        counters.episodes.fetch_add(s.episodes, Ordering::Relaxed);
+        counters.captured.fetch_add(s.captured, Ordering::Relaxed);
+        counters.appeared.fetch_add(s.appeared, Ordering::Relaxed);
+        *counters.vitals.lock().expect("vitals lock") = Vitals {
+            entropy: s.entropy,
+            grad_norm: norm,
+            live_g_fraction: s.live_g_fraction,
+            summed_feature_norm: s.summed_feature_norm,
+            value_loss: s.value_loss,
+            staleness,
+        };
+        let _ = request.reply.send(PushReply { applied: true, version: state.version });
+
+        if options.checkpoint_every > 0 && state.version - last_saved >= options.checkpoint_every {
+            checkpoint::save(&dir, state, options.keep_checkpoints)?;
+            last_saved = state.version;
+        }
+    }
+    if global.checkpoint.version != last_saved || checkpoint::list(&dir)?.is_empty() {
+        let path = checkpoint::save(&dir, &global.checkpoint, options.keep_checkpoints)?;
+        tracing::info!(path = %path.display(), version = global.checkpoint.version, "final checkpoint written");
+    }
+    Ok(global.checkpoint)
+}
+
+/// Appends one JSON line of counters to `metrics.jsonl` every `every` until shutdown.
+async fn write_metrics(path: PathBuf, counters: Arc<Counters>, mut shutdown: watch::Receiver<bool>) {
+    use tokio::io::AsyncWriteExt;
+    let Ok(mut file) = tokio::fs::OpenOptions::new().create(true).append(true).open(&path).await else {
+        tracing::warn!(path = %path.display(), "cannot open the metrics file");
+        return;
+    };
+    let start = Instant::now();
+    let mut ticker = tokio::time::interval(std::time::Duration::from_secs(2));
+    let mut last = (0u64, 0u64);
+    loop {
+        let stop = tokio::select! {
+            _ = ticker.tick() => false,
+            _ = stopped(&mut shutdown) => true,
+        };
+        let line = metrics_line(&counters, start.elapsed().as_secs_f64(), &mut last);
+        if file.write_all(format!("{line}\n").as_bytes()).await.is_err() || stop {
+            let _ = file.flush().await;
+            break;
+        }
+    }
+}
+
+/// One metrics record; `last` holds (captured, appeared) at the previous record for the recent capture ratio.
+pub fn metrics_line(counters: &Counters, elapsed_s: f64, last: &mut (u64, u64)) -> serde_json::Value {
+    let captured = counters.captured.load(Ordering::Relaxed);
+    let appeared = counters.appeared.load(Ordering::Relaxed);
+    let recent = if appeared > last.1 {
+        Some(100.0 * (captured - last.0) as f64 / (appeared - last.1) as f64)
+    } else {
+        None
+    };
+    *last = (captured, appeared);
+    let vitals = *counters.vitals.lock().expect("vitals lock");
+    serde_json::json!({
+        "elapsed_s": elapsed_s,
+        "version": counters.version.load(Ordering::Relaxed),
+        "updates": counters.updates_applied.load(Ordering::Relaxed),
+        "stale_dropped": counters.stale_dropped.load(Ordering::Relaxed),
+        "rejected": counters.rejected.load(Ordering::Relaxed),
+        "actors_connected": counters.subscribers.load(Ordering::Relaxed),
+        "agent_steps": counters.agent_steps.load(Ordering::Relaxed),
+        "episodes": counters.episodes.load(Ordering::Relaxed),
+        "captured": captured,
+        "appeared": appeared,
+        "recent_capture_pct": recent,
+        "entropy": vitals.entropy,
+        "grad_norm": vitals.grad_norm,
+        "live_g_fraction": vitals.live_g_fraction,
+        "summed_feature_norm": vitals.summed_feature_norm,
+        "value_loss": vitals.value_loss,
+        "staleness": vitals.staleness,
+    })
+}
+
+/// A learner that has been set up and is ready to serve.
+pub struct Prepared {
+    service: Service,
+    apply_thread: std::thread::JoinHandle<Result<Checkpoint>>,
+    shutdown_tx: watch::Sender<bool>,
+    metrics_path: PathBuf,
+    /// The counters, for progress displays.
+    pub counters: Arc<Counters>,
+}
+
+/// Loads or creates the global state, writes the run dir's config, and starts the apply thread.
+pub fn prepare(options: ServeOptions) -> Result<Prepared> {
+    std::fs::create_dir_all(&options.run_dir)
+        .with_context(|| format!("cannot create run dir {}", options.run_dir.display()))?;
+    let config_path = options.run_dir.join("config.toml");
+    std::fs::write(&config_path, options.config.to_toml_string())
+        .with_context(|| format!("cannot write {}", config_path.display()))?;
+    let initial = initial_state(&options)?;
+    let counters = Arc::new(Counters::default());
+    counters.version.store(initial.version, Ordering::Relaxed);
+    let (publish, weights) = watch::channel(Arc::new(WeightSnapshot::new(initial.version, initial.params.clone())));
+    let (apply_tx, apply_rx) = mpsc::channel(64);
+    let (shutdown_tx, shutdown) = watch::channel(false);
+    let config_toml = (
+        toml::to_string(&options.config.scenario).expect("scenario serialises"),
+        toml::to_string(&options.config.training).expect("training serialises"),
+    );
+    let fingerprint = fingerprint(options.codec);
+    let metrics_path = options.run_dir.join("metrics.jsonl");
+    let thread_counters = counters.clone();
+    let apply_thread = std::thread::Builder::new()
+        .name("apply".into())
+        .spawn(move || apply_loop(Global { checkpoint: initial }, options, apply_rx, publish, thread_counters))
+        .context("cannot start the apply thread")?;
+    let service = Service { fingerprint, config_toml, counters: counters.clone(), apply: apply_tx, weights, shutdown };
+    Ok(Prepared { service, apply_thread, shutdown_tx, metrics_path, counters })
+}
+
+impl Prepared {
+    /// Serves on `listener` until `shutdown` completes; then ends the weight streams, drains the apply queue and
+    /// writes the final checkpoint, which it returns.
+    pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()> + Send) -> Result<Checkpoint> {
+        let Prepared { service, apply_thread, shutdown_tx, metrics_path, counters } = self;
+        let metrics = tokio::spawn(write_metrics(metrics_path, counters, shutdown_tx.subscribe()));
+        let server = LearnerServer::new(service)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let stop_streams = shutdown_tx.clone();
+        let signal = async move {
+            shutdown.await;
+            // Weight streams would keep the server from returning: end them first.
+            let _ = stop_streams.send(true);
+        };
+        tonic::transport::Server::builder()
+            .add_service(server)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal)
+            .await
+            .context("the gRPC server failed")?;
+        let _ = shutdown_tx.send(true);
+        let _ = metrics.await;
+        // The service (and with it the apply sender) is gone with the server: the apply loop drains and ends.
+        tokio::task::spawn_blocking(move || apply_thread.join())
+            .await
+            .context("apply thread join")?
+            .map_err(|_| anyhow::anyhow!("the apply thread panicked"))?
+    }
+}
+
+/// Runs a learner on `listener` until `shutdown`; the entry point of `learner serve` and of tests.
+pub async fn run(
+    listener: TcpListener,
+    options: ServeOptions,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<Checkpoint> {
+    prepare(options)?.serve(listener, shutdown).await
+}
