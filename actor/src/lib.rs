@@ -79,7 +79,10 @@ fn fingerprint(codec: Codec) -> ModelFingerprint {
 
 /// Statuses that mean "the learner is not there right now", as opposed to "the learner refused this".
 fn is_transient(status: &tonic::Status) -> bool {
-    matches!(status.code(), Code::Unavailable | Code::Unknown | Code::Cancelled | Code::DeadlineExceeded | Code::Aborted)
+    matches!(
+        status.code(),
+        Code::Unavailable | Code::Unknown | Code::Cancelled | Code::DeadlineExceeded | Code::Aborted
+    )
 }
 
 /// The latest weights received: (version, flat parameters).
@@ -153,7 +156,8 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
     let mut worker: Option<A3cWorker> = None;
     while !stop.load(Ordering::Relaxed) {
         let Some(mut client) = connect(&endpoint, &stop).await else { break };
-        let register = RegisterRequest { actor_id: options.actor_id.clone(), fingerprint: Some(fingerprint(options.codec)) };
+        let register =
+            RegisterRequest { actor_id: options.actor_id.clone(), fingerprint: Some(fingerprint(options.codec)) };
         let reply = match client.register(register).await {
             Ok(reply) => reply.into_inner(),
             Err(status) if is_transient(&status) => {

@@ -16,7 +16,8 @@ fn main() {
     let mut text = String::new();
     for kv in args {
         let (k, v) = kv.split_once('=').unwrap();
-        let quoted = if v.parse::<f64>().is_ok() || v == "true" || v == "false" { v.to_owned() } else { format!("{v:?}") };
+        let quoted =
+            if v.parse::<f64>().is_ok() || v == "true" || v == "false" { v.to_owned() } else { format!("{v:?}") };
         text.push_str(&format!("{k} = {quoted}\n"));
     }
     let training: TrainingConfig = toml::from_str(&text).unwrap();
@@ -57,8 +58,14 @@ fn main() {
     let weights = params.clone();
     let w2 = params.clone();
     let mut policies: Vec<NamedPolicy> = vec![
-        NamedPolicy { name: "rl-deterministic".into(), factory: Box::new(move || Box::new(NetworkPolicy::new(&weights, true).unwrap())) },
-        NamedPolicy { name: "rl-stochastic".into(), factory: Box::new(move || Box::new(NetworkPolicy::new(&w2, false).unwrap())) },
+        NamedPolicy {
+            name: "rl-deterministic".into(),
+            factory: Box::new(move || Box::new(NetworkPolicy::new(&weights, true).unwrap())),
+        },
+        NamedPolicy {
+            name: "rl-stochastic".into(),
+            factory: Box::new(move || Box::new(NetworkPolicy::new(&w2, false).unwrap())),
+        },
     ];
     for b in [Baseline::Random, Baseline::LawnMower] {
         policies.push(NamedPolicy { name: b.name().into(), factory: Box::new(move || b.build()) });

@@ -10,9 +10,9 @@
 //! The main agent, drawn per episode and fixed for it, is credited with the team reward (all captures). With
 //! `train_all_sensors` every sensor's transitions are trained on instead, an option beyond the paper.
 
+use burn::module::Module;
 use burn::tensor::activation::{log_softmax, softmax};
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use burn::module::Module;
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
@@ -214,8 +214,8 @@ impl A3cWorker {
                     let transition = u32::try_from(self.rollout.len()).expect("fewer than 2^32 transitions");
                     let rows = self.batch.segment_rows(first + s);
                     self.rollout.features.extend_from_slice(
-                        &self.batch.features()[rows.start * crate::observe::RELATION_DIM
-                            ..rows.end * crate::observe::RELATION_DIM],
+                        &self.batch.features()
+                            [rows.start * crate::observe::RELATION_DIM..rows.end * crate::observe::RELATION_DIM],
                     );
                     self.rollout.row_segments.extend(std::iter::repeat_n(transition, rows.len()));
                     self.rollout.actions.push(self.actions[s].index() as i32);
@@ -280,8 +280,7 @@ impl A3cWorker {
         let output = self.model.forward(&input);
         let log_probs = log_softmax(output.logits, 1);
         let probs = log_probs.clone().exp();
-        let actions =
-            Tensor::<1, Int>::from_data(TensorData::new(self.rollout.actions.clone(), [n]), &self.device);
+        let actions = Tensor::<1, Int>::from_data(TensorData::new(self.rollout.actions.clone(), [n]), &self.device);
         let chosen = log_probs.clone().gather(1, actions.unsqueeze_dim::<2>(1)).squeeze_dim::<1>(1);
         let entropy = (probs * log_probs).sum_dim(1).squeeze_dim::<1>(1).neg();
         let returns = Tensor::<1>::from_data(TensorData::new(returns.to_vec(), [n]), &self.device);

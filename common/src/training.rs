@@ -193,8 +193,10 @@ pub enum RunConfigError {
 impl RunConfig {
     /// Parses and validates TOML; `origin` names the text in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, RunConfigError> {
-        let config: Self = toml::from_str(text)
-            .map_err(|e| RunConfigError::Parse { origin: origin.to_owned(), message: e.to_string().trim_end().to_owned() })?;
+        let config: Self = toml::from_str(text).map_err(|e| RunConfigError::Parse {
+            origin: origin.to_owned(),
+            message: e.to_string().trim_end().to_owned(),
+        })?;
         config.validate(origin)?;
         Ok(config)
     }

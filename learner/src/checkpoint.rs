@@ -155,9 +155,8 @@ pub fn decode(bytes: &[u8], path: &Path) -> Result<Checkpoint, CheckpointError> 
     }
     let mut names: Vec<String> = file.names().into_iter().map(ToString::to_string).collect();
     names.sort();
-    let expected_crc = checksum(
-        names.iter().map(|name| file.tensor(name).map(|t| t.data()).unwrap_or_default()).collect::<Vec<_>>(),
-    );
+    let expected_crc =
+        checksum(names.iter().map(|name| file.tensor(name).map(|t| t.data()).unwrap_or_default()).collect::<Vec<_>>());
     if field("crc32")? != expected_crc {
         return Err(content_err(format!(
             "checksum mismatch (stored {}, computed {expected_crc}): the file is corrupted",

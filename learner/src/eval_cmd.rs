@@ -115,8 +115,7 @@ pub fn evaluate_on_pool(
         )),
         None => None,
     };
-    let summaries =
-        pool.install(|| evaluate(config, policies, seeds, trace.as_mut().map(|t| t as &mut dyn Write)));
+    let summaries = pool.install(|| evaluate(config, policies, seeds, trace.as_mut().map(|t| t as &mut dyn Write)));
     let summaries = summaries.context("cannot write the trace")?;
     if let Some(mut trace) = trace {
         trace.flush().context("cannot write the trace")?;

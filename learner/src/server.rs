@@ -34,6 +34,9 @@ use vsn_proto::v1::{
 
 use crate::checkpoint::{self, Checkpoint};
 
+/// How long connections may stay open after shutdown before they are cut.
+const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(3);
+
 /// The fingerprint this build's model has with `codec`.
 pub fn fingerprint(codec: Codec) -> ModelFingerprint {
     ModelFingerprint {
@@ -51,13 +54,11 @@ pub fn fingerprint_mismatch(ours: &ModelFingerprint, theirs: Option<&ModelFinger
         differences.push(format!("architecture {:?} (learner: {:?})", theirs.architecture, ours.architecture));
     }
     if theirs.parameter_count != ours.parameter_count {
-        differences.push(format!(
-            "parameter count {} (learner: {})",
-            theirs.parameter_count, ours.parameter_count
-        ));
+        differences.push(format!("parameter count {} (learner: {})", theirs.parameter_count, ours.parameter_count));
     }
     if theirs.codec != ours.codec {
-        let name = |c: i32| Codec::try_from(c).map_or_else(|_| format!("unknown ({c})"), |c| c.as_str_name().to_owned());
+        let name =
+            |c: i32| Codec::try_from(c).map_or_else(|_| format!("unknown ({c})"), |c| c.as_str_name().to_owned());
         differences.push(format!("codec {} (learner: {})", name(theirs.codec), name(ours.codec)));
     }
     (!differences.is_empty()).then(|| format!("model fingerprint mismatch: {}", differences.join("; ")))
@@ -160,6 +161,13 @@ impl WeightSnapshot {
     }
 }
 
+/// What the apply thread receives: gradients, then one stop.
+enum ApplyMessage {
+    Gradient(ApplyRequest),
+    /// Everything queued before this is applied; then the final checkpoint.
+    Stop,
+}
+
 struct ApplyRequest {
     gradient: Vec<f32>,
     base_version: u64,
@@ -171,7 +179,7 @@ struct Service {
     fingerprint: ModelFingerprint,
     config_toml: (String, String),
     counters: Arc<Counters>,
-    apply: mpsc::Sender<ApplyRequest>,
+    apply: mpsc::Sender<ApplyMessage>,
     weights: watch::Receiver<Arc<WeightSnapshot>>,
     shutdown: watch::Receiver<bool>,
 }
@@ -242,7 +250,7 @@ impl Learner for Service {
         }
         let (reply, answer) = oneshot::channel();
         self.apply
-            .send(ApplyRequest { gradient, base_version: push.base_version, stats, reply })
+            .send(ApplyMessage::Gradient(ApplyRequest { gradient, base_version: push.base_version, stats, reply }))
             .await
             .map_err(|_| Status::unavailable("the learner is shutting down"))?;
         let reply = answer.await.map_err(|_| Status::unavailable("the learner is shutting down"))?;
@@ -359,18 +367,20 @@ fn initial_state(options: &ServeOptions) -> Result<Checkpoint> {
     }
 }
 
-/// Applies gradients one at a time until the channel closes; then writes the final checkpoint.
+/// Applies gradients one at a time until `Stop`; then writes the final checkpoint.
 fn apply_loop(
     mut global: Global,
     options: ServeOptions,
-    mut requests: mpsc::Receiver<ApplyRequest>,
+    mut requests: mpsc::Receiver<ApplyMessage>,
     publish: watch::Sender<Arc<WeightSnapshot>>,
     counters: Arc<Counters>,
 ) -> Result<Checkpoint> {
     let training = options.config.training.clone();
     let dir = options.run_dir.join("checkpoints");
     let mut last_saved = global.checkpoint.version;
-    while let Some(mut request) = requests.blocking_recv() {
+    // Connection tasks may outlive the server and keep senders alive, so the loop ends on `Stop`, not on the
+    // channel closing.
+    while let Some(ApplyMessage::Gradient(mut request)) = requests.blocking_recv() {
         let state = &mut global.checkpoint;
         let staleness = state.version - request.base_version.min(state.version);
         if staleness > options.max_staleness {
@@ -441,11 +451,8 @@ async fn write_metrics(path: PathBuf, counters: Arc<Counters>, mut shutdown: wat
 pub fn metrics_line(counters: &Counters, elapsed_s: f64, last: &mut (u64, u64)) -> serde_json::Value {
     let captured = counters.captured.load(Ordering::Relaxed);
     let appeared = counters.appeared.load(Ordering::Relaxed);
-    let recent = if appeared > last.1 {
-        Some(100.0 * (captured - last.0) as f64 / (appeared - last.1) as f64)
-    } else {
-        None
-    };
+    let recent =
+        if appeared > last.1 { Some(100.0 * (captured - last.0) as f64 / (appeared - last.1) as f64) } else { None };
     *last = (captured, appeared);
     let vitals = *counters.vitals.lock().expect("vitals lock");
     serde_json::json!({
@@ -473,6 +480,7 @@ pub fn metrics_line(counters: &Counters, elapsed_s: f64, last: &mut (u64, u64)) 
 pub struct Prepared {
     service: Service,
     apply_thread: std::thread::JoinHandle<Result<Checkpoint>>,
+    apply_stop: mpsc::Sender<ApplyMessage>,
     shutdown_tx: watch::Sender<bool>,
     metrics_path: PathBuf,
     /// The counters, for progress displays.
@@ -503,33 +511,41 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         .name("apply".into())
         .spawn(move || apply_loop(Global { checkpoint: initial }, options, apply_rx, publish, thread_counters))
         .context("cannot start the apply thread")?;
+    let apply_stop = apply_tx.clone();
     let service = Service { fingerprint, config_toml, counters: counters.clone(), apply: apply_tx, weights, shutdown };
-    Ok(Prepared { service, apply_thread, shutdown_tx, metrics_path, counters })
+    Ok(Prepared { service, apply_thread, apply_stop, shutdown_tx, metrics_path, counters })
 }
 
 impl Prepared {
     /// Serves on `listener` until `shutdown` completes; then ends the weight streams, drains the apply queue and
     /// writes the final checkpoint, which it returns.
     pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()> + Send) -> Result<Checkpoint> {
-        let Prepared { service, apply_thread, shutdown_tx, metrics_path, counters } = self;
+        let Prepared { service, apply_thread, apply_stop, shutdown_tx, metrics_path, counters } = self;
         let metrics = tokio::spawn(write_metrics(metrics_path, counters, shutdown_tx.subscribe()));
         let server = LearnerServer::new(service)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
         let stop_streams = shutdown_tx.clone();
+        let mut fired = shutdown_tx.subscribe();
         let signal = async move {
             shutdown.await;
             // Weight streams would keep the server from returning: end them first.
             let _ = stop_streams.send(true);
         };
-        tonic::transport::Server::builder()
+        let serving = tonic::transport::Server::builder()
             .add_service(server)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal)
-            .await
-            .context("the gRPC server failed")?;
+            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal);
+        // Graceful shutdown waits for clients to close their connections; one that never does must not keep the
+        // learner (and its final checkpoint) from stopping.
+        tokio::select! {
+            served = serving => served.context("the gRPC server failed")?,
+            _ = async { stopped(&mut fired).await; tokio::time::sleep(SHUTDOWN_GRACE).await } => {
+                tracing::warn!("clients still connected {} s after shutdown; closing them", SHUTDOWN_GRACE.as_secs());
+            }
+        }
         let _ = shutdown_tx.send(true);
         let _ = metrics.await;
-        // The service (and with it the apply sender) is gone with the server: the apply loop drains and ends.
+        let _ = apply_stop.send(ApplyMessage::Stop).await;
         tokio::task::spawn_blocking(move || apply_thread.join())
             .await
             .context("apply thread join")?

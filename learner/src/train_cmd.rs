@@ -207,7 +207,11 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
                     last_print = Instant::now();
                 }
             } else if last_print.elapsed() >= Duration::from_secs(10) {
-                eprintln!("[{:>6.0}s] {}", elapsed.as_secs_f64(), progress_line(&counters, elapsed.as_secs_f64(), &mut last));
+                eprintln!(
+                    "[{:>6.0}s] {}",
+                    elapsed.as_secs_f64(),
+                    progress_line(&counters, elapsed.as_secs_f64(), &mut last)
+                );
                 last_print = Instant::now();
             }
             if deadline.is_some_and(|d| elapsed >= d) || args.updates.is_some_and(|u| done_updates >= u) {

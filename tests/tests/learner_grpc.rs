@@ -1,0 +1,203 @@
+//! A real `learner serve` process on port 0, real `actor` processes and a raw gRPC client: training over the
+//! wire, refusals that leave the parameters untouched, and checkpoint/resume.
+
+use std::time::Duration;
+
+use tonic::Code;
+use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
+use vsn_proto::codec;
+use vsn_proto::v1::learner_client::LearnerClient;
+use vsn_proto::v1::{Codec, GradientPush, ModelFingerprint, RegisterRequest, StatusRequest, SubscribeRequest};
+use vsn_tests::{LearnerProcess, hash, start_actor, wait_with_timeout};
+
+fn fingerprint() -> ModelFingerprint {
+    ModelFingerprint {
+        architecture: ARCHITECTURE.to_owned(),
+        parameter_count: PARAMETER_COUNT as u64,
+        codec: Codec::F32Le as i32,
+    }
+}
+
+/// The first weights message of a fresh subscription: (version, CRC of the bytes).
+async fn current_weights(client: &mut LearnerClient<tonic::transport::Channel>) -> (u64, u32, Vec<f32>) {
+    let request = SubscribeRequest { actor_id: "test".into(), codec: Codec::F32Le as i32 };
+    let mut stream = client.subscribe_weights(request).await.unwrap().into_inner();
+    let weights = tokio::time::timeout(Duration::from_secs(10), stream.message()).await.unwrap().unwrap().unwrap();
+    let params = codec::decode(&weights.parameters, weights.codec, PARAMETER_COUNT).unwrap();
+    (weights.version, hash(&weights.parameters), params)
+}
+
+fn push(base_version: u64, gradient: Vec<u8>) -> GradientPush {
+    GradientPush {
+        actor_id: "test".into(),
+        fingerprint: Some(fingerprint()),
+        base_version,
+        gradient: gradient.into(),
+        stats: None,
+    }
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
+}
+
+fn small_scenario(dir: &std::path::Path) -> String {
+    let path = dir.join("run.toml");
+    std::fs::write(
+        &path,
+        "[scenario.sensors]\ncount = [1, 2]\n[scenario.objects]\ncount = [1, 6]\n\
+         [scenario.episode]\nagent_steps = [10, 20]\n[training]\nt_max = 5\nenvs_per_actor = 2\n",
+    )
+    .unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+#[test]
+fn actors_train_over_grpc_and_the_learner_checkpoints_at_shutdown() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_scenario(dir.path());
+    let run_dir = dir.path().join("run");
+    let mut learner = LearnerProcess::start(&run_dir, &["--config", &config, "--checkpoint-every", "4"]);
+    let mut actors: Vec<_> =
+        (0..2).map(|i| start_actor(&learner.uri(), &["--max-pushes", "6", "--seed", &i.to_string()])).collect();
+    for actor in &mut actors {
+        let status = wait_with_timeout(actor, Duration::from_secs(120)).expect("actor finishes its pushes");
+        assert!(status.success(), "actor failed: {}", learner.log_text());
+    }
+    let rt = runtime();
+    let status = rt.block_on(async {
+        let mut client = learner.client().await;
+        client.status(StatusRequest {}).await.unwrap().into_inner()
+    });
+    assert_eq!(status.updates_applied + status.stale_dropped, 12, "{status:?}");
+    assert!(status.updates_applied >= 6, "{status:?}");
+    assert_eq!(status.version, status.updates_applied);
+    assert!(status.agent_steps >= 12 * 5 * 2, "{status:?}");
+    assert!(learner.terminate(), "learner exits cleanly on SIGTERM: {}", learner.log_text());
+    let checkpoints: Vec<String> = std::fs::read_dir(run_dir.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    let final_name = format!("checkpoint-{:012}.safetensors", status.version);
+    assert!(checkpoints.contains(&final_name), "{checkpoints:?}");
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    assert_eq!(last["updates"], status.updates_applied);
+}
+
+#[test]
+fn wrong_fingerprints_and_bad_gradients_are_refused_and_change_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(dir.path(), &[]);
+    runtime().block_on(async {
+        let mut client = learner.client().await;
+        let (version, before, _) = current_weights(&mut client).await;
+
+        let mut wrong = fingerprint();
+        wrong.architecture = "rn-v0 g:60-64".into();
+        wrong.parameter_count = 12;
+        let refused = client
+            .register(RegisterRequest { actor_id: "old".into(), fingerprint: Some(wrong.clone()) })
+            .await
+            .unwrap_err();
+        assert_eq!(refused.code(), Code::InvalidArgument);
+        assert!(refused.message().contains("architecture") && refused.message().contains("parameter count"));
+
+        let good = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
+        let mut nan = vec![0.01f32; PARAMETER_COUNT];
+        nan[1234] = f32::NAN;
+        let mut inf = vec![0.0f32; PARAMETER_COUNT];
+        inf[0] = f32::INFINITY;
+        let cases: Vec<(GradientPush, &str)> = vec![
+            (push(version, codec::encode(&nan, Codec::F32Le)), "value 1234 is not finite"),
+            (push(version, codec::encode(&inf, Codec::F32Le)), "value 0 is not finite"),
+            (push(version, good[..good.len() - 4].to_vec()), "does not hold 173958 values"),
+            (push(version, b"garbage".to_vec()), "does not hold"),
+            (push(version + 5, good.clone()), "newer than the learner's"),
+            (GradientPush { fingerprint: Some(wrong), ..push(version, good.clone()) }, "fingerprint mismatch"),
+            (GradientPush { fingerprint: None, ..push(version, good.clone()) }, "no model fingerprint"),
+        ];
+        for (message, expected) in cases {
+            let status = client.push_gradients(message).await.unwrap_err();
+            assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+            assert!(status.message().contains(expected), "expected {expected:?} in {:?}", status.message());
+        }
+        let (after_version, after, _) = current_weights(&mut client).await;
+        assert_eq!((after_version, after), (version, before), "refused messages changed the parameters");
+        let status = client.status(StatusRequest {}).await.unwrap().into_inner();
+        assert_eq!(status.rejected, 8);
+        assert_eq!(status.updates_applied, 0);
+
+        // A valid gradient does change them.
+        let reply = client.push_gradients(push(version, good)).await.unwrap().into_inner();
+        assert!(reply.applied);
+        let (new_version, new_hash, _) = current_weights(&mut client).await;
+        assert_eq!(new_version, version + 1);
+        assert_ne!(new_hash, before);
+    });
+}
+
+#[test]
+fn stale_gradients_are_dropped_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(dir.path(), &["--max-staleness", "2"]);
+    runtime().block_on(async {
+        let mut client = learner.client().await;
+        let gradient = codec::encode(&vec![0.001; PARAMETER_COUNT], Codec::F32Le);
+        let mut applied = Vec::new();
+        for _ in 0..4 {
+            applied.push(client.push_gradients(push(0, gradient.clone())).await.unwrap().into_inner().applied);
+        }
+        assert_eq!(applied, vec![true, true, true, false]);
+        let status = client.status(StatusRequest {}).await.unwrap().into_inner();
+        // Versions 0, 1, 2 accept a gradient from version 0; at version 3 it is 3 versions old.
+        assert_eq!((status.updates_applied, status.stale_dropped), (3, 1), "{status:?}");
+    });
+}
+
+#[test]
+fn checkpoint_then_resume_gives_the_same_parameters_and_version() {
+    let dir = tempfile::tempdir().unwrap();
+    let rt = runtime();
+    let mut learner = LearnerProcess::start(dir.path(), &["--checkpoint-every", "1000"]);
+    let (version, digest) = rt.block_on(async {
+        let mut client = learner.client().await;
+        for step in 0..3u64 {
+            let gradient: Vec<f32> = (0..PARAMETER_COUNT).map(|i| ((i as f32 + step as f32) * 0.37).sin()).collect();
+            client.push_gradients(push(step, codec::encode(&gradient, Codec::F32Le))).await.unwrap();
+        }
+        let (version, digest, _) = current_weights(&mut client).await;
+        (version, digest)
+    });
+    assert_eq!(version, 3);
+    assert!(learner.terminate());
+    drop(learner);
+
+    let resumed = LearnerProcess::start(dir.path(), &[]);
+    let (resumed_version, resumed_digest) = rt.block_on(async {
+        let mut client = resumed.client().await;
+        let (v, d, _) = current_weights(&mut client).await;
+        (v, d)
+    });
+    assert_eq!((resumed_version, resumed_digest), (version, digest));
+    assert!(resumed.log_text().contains("resumed from checkpoint"), "{}", resumed.log_text());
+
+    let fresh = {
+        drop(resumed);
+        LearnerProcess::start(dir.path(), &["--fresh"])
+    };
+    let fresh_version = rt.block_on(async { current_weights(&mut fresh.client().await).await.0 });
+    assert_eq!(fresh_version, 0, "--fresh starts over");
+}
+
+#[test]
+fn an_actor_with_another_codec_is_refused_and_exits_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(dir.path(), &[]);
+    let mut actor = start_actor(&learner.uri(), &["--codec", "bf16"]);
+    let status = wait_with_timeout(&mut actor, Duration::from_secs(30)).expect("refused actor exits");
+    assert!(!status.success());
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(actor.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(stderr.contains("codec CODEC_BF16_LE (learner: CODEC_F32_LE)"), "{stderr}");
+}
