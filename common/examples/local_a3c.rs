@@ -4,6 +4,9 @@
 
 use std::time::Instant;
 
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use vsn_common::a3c::{A3cWorker, NetworkPolicy};
 use vsn_common::eval::{NamedPolicy, evaluate, format_table};
 use vsn_common::policy::Baseline;
@@ -21,7 +24,10 @@ fn main() {
         text.push_str(&format!("{k} = {quoted}\n"));
     }
     let training: TrainingConfig = toml::from_str(&text).unwrap();
-    let scenario = ScenarioConfig::default();
+    let scenario = match std::env::var("SCENARIO") {
+        Ok(path) => ScenarioConfig::from_file(std::path::Path::new(&path)).unwrap(),
+        Err(_) => ScenarioConfig::default(),
+    };
     let mut worker = A3cWorker::new(scenario.clone(), training.clone(), 7);
     let mut params = worker.weights();
     let mut optimizer = OptimizerState::new(training.optimizer, PARAMETER_COUNT);

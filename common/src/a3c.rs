@@ -21,7 +21,7 @@ use crate::model::{RELATION_FEATURES, RelationInput, RelationalNet};
 use crate::observe::{ObservationHistory, RelationBatch};
 use crate::policy::Policy;
 use crate::sim::{Action, Episode};
-use crate::training::TrainingConfig;
+use crate::training::{Credit, TrainingConfig};
 
 /// Training episodes draw seeds with the top bit set, so they never meet evaluation seeds (small numbers).
 pub const TRAINING_SEED_BIT: u64 = 1 << 63;
@@ -221,10 +221,15 @@ impl A3cWorker {
                     self.rollout.actions.push(self.actions[s].index() as i32);
                     self.rollout.keys.push(e * self.max_sensors + s);
                 }
-                let reward = env.episode.step(&self.actions) as f32;
+                let team_reward = env.episode.step(&self.actions) as f32;
                 env.history.record(&env.episode);
                 let done = env.episode.is_done();
-                for _ in step_start..self.rollout.len() {
+                for t in step_start..self.rollout.len() {
+                    let sensor = self.rollout.keys[t] - e * self.max_sensors;
+                    let reward = match self.training.credit {
+                        Credit::Team => team_reward,
+                        Credit::Sensor => env.episode.sensor_rewards()[sensor] as f32,
+                    };
                     self.rollout.rewards.push(reward);
                     self.rollout.dones.push(done);
                 }
@@ -406,5 +411,26 @@ mod tests {
         assert_eq!(returns[0], 1.0 + 0.5 * 2.0);
         let bootstrap = worker.bootstrap_values()[0];
         assert!((returns[2] - (4.0 + 0.5 * bootstrap)).abs() < 1e-6, "{returns:?} with V = {bootstrap}");
+    }
+}
+
+#[cfg(test)]
+mod weight_tests {
+    use super::*;
+
+    #[test]
+    fn gradients_flow_to_every_layer_after_weights_are_loaded() {
+        let training = TrainingConfig { envs_per_actor: 4, t_max: 10, ..TrainingConfig::default() };
+        let mut worker = A3cWorker::new(ScenarioConfig::default(), training, 3);
+        let weights = worker.weights();
+        worker.set_weights(&weights).unwrap();
+        let gradient = worker.rollout().gradient;
+        let mut offset = 0;
+        for (name, shape) in crate::model::parameter_layout() {
+            let n: usize = shape.iter().product();
+            let nonzero = gradient[offset..offset + n].iter().filter(|g| **g != 0.0).count();
+            assert!(nonzero > 0, "{name} got no gradient after set_weights");
+            offset += n;
+        }
     }
 }

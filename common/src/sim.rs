@@ -298,6 +298,8 @@ pub struct Episode {
     agent_step: u32,
     captured: u32,
     appeared: u32,
+    /// First captures credited to each sensor in the last agent step.
+    sensor_rewards: Vec<u32>,
 }
 
 impl Episode {
@@ -334,7 +336,9 @@ impl Episode {
         let mut arrivals: Vec<u32> = objects.iter().map(|o| o.id).collect();
         // Latest first; ties by id so the order is fixed.
         arrivals.sort_by_key(|&id| std::cmp::Reverse((objects[id as usize].entry_tick, id)));
+        let sensor_count = layout.sensors.len();
         let mut episode = Self {
+            sensor_rewards: vec![0; sensor_count],
             seed,
             rng,
             sensors: layout.sensors,
@@ -427,6 +431,12 @@ impl Episode {
         self.appeared
     }
 
+    /// First captures of the last agent step credited to each sensor: an object goes to the first sensor (in
+    /// sensor order) whose view holds it. Sums to the step's team reward.
+    pub fn sensor_rewards(&self) -> &[u32] {
+        &self.sensor_rewards
+    }
+
     /// Runs one agent step: each sensor applies its action, then the scene runs its ticks. Returns the team
     /// reward, the number of first captures.
     pub fn step(&mut self, actions: &[Action]) -> u32 {
@@ -443,6 +453,7 @@ impl Episode {
         for (sensor, &action) in self.sensors.iter_mut().zip(actions) {
             sensor.apply(action);
         }
+        self.sensor_rewards.iter_mut().for_each(|r| *r = 0);
         let mut reward = 0;
         for _ in 0..self.ticks_per_step {
             let tick_reward = self.run_tick();
@@ -492,9 +503,14 @@ impl Episode {
         let mut newly = 0;
         for &id in &self.present {
             let object = &mut self.objects[id as usize];
-            if !object.captured && self.sensors.iter().any(|s| captures(&s.view, &object.bbox, self.required_fraction))
+            if object.captured {
+                continue;
+            }
+            if let Some(sensor) =
+                self.sensors.iter().position(|s| captures(&s.view, &object.bbox, self.required_fraction))
             {
                 object.captured = true;
+                self.sensor_rewards[sensor] += 1;
                 newly += 1;
             }
         }

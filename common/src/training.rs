@@ -18,6 +18,16 @@ pub enum OptimizerKind {
     Adam,
 }
 
+/// Who is credited with a capture in the trained transitions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Credit {
+    /// The paper's rule: every trained sensor gets the team reward, all captures.
+    Team,
+    /// Each sensor gets the captures its own view made (beyond the paper).
+    Sensor,
+}
+
 /// The A3C settings: rollouts, losses and the optimizer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -42,7 +52,9 @@ pub struct TrainingConfig {
     pub optimizer: OptimizerKind,
     /// RMSProp decay α.
     pub rmsprop_alpha: f64,
-    /// RMSProp ε, inside the square root.
+    /// RMSProp ε, inside the square root. Small: the loss is a mean over transitions, so gradient entries are
+    /// small, and an ε of 0.1 (a common A3C value for summed losses) turned RMSProp into plain SGD with a tiny
+    /// step (measured: no learning at all in 90 s on the one-sensor scene; 1e-5 learned it in 60 s).
     pub rmsprop_eps: f64,
     /// Adam β₁.
     pub adam_beta1: f64,
@@ -52,6 +64,8 @@ pub struct TrainingConfig {
     pub adam_eps: f64,
     /// Train on the transitions of every sensor instead of the paper's one main agent per environment.
     pub train_all_sensors: bool,
+    /// Reward credit of the trained transitions.
+    pub credit: Credit,
     /// Environments simulated by each actor.
     pub envs_per_actor: u32,
 }
@@ -69,11 +83,12 @@ impl Default for TrainingConfig {
             max_grad_norm: 40.0,
             optimizer: OptimizerKind::Rmsprop,
             rmsprop_alpha: 0.99,
-            rmsprop_eps: 0.1,
+            rmsprop_eps: 1e-5,
             adam_beta1: 0.9,
             adam_beta2: 0.999,
             adam_eps: 1e-8,
             train_all_sensors: false,
+            credit: Credit::Team,
             envs_per_actor: 8,
         }
     }
@@ -306,7 +321,7 @@ mod tests {
 
     #[test]
     fn rmsprop_matches_the_a3c_formula() {
-        let config = TrainingConfig::default();
+        let config = TrainingConfig { rmsprop_eps: 0.1, ..TrainingConfig::default() };
         let mut state = OptimizerState::new(OptimizerKind::Rmsprop, 2);
         let mut params = vec![1.0f32, -1.0];
         state.apply(&config, 0.1, &mut params, &[2.0, 0.0]);

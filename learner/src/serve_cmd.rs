@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use vsn_common::ScenarioConfig;
-use vsn_common::training::{OptimizerKind, RunConfig};
+use vsn_common::training::{Credit, OptimizerKind, RunConfig};
 use vsn_proto::v1::Codec;
 
 use crate::server::{self, ServeOptions};
@@ -73,6 +73,18 @@ pub struct TrainingOverrides {
     /// Train on every sensor's transitions (beyond the paper's one main agent per environment).
     #[arg(long)]
     pub train_all_sensors: Option<bool>,
+    /// Reward credit: team (the paper's) or sensor (each sensor its own captures).
+    #[arg(long, value_enum)]
+    pub credit: Option<CreditArg>,
+}
+
+/// The reward credit, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum CreditArg {
+    /// All captures to every trained sensor.
+    Team,
+    /// Each sensor its own captures.
+    Sensor,
 }
 
 impl TrainingOverrides {
@@ -84,6 +96,12 @@ impl TrainingOverrides {
         }
         set!(lr, lr_final, lr_anneal_updates, entropy_beta, gamma, t_max, value_coef, max_grad_norm);
         set!(envs_per_actor, train_all_sensors);
+        if let Some(credit) = self.credit {
+            t.credit = match credit {
+                CreditArg::Team => Credit::Team,
+                CreditArg::Sensor => Credit::Sensor,
+            };
+        }
         if let Some(optimizer) = self.optimizer {
             t.optimizer = match optimizer {
                 OptimizerArg::Rmsprop => OptimizerKind::Rmsprop,

@@ -1,0 +1,112 @@
+//! Learner capacity: gradient pushes per second that one learner absorbs from many concurrent loopback clients
+//! sending a precomputed gradient, and what the weight broadcast costs as subscribers grow.
+//!
+//! `cargo run --release -p vsn-learner --example push_capacity -- [SECONDS] [CLIENTS]`
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
+use vsn_common::training::RunConfig;
+use vsn_learner::server::{self, ServeOptions};
+use vsn_proto::MAX_MESSAGE_BYTES;
+use vsn_proto::codec;
+use vsn_proto::v1::learner_client::LearnerClient;
+use vsn_proto::v1::{Codec, GradientPush, ModelFingerprint, SubscribeRequest};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+async fn client(uri: &str) -> LearnerClient<tonic::transport::Channel> {
+    let channel = tonic::transport::Endpoint::from_shared(uri.to_owned()).unwrap().connect().await.unwrap();
+    LearnerClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+async fn measure(seconds: f64, clients: usize, subscribers: usize) -> (f64, f64) {
+    let dir = tempfile::tempdir().unwrap();
+    let options = ServeOptions {
+        run_dir: dir.path().to_owned(),
+        config: RunConfig::default(),
+        max_staleness: u64::MAX,
+        checkpoint_every: 0,
+        keep_checkpoints: 1,
+        codec: Codec::F32Le,
+        fresh: true,
+        seed: 0,
+    };
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let uri = format!("http://{}", listener.local_addr().unwrap());
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(server::run(listener, options, async move {
+        let _ = stop_rx.await;
+    }));
+    let stop = Arc::new(AtomicBool::new(false));
+    let received = Arc::new(AtomicU64::new(0));
+    let mut tasks = Vec::new();
+    for _ in 0..subscribers {
+        let mut c = client(&uri).await;
+        let (stop, received) = (stop.clone(), received.clone());
+        tasks.push(tokio::spawn(async move {
+            let request = SubscribeRequest { actor_id: "sub".into(), codec: Codec::F32Le as i32 };
+            let mut stream = c.subscribe_weights(request).await.unwrap().into_inner();
+            while !stop.load(Ordering::Relaxed) {
+                match stream.message().await {
+                    Ok(Some(_)) => received.fetch_add(1, Ordering::Relaxed),
+                    _ => break,
+                };
+            }
+        }));
+    }
+    let gradient: bytes::Bytes = codec::encode(&vec![1e-6; PARAMETER_COUNT], Codec::F32Le).into();
+    let pushed = Arc::new(AtomicU64::new(0));
+    let start = Instant::now();
+    for i in 0..clients {
+        let mut c = client(&uri).await;
+        let (stop, pushed, gradient) = (stop.clone(), pushed.clone(), gradient.clone());
+        tasks.push(tokio::spawn(async move {
+            let mut version = 0;
+            while !stop.load(Ordering::Relaxed) {
+                let push = GradientPush {
+                    actor_id: format!("bench-{i}"),
+                    fingerprint: Some(ModelFingerprint {
+                        architecture: ARCHITECTURE.to_owned(),
+                        parameter_count: PARAMETER_COUNT as u64,
+                        codec: Codec::F32Le as i32,
+                    }),
+                    base_version: version,
+                    gradient: gradient.clone(),
+                    stats: None,
+                };
+                version = c.push_gradients(push).await.unwrap().into_inner().version;
+                pushed.fetch_add(1, Ordering::Relaxed);
+            }
+        }));
+    }
+    tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
+    stop.store(true, Ordering::Relaxed);
+    let elapsed = start.elapsed().as_secs_f64();
+    let pushes = pushed.load(Ordering::Relaxed) as f64 / elapsed;
+    let deliveries = received.load(Ordering::Relaxed) as f64 / elapsed;
+    let _ = stop_tx.send(());
+    for task in tasks {
+        task.abort();
+    }
+    let _ = server.await;
+    (pushes, deliveries)
+}
+
+#[tokio::main(flavor = "multi_thread")]
+async fn main() {
+    let mut args = std::env::args().skip(1);
+    let seconds: f64 = args.next().map_or(5.0, |s| s.parse().unwrap());
+    let clients: usize = args.next().map_or(16, |s| s.parse().unwrap());
+    println!("| clients | subscribers | pushes/s | weight messages delivered/s |");
+    println!("| --- | --- | --- | --- |");
+    for subscribers in [0, 1, 8, 64] {
+        let (pushes, deliveries) = measure(seconds, clients, subscribers).await;
+        println!("| {clients} | {subscribers} | {pushes:.0} | {deliveries:.0} |");
+    }
+}
