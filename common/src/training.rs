@@ -134,7 +134,9 @@ impl TrainingConfig {
             ("adam_beta2", self.adam_beta2),
         ];
         for (field, value) in unit {
-            if !(0.0..1.0).contains(&value) && !(field == "gamma" && value == 1.0) {
+            // γ may be 1 (no discount); the decay rates must stay below 1.
+            let allowed = (0.0..1.0).contains(&value) || (field == "gamma" && value == 1.0);
+            if !allowed {
                 return Err(err(field, value, "between 0 and 1"));
             }
         }

@@ -217,12 +217,16 @@ pub fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>, CheckpointError> {
             found.push((version, entry.path()));
         }
     }
-    found.sort_by(|a, b| b.0.cmp(&a.0));
+    found.sort_by_key(|&(version, _)| std::cmp::Reverse(version));
     Ok(found)
 }
 
+/// What [`load_newest_valid`] found: the newest readable checkpoint with its path, if any, and why each newer
+/// file was refused.
+pub type NewestValid = (Option<(PathBuf, Checkpoint)>, Vec<CheckpointError>);
+
 /// The newest checkpoint of `dir` that reads back whole, and the newer ones refused on the way, with why.
-pub fn load_newest_valid(dir: &Path) -> Result<(Option<(PathBuf, Checkpoint)>, Vec<CheckpointError>), CheckpointError> {
+pub fn load_newest_valid(dir: &Path) -> Result<NewestValid, CheckpointError> {
     let mut refused = Vec::new();
     for (_, path) in list(dir)? {
         match load(&path) {
