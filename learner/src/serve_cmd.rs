@@ -114,15 +114,9 @@ impl TrainingOverrides {
     }
 }
 
-/// Options of `learner serve`.
+/// The learner options `serve` and `train` share: the run config, staleness, checkpoints, codec, seed.
 #[derive(Debug, Args)]
-pub struct ServeArgs {
-    /// Address to listen on; 127.0.0.1 unless asked otherwise.
-    #[arg(long, default_value = "127.0.0.1:50051")]
-    pub listen: String,
-    /// Run dir for the config, checkpoints and metrics.
-    #[arg(long)]
-    pub run_dir: PathBuf,
+pub struct LearnerArgs {
     /// Run config (TOML with [scenario] and [training]); otherwise the run dir's config.toml, else the defaults.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -138,13 +132,13 @@ pub struct ServeArgs {
     /// Checkpoints kept in the run dir.
     #[arg(long, default_value_t = 3)]
     pub keep_checkpoints: usize,
-    /// Codec of gradients (actors must match).
+    /// Codec of gradients and weights (actors must match).
     #[arg(long, value_enum, default_value = "f32")]
     pub codec: CodecArg,
     /// Start from fresh weights even when the run dir holds checkpoints.
     #[arg(long)]
     pub fresh: bool,
-    /// Seed of the initial weights.
+    /// Seed of the initial weights (and, in `train`, of the actors).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// A3C settings.
@@ -152,26 +146,51 @@ pub struct ServeArgs {
     pub training: TrainingOverrides,
 }
 
-/// The run config from `--config`, else the run dir's `config.toml`, else the defaults; then `--scenario` and
-/// the overrides.
-pub fn resolve_run_config(
-    config: Option<&Path>,
-    scenario: Option<&Path>,
-    run_dir: &Path,
-    overrides: &TrainingOverrides,
-) -> Result<RunConfig> {
-    let recorded = run_dir.join("config.toml");
-    let mut run_config = match config {
-        Some(path) => RunConfig::from_file(path)?,
-        None if recorded.is_file() => RunConfig::from_file(&recorded)?,
-        None => RunConfig::default(),
-    };
-    if let Some(path) = scenario {
-        run_config.scenario = ScenarioConfig::from_file(path)?;
+impl LearnerArgs {
+    /// The run config from `--config`, else the run dir's `config.toml`, else the defaults; then `--scenario`
+    /// and the overrides.
+    pub fn run_config(&self, run_dir: &Path) -> Result<RunConfig> {
+        let recorded = run_dir.join("config.toml");
+        let mut run_config = match &self.config {
+            Some(path) => RunConfig::from_file(path)?,
+            None if recorded.is_file() => RunConfig::from_file(&recorded)?,
+            None => RunConfig::default(),
+        };
+        if let Some(path) = &self.scenario {
+            run_config.scenario = ScenarioConfig::from_file(path)?;
+        }
+        self.training.apply(&mut run_config);
+        run_config.validate("the command line")?;
+        Ok(run_config)
     }
-    overrides.apply(&mut run_config);
-    run_config.validate("the command line")?;
-    Ok(run_config)
+
+    /// The serve options for `run_dir` with `config`.
+    pub fn serve_options(&self, run_dir: &Path, config: RunConfig) -> ServeOptions {
+        ServeOptions {
+            run_dir: run_dir.to_owned(),
+            config,
+            max_staleness: self.max_staleness,
+            checkpoint_every: self.checkpoint_every,
+            keep_checkpoints: self.keep_checkpoints,
+            codec: self.codec.into(),
+            fresh: self.fresh,
+            seed: self.seed,
+        }
+    }
+}
+
+/// Options of `learner serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Address to listen on; 127.0.0.1 unless asked otherwise.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub listen: String,
+    /// Run dir for the config, checkpoints and metrics.
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// The learner.
+    #[command(flatten)]
+    pub learner: LearnerArgs,
 }
 
 /// A future that completes on SIGINT or SIGTERM.
@@ -187,17 +206,8 @@ pub async fn shutdown_signal() {
 
 /// Runs `learner serve`.
 pub fn run(args: &ServeArgs) -> Result<()> {
-    let config = resolve_run_config(args.config.as_deref(), args.scenario.as_deref(), &args.run_dir, &args.training)?;
-    let options = ServeOptions {
-        run_dir: args.run_dir.clone(),
-        config,
-        max_staleness: args.max_staleness,
-        checkpoint_every: args.checkpoint_every,
-        keep_checkpoints: args.keep_checkpoints,
-        codec: args.codec.into(),
-        fresh: args.fresh,
-        seed: args.seed,
-    };
+    let config = args.learner.run_config(&args.run_dir)?;
+    let options = args.learner.serve_options(&args.run_dir, config);
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(&args.listen)

@@ -15,8 +15,8 @@ use tokio::process::{Child, Command};
 use vsn_common::eval::{PolicySummary, format_table};
 
 use crate::eval_cmd::{RL_DETERMINISTIC, RL_STOCHASTIC, evaluate_on_pool, resolve_policies};
-use crate::serve_cmd::{CodecArg, TrainingOverrides, resolve_run_config};
-use crate::server::{self, Counters, ServeOptions};
+use crate::serve_cmd::{CodecArg, LearnerArgs};
+use crate::server::{self, Counters};
 
 /// Options of `learner train`.
 #[derive(Debug, Args)]
@@ -34,27 +34,9 @@ pub struct TrainArgs {
     /// Actor processes; one per core by default.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub actors: Option<u32>,
-    /// Run config (TOML with [scenario] and [training]).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Scenario config (TOML) replacing the run config's scenario.
-    #[arg(long)]
-    pub scenario: Option<PathBuf>,
-    /// Gradients older than this many versions are dropped.
-    #[arg(long, default_value_t = 16)]
-    pub max_staleness: u64,
-    /// Updates between checkpoints.
-    #[arg(long, default_value_t = 500)]
-    pub checkpoint_every: u64,
-    /// Codec of gradients and weights.
-    #[arg(long, value_enum, default_value = "f32")]
-    pub codec: CodecArg,
-    /// Start from fresh weights even when the run dir holds checkpoints.
-    #[arg(long)]
-    pub fresh: bool,
-    /// Seed of the initial weights and of the actors.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    /// The learner.
+    #[command(flatten)]
+    pub learner: LearnerArgs,
     /// Episodes of the final evaluation, on seeds from --eval-seed (training never uses these seeds).
     #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
     pub eval_episodes: u64,
@@ -67,9 +49,6 @@ pub struct TrainArgs {
     /// Prints the final evaluation as JSON instead of a table.
     #[arg(long)]
     pub json: bool,
-    /// A3C settings.
-    #[command(flatten)]
-    pub training: TrainingOverrides,
 }
 
 fn actor_binary(args: &TrainArgs) -> Result<PathBuf> {
@@ -97,9 +76,9 @@ fn spawn_actor(binary: &PathBuf, address: &str, index: u32, args: &TrainArgs) ->
         .arg("--id")
         .arg(format!("actor-{index}"))
         .arg("--seed")
-        .arg((args.seed.wrapping_mul(1_000_003)).wrapping_add(u64::from(index) + 1).to_string())
+        .arg((args.learner.seed.wrapping_mul(1_000_003)).wrapping_add(u64::from(index) + 1).to_string())
         .arg("--codec")
-        .arg(match args.codec {
+        .arg(match args.learner.codec {
             CodecArg::F32 => "f32",
             CodecArg::Bf16 => "bf16",
         })
@@ -142,19 +121,10 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
     if args.minutes.is_some_and(|m| !(m > 0.0 && m.is_finite())) {
         bail!("--minutes must be a positive number");
     }
-    let config = resolve_run_config(args.config.as_deref(), args.scenario.as_deref(), &args.run_dir, &args.training)?;
+    let config = args.learner.run_config(&args.run_dir)?;
     let actor_bin = actor_binary(args)?;
     let actors = args.actors.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() as u32));
-    let options = ServeOptions {
-        run_dir: args.run_dir.clone(),
-        config: config.clone(),
-        max_staleness: args.max_staleness,
-        checkpoint_every: args.checkpoint_every,
-        keep_checkpoints: 3,
-        codec: args.codec.into(),
-        fresh: args.fresh,
-        seed: args.seed,
-    };
+    let options = args.learner.serve_options(&args.run_dir, config.clone());
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let final_checkpoint = runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.context("cannot bind loopback")?;
