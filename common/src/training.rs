@@ -40,7 +40,7 @@ pub struct TrainingConfig {
     pub lr_anneal_updates: u64,
     /// Entropy regularisation weight β.
     pub entropy_beta: f64,
-    /// Reward discount γ.
+    /// Reward discount γ; 0.95 by default (with sensor credit), the paper tuned it per run.
     pub gamma: f64,
     /// Agent steps per rollout.
     pub t_max: u32,
@@ -64,7 +64,8 @@ pub struct TrainingConfig {
     pub adam_eps: f64,
     /// Train on the transitions of every sensor instead of the paper's one main agent per environment.
     pub train_all_sensors: bool,
-    /// Reward credit of the trained transitions.
+    /// Reward credit of the trained transitions. The default is `sensor` (beyond the paper): with it, 25 minutes
+    /// of `learner train` reached 87% deterministic against the paper's `team` rule's 40% (BENCHMARKS.md).
     pub credit: Credit,
     /// Environments simulated by each actor.
     pub envs_per_actor: u32,
@@ -77,7 +78,7 @@ impl Default for TrainingConfig {
             lr_final: 7e-4,
             lr_anneal_updates: 0,
             entropy_beta: 0.01,
-            gamma: 0.99,
+            gamma: 0.95,
             t_max: 20,
             value_coef: 0.5,
             max_grad_norm: 40.0,
@@ -88,7 +89,7 @@ impl Default for TrainingConfig {
             adam_beta2: 0.999,
             adam_eps: 1e-8,
             train_all_sensors: false,
-            credit: Credit::Team,
+            credit: Credit::Sensor,
             envs_per_actor: 8,
         }
     }

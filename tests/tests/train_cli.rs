@@ -1,6 +1,6 @@
 //! `learner train` end to end: a learner and two real actor processes on loopback, a bounded number of updates
-//! on an easy scenario (one sensor, a few objects), then the evaluation. The learned policy must beat random;
-//! this test fails when learning breaks.
+//! on an easy scenario (one sensor, a few objects) with the paper's reward rule, then the evaluation. The learned
+//! policy must beat random by 10 points; this test fails when learning breaks.
 
 use serde_json::Value;
 use vsn_tests::{run, stderr, stdout};
@@ -19,7 +19,8 @@ count = [5, 10]
 agent_steps = [60, 100]
 
 [training]
-rmsprop_eps = 1e-5
+credit = "team"
+gamma = 0.99
 "#;
 
 #[test]
