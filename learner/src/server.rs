@@ -139,22 +139,27 @@ impl Counters {
 /// The weights of one version, encoded once and shared by every subscriber.
 struct WeightSnapshot {
     version: u64,
-    params: Arc<Vec<f32>>,
     f32_bytes: Bytes,
     bf16_bytes: OnceLock<Bytes>,
 }
 
 impl WeightSnapshot {
-    fn new(version: u64, params: Vec<f32>) -> Self {
-        let f32_bytes = Bytes::from(codec::encode(&params, Codec::F32Le));
-        Self { version, params: Arc::new(params), f32_bytes, bf16_bytes: OnceLock::new() }
+    /// Encodes straight from the parameters: the apply thread's hot path copies them once, into the bytes.
+    fn new(version: u64, params: &[f32]) -> Self {
+        let f32_bytes = Bytes::from(codec::encode(params, Codec::F32Le));
+        Self { version, f32_bytes, bf16_bytes: OnceLock::new() }
     }
 
     fn message(&self, codec: Codec) -> Weights {
         let parameters = match codec {
-            Codec::Bf16Le => {
-                self.bf16_bytes.get_or_init(|| Bytes::from(codec::encode(&self.params, Codec::Bf16Le))).clone()
-            }
+            Codec::Bf16Le => self
+                .bf16_bytes
+                .get_or_init(|| {
+                    let params = codec::decode(&self.f32_bytes, Codec::F32Le as i32, self.f32_bytes.len() / 4)
+                        .expect("the snapshot holds finite f32 values");
+                    Bytes::from(codec::encode(&params, Codec::Bf16Le))
+                })
+                .clone(),
             _ => self.f32_bytes.clone(),
         };
         Weights { version: self.version, codec: codec as i32, parameters }
@@ -393,7 +398,7 @@ fn apply_loop(
         state.optimizer.apply(&training, lr, &mut state.params, &request.gradient);
         state.version += 1;
         state.updates += 1;
-        publish.send_replace(Arc::new(WeightSnapshot::new(state.version, state.params.clone())));
+        publish.send_replace(Arc::new(WeightSnapshot::new(state.version, &state.params)));
 
         let s = request.stats;
         counters.version.store(state.version, Ordering::Relaxed);
@@ -497,7 +502,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     let initial = initial_state(&options)?;
     let counters = Arc::new(Counters::default());
     counters.version.store(initial.version, Ordering::Relaxed);
-    let (publish, weights) = watch::channel(Arc::new(WeightSnapshot::new(initial.version, initial.params.clone())));
+    let (publish, weights) = watch::channel(Arc::new(WeightSnapshot::new(initial.version, &initial.params)));
     let (apply_tx, apply_rx) = mpsc::channel(64);
     let (shutdown_tx, shutdown) = watch::channel(false);
     let config_toml = (

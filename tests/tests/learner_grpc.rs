@@ -201,3 +201,22 @@ fn an_actor_with_another_codec_is_refused_and_exits_with_the_reason() {
     std::io::Read::read_to_string(actor.stderr.as_mut().unwrap(), &mut stderr).unwrap();
     assert!(stderr.contains("codec CODEC_BF16_LE (learner: CODEC_F32_LE)"), "{stderr}");
 }
+
+#[test]
+fn weights_stream_in_bf16_on_request() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(dir.path(), &[]);
+    runtime().block_on(async {
+        let mut client = learner.client().await;
+        let (_, _, exact) = current_weights(&mut client).await;
+        let request = SubscribeRequest { actor_id: "half".into(), codec: Codec::Bf16Le as i32 };
+        let mut stream = client.subscribe_weights(request).await.unwrap().into_inner();
+        let weights = stream.message().await.unwrap().unwrap();
+        assert_eq!(weights.codec, Codec::Bf16Le as i32);
+        assert_eq!(weights.parameters.len(), 2 * PARAMETER_COUNT);
+        let half = codec::decode(&weights.parameters, weights.codec, PARAMETER_COUNT).unwrap();
+        for (a, b) in exact.iter().zip(&half) {
+            assert!((a - b).abs() <= a.abs() / 128.0 + 1e-30, "{a} vs {b}");
+        }
+    });
+}
