@@ -150,8 +150,8 @@ async fn follow_weights(
 pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary> {
     let endpoint = Endpoint::from_shared(options.learner.clone())
         .with_context(|| format!("invalid learner address {:?}", options.learner))?
-        .connect_timeout(Duration::from_secs(2))
-        .tcp_nodelay(true);
+        .connect_timeout(Duration::from_secs(2));
+    let endpoint = vsn_proto::transport::tune(endpoint);
     let mut summary = ActorSummary::default();
     let mut worker: Option<A3cWorker> = None;
     while !stop.load(Ordering::Relaxed) {

@@ -305,7 +305,17 @@ impl OptimizerState {
 
 /// The L2 norm of a flat vector, accumulated in f64.
 pub fn global_norm(values: &[f32]) -> f64 {
-    values.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>().sqrt()
+    // Eight independent partial sums: a single running sum is a serial dependency chain the compiler may not
+    // reorder, and the learner takes this norm of every gradient.
+    let mut lanes = [0.0f64; 8];
+    let chunks = values.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+    for chunk in chunks {
+        for (lane, &v) in lanes.iter_mut().zip(chunk) {
+            *lane += f64::from(v) * f64::from(v);
+        }
+    }
+    (lanes.iter().sum::<f64>() + tail).sqrt()
 }
 
 /// Scales `gradient` in place so that its global norm is at most `max_norm` (0 disables); returns the norm before.

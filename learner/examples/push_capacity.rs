@@ -19,7 +19,8 @@ use vsn_proto::v1::{Codec, GradientPush, ModelFingerprint, SubscribeRequest};
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 async fn client(uri: &str) -> LearnerClient<tonic::transport::Channel> {
-    let channel = tonic::transport::Endpoint::from_shared(uri.to_owned()).unwrap().connect().await.unwrap();
+    let endpoint = vsn_proto::transport::tune(tonic::transport::Endpoint::from_shared(uri.to_owned()).unwrap());
+    let channel = endpoint.connect().await.unwrap();
     LearnerClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)

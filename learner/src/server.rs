@@ -537,7 +537,7 @@ impl Prepared {
             // Weight streams would keep the server from returning: end them first.
             let _ = stop_streams.send(true);
         };
-        let serving = tonic::transport::Server::builder()
+        let serving = vsn_proto::transport::server()
             .add_service(server)
             .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal);
         // Graceful shutdown waits for clients to close their connections; one that never does must not keep the

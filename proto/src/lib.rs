@@ -4,6 +4,7 @@
 //! use this crate; `common` never sees a wire type.
 
 pub mod codec;
+pub mod transport;
 
 /// Package `vsn.v1`, generated; the .proto file documents the messages.
 #[allow(missing_docs)]

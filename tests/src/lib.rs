@@ -90,8 +90,8 @@ impl LearnerProcess {
 
     /// A gRPC client with the project's message limits.
     pub async fn client(&self) -> LearnerClient<tonic::transport::Channel> {
-        let channel = tonic::transport::Endpoint::from_shared(self.uri())
-            .expect("uri")
+        let endpoint = tonic::transport::Endpoint::from_shared(self.uri()).expect("uri");
+        let channel = vsn_proto::transport::tune(endpoint)
             .connect()
             .await
             .expect("the learner accepts connections");
