@@ -16,6 +16,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use tokio::sync::watch;
 use tonic::Code;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 use vsn_common::ScenarioConfig;
 use vsn_common::a3c::{A3cWorker, RolloutStats};
@@ -41,7 +42,36 @@ pub struct ActorOptions {
     pub seed: u64,
     /// Stop after this many pushes (for tests and benchmarks).
     pub max_pushes: Option<u64>,
+    /// The learner's shared secret, sent as `authorization: Bearer TOKEN` on every call.
+    pub token: Option<String>,
 }
+
+/// Adds the shared-secret token to every request.
+#[derive(Debug, Clone)]
+pub struct AuthToken(Option<tonic::metadata::AsciiMetadataValue>);
+
+impl AuthToken {
+    /// The interceptor for `token`; fails when the token cannot be a metadata value.
+    pub fn new(token: Option<&str>) -> Result<Self> {
+        let value = token
+            .map(|t| format!("Bearer {t}").parse())
+            .transpose()
+            .context("the token holds characters not allowed in gRPC metadata")?;
+        Ok(Self(value))
+    }
+}
+
+impl tonic::service::Interceptor for AuthToken {
+    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.0 {
+            request.metadata_mut().insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
+/// The learner client with the token interceptor.
+pub type Client = LearnerClient<InterceptedService<Channel, AuthToken>>;
 
 /// What an actor did before it stopped.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -88,7 +118,7 @@ fn is_transient(status: &tonic::Status) -> bool {
 /// The latest weights received: (version, flat parameters).
 type Latest = Option<Arc<(u64, Vec<f32>)>>;
 
-async fn connect(endpoint: &Endpoint, stop: &AtomicBool) -> Option<LearnerClient<Channel>> {
+async fn connect(endpoint: &Endpoint, auth: &AuthToken, stop: &AtomicBool) -> Option<Client> {
     let mut delay = Duration::from_millis(100);
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -97,7 +127,7 @@ async fn connect(endpoint: &Endpoint, stop: &AtomicBool) -> Option<LearnerClient
         match endpoint.connect().await {
             Ok(channel) => {
                 return Some(
-                    LearnerClient::new(channel)
+                    LearnerClient::with_interceptor(channel, auth.clone())
                         .max_decoding_message_size(MAX_MESSAGE_BYTES)
                         .max_encoding_message_size(MAX_MESSAGE_BYTES),
                 );
@@ -112,12 +142,7 @@ async fn connect(endpoint: &Endpoint, stop: &AtomicBool) -> Option<LearnerClient
 }
 
 /// Forwards the weight stream into `latest` until it ends.
-async fn follow_weights(
-    mut client: LearnerClient<Channel>,
-    actor_id: String,
-    codec: Codec,
-    latest: watch::Sender<Latest>,
-) {
+async fn follow_weights(mut client: Client, actor_id: String, codec: Codec, latest: watch::Sender<Latest>) {
     let request = SubscribeRequest { actor_id, codec: codec as i32 };
     let mut stream = match client.subscribe_weights(request).await {
         Ok(response) => response.into_inner(),
@@ -145,17 +170,21 @@ async fn follow_weights(
 
 /// Runs the actor until `stop` is set (SIGTERM in the binary) or `max_pushes` is reached.
 ///
-/// Refusals that retrying cannot fix (a fingerprint mismatch, an invalid gradient) end the actor with an error;
-/// an absent or restarting learner is waited for.
+/// Refusals that retrying cannot fix (a fingerprint mismatch, a wrong token, an invalid gradient) end the actor
+/// with an error; an absent or restarting learner is waited for. A gradient whose push failed because the
+/// connection broke is sent again after reconnecting, so that the learner, not the actor, decides whether it is
+/// too stale to apply.
 pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary> {
     let endpoint = Endpoint::from_shared(options.learner.clone())
         .with_context(|| format!("invalid learner address {:?}", options.learner))?
         .connect_timeout(Duration::from_secs(2));
     let endpoint = vsn_proto::transport::tune(endpoint);
+    let auth = AuthToken::new(options.token.as_deref())?;
     let mut summary = ActorSummary::default();
     let mut worker: Option<A3cWorker> = None;
+    let mut pending: Option<GradientPush> = None;
     while !stop.load(Ordering::Relaxed) {
-        let Some(mut client) = connect(&endpoint, &stop).await else { break };
+        let Some(mut client) = connect(&endpoint, &auth, &stop).await else { break };
         let register =
             RegisterRequest { actor_id: options.actor_id.clone(), fingerprint: Some(fingerprint(options.codec)) };
         let reply = match client.register(register).await {
@@ -167,6 +196,16 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
             Err(status) => bail!("the learner refused registration: {}", status.message()),
         };
         summary.connections += 1;
+        metrics::counter!("vsn_actor_connections_total").increment(1);
+        if pending.as_ref().is_some_and(|push| push.base_version > reply.version) {
+            // The learner restarted from a checkpoint older than the weights this gradient came from: those
+            // updates are gone, and so is the gradient's meaning.
+            tracing::info!(
+                learner_version = reply.version,
+                "learner went back to an older checkpoint; gradient dropped"
+            );
+            pending = None;
+        }
         tracing::info!(actor = %options.actor_id, version = reply.version, "registered with the learner");
         if worker.is_none() {
             let scenario = ScenarioConfig::from_toml_str(&reply.scenario_toml).context("the learner's scenario")?;
@@ -190,8 +229,10 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
             follower.abort();
             continue;
         }
-
-        let outcome = push_loop(&options, &mut worker, &mut client, &mut latest, &stop, &mut summary).await;
+        metrics::gauge!("vsn_actor_connected").set(1.0);
+        let outcome = push_loop(&options, &mut worker, &mut client, &mut latest, &stop, &mut summary, &mut pending);
+        let outcome = outcome.await;
+        metrics::gauge!("vsn_actor_connected").set(0.0);
         follower.abort();
         match outcome {
             Ok(PushOutcome::Done) => break,
@@ -207,14 +248,57 @@ enum PushOutcome {
     Reconnect,
 }
 
+/// Sends one push; `Ok(None)` when the connection broke and the push should be sent again.
+async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSummary) -> Result<Option<()>> {
+    match client.push_gradients(push.clone()).await {
+        Ok(reply) => {
+            if reply.into_inner().applied {
+                summary.applied += 1;
+                metrics::counter!("vsn_actor_pushes_total", "outcome" => "applied").increment(1);
+            } else {
+                summary.dropped += 1;
+                metrics::counter!("vsn_actor_pushes_total", "outcome" => "stale").increment(1);
+            }
+            Ok(Some(()))
+        }
+        Err(status) if is_transient(&status) => {
+            tracing::info!(%status, "push failed; reconnecting");
+            Ok(None)
+        }
+        Err(status) if status.code() == Code::ResourceExhausted => {
+            // Over the learner's per-actor push rate: this gradient is lost, the next one waits a little.
+            summary.dropped += 1;
+            metrics::counter!("vsn_actor_pushes_total", "outcome" => "rate_limited").increment(1);
+            tracing::warn!(status = %status.message(), "push refused for rate; slowing down");
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            Ok(Some(()))
+        }
+        Err(status) if status.code() == Code::OutOfRange => {
+            // A gradient norm over the learner's limit: one bad rollout, not a broken actor.
+            summary.dropped += 1;
+            metrics::counter!("vsn_actor_pushes_total", "outcome" => "norm_refused").increment(1);
+            tracing::warn!(status = %status.message(), "gradient refused; going on");
+            Ok(Some(()))
+        }
+        Err(status) => bail!("the learner refused a gradient: {}", status.message()),
+    }
+}
+
 async fn push_loop(
     options: &ActorOptions,
     worker_slot: &mut Option<A3cWorker>,
-    client: &mut LearnerClient<Channel>,
+    client: &mut Client,
     latest: &mut watch::Receiver<Latest>,
     stop: &AtomicBool,
     summary: &mut ActorSummary,
+    pending: &mut Option<GradientPush>,
 ) -> Result<PushOutcome> {
+    if let Some(push) = pending.take()
+        && send(client, &push, summary).await?.is_none()
+    {
+        *pending = Some(push);
+        return Ok(PushOutcome::Reconnect);
+    }
     let mut loaded_version = None;
     loop {
         if stop.load(Ordering::Relaxed) || options.max_pushes.is_some_and(|m| summary.applied + summary.dropped >= m) {
@@ -223,6 +307,7 @@ async fn push_loop(
         let weights = latest.borrow_and_update().clone().expect("weights arrived before the loop");
         let mut worker = worker_slot.take().expect("the worker exists");
         let version = weights.0;
+        let started = std::time::Instant::now();
         // The rollout is CPU work: run it off the async threads.
         let (worker, result) = tokio::task::spawn_blocking(move || {
             if loaded_version != Some(version) {
@@ -235,6 +320,7 @@ async fn push_loop(
         .context("the rollout thread panicked")?;
         *worker_slot = Some(worker);
         loaded_version = Some(version);
+        record_rollout(&result.stats, &result.gradient, started.elapsed());
         let push = GradientPush {
             actor_id: options.actor_id.clone(),
             fingerprint: Some(fingerprint(options.codec)),
@@ -242,20 +328,23 @@ async fn push_loop(
             gradient: codec::encode(&result.gradient, options.codec).into(),
             stats: Some(proto_stats(&result.stats)),
         };
-        match client.push_gradients(push).await {
-            Ok(reply) => {
-                if reply.into_inner().applied {
-                    summary.applied += 1;
-                } else {
-                    summary.dropped += 1;
-                }
-            }
-            Err(status) if is_transient(&status) => {
-                tracing::info!(%status, "push failed; reconnecting");
-                return Ok(PushOutcome::Reconnect);
-            }
-            Err(status) => bail!("the learner refused a gradient: {}", status.message()),
+        if send(client, &push, summary).await?.is_none() {
+            *pending = Some(push);
+            return Ok(PushOutcome::Reconnect);
         }
+    }
+}
+
+/// Exports one rollout to Prometheus.
+fn record_rollout(stats: &RolloutStats, gradient: &[f32], took: Duration) {
+    metrics::histogram!("vsn_actor_rollout_seconds").record(took.as_secs_f64());
+    metrics::histogram!("vsn_actor_grad_norm").record(vsn_common::training::global_norm(gradient));
+    metrics::counter!("vsn_actor_env_steps_total").increment(stats.agent_steps);
+    metrics::counter!("vsn_actor_episodes_total").increment(stats.episodes);
+    metrics::counter!("vsn_actor_captured_total").increment(stats.captured);
+    metrics::counter!("vsn_actor_appeared_total").increment(stats.appeared);
+    if stats.appeared > 0 {
+        metrics::gauge!("vsn_actor_capture_ratio").set(stats.captured as f64 / stats.appeared as f64);
     }
 }
 

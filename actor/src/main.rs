@@ -39,14 +39,57 @@ struct Args {
     /// Stop after this many pushes.
     #[arg(long)]
     max_pushes: Option<u64>,
+    /// File holding the learner's shared secret (see `learner serve --token-file`).
+    #[arg(long)]
+    token_file: Option<std::path::PathBuf>,
+    /// Serve Prometheus metrics over HTTP on this address (e.g. 127.0.0.1:9101; port 0 picks one).
+    #[arg(long)]
+    metrics: Option<String>,
+    /// Log lines as text or as JSON objects (RUST_LOG filters them).
+    #[arg(long, value_enum, default_value = "text")]
+    log_format: LogFormatArg,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum LogFormatArg {
+    Text,
+    Json,
+}
+
+/// Reads the token file: its content without surrounding whitespace, not empty.
+fn read_token(path: &std::path::Path) -> anyhow::Result<String> {
+    use anyhow::Context;
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read token file {}", path.display()))?;
+    let token = text.trim();
+    anyhow::ensure!(!token.is_empty(), "token file {} is empty", path.display());
+    Ok(token.to_owned())
+}
+
+/// Binds the metrics listener and serves on it; prints `metrics on ADDR` so that port 0 can be found.
+async fn start_metrics(address: &str) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let listener = tokio::net::TcpListener::bind(address)
+        .await
+        .with_context(|| format!("cannot listen for metrics on {address}"))?;
+    let bound = listener.local_addr()?;
+    vsn_common::telemetry::serve_metrics(listener, std::future::pending())?;
+    println!("metrics on {bound}");
+    Ok(())
 }
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
+    vsn_common::telemetry::init_logging(match args.log_format {
+        LogFormatArg::Text => vsn_common::telemetry::LogFormat::Text,
+        LogFormatArg::Json => vsn_common::telemetry::LogFormat::Json,
+    });
+    let token = match args.token_file.as_deref().map(read_token).transpose() {
+        Ok(token) => token,
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            return ExitCode::FAILURE;
+        }
+    };
     let pid = std::process::id();
     let options = ActorOptions {
         learner: args.learner,
@@ -61,6 +104,7 @@ fn main() -> ExitCode {
             (nanos as u64) ^ (u64::from(pid) << 32)
         }),
         max_pushes: args.max_pushes,
+        token,
     };
     let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build() {
         Ok(runtime) => runtime,
@@ -71,6 +115,9 @@ fn main() -> ExitCode {
     };
     let stop = Arc::new(AtomicBool::new(false));
     let result = runtime.block_on(async {
+        if let Some(address) = &args.metrics {
+            start_metrics(address).await?;
+        }
         let flag = stop.clone();
         tokio::spawn(async move {
             use tokio::signal::unix::{SignalKind, signal};
@@ -84,7 +131,12 @@ fn main() -> ExitCode {
     });
     match result {
         Ok(summary) => {
-            tracing::info!(applied = summary.applied, dropped = summary.dropped, "actor stopped");
+            tracing::info!(
+                applied = summary.applied,
+                dropped = summary.dropped,
+                connections = summary.connections,
+                "actor stopped"
+            );
             ExitCode::SUCCESS
         }
         Err(error) => {

@@ -12,8 +12,10 @@
 //! - [`a3c`]: the A3C worker (rollouts over several environments, n-step returns, the loss and its gradient)
 //!   and the learned policy for evaluation.
 //! - [`eval`]: runs policies on shared seeds in parallel; per-episode capture ratios, the summary table, traces.
+//! - [`telemetry`]: logging (text or JSON) and the Prometheus metrics endpoint every binary offers.
 //!
-//! Architecture invariant: this crate knows nothing of gRPC, prost or any wire format.
+//! Architecture invariant: this crate knows nothing of gRPC, prost or any wire format (the metrics endpoint is
+//! plain HTTP with Prometheus text).
 
 pub mod a3c;
 pub mod config;
@@ -22,6 +24,7 @@ pub mod model;
 pub mod observe;
 pub mod policy;
 pub mod sim;
+pub mod telemetry;
 pub mod training;
 
 pub use config::{ConfigError, ScenarioConfig};

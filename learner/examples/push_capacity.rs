@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
 use vsn_common::training::RunConfig;
-use vsn_learner::server::{self, ServeOptions};
+use vsn_learner::server::{self, PushLimits, ServeOptions};
 use vsn_proto::MAX_MESSAGE_BYTES;
 use vsn_proto::codec;
 use vsn_proto::v1::learner_client::LearnerClient;
@@ -37,6 +37,8 @@ async fn measure(seconds: f64, clients: usize, subscribers: usize) -> (f64, f64)
         codec: Codec::F32Le,
         fresh: true,
         seed: 0,
+        limits: PushLimits { max_push_rate: 0.0, max_gradient_norm: 0.0 },
+        token: None,
     };
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let uri = format!("http://{}", listener.local_addr().unwrap());

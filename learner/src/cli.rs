@@ -12,6 +12,9 @@ use crate::train_cmd::TrainArgs;
 #[derive(Debug, Parser)]
 #[command(name = "learner", version, about)]
 pub struct Cli {
+    /// Log lines as text or as JSON objects (RUST_LOG filters them).
+    #[arg(long, value_enum, global = true, default_value = "text")]
+    pub log_format: LogFormatArg,
     /// What to do.
     #[command(subcommand)]
     pub command: Command,
@@ -26,20 +29,32 @@ pub enum Command {
     Serve(ServeArgs),
     /// Runs policies on the same episode seeds and prints the paper's Table 1 layout.
     Eval(EvalArgs),
+    /// Asks a learner's gRPC health service whether it serves; exits 0 when it does (for container probes).
+    Health(crate::health_cmd::HealthArgs),
+}
+
+/// The log format, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormatArg {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line.
+    Json,
 }
 
 /// Parses the process arguments, runs the command, and maps errors to a message and a non-zero exit code.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
+    vsn_common::telemetry::init_logging(match cli.log_format {
+        LogFormatArg::Text => vsn_common::telemetry::LogFormat::Text,
+        LogFormatArg::Json => vsn_common::telemetry::LogFormat::Json,
+    });
     let mut stdout = std::io::stdout().lock();
     let result = match cli.command {
         Command::Train(args) => crate::train_cmd::run(&args, &mut stdout).map(|_| ()),
         Command::Serve(args) => crate::serve_cmd::run(&args),
         Command::Eval(args) => crate::eval_cmd::run(&args, &mut stdout),
+        Command::Health(args) => crate::health_cmd::run(&args, &mut stdout),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,11 +6,13 @@
 //! - [`serve_cmd`]: `learner serve` and the run-config options it shares with `train`.
 //! - [`server`]: the gRPC service, the single apply thread, weight broadcast, metrics.
 //! - [`checkpoint`]: safetensors checkpoints, written atomically, resumed from the newest valid one.
+//! - [`health_cmd`]: `learner health`, one gRPC health check for container probes.
 //! - [`train_cmd`]: `learner train`, a learner and actor processes on loopback, then the evaluation.
 
 pub mod checkpoint;
 pub mod cli;
 pub mod eval_cmd;
+pub mod health_cmd;
 pub mod serve_cmd;
 pub mod server;
 pub mod train_cmd;

@@ -8,7 +8,7 @@ use vsn_common::ScenarioConfig;
 use vsn_common::training::{Credit, OptimizerKind, RunConfig};
 use vsn_proto::v1::Codec;
 
-use crate::server::{self, ServeOptions};
+use crate::server::{self, PushLimits, ServeOptions};
 
 /// The codec for gradients and weights.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -141,6 +141,15 @@ pub struct LearnerArgs {
     /// Seed of the initial weights (and, in `train`, of the actors).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Pushes per second one actor id may make (0: no limit); more are refused with RESOURCE_EXHAUSTED.
+    #[arg(long, default_value_t = PushLimits::default().max_push_rate)]
+    pub max_push_rate: f64,
+    /// Gradients with a global norm above this, before clipping, are refused with OUT_OF_RANGE (0: no limit).
+    #[arg(long, default_value_t = PushLimits::default().max_gradient_norm)]
+    pub max_gradient_norm: f64,
+    /// Serve Prometheus metrics over HTTP on this address (e.g. 127.0.0.1:9100; port 0 picks one).
+    #[arg(long)]
+    pub metrics: Option<String>,
     /// A3C settings.
     #[command(flatten)]
     pub training: TrainingOverrides,
@@ -165,8 +174,10 @@ impl LearnerArgs {
     }
 
     /// The serve options for `run_dir` with `config`.
-    pub fn serve_options(&self, run_dir: &Path, config: RunConfig) -> ServeOptions {
+    pub fn serve_options(&self, run_dir: &Path, config: RunConfig, token: Option<String>) -> ServeOptions {
         ServeOptions {
+            limits: PushLimits { max_push_rate: self.max_push_rate, max_gradient_norm: self.max_gradient_norm },
+            token,
             run_dir: run_dir.to_owned(),
             config,
             max_staleness: self.max_staleness,
@@ -188,6 +199,9 @@ pub struct ServeArgs {
     /// Run dir for the config, checkpoints and metrics.
     #[arg(long)]
     pub run_dir: PathBuf,
+    /// File holding a shared secret; every Learner RPC must then carry it as `authorization: Bearer TOKEN`.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
     /// The learner.
     #[command(flatten)]
     pub learner: LearnerArgs,
@@ -204,16 +218,44 @@ pub async fn shutdown_signal() {
     }
 }
 
+/// Reads a shared-secret token file: its content without surrounding whitespace, which must not be empty.
+pub fn read_token(path: &Path) -> Result<String> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read token file {}", path.display()))?;
+    let token = text.trim();
+    anyhow::ensure!(!token.is_empty(), "token file {} is empty", path.display());
+    anyhow::ensure!(
+        token.bytes().all(|b| b.is_ascii_graphic()),
+        "token file {} holds characters other than printable ASCII (not allowed in gRPC metadata)",
+        path.display()
+    );
+    Ok(token.to_owned())
+}
+
+/// Starts the Prometheus endpoint on `address`, if given, and prints `metrics on ADDR` for port 0.
+pub async fn start_metrics(address: Option<&str>) -> Result<()> {
+    let Some(address) = address else { return Ok(()) };
+    let listener = tokio::net::TcpListener::bind(address)
+        .await
+        .with_context(|| format!("cannot listen for metrics on {address}"))?;
+    let bound = listener.local_addr()?;
+    vsn_common::telemetry::serve_metrics(listener, std::future::pending())?;
+    println!("metrics on {bound}");
+    tracing::info!(address = %bound, "Prometheus metrics served");
+    Ok(())
+}
+
 /// Runs `learner serve`.
 pub fn run(args: &ServeArgs) -> Result<()> {
     let config = args.learner.run_config(&args.run_dir)?;
-    let options = args.learner.serve_options(&args.run_dir, config);
+    let token = args.token_file.as_deref().map(read_token).transpose()?;
+    let options = args.learner.serve_options(&args.run_dir, config, token);
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(&args.listen)
             .await
             .with_context(|| format!("cannot listen on {}", args.listen))?;
         let address = listener.local_addr()?;
+        start_metrics(args.learner.metrics.as_deref()).await?;
         let prepared = server::prepare(options)?;
         // One line on stdout, so that a parent process can learn the port when listening on port 0.
         println!("listening on {address}");

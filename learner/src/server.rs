@@ -32,6 +32,10 @@ use vsn_proto::v1::{
     SubscribeRequest, Weights,
 };
 
+use subtle::ConstantTimeEq;
+use tonic::service::interceptor::InterceptedService;
+use tonic_health::ServingStatus;
+
 use crate::checkpoint::{self, Checkpoint};
 
 /// How long connections may stay open after shutdown before they are cut.
@@ -83,6 +87,27 @@ pub struct ServeOptions {
     pub fresh: bool,
     /// Seed of the initial weights.
     pub seed: u64,
+    /// Limits on what one actor may push.
+    pub limits: PushLimits,
+    /// The shared secret every Learner RPC must carry as `authorization: Bearer TOKEN`; none when `None`.
+    pub token: Option<String>,
+}
+
+/// Limits that bound how much one actor, buggy or poisoned, can move the model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PushLimits {
+    /// Pushes per second one actor id may make, with a burst of as many; 0 for no limit.
+    pub max_push_rate: f64,
+    /// Gradients whose global norm (before clipping) exceeds this are refused; 0 for no limit.
+    pub max_gradient_norm: f64,
+}
+
+impl Default for PushLimits {
+    fn default() -> Self {
+        // Far above what training sends (about 2 pushes/s an actor; norms of 0.1–50 before the clip at 40), so
+        // only a broken or hostile actor meets them.
+        Self { max_push_rate: 50.0, max_gradient_norm: 10_000.0 }
+    }
 }
 
 /// The counters of a running learner, shared with the train command's progress display.
@@ -133,6 +158,34 @@ impl Counters {
     fn reject(&self, reason: &'static str) {
         self.rejected.fetch_add(1, Ordering::Relaxed);
         *self.rejected_by_reason.lock().expect("counters lock").entry(reason).or_default() += 1;
+        metrics::counter!("vsn_learner_rejected_total", "reason" => reason).increment(1);
+    }
+}
+
+/// Token buckets of push rate, one per actor id.
+#[derive(Debug, Default)]
+struct RateLimiter {
+    buckets: Mutex<std::collections::HashMap<String, (f64, Instant)>>,
+}
+
+impl RateLimiter {
+    /// Takes one token from `actor`'s bucket; false when it is empty.
+    fn admit(&self, actor: &str, rate: f64) -> bool {
+        if rate <= 0.0 {
+            return true;
+        }
+        let burst = rate.max(1.0);
+        let now = Instant::now();
+        let mut buckets = self.buckets.lock().expect("rate limiter lock");
+        let (tokens, last) = buckets.entry(actor.to_owned()).or_insert((burst, now));
+        *tokens = (*tokens + now.duration_since(*last).as_secs_f64() * rate).min(burst);
+        *last = now;
+        if *tokens >= 1.0 {
+            *tokens -= 1.0;
+            true
+        } else {
+            false
+        }
     }
 }
 
@@ -174,6 +227,7 @@ enum ApplyMessage {
 }
 
 struct ApplyRequest {
+    actor_id: String,
     gradient: Vec<f32>,
     base_version: u64,
     stats: RolloutStats,
@@ -182,6 +236,8 @@ struct ApplyRequest {
 
 struct Service {
     fingerprint: ModelFingerprint,
+    limits: PushLimits,
+    rate: RateLimiter,
     config_toml: (String, String),
     counters: Arc<Counters>,
     apply: mpsc::Sender<ApplyMessage>,
@@ -215,6 +271,13 @@ impl Learner for Service {
 
     async fn push_gradients(&self, request: Request<GradientPush>) -> Result<Response<PushReply>, Status> {
         let push = request.into_inner();
+        if !self.rate.admit(&push.actor_id, self.limits.max_push_rate) {
+            self.counters.reject("rate");
+            return Err(Status::resource_exhausted(format!(
+                "push rate of actor {:?} above the limit of {} pushes/s",
+                push.actor_id, self.limits.max_push_rate
+            )));
+        }
         if let Some(mismatch) = fingerprint_mismatch(&self.fingerprint, push.fingerprint.as_ref()) {
             self.counters.reject("fingerprint");
             return Err(Status::invalid_argument(mismatch));
@@ -230,6 +293,14 @@ impl Learner for Service {
                 return Err(Status::invalid_argument(format!("gradient refused: {error}")));
             }
         };
+        let norm = vsn_common::training::global_norm(&gradient);
+        if self.limits.max_gradient_norm > 0.0 && norm > self.limits.max_gradient_norm {
+            self.counters.reject("norm");
+            return Err(Status::out_of_range(format!(
+                "gradient refused: global norm {norm:.4e} above the limit {:.4e}",
+                self.limits.max_gradient_norm
+            )));
+        }
         let current = self.weights.borrow().version;
         if push.base_version > current {
             self.counters.reject("future_version");
@@ -255,7 +326,13 @@ impl Learner for Service {
         }
         let (reply, answer) = oneshot::channel();
         self.apply
-            .send(ApplyMessage::Gradient(ApplyRequest { gradient, base_version: push.base_version, stats, reply }))
+            .send(ApplyMessage::Gradient(ApplyRequest {
+                actor_id: push.actor_id,
+                gradient,
+                base_version: push.base_version,
+                stats,
+                reply,
+            }))
             .await
             .map_err(|_| Status::unavailable("the learner is shutting down"))?;
         let reply = answer.await.map_err(|_| Status::unavailable("the learner is shutting down"))?;
@@ -284,7 +361,8 @@ impl Learner for Service {
         // the watch channel instead of queueing.
         let (tx, rx) = mpsc::channel(1);
         tokio::spawn(async move {
-            counters.subscribers.fetch_add(1, Ordering::Relaxed);
+            let connected = counters.subscribers.fetch_add(1, Ordering::Relaxed) + 1;
+            metrics::gauge!("vsn_learner_actors_connected").set(connected as f64);
             weights.mark_changed();
             loop {
                 tokio::select! {
@@ -299,7 +377,8 @@ impl Learner for Service {
                     _ = stopped(&mut shutdown) => break,
                 }
             }
-            counters.subscribers.fetch_sub(1, Ordering::Relaxed);
+            let connected = counters.subscribers.fetch_sub(1, Ordering::Relaxed) - 1;
+            metrics::gauge!("vsn_learner_actors_connected").set(connected as f64);
             tracing::debug!(actor = %request.actor_id, "weight stream ended");
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
@@ -388,8 +467,11 @@ fn apply_loop(
     while let Some(ApplyMessage::Gradient(mut request)) = requests.blocking_recv() {
         let state = &mut global.checkpoint;
         let staleness = state.version - request.base_version.min(state.version);
+        metrics::histogram!("vsn_learner_staleness").record(staleness as f64);
         if staleness > options.max_staleness {
             counters.stale_dropped.fetch_add(1, Ordering::Relaxed);
+            metrics::counter!("vsn_learner_stale_dropped_total").increment(1);
+            tracing::info!(actor = %request.actor_id, staleness, max = options.max_staleness, "stale gradient dropped");
             let _ = request.reply.send(PushReply { applied: false, version: state.version });
             continue;
         }
@@ -406,7 +488,8 @@ fn apply_loop(
         counters.agent_steps.fetch_add(s.agent_steps, Ordering::Relaxed);
         counters.episodes.fetch_add(s.episodes, Ordering::Relaxed);
         counters.captured.fetch_add(s.captured, Ordering::Relaxed);
-        counters.appeared.fetch_add(s.appeared, Ordering::Relaxed);
+        let appeared = counters.appeared.fetch_add(s.appeared, Ordering::Relaxed) + s.appeared;
+        record_update(&s, norm, state.version, counters.captured.load(Ordering::Relaxed), appeared);
         *counters.vitals.lock().expect("vitals lock") = Vitals {
             entropy: s.entropy,
             grad_norm: norm,
@@ -427,6 +510,22 @@ fn apply_loop(
         tracing::info!(path = %path.display(), version = global.checkpoint.version, "final checkpoint written");
     }
     Ok(global.checkpoint)
+}
+
+/// Exports one applied update to Prometheus.
+fn record_update(stats: &RolloutStats, norm: f64, version: u64, captured: u64, appeared: u64) {
+    metrics::counter!("vsn_learner_updates_applied_total").increment(1);
+    metrics::gauge!("vsn_learner_weight_version").set(version as f64);
+    metrics::counter!("vsn_learner_env_steps_total").increment(stats.agent_steps);
+    metrics::counter!("vsn_learner_episodes_total").increment(stats.episodes);
+    metrics::counter!("vsn_learner_captured_total").increment(stats.captured);
+    metrics::counter!("vsn_learner_appeared_total").increment(stats.appeared);
+    if appeared > 0 {
+        metrics::gauge!("vsn_learner_capture_ratio").set(captured as f64 / appeared as f64);
+    }
+    metrics::histogram!("vsn_learner_grad_norm").record(norm);
+    metrics::gauge!("vsn_learner_policy_entropy").set(stats.entropy);
+    metrics::gauge!("vsn_learner_live_g_fraction").set(stats.live_g_fraction);
 }
 
 /// Appends one JSON line of counters to `metrics.jsonl` every `every` until shutdown.
@@ -481,9 +580,54 @@ pub fn metrics_line(counters: &Counters, elapsed_s: f64, last: &mut (u64, u64)) 
     })
 }
 
+/// The gRPC name of the learner service, as the health service reports it.
+pub const LEARNER_SERVICE: &str = "vsn.v1.Learner";
+
+/// Requires `authorization: Bearer TOKEN` on every Learner RPC when a token is set; the health service stays open
+/// for probes.
+#[derive(Clone)]
+struct TokenCheck {
+    token: Option<Arc<str>>,
+    counters: Arc<Counters>,
+}
+
+impl tonic::service::Interceptor for TokenCheck {
+    fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
+        let Some(token) = &self.token else { return Ok(request) };
+        let given = request.metadata().get("authorization").map(|v| v.as_bytes()).unwrap_or_default();
+        let expected = format!("Bearer {token}");
+        // Constant time, so that the time of a refusal tells nothing of how much of the token was right.
+        if bool::from(given.ct_eq(expected.as_bytes())) {
+            Ok(request)
+        } else {
+            self.counters.reject("token");
+            Err(Status::unauthenticated(if given.is_empty() {
+                "missing authorization token (the learner runs with --token-file)"
+            } else {
+                "wrong authorization token"
+            }))
+        }
+    }
+}
+
+/// The refusal reason of a response tonic made before any handler saw the message: one above the decode limit
+/// (`oversized`) or bytes that are no protobuf message (`malformed`).
+fn codec_refusal<B>(response: &http::Response<B>) -> Option<&'static str> {
+    let headers = response.headers();
+    let code = headers.get("grpc-status")?.as_bytes();
+    // grpc-message is percent-encoded; spaces are all these messages need decoded.
+    let message = String::from_utf8_lossy(headers.get("grpc-message")?.as_bytes()).replace("%20", " ");
+    match code {
+        b"11" if message.contains("decoded message length too large") => Some("oversized"),
+        b"13" if message.contains("failed to decode Protobuf message") => Some("malformed"),
+        _ => None,
+    }
+}
+
 /// A learner that has been set up and is ready to serve.
 pub struct Prepared {
     service: Service,
+    token: Option<String>,
     apply_thread: std::thread::JoinHandle<Result<Checkpoint>>,
     apply_stop: mpsc::Sender<ApplyMessage>,
     shutdown_tx: watch::Sender<bool>,
@@ -510,6 +654,8 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         toml::to_string(&options.config.training).expect("training serialises"),
     );
     let fingerprint = fingerprint(options.codec);
+    let limits = options.limits;
+    let token = options.token.clone();
     let metrics_path = options.run_dir.join("metrics.jsonl");
     let thread_counters = counters.clone();
     let apply_thread = std::thread::Builder::new()
@@ -517,27 +663,49 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         .spawn(move || apply_loop(Global { checkpoint: initial }, options, apply_rx, publish, thread_counters))
         .context("cannot start the apply thread")?;
     let apply_stop = apply_tx.clone();
-    let service = Service { fingerprint, config_toml, counters: counters.clone(), apply: apply_tx, weights, shutdown };
-    Ok(Prepared { service, apply_thread, apply_stop, shutdown_tx, metrics_path, counters })
+    let service = Service {
+        fingerprint,
+        limits,
+        rate: RateLimiter::default(),
+        config_toml,
+        counters: counters.clone(),
+        apply: apply_tx,
+        weights,
+        shutdown,
+    };
+    Ok(Prepared { service, token, apply_thread, apply_stop, shutdown_tx, metrics_path, counters })
 }
 
 impl Prepared {
     /// Serves on `listener` until `shutdown` completes; then ends the weight streams, drains the apply queue and
     /// writes the final checkpoint, which it returns.
     pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()> + Send) -> Result<Checkpoint> {
-        let Prepared { service, apply_thread, apply_stop, shutdown_tx, metrics_path, counters } = self;
-        let metrics = tokio::spawn(write_metrics(metrics_path, counters, shutdown_tx.subscribe()));
+        let Prepared { service, token, apply_thread, apply_stop, shutdown_tx, metrics_path, counters } = self;
+        let metrics = tokio::spawn(write_metrics(metrics_path, counters.clone(), shutdown_tx.subscribe()));
         let server = LearnerServer::new(service)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let server =
+            InterceptedService::new(server, TokenCheck { token: token.map(Arc::from), counters: counters.clone() });
+        let (health, health_service) = tonic_health::server::health_reporter();
+        health.set_service_status(LEARNER_SERVICE, ServingStatus::Serving).await;
         let stop_streams = shutdown_tx.clone();
         let mut fired = shutdown_tx.subscribe();
         let signal = async move {
             shutdown.await;
+            health.set_service_status("", ServingStatus::NotServing).await;
+            health.set_service_status(LEARNER_SERVICE, ServingStatus::NotServing).await;
             // Weight streams would keep the server from returning: end them first.
             let _ = stop_streams.send(true);
         };
         let serving = vsn_proto::transport::server()
+            .layer(tower::util::MapResponseLayer::new(move |response: http::Response<tonic::body::Body>| {
+                if let Some(reason) = codec_refusal(&response) {
+                    counters.reject(reason);
+                }
+                response
+            }))
+            .add_service(health_service)
             .add_service(server)
             .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal);
         // Graceful shutdown waits for clients to close their connections; one that never does must not keep the

@@ -124,10 +124,11 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
     let config = args.learner.run_config(&args.run_dir)?;
     let actor_bin = actor_binary(args)?;
     let actors = args.actors.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() as u32));
-    let options = args.learner.serve_options(&args.run_dir, config.clone());
+    let options = args.learner.serve_options(&args.run_dir, config.clone(), None);
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let final_checkpoint = runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.context("cannot bind loopback")?;
+        crate::serve_cmd::start_metrics(args.learner.metrics.as_deref()).await?;
         let address = listener.local_addr()?.to_string();
         let prepared = server::prepare(options)?;
         let counters = prepared.counters.clone();

@@ -51,6 +51,8 @@ pub struct LearnerProcess {
     pub child: Child,
     /// `127.0.0.1:PORT`.
     pub address: String,
+    /// The Prometheus endpoint's address, when started with `--metrics`.
+    pub metrics_address: Option<String>,
     /// Where its stderr goes.
     pub log: PathBuf,
 }
@@ -58,11 +60,17 @@ pub struct LearnerProcess {
 impl LearnerProcess {
     /// Starts `learner serve --listen 127.0.0.1:0 --run-dir RUN_DIR EXTRA…` and waits for its address.
     pub fn start(run_dir: &Path, extra: &[&str]) -> Self {
+        Self::start_on("127.0.0.1:0", run_dir, extra)
+    }
+
+    /// Starts `learner serve --listen LISTEN --run-dir RUN_DIR EXTRA…` (a fixed port, to restart a learner where
+    /// its actors look for it) and waits for its address.
+    pub fn start_on(listen: &str, run_dir: &Path, extra: &[&str]) -> Self {
         std::fs::create_dir_all(run_dir).expect("run dir");
         let log = run_dir.join(format!("learner-{}.log", std::process::id()));
         let log_file = std::fs::OpenOptions::new().create(true).append(true).open(&log).expect("log file");
         let mut child = Command::new(binary("learner"))
-            .args(["serve", "--listen", "127.0.0.1:0", "--run-dir"])
+            .args(["serve", "--listen", listen, "--run-dir"])
             .arg(run_dir)
             .args(extra)
             .stdout(Stdio::piped())
@@ -70,9 +78,13 @@ impl LearnerProcess {
             .spawn()
             .expect("learner starts");
         let mut lines = BufReader::new(child.stdout.take().expect("piped stdout")).lines();
+        let mut metrics_address = None;
         let address = loop {
             match lines.next() {
                 Some(Ok(line)) => {
+                    if let Some(address) = line.strip_prefix("metrics on ") {
+                        metrics_address = Some(address.to_owned());
+                    }
                     if let Some(address) = line.strip_prefix("listening on ") {
                         break address.to_owned();
                     }
@@ -80,7 +92,45 @@ impl LearnerProcess {
                 _ => panic!("learner exited before listening: {}", std::fs::read_to_string(&log).unwrap_or_default()),
             }
         };
-        Self { child, address, log }
+        Self { child, address, metrics_address, log }
+    }
+
+    /// The Prometheus text of its metrics endpoint.
+    ///
+    /// # Panics
+    /// If it was started without `--metrics`.
+    pub fn scrape(&self) -> String {
+        scrape(self.metrics_address.as_deref().expect("the learner was started with --metrics"))
+    }
+
+    /// Its status, over gRPC.
+    pub fn status(&self) -> vsn_proto::v1::StatusReply {
+        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
+        runtime.block_on(async {
+            let mut client = self.client().await;
+            client.status(vsn_proto::v1::StatusRequest {}).await.expect("status").into_inner()
+        })
+    }
+
+    /// Polls the status until `done` holds, at most `timeout`; returns the last status.
+    ///
+    /// # Panics
+    /// On timeout, with the last status and the learner's log.
+    pub fn wait_for(
+        &self,
+        what: &str,
+        timeout: Duration,
+        done: impl Fn(&vsn_proto::v1::StatusReply) -> bool,
+    ) -> vsn_proto::v1::StatusReply {
+        let start = Instant::now();
+        loop {
+            let status = self.status();
+            if done(&status) {
+                return status;
+            }
+            assert!(start.elapsed() < timeout, "timed out waiting for {what}: {status:?}\n{}", self.log_text());
+            std::thread::sleep(Duration::from_millis(100));
+        }
     }
 
     /// `http://127.0.0.1:PORT`.
@@ -91,10 +141,7 @@ impl LearnerProcess {
     /// A gRPC client with the project's message limits.
     pub async fn client(&self) -> LearnerClient<tonic::transport::Channel> {
         let endpoint = tonic::transport::Endpoint::from_shared(self.uri()).expect("uri");
-        let channel = vsn_proto::transport::tune(endpoint)
-            .connect()
-            .await
-            .expect("the learner accepts connections");
+        let channel = vsn_proto::transport::tune(endpoint).connect().await.expect("the learner accepts connections");
         LearnerClient::new(channel)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES)
@@ -148,6 +195,107 @@ pub fn start_actor(uri: &str, extra: &[&str]) -> Child {
         .stderr(Stdio::piped())
         .spawn()
         .expect("actor starts")
+}
+
+/// `GET /metrics` of a Prometheus endpoint at `address`; the body.
+pub fn scrape(address: &str) -> String {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(address).expect("metrics endpoint accepts");
+    stream.set_read_timeout(Some(Duration::from_secs(10))).expect("timeout");
+    write!(stream, "GET /metrics HTTP/1.1\r\nHost: {address}\r\nConnection: close\r\n\r\n").expect("request");
+    let mut response = String::new();
+    stream.read_to_string(&mut response).expect("response");
+    assert!(response.starts_with("HTTP/1.1 200"), "{response}");
+    response.split_once("\r\n\r\n").map(|(_, body)| body.to_owned()).unwrap_or_default()
+}
+
+/// The value of one sample line (`name{labels} value`) of Prometheus text, if present.
+pub fn metric(text: &str, series: &str) -> Option<f64> {
+    text.lines().find_map(|line| line.strip_prefix(series)?.strip_prefix(' ')?.trim().parse().ok())
+}
+
+/// A TCP proxy on loopback between an actor and a learner whose link a test can cut: [`CutProxy::cut`] drops
+/// every open connection and refuses new ones until [`CutProxy::restore`].
+pub struct CutProxy {
+    /// `127.0.0.1:PORT` to connect to instead of the target.
+    pub address: String,
+    open: std::sync::Arc<tokio::sync::watch::Sender<bool>>,
+    accepted: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    _runtime: tokio::runtime::Runtime,
+}
+
+impl CutProxy {
+    /// Starts forwarding to `target` (`HOST:PORT`).
+    pub fn start(target: &str) -> Self {
+        Self::start_limited(target, None)
+    }
+
+    /// Starts forwarding to `target`, cutting each connection once `limit` bytes went from client to server.
+    pub fn start_limited(target: &str, limit: Option<u64>) -> Self {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicU64, Ordering};
+        let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().expect("rt");
+        let listener = runtime.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).expect("proxy binds");
+        let address = listener.local_addr().expect("address").to_string();
+        let open = Arc::new(tokio::sync::watch::channel(true).0);
+        let accepted = Arc::new(AtomicU64::new(0));
+        let (target, state, count) = (target.to_owned(), open.clone(), accepted.clone());
+        runtime.spawn(async move {
+            while let Ok((mut inbound, _)) = listener.accept().await {
+                if !*state.borrow() {
+                    continue; // dropped: the connection is refused while cut
+                }
+                count.fetch_add(1, Ordering::Relaxed);
+                let mut cut = state.subscribe();
+                let target = target.clone();
+                tokio::spawn(async move {
+                    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+                    let Ok(mut outbound) = tokio::net::TcpStream::connect(&target).await else { return };
+                    let (mut from_client, mut to_client) = inbound.split();
+                    let (mut from_server, mut to_server) = outbound.split();
+                    let upstream = async {
+                        let (mut sent, mut buffer) = (0u64, vec![0u8; 64 * 1024]);
+                        loop {
+                            let n = from_client.read(&mut buffer).await?;
+                            let n = limit.map_or(n, |limit| n.min((limit - sent) as usize));
+                            if n == 0 {
+                                return Ok::<_, std::io::Error>(());
+                            }
+                            to_server.write_all(&buffer[..n]).await?;
+                            sent += n as u64;
+                        }
+                    };
+                    // Whichever ends first (a close, the byte limit, a cut) drops both connections.
+                    tokio::select! {
+                        _ = upstream => {}
+                        _ = tokio::io::copy(&mut from_server, &mut to_client) => {}
+                        _ = cut.wait_for(|open| !open) => {}
+                    }
+                });
+            }
+        });
+        Self { address, open, accepted, _runtime: runtime }
+    }
+
+    /// `http://` and the proxy's address.
+    pub fn uri(&self) -> String {
+        format!("http://{}", self.address)
+    }
+
+    /// Drops every open connection and refuses new ones.
+    pub fn cut(&self) {
+        self.open.send_replace(false);
+    }
+
+    /// Accepts connections again.
+    pub fn restore(&self) {
+        self.open.send_replace(true);
+    }
+
+    /// Connections accepted and forwarded so far.
+    pub fn connections(&self) -> u64 {
+        self.accepted.load(std::sync::atomic::Ordering::Relaxed)
+    }
 }
 
 /// CRC-32 of bytes, to compare parameter vectors compactly.

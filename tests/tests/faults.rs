@@ -1,0 +1,340 @@
+//! Training that survives faults, with real processes: a killed actor, a killed learner, bad checkpoints, an actor
+//! cut off from the learner, and hostile messages.
+
+use std::path::Path;
+use std::time::Duration;
+
+use nix::sys::signal::Signal;
+use tonic::Code;
+use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
+use vsn_proto::codec;
+use vsn_proto::v1::learner_client::LearnerClient;
+use vsn_proto::v1::{Codec, GradientPush, ModelFingerprint, SubscribeRequest};
+use vsn_tests::{CutProxy, LearnerProcess, hash, metric, signal, start_actor, wait_with_timeout};
+
+const MINUTE: Duration = Duration::from_secs(60);
+
+fn small_config(dir: &Path) -> String {
+    let path = dir.join("run.toml");
+    std::fs::write(
+        &path,
+        "[scenario.sensors]\ncount = [1, 2]\n[scenario.objects]\ncount = [1, 6]\n\
+         [scenario.episode]\nagent_steps = [10, 20]\n[training]\nt_max = 5\nenvs_per_actor = 2\n",
+    )
+    .unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
+}
+
+fn push(base_version: u64, gradient: Vec<u8>) -> GradientPush {
+    GradientPush {
+        actor_id: "test".into(),
+        fingerprint: Some(ModelFingerprint {
+            architecture: ARCHITECTURE.to_owned(),
+            parameter_count: PARAMETER_COUNT as u64,
+            codec: Codec::F32Le as i32,
+        }),
+        base_version,
+        gradient: gradient.into(),
+        stats: None,
+    }
+}
+
+/// The first weights message of a fresh subscription: (version, CRC of the f32 bytes).
+async fn current_weights(client: &mut LearnerClient<tonic::transport::Channel>) -> (u64, u32) {
+    let request = SubscribeRequest { actor_id: "test".into(), codec: Codec::F32Le as i32 };
+    let mut stream = client.subscribe_weights(request).await.unwrap().into_inner();
+    let weights = tokio::time::timeout(Duration::from_secs(10), stream.message()).await.unwrap().unwrap().unwrap();
+    (weights.version, hash(&weights.parameters))
+}
+
+/// The number after `key` in a log line, e.g. `applied=` in `actor stopped applied=3 dropped=1`.
+fn field(text: &str, key: &str) -> u64 {
+    let value = text.rsplit(key).next().and_then(|v| v.split_whitespace().next());
+    value.and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("no {key} number in {text}"))
+}
+
+fn still_running(child: &mut std::process::Child) -> bool {
+    child.try_wait().unwrap().is_none()
+}
+
+fn actor_log(child: &mut std::process::Child) -> String {
+    let mut text = String::new();
+    if let Some(stderr) = child.stderr.as_mut() {
+        let _ = std::io::Read::read_to_string(stderr, &mut text);
+    }
+    text
+}
+
+#[test]
+fn a_killed_actor_leaves_the_others_training_and_a_replacement_joins() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_config(dir.path());
+    let learner = LearnerProcess::start(&dir.path().join("run"), &["--config", &config]);
+    let mut actors: Vec<_> =
+        ["a", "b", "c"].iter().map(|id| start_actor(&learner.uri(), &["--id", id, "--seed", "1"])).collect();
+    learner.wait_for("first updates", MINUTE, |s| s.updates_applied >= 6 && s.actors_connected == 3);
+
+    // SIGKILL, no goodbye: a push of this actor may be on the wire.
+    actors[0].kill().unwrap();
+    actors[0].wait().unwrap();
+    let before = learner.status();
+    learner.wait_for("training without the killed actor", MINUTE, |s| {
+        s.updates_applied >= before.updates_applied + 10 && s.actors_connected == 2
+    });
+    assert!(still_running(&mut actors[1]) && still_running(&mut actors[2]), "the other actors keep running");
+
+    // A replacement registers, receives weights, and its gradients are applied.
+    let mut replacement = start_actor(&learner.uri(), &["--id", "a2", "--max-pushes", "4"]);
+    let status = wait_with_timeout(&mut replacement, MINUTE).expect("the replacement finishes its pushes");
+    assert!(status.success(), "replacement failed: {}", actor_log(&mut replacement));
+    let log = actor_log(&mut replacement);
+    assert!(log.contains("registered with the learner"), "{log}");
+    let applied = field(&log, "applied=");
+    assert!(applied >= 1 && applied + field(&log, "dropped=") == 4, "{log}");
+    for actor in &mut actors[1..] {
+        signal(actor, Signal::SIGTERM);
+        assert!(wait_with_timeout(actor, MINUTE).expect("actor stops on SIGTERM").success());
+    }
+}
+
+#[test]
+fn a_killed_learner_restarts_from_its_checkpoint_and_the_actors_reconnect() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_config(dir.path());
+    let run_dir = dir.path().join("run");
+    let every = 5u64;
+    // No push-rate limit: on this tiny scene an actor pushes faster than the default allows.
+    let args = ["--config", config.as_str(), "--checkpoint-every", "5", "--max-push-rate", "0"];
+    let mut learner = LearnerProcess::start(&run_dir, &args);
+    let address = learner.address.clone();
+    let mut actors: Vec<_> =
+        (0..2).map(|i| start_actor(&learner.uri(), &["--id", &format!("actor-{i}"), "--seed", "2"])).collect();
+    let last_seen = learner.wait_for("updates before the kill", MINUTE, |s| s.updates_applied >= 12);
+
+    learner.child.kill().unwrap();
+    learner.child.wait().unwrap();
+    drop(learner);
+    std::thread::sleep(Duration::from_millis(1500));
+    for actor in &mut actors {
+        assert!(still_running(actor), "actors back off and retry without a learner: {}", actor_log(actor));
+    }
+    let checkpoints = vsn_learner::checkpoint::list(&run_dir.join("checkpoints")).unwrap();
+    // Newest first.
+    let (saved_version, saved_path) = checkpoints.first().cloned().expect("a checkpoint was written before the kill");
+    // The kill may land while the checkpoint of the last interval is being written: then that interval is lost.
+    assert!(
+        saved_version + every >= last_seen.version,
+        "at most {every} updates lost: {saved_version} vs {last_seen:?}"
+    );
+    let saved = vsn_learner::checkpoint::load(&saved_path).unwrap();
+
+    // Hold the actors so that the restarted learner's first weights are the checkpoint's.
+    actors.iter().for_each(|a| signal(a, Signal::SIGSTOP));
+    let restarted = LearnerProcess::start_on(&address, &run_dir, &args);
+    assert!(restarted.log_text().contains("resumed from checkpoint"), "{}", restarted.log_text());
+    let (version, digest) = runtime().block_on(async { current_weights(&mut restarted.client().await).await });
+    assert_eq!(version, saved_version, "resumes at the checkpointed version");
+    assert_eq!(digest, hash(&codec::encode(&saved.params, Codec::F32Le)), "and with the checkpointed parameters");
+
+    actors.iter().for_each(|a| signal(a, Signal::SIGCONT));
+    let trained = restarted
+        .wait_for("the actors to reconnect and train", MINUTE, |s| s.actors_connected >= 2 && s.updates_applied >= 10);
+    assert_eq!(trained.rejected, 0, "nothing the actors sent after the restart was refused");
+    for actor in &mut actors {
+        signal(actor, Signal::SIGTERM);
+        let status = wait_with_timeout(actor, MINUTE).expect("actor stops on SIGTERM");
+        assert!(status.success(), "{}", actor_log(actor));
+        assert!(actor_log(actor).contains("connections=2"), "each actor connected twice");
+    }
+}
+
+#[test]
+fn bad_checkpoints_are_refused_and_the_previous_valid_one_is_used() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut learner = LearnerProcess::start(&run_dir, &["--checkpoint-every", "2", "--keep-checkpoints", "5"]);
+    runtime().block_on(async {
+        let mut client = learner.client().await;
+        for version in 0..4 {
+            let gradient = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
+            assert!(client.push_gradients(push(version, gradient)).await.unwrap().into_inner().applied);
+        }
+    });
+    assert!(learner.terminate());
+    let checkpoints = vsn_learner::checkpoint::list(&run_dir.join("checkpoints")).unwrap();
+    let versions: Vec<u64> = checkpoints.iter().map(|(v, _)| *v).collect();
+    assert_eq!(versions, vec![4, 2], "newest first");
+
+    // Truncate the newest: the learner says so and falls back to version 2.
+    let newest = &checkpoints[0].1;
+    let bytes = std::fs::read(newest).unwrap();
+    std::fs::write(newest, &bytes[..bytes.len() / 2]).unwrap();
+    let fallback = LearnerProcess::start(&run_dir, &[]);
+    let log = fallback.log_text();
+    assert!(log.contains("checkpoint refused") && log.contains("000000000004"), "{log}");
+    assert_eq!(fallback.status().version, 2, "{log}");
+    drop(fallback);
+
+    // Corrupt the other one too (a flipped byte in the tensor data): no silent fresh start.
+    let older = &checkpoints[1].1;
+    let mut bytes = std::fs::read(older).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0xff;
+    std::fs::write(older, &bytes).unwrap();
+    let output =
+        vsn_tests::run("learner", &["serve", "--listen", "127.0.0.1:0", "--run-dir", run_dir.to_str().unwrap()]);
+    assert!(!output.status.success());
+    let stderr = vsn_tests::stderr(&output);
+    assert!(stderr.contains("none is readable") && stderr.contains("--fresh"), "{stderr}");
+    let fresh = LearnerProcess::start(&run_dir, &["--fresh"]);
+    assert_eq!(fresh.status().version, 0);
+}
+
+#[test]
+fn a_cut_off_actor_reconnects_and_its_stale_gradient_is_dropped_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_config(dir.path());
+    let learner = LearnerProcess::start(&dir.path().join("run"), &["--config", &config, "--max-staleness", "1"]);
+    let proxy = CutProxy::start(&learner.address);
+    let mut steady = start_actor(&learner.uri(), &["--id", "steady", "--seed", "3"]);
+    let mut cut_off = start_actor(&proxy.uri(), &["--id", "cut-off", "--seed", "4"]);
+    learner.wait_for("both actors training", MINUTE, |s| s.actors_connected == 2 && s.updates_applied >= 6);
+
+    proxy.cut();
+    let at_cut = learner.status();
+    // While it is cut off, the other actor moves the weights on by more than the staleness bound.
+    learner.wait_for("updates during the cut", MINUTE, |s| {
+        s.actors_connected == 1 && s.updates_applied >= at_cut.updates_applied + 6
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    proxy.restore();
+    let after = learner.wait_for("the cut-off actor to come back", MINUTE, |s| s.actors_connected == 2);
+    assert!(proxy.connections() >= 2, "the actor reconnected through the proxy");
+    // Its gradient from before the cut is sent again and dropped as stale; later ones train.
+    let end = learner.wait_for("stale drops and more training", MINUTE, |s| {
+        s.stale_dropped > at_cut.stale_dropped && s.updates_applied >= after.updates_applied + 6
+    });
+    assert!(end.stale_dropped >= 1, "{end:?}");
+    let log = learner.log_text();
+    // Before the cut both actors train and a push 2 versions old is dropped now and then; the one sent again
+    // after the cut is at least the 6 versions that the steady actor made meanwhile.
+    let dropped = log
+        .lines()
+        .filter(|l| l.contains("stale gradient dropped") && l.contains("actor=cut-off"))
+        .map(|l| field(l, "staleness="))
+        .max();
+    assert!(dropped.is_some_and(|staleness| staleness >= 6), "no old gradient of the cut-off actor dropped:\n{log}");
+    for actor in [&mut steady, &mut cut_off] {
+        signal(actor, Signal::SIGTERM);
+        let status = wait_with_timeout(actor, MINUTE).expect("actor stops");
+        assert!(status.success(), "{}", actor_log(actor));
+    }
+    let log = actor_log(&mut cut_off);
+    assert!(field(&log, "connections=") >= 2, "the cut-off actor registered again: {log}");
+    assert!(actor_log(&mut steady).contains("connections=1"));
+}
+
+#[test]
+fn hostile_messages_are_refused_precisely_counted_and_change_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(dir.path(), &["--metrics", "127.0.0.1:0", "--max-gradient-norm", "1000"]);
+    // Forwards 300 kB of a connection, then cuts it: in the middle of a 0.7 MB push.
+    let proxy = CutProxy::start_limited(&learner.address, Some(300_000));
+    runtime().block_on(async {
+        let mut client = learner.client().await;
+        let client = &mut client;
+        let (version, before) = current_weights(client).await;
+        let mut nan = vec![0.01f32; PARAMETER_COUNT];
+        nan[7] = f32::NAN;
+        let mut inf = vec![0.01f32; PARAMETER_COUNT];
+        inf[8] = f32::NEG_INFINITY;
+        let good = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
+        let huge = codec::encode(&vec![10.0; PARAMETER_COUNT], Codec::F32Le); // norm 4,171
+        let mut wrong = push(version, good.clone());
+        wrong.fingerprint.as_mut().unwrap().parameter_count = 99;
+        let cases: Vec<(GradientPush, Code, &str)> = vec![
+            (wrong, Code::InvalidArgument, "parameter count 99"),
+            (push(version, good[4..].to_vec()), Code::InvalidArgument, "does not hold 173958 values"),
+            (push(version, codec::encode(&nan, Codec::F32Le)), Code::InvalidArgument, "value 7 is not finite"),
+            (push(version, codec::encode(&inf, Codec::F32Le)), Code::InvalidArgument, "value 8 is not finite"),
+            (push(version, huge), Code::OutOfRange, "above the limit 1.0000e3"),
+            (push(version, vec![0x5a; 17 * 1024 * 1024]), Code::OutOfRange, "message length too large"),
+        ];
+        // The client must be allowed to send what the learner refuses.
+        let mut loud = client.clone().max_encoding_message_size(64 * 1024 * 1024);
+        for (message, code, expected) in cases {
+            let status = loud.push_gradients(message).await.unwrap_err();
+            assert_eq!(status.code(), code, "{status:?}");
+            assert!(status.message().contains(expected), "expected {expected:?} in {:?}", status.message());
+        }
+        // Garbage that is not even a protobuf message.
+        let garbage = tonic::Request::new(vec![0xffu8; 64]);
+        let raw = raw_push(&learner.uri(), garbage).await;
+        assert!(matches!(raw, Code::Internal | Code::InvalidArgument), "{raw:?}");
+        // A push whose connection is cut in the middle of the message.
+        let endpoint = tonic::transport::Endpoint::from_shared(proxy.uri()).unwrap();
+        let mut through = LearnerClient::new(endpoint.connect().await.unwrap());
+        let gradient = codec::encode(&vec![0.02; PARAMETER_COUNT], Codec::F32Le);
+        let cut = through.push_gradients(push(version, gradient)).await.unwrap_err();
+        assert!(matches!(cut.code(), Code::Unavailable | Code::Unknown | Code::Internal), "{cut:?}");
+
+        let (after_version, after) = current_weights(client).await;
+        assert_eq!((after_version, after), (version, before), "refused messages changed the parameters");
+    });
+    let text = learner.scrape();
+    for reason in ["fingerprint", "length", "not_finite", "norm", "oversized", "malformed"] {
+        let count = metric(&text, &format!("vsn_learner_rejected_total{{reason=\"{reason}\"}}"));
+        assert!(count.is_some_and(|c| c >= 1.0), "no {reason} refusal counted:\n{text}");
+    }
+    assert_eq!(metric(&text, "vsn_learner_rejected_total{reason=\"not_finite\"}"), Some(2.0));
+}
+
+/// Sends raw bytes as a PushGradients request body; the status code of the answer.
+async fn raw_push(uri: &str, body: tonic::Request<Vec<u8>>) -> Code {
+    let channel = tonic::transport::Endpoint::from_shared(uri.to_owned()).unwrap().connect().await.unwrap();
+    let mut grpc = tonic::client::Grpc::new(channel);
+    grpc.ready().await.unwrap();
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static("/vsn.v1.Learner/PushGradients");
+    let result: Result<tonic::Response<Vec<u8>>, tonic::Status> = grpc.unary(body, path, RawCodec).await;
+    result.map_or_else(|status| status.code(), |_| Code::Ok)
+}
+
+/// Bytes in, bytes out: a codec that lets a test send what no protobuf encoder would.
+#[derive(Debug, Clone, Copy, Default)]
+struct RawCodec;
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = Vec<u8>;
+    type Encoder = RawCodec;
+    type Decoder = RawCodec;
+    fn encoder(&mut self) -> Self::Encoder {
+        RawCodec
+    }
+    fn decoder(&mut self) -> Self::Decoder {
+        RawCodec
+    }
+}
+
+impl tonic::codec::Encoder for RawCodec {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn encode(&mut self, item: Vec<u8>, dst: &mut tonic::codec::EncodeBuf<'_>) -> Result<(), tonic::Status> {
+        use bytes::BufMut;
+        dst.put_slice(&item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Decoder for RawCodec {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn decode(&mut self, src: &mut tonic::codec::DecodeBuf<'_>) -> Result<Option<Vec<u8>>, tonic::Status> {
+        use bytes::Buf;
+        Ok(Some(src.copy_to_bytes(src.remaining()).to_vec()))
+    }
+}
