@@ -44,6 +44,8 @@ pub struct ActorOptions {
     pub max_pushes: Option<u64>,
     /// The learner's shared secret, sent as `authorization: Bearer TOKEN` on every call.
     pub token: Option<String>,
+    /// TLS files; plain HTTP/2 when no CA is given.
+    pub tls: vsn_proto::transport::ClientTlsFiles,
 }
 
 /// Adds the shared-secret token to every request.
@@ -179,6 +181,10 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
         .with_context(|| format!("invalid learner address {:?}", options.learner))?
         .connect_timeout(Duration::from_secs(2));
     let endpoint = vsn_proto::transport::tune(endpoint);
+    let endpoint = match vsn_proto::transport::client_tls(&options.tls)? {
+        Some(tls) => endpoint.tls_config(tls).context("invalid TLS settings")?,
+        None => endpoint,
+    };
     let auth = AuthToken::new(options.token.as_deref())?;
     let mut summary = ActorSummary::default();
     let mut worker: Option<A3cWorker> = None;
@@ -230,10 +236,10 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
             continue;
         }
         metrics::gauge!("vsn_actor_connected").set(1.0);
-        let outcome = push_loop(&options, &mut worker, &mut client, &mut latest, &stop, &mut summary, &mut pending);
-        let outcome = outcome.await;
+        let mut connection = Connection { client, follower, latest };
+        let outcome = push_loop(&options, &mut worker, &mut connection, &stop, &mut summary, &mut pending).await;
         metrics::gauge!("vsn_actor_connected").set(0.0);
-        follower.abort();
+        connection.follower.abort();
         match outcome {
             Ok(PushOutcome::Done) => break,
             Ok(PushOutcome::Reconnect) => continue,
@@ -243,12 +249,21 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
     Ok(summary)
 }
 
+/// One registered connection to the learner: the client, the task that follows the weight stream, and the
+/// latest weights it received.
+struct Connection {
+    client: Client,
+    follower: tokio::task::JoinHandle<()>,
+    latest: watch::Receiver<Latest>,
+}
+
 enum PushOutcome {
     Done,
     Reconnect,
 }
 
-/// Sends one push; `Ok(None)` when the connection broke and the push should be sent again.
+/// Sends one push; `Ok(None)` when the actor must reconnect (resending the push unless the learner's version went
+/// back, see [`run`]).
 async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSummary) -> Result<Option<()>> {
     match client.push_gradients(push.clone()).await {
         Ok(reply) => {
@@ -273,6 +288,14 @@ async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSumma
             tokio::time::sleep(Duration::from_millis(500)).await;
             Ok(Some(()))
         }
+        Err(status) if status.code() == Code::FailedPrecondition => {
+            // The learner is at an older version than these weights: it restarted from a checkpoint while the
+            // channel reconnected underneath. The gradient is meaningless now; resubscribe.
+            summary.dropped += 1;
+            metrics::counter!("vsn_actor_pushes_total", "outcome" => "version_gone").increment(1);
+            tracing::info!(status = %status.message(), "learner went back to an older checkpoint; resubscribing");
+            Ok(None)
+        }
         Err(status) if status.code() == Code::OutOfRange => {
             // A gradient norm over the learner's limit: one bad rollout, not a broken actor.
             summary.dropped += 1;
@@ -287,12 +310,12 @@ async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSumma
 async fn push_loop(
     options: &ActorOptions,
     worker_slot: &mut Option<A3cWorker>,
-    client: &mut Client,
-    latest: &mut watch::Receiver<Latest>,
+    connection: &mut Connection,
     stop: &AtomicBool,
     summary: &mut ActorSummary,
     pending: &mut Option<GradientPush>,
 ) -> Result<PushOutcome> {
+    let Connection { client, follower, latest } = connection;
     if let Some(push) = pending.take()
         && send(client, &push, summary).await?.is_none()
     {
@@ -303,6 +326,13 @@ async fn push_loop(
     loop {
         if stop.load(Ordering::Relaxed) || options.max_pushes.is_some_and(|m| summary.applied + summary.dropped >= m) {
             return Ok(PushOutcome::Done);
+        }
+        if follower.is_finished() {
+            // The weight stream ended (the learner restarted, say) while pushes may still get through: tonic's
+            // channel reconnects on its own, the stream does not. Without fresh weights every gradient would be
+            // stale; register and subscribe again.
+            tracing::info!("weight stream ended; reconnecting");
+            return Ok(PushOutcome::Reconnect);
         }
         let weights = latest.borrow_and_update().clone().expect("weights arrived before the loop");
         let mut worker = worker_slot.take().expect("the worker exists");

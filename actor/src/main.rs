@@ -48,6 +48,18 @@ struct Args {
     /// Log lines as text or as JSON objects (RUST_LOG filters them).
     #[arg(long, value_enum, default_value = "text")]
     log_format: LogFormatArg,
+    /// TLS: PEM CA certificate of the learner's certificate (use an https:// address).
+    #[arg(long)]
+    tls_ca: Option<std::path::PathBuf>,
+    /// Mutual TLS: this actor's PEM certificate.
+    #[arg(long, requires = "tls_key", requires = "tls_ca")]
+    tls_cert: Option<std::path::PathBuf>,
+    /// Mutual TLS: this actor's PEM private key.
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<std::path::PathBuf>,
+    /// TLS: the name to verify in the learner's certificate, when not the address's host.
+    #[arg(long)]
+    tls_domain: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -93,7 +105,14 @@ fn main() -> ExitCode {
     let pid = std::process::id();
     let options = ActorOptions {
         learner: args.learner,
-        actor_id: args.id.unwrap_or_else(|| format!("actor-{pid}")),
+        // The host name matters in containers, where every actor is pid 1.
+        actor_id: args.id.unwrap_or_else(|| {
+            let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+            match host.trim() {
+                "" => format!("actor-{pid}"),
+                host => format!("{host}-{pid}"),
+            }
+        }),
         envs: args.envs,
         codec: match args.codec {
             CodecArg::F32 => Codec::F32Le,
@@ -105,6 +124,12 @@ fn main() -> ExitCode {
         }),
         max_pushes: args.max_pushes,
         token,
+        tls: vsn_proto::transport::ClientTlsFiles {
+            ca: args.tls_ca,
+            cert: args.tls_cert,
+            key: args.tls_key,
+            domain: args.tls_domain,
+        },
     };
     let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build() {
         Ok(runtime) => runtime,

@@ -39,6 +39,7 @@ async fn measure(seconds: f64, clients: usize, subscribers: usize) -> (f64, f64)
         seed: 0,
         limits: PushLimits { max_push_rate: 0.0, max_gradient_norm: 0.0 },
         token: None,
+        tls: None,
     };
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let uri = format!("http://{}", listener.local_addr().unwrap());

@@ -176,6 +176,7 @@ impl LearnerArgs {
     /// The serve options for `run_dir` with `config`.
     pub fn serve_options(&self, run_dir: &Path, config: RunConfig, token: Option<String>) -> ServeOptions {
         ServeOptions {
+            tls: None,
             limits: PushLimits { max_push_rate: self.max_push_rate, max_gradient_norm: self.max_gradient_norm },
             token,
             run_dir: run_dir.to_owned(),
@@ -202,6 +203,15 @@ pub struct ServeArgs {
     /// File holding a shared secret; every Learner RPC must then carry it as `authorization: Bearer TOKEN`.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
+    /// PEM certificate (chain) of the learner: serve TLS (actors then connect to https://…).
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA certificate: require client certificates it signed (mutual TLS).
+    #[arg(long, requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
     /// The learner.
     #[command(flatten)]
     pub learner: LearnerArgs,
@@ -248,7 +258,10 @@ pub async fn start_metrics(address: Option<&str>) -> Result<()> {
 pub fn run(args: &ServeArgs) -> Result<()> {
     let config = args.learner.run_config(&args.run_dir)?;
     let token = args.token_file.as_deref().map(read_token).transpose()?;
-    let options = args.learner.serve_options(&args.run_dir, config, token);
+    let mut options = args.learner.serve_options(&args.run_dir, config, token);
+    if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
+        options.tls = Some(vsn_proto::transport::server_tls(cert, key, args.tls_client_ca.as_deref())?);
+    }
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(&args.listen)

@@ -91,6 +91,8 @@ pub struct ServeOptions {
     pub limits: PushLimits,
     /// The shared secret every Learner RPC must carry as `authorization: Bearer TOKEN`; none when `None`.
     pub token: Option<String>,
+    /// TLS (and, with a client CA, mutual TLS); plain HTTP/2 when `None`.
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
 }
 
 /// Limits that bound how much one actor, buggy or poisoned, can move the model.
@@ -304,7 +306,9 @@ impl Learner for Service {
         let current = self.weights.borrow().version;
         if push.base_version > current {
             self.counters.reject("future_version");
-            return Err(Status::invalid_argument(format!(
+            // FAILED_PRECONDITION, not INVALID_ARGUMENT: the gradient may be fine, but the learner restarted from an
+            // older checkpoint than the weights it came from; the actor drops it and resubscribes.
+            return Err(Status::failed_precondition(format!(
                 "gradient refused: base version {} is newer than the learner's {current}",
                 push.base_version
             )));
@@ -628,6 +632,7 @@ fn codec_refusal<B>(response: &http::Response<B>) -> Option<&'static str> {
 pub struct Prepared {
     service: Service,
     token: Option<String>,
+    tls: Option<tonic::transport::ServerTlsConfig>,
     apply_thread: std::thread::JoinHandle<Result<Checkpoint>>,
     apply_stop: mpsc::Sender<ApplyMessage>,
     shutdown_tx: watch::Sender<bool>,
@@ -656,6 +661,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     let fingerprint = fingerprint(options.codec);
     let limits = options.limits;
     let token = options.token.clone();
+    let tls = options.tls.clone();
     let metrics_path = options.run_dir.join("metrics.jsonl");
     let thread_counters = counters.clone();
     let apply_thread = std::thread::Builder::new()
@@ -673,14 +679,14 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         weights,
         shutdown,
     };
-    Ok(Prepared { service, token, apply_thread, apply_stop, shutdown_tx, metrics_path, counters })
+    Ok(Prepared { service, token, tls, apply_thread, apply_stop, shutdown_tx, metrics_path, counters })
 }
 
 impl Prepared {
     /// Serves on `listener` until `shutdown` completes; then ends the weight streams, drains the apply queue and
     /// writes the final checkpoint, which it returns.
     pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()> + Send) -> Result<Checkpoint> {
-        let Prepared { service, token, apply_thread, apply_stop, shutdown_tx, metrics_path, counters } = self;
+        let Prepared { service, token, tls, apply_thread, apply_stop, shutdown_tx, metrics_path, counters } = self;
         let metrics = tokio::spawn(write_metrics(metrics_path, counters.clone(), shutdown_tx.subscribe()));
         let server = LearnerServer::new(service)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -698,7 +704,11 @@ impl Prepared {
             // Weight streams would keep the server from returning: end them first.
             let _ = stop_streams.send(true);
         };
-        let serving = vsn_proto::transport::server()
+        let mut builder = vsn_proto::transport::server();
+        if let Some(tls) = tls {
+            builder = builder.tls_config(tls).context("invalid TLS certificate or key")?;
+        }
+        let serving = builder
             .layer(tower::util::MapResponseLayer::new(move |response: http::Response<tonic::body::Body>| {
                 if let Some(reason) = codec_refusal(&response) {
                     counters.reject(reason);

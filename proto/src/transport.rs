@@ -1,11 +1,13 @@
-//! HTTP/2 settings both ends use, so that a 0.7 MB gradient or weight message moves in few frames.
+//! Transport settings both ends share: TLS from PEM files, and HTTP/2 settings so that a 0.7 MB gradient or
+//! weight message moves in few frames.
 //!
 //! h2's defaults (16 KiB frames, 64 KiB–1 MiB windows) split one message into about 44 frames and make the
 //! sender wait for window updates mid-message; on loopback the per-frame and per-syscall cost dominated a push.
 
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use tonic::transport::{Endpoint, Server};
+use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity, Server, ServerTlsConfig};
 
 /// Flow-control window of one stream: several whole messages.
 pub const STREAM_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
@@ -39,4 +41,80 @@ pub fn tune(endpoint: Endpoint) -> Endpoint {
         .keep_alive_timeout(KEEPALIVE_TIMEOUT)
         .keep_alive_while_idle(true)
         .tcp_nodelay(true)
+}
+
+/// PEM files of a TLS client: the CA that signed the learner's certificate and, for mutual TLS, the client's own
+/// certificate and key.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ClientTlsFiles {
+    /// CA certificate(s) to verify the learner with; TLS is on when this is set.
+    pub ca: Option<PathBuf>,
+    /// Client certificate, for a learner that requires mutual TLS.
+    pub cert: Option<PathBuf>,
+    /// Client private key, with `cert`.
+    pub key: Option<PathBuf>,
+    /// The name to verify in the learner's certificate, when it differs from the address's host.
+    pub domain: Option<String>,
+}
+
+/// What can be wrong with TLS settings.
+#[derive(Debug, thiserror::Error)]
+pub enum TlsError {
+    /// A PEM file could not be read.
+    #[error("cannot read {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// A certificate without its key, or a key without its certificate.
+    #[error("{0} needs {1} as well")]
+    Incomplete(&'static str, &'static str),
+}
+
+fn read(path: &Path) -> Result<Vec<u8>, TlsError> {
+    std::fs::read(path).map_err(|source| TlsError::Read { path: path.to_owned(), source })
+}
+
+fn identity(
+    cert: Option<&Path>,
+    key: Option<&Path>,
+    names: (&'static str, &'static str),
+) -> Result<Option<Identity>, TlsError> {
+    match (cert, key) {
+        (Some(cert), Some(key)) => Ok(Some(Identity::from_pem(read(cert)?, read(key)?))),
+        (None, None) => Ok(None),
+        (Some(_), None) => Err(TlsError::Incomplete(names.0, names.1)),
+        (None, Some(_)) => Err(TlsError::Incomplete(names.1, names.0)),
+    }
+}
+
+/// The client TLS config of these files, or `None` (plain HTTP/2) when no CA is given.
+pub fn client_tls(files: &ClientTlsFiles) -> Result<Option<ClientTlsConfig>, TlsError> {
+    let Some(ca) = &files.ca else {
+        if files.cert.is_some() || files.key.is_some() {
+            return Err(TlsError::Incomplete("--tls-cert/--tls-key", "--tls-ca"));
+        }
+        return Ok(None);
+    };
+    let mut config = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(read(ca)?));
+    if let Some(identity) = identity(files.cert.as_deref(), files.key.as_deref(), ("--tls-cert", "--tls-key"))? {
+        config = config.identity(identity);
+    }
+    if let Some(domain) = &files.domain {
+        config = config.domain_name(domain.clone());
+    }
+    Ok(Some(config))
+}
+
+/// The server TLS config: the learner's certificate and key, and optionally the CA whose client certificates it
+/// requires (mutual TLS).
+pub fn server_tls(cert: &Path, key: &Path, client_ca: Option<&Path>) -> Result<ServerTlsConfig, TlsError> {
+    let identity = identity(Some(cert), Some(key), ("--tls-cert", "--tls-key"))?.expect("both given");
+    let mut config = ServerTlsConfig::new().identity(identity);
+    if let Some(ca) = client_ca {
+        config = config.client_ca_root(Certificate::from_pem(read(ca)?));
+    }
+    Ok(config)
 }

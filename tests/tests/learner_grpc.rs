@@ -113,7 +113,6 @@ fn wrong_fingerprints_and_bad_gradients_are_refused_and_change_nothing() {
             (push(version, codec::encode(&inf, Codec::F32Le)), "value 0 is not finite"),
             (push(version, good[..good.len() - 4].to_vec()), "does not hold 173958 values"),
             (push(version, b"garbage".to_vec()), "does not hold"),
-            (push(version + 5, good.clone()), "newer than the learner's"),
             (GradientPush { fingerprint: Some(wrong), ..push(version, good.clone()) }, "fingerprint mismatch"),
             (GradientPush { fingerprint: None, ..push(version, good.clone()) }, "no model fingerprint"),
         ];
@@ -122,6 +121,9 @@ fn wrong_fingerprints_and_bad_gradients_are_refused_and_change_nothing() {
             assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
             assert!(status.message().contains(expected), "expected {expected:?} in {:?}", status.message());
         }
+        let future = client.push_gradients(push(version + 5, good.clone())).await.unwrap_err();
+        assert_eq!(future.code(), Code::FailedPrecondition, "{future:?}");
+        assert!(future.message().contains("newer than the learner's"), "{future:?}");
         let (after_version, after, _) = current_weights(&mut client).await;
         assert_eq!((after_version, after), (version, before), "refused messages changed the parameters");
         let status = client.status(StatusRequest {}).await.unwrap().into_inner();

@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# The compose cluster test: build the images, bring up a learner and 3 actors, watch progress through the
+# learner's metrics endpoint, kill one actor container and bring a replacement, restart the learner container and
+# check that it resumes from its checkpoint and that training goes on; then tear it all down.
+#
+#   deploy/compose-test.sh            # SKIP_BUILD=1 to reuse images built by deploy/build-images.sh
+#
+# Exit status 0 only when every check passed. Needs a Docker engine and docker compose (or docker-compose).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+if docker compose version >/dev/null 2>&1; then compose=(docker compose); else compose=(docker-compose); fi
+project="vsn-compose-test-$$"
+export VSN_METRICS_PORT="${VSN_METRICS_PORT:-19100}" VSN_GRPC_PORT="${VSN_GRPC_PORT:-15051}" VSN_CHECKPOINT_EVERY=20
+cluster() { "${compose[@]}" -f deploy/docker-compose.yml -p "$project" "$@"; }
+log() { echo "compose-test: $*"; }
+fail() { echo "compose-test: FAILED: $*" >&2; exit 1; }
+
+cleanup() {
+    mkdir -p target
+    cluster logs --no-color >target/compose-test.log 2>&1 || true
+    cluster down -v --remove-orphans >/dev/null 2>&1 || true
+}
+trap cleanup EXIT
+
+# The value of one metric of the learner, or nothing while the endpoint does not answer.
+metric() {
+    curl -fsS --max-time 2 "http://127.0.0.1:$VSN_METRICS_PORT/metrics" 2>/dev/null | awk -v m="$1" '$1 == m {print $2}'
+}
+
+# Waits until metric $1 is at least $2, for at most $3 seconds; prints the value.
+wait_metric() {
+    local value=""
+    for ((i = 0; i < $3; i++)); do
+        value="$(metric "$1")"
+        if [ -n "$value" ] && awk -v v="$value" -v m="$2" 'BEGIN { exit !(v >= m) }'; then
+            echo "$value"
+            return 0
+        fi
+        sleep 1
+    done
+    fail "$1 did not reach $2 in $3 s (last: ${value:-no answer}); logs in target/compose-test.log"
+}
+
+[ "${SKIP_BUILD:-0}" = 1 ] || deploy/build-images.sh
+
+log "starting a learner and 3 actors (project $project)"
+cluster up -d --scale actor=3
+updates="$(wait_metric vsn_learner_updates_applied_total 30 240)"
+connected="$(wait_metric vsn_learner_actors_connected 3 60)"
+log "training: $updates updates, $connected actors connected"
+
+victim="$(cluster ps -q actor | head -n 1)"
+[ -n "$victim" ] || fail "no actor container"
+docker kill "$victim" >/dev/null
+log "killed actor container ${victim:0:12}"
+updates="$(wait_metric vsn_learner_updates_applied_total $((${updates%.*} + 30)) 120)"
+log "training went on: $updates updates"
+cluster up -d --scale actor=3 --no-recreate >/dev/null 2>&1
+connected="$(wait_metric vsn_learner_actors_connected 3 120)"
+log "replacement joined: $connected actors connected"
+
+version="$(metric vsn_learner_weight_version)"
+log "restarting the learner container at version $version"
+cluster restart learner >/dev/null 2>&1
+# (The logs go through a variable: `grep -q` closing a pipe early would fail the pipeline under pipefail.)
+learner_log() { cluster logs --no-color learner 2>&1; }
+grep -q "final checkpoint written" <<<"$(learner_log)" || fail "no final checkpoint at the learner's stop"
+resumed="$(wait_metric vsn_learner_updates_applied_total 10 180)"
+grep -q "resumed from checkpoint" <<<"$(learner_log)" || fail "the restarted learner did not resume"
+now="$(metric vsn_learner_weight_version)"
+awk -v now="$now" -v before="$version" 'BEGIN { exit !(now >= before) }' ||
+    fail "version went back from $version to $now after the restart"
+connected="$(wait_metric vsn_learner_actors_connected 3 120)"
+log "resumed: version $version -> $now, $resumed updates since the restart, $connected actors reconnected"
+log "PASSED"

@@ -1,0 +1,48 @@
+# A local cluster: one learner and N actors on one Docker host.
+#
+#   deploy/build-images.sh                                              # the two FROM-scratch images
+#   docker compose -f deploy/docker-compose.yml up -d --scale actor=3   # or docker-compose, the same arguments
+#   curl -s http://127.0.0.1:9100/metrics | grep vsn_learner_           # progress
+#   docker compose -f deploy/docker-compose.yml down                    # stop (add -v to drop the run dir)
+#
+# The run dir (config, checkpoints, metrics.jsonl) lives in the named volume `run-dir`, so a restarted learner
+# resumes from its newest checkpoint. Ports are published on 127.0.0.1 only; VSN_METRICS_PORT and VSN_GRPC_PORT
+# move them. Actors on other hosts can join through the published gRPC port (see README, "Run a cluster").
+services:
+  learner:
+    image: vsn-learner:latest
+    command:
+      - serve
+      - --listen
+      - 0.0.0.0:50051
+      - --metrics
+      - 0.0.0.0:9100
+      - --run-dir
+      - /run-dir
+      - --checkpoint-every
+      - "${VSN_CHECKPOINT_EVERY:-100}"
+    volumes:
+      - run-dir:/run-dir
+    ports:
+      - "127.0.0.1:${VSN_METRICS_PORT:-9100}:9100"
+      - "127.0.0.1:${VSN_GRPC_PORT:-50051}:50051"
+    healthcheck:
+      # The image has no shell: the learner binary asks its own gRPC health service.
+      test: ["CMD", "/learner", "health", "--address", "http://127.0.0.1:50051"]
+      interval: 5s
+      timeout: 4s
+      retries: 3
+      start_period: 10s
+    stop_signal: SIGTERM
+    stop_grace_period: 30s
+    restart: unless-stopped
+  actor:
+    image: vsn-actor:latest
+    command: ["--learner", "http://learner:50051", "--metrics", "0.0.0.0:9101"]
+    depends_on:
+      learner:
+        condition: service_healthy
+    stop_signal: SIGTERM
+    restart: unless-stopped
+volumes:
+  run-dir:

@@ -1,0 +1,6 @@
+# kubectl apply -k deploy/k8s
+apiVersion: kustomize.config.k8s.io/v1beta1
+kind: Kustomization
+resources:
+  - learner.yaml
+  - actors.yaml

@@ -1,0 +1,59 @@
+# The learner: one pod (a StatefulSet, so that its run dir volume follows it), a Service for the actors, and a
+# PersistentVolumeClaim for the run dir (checkpoints survive pod restarts; the learner resumes from the newest).
+apiVersion: v1
+kind: Service
+metadata:
+  name: learner
+  labels: {app: vsn-learner}
+spec:
+  selector: {app: vsn-learner}
+  ports:
+    - {name: grpc, port: 50051, targetPort: grpc}
+    - {name: metrics, port: 9100, targetPort: metrics}
+---
+apiVersion: apps/v1
+kind: StatefulSet
+metadata:
+  name: learner
+spec:
+  serviceName: learner
+  replicas: 1          # exactly one: it holds the global parameters
+  selector:
+    matchLabels: {app: vsn-learner}
+  template:
+    metadata:
+      labels: {app: vsn-learner}
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9100"
+    spec:
+      terminationGracePeriodSeconds: 30   # SIGTERM: weight streams end, the final checkpoint is written
+      containers:
+        - name: learner
+          image: vsn-learner:latest
+          imagePullPolicy: IfNotPresent
+          args: ["serve", "--listen", "0.0.0.0:50051", "--metrics", "0.0.0.0:9100", "--run-dir", "/run-dir",
+                 "--checkpoint-every", "100"]
+          ports:
+            - {name: grpc, containerPort: 50051}
+            - {name: metrics, containerPort: 9100}
+          readinessProbe:
+            grpc: {port: 50051, service: vsn.v1.Learner}
+            periodSeconds: 5
+          livenessProbe:
+            grpc: {port: 50051}
+            initialDelaySeconds: 10
+            periodSeconds: 10
+            failureThreshold: 3
+          resources:
+            requests: {cpu: "1", memory: 512Mi}
+            limits: {memory: 2Gi}
+          volumeMounts:
+            - {name: run-dir, mountPath: /run-dir}
+  volumeClaimTemplates:
+    - metadata:
+        name: run-dir
+      spec:
+        accessModes: [ReadWriteOnce]
+        resources:
+          requests: {storage: 1Gi}

@@ -1,0 +1,185 @@
+//! The shared-secret token, per-actor push limits, the gRPC health service, the Prometheus endpoints and JSON
+//! logs, through the built binaries.
+
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use tonic::Code;
+use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
+use vsn_proto::codec;
+use vsn_proto::v1::{Codec, GradientPush, ModelFingerprint, RegisterRequest, StatusRequest, SubscribeRequest};
+use vsn_tests::{LearnerProcess, binary, metric, run, scrape, start_actor, stderr, stdout, wait_with_timeout};
+
+const MINUTE: Duration = Duration::from_secs(60);
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
+}
+
+fn push(actor_id: &str, gradient: Vec<u8>) -> GradientPush {
+    GradientPush {
+        actor_id: actor_id.into(),
+        fingerprint: Some(ModelFingerprint {
+            architecture: ARCHITECTURE.to_owned(),
+            parameter_count: PARAMETER_COUNT as u64,
+            codec: Codec::F32Le as i32,
+        }),
+        base_version: 0,
+        gradient: gradient.into(),
+        stats: None,
+    }
+}
+
+fn small_config(dir: &std::path::Path) -> String {
+    let path = dir.join("run.toml");
+    std::fs::write(
+        &path,
+        "[scenario.sensors]\ncount = [1, 2]\n[scenario.objects]\ncount = [1, 6]\n\
+         [scenario.episode]\nagent_steps = [10, 20]\n[training]\nt_max = 5\nenvs_per_actor = 2\n",
+    )
+    .unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+#[test]
+fn with_a_token_every_learner_rpc_requires_it_and_health_stays_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let token_file = dir.path().join("token");
+    std::fs::write(&token_file, "s3cret-token\n").unwrap();
+    let wrong_file = dir.path().join("wrong");
+    std::fs::write(&wrong_file, "not-the-token").unwrap();
+    let config = small_config(dir.path());
+    let token = token_file.to_str().unwrap();
+    let learner = LearnerProcess::start(&dir.path().join("run"), &["--token-file", token, "--config", &config]);
+
+    runtime().block_on(async {
+        let mut client = learner.client().await;
+        let register = RegisterRequest { actor_id: "x".into(), fingerprint: None };
+        let refused = client.register(register).await.unwrap_err();
+        assert_eq!(refused.code(), Code::Unauthenticated, "{refused:?}");
+        assert!(refused.message().contains("missing authorization token"), "{refused:?}");
+        let gradient = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
+        let refused = client.push_gradients(push("x", gradient)).await.unwrap_err();
+        assert_eq!(refused.code(), Code::Unauthenticated);
+        let request = SubscribeRequest { actor_id: "x".into(), codec: Codec::F32Le as i32 };
+        assert_eq!(client.subscribe_weights(request).await.unwrap_err().code(), Code::Unauthenticated);
+        assert_eq!(client.status(StatusRequest {}).await.unwrap_err().code(), Code::Unauthenticated);
+    });
+
+    // Health needs no token: probes must work without the secret.
+    let health = run("learner", &["health", "--address", &learner.uri()]);
+    assert!(health.status.success(), "{}", stderr(&health));
+    assert_eq!(stdout(&health).trim(), "SERVING");
+
+    // An actor with the wrong token exits with the reason; one with the right token trains.
+    let mut wrong = start_actor(&learner.uri(), &["--token-file", wrong_file.to_str().unwrap()]);
+    let status = wait_with_timeout(&mut wrong, MINUTE).expect("refused actor exits");
+    assert!(!status.success());
+    let mut text = String::new();
+    std::io::Read::read_to_string(wrong.stderr.as_mut().unwrap(), &mut text).unwrap();
+    assert!(text.contains("wrong authorization token"), "{text}");
+    let mut right = start_actor(&learner.uri(), &["--token-file", token, "--max-pushes", "3"]);
+    let status = wait_with_timeout(&mut right, MINUTE).expect("actor finishes");
+    assert!(status.success(), "{}", learner.log_text());
+
+    // An empty token file is refused at start.
+    let empty = dir.path().join("empty");
+    std::fs::write(&empty, "  \n").unwrap();
+    let output = run(
+        "learner",
+        &[
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--run-dir",
+            dir.path().to_str().unwrap(),
+            "--token-file",
+            empty.to_str().unwrap(),
+        ],
+    );
+    assert!(!output.status.success());
+    assert!(stderr(&output).contains("is empty"), "{}", stderr(&output));
+}
+
+#[test]
+fn pushes_above_the_per_actor_rate_are_refused_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(dir.path(), &["--max-push-rate", "2", "--metrics", "127.0.0.1:0"]);
+    runtime().block_on(async {
+        let mut client = learner.client().await;
+        let gradient = codec::encode(&vec![0.001; PARAMETER_COUNT], Codec::F32Le);
+        let mut codes = Vec::new();
+        for _ in 0..4 {
+            let result = client.push_gradients(push("greedy", gradient.clone())).await;
+            codes.push(result.map_or_else(|status| status.code(), |_| Code::Ok));
+        }
+        // A burst of 2, then refusals; another actor id has its own budget.
+        assert_eq!(codes, vec![Code::Ok, Code::Ok, Code::ResourceExhausted, Code::ResourceExhausted]);
+        assert!(client.push_gradients(push("polite", gradient.clone())).await.is_ok());
+        tokio::time::sleep(Duration::from_millis(600)).await;
+        assert!(client.push_gradients(push("greedy", gradient)).await.is_ok(), "the bucket refills at 2/s");
+    });
+    let text = learner.scrape();
+    assert_eq!(metric(&text, "vsn_learner_rejected_total{reason=\"rate\"}"), Some(2.0), "{text}");
+    assert_eq!(metric(&text, "vsn_learner_updates_applied_total"), Some(4.0), "{text}");
+}
+
+#[test]
+fn learner_and_actor_export_prometheus_metrics_with_real_histogram_buckets() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_config(dir.path());
+    let learner = LearnerProcess::start(&dir.path().join("run"), &["--config", &config, "--metrics", "127.0.0.1:0"]);
+    let mut actor = Command::new(binary("actor"))
+        .args(["--learner", &learner.uri(), "--metrics", "127.0.0.1:0", "--max-pushes", "400"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(actor.stdout.take().unwrap()), &mut line).unwrap();
+    let actor_metrics =
+        line.trim().strip_prefix("metrics on ").expect("the actor prints its metrics address").to_owned();
+    learner.wait_for("some updates", MINUTE, |s| s.updates_applied >= 5);
+
+    let text = learner.scrape();
+    for series in [
+        "vsn_learner_updates_applied_total",
+        "vsn_learner_weight_version",
+        "vsn_learner_env_steps_total",
+        "vsn_learner_episodes_total",
+        "vsn_learner_capture_ratio",
+        "vsn_learner_actors_connected",
+        "vsn_learner_staleness_bucket{le=\"1\"}",
+        "vsn_learner_grad_norm_bucket{le=\"40\"}",
+        "vsn_learner_staleness_count",
+    ] {
+        assert!(metric(&text, series).is_some(), "no {series} in:\n{text}");
+    }
+    assert!(!text.contains("quantile="), "histograms are buckets, not summaries:\n{text}");
+    let text = scrape(&actor_metrics);
+    for series in [
+        "vsn_actor_pushes_total{outcome=\"applied\"}",
+        "vsn_actor_env_steps_total",
+        "vsn_actor_connections_total",
+        "vsn_actor_rollout_seconds_bucket{le=\"+Inf\"}",
+    ] {
+        assert!(metric(&text, series).is_some(), "no {series} in:\n{text}");
+    }
+    let _ = actor.kill();
+    let _ = actor.wait();
+}
+
+#[test]
+fn logs_can_be_json_lines() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(dir.path(), &["--log-format", "json"]);
+    // The log line may land a moment after the address is printed.
+    let start = std::time::Instant::now();
+    while !learner.log_text().contains("learner serving") && start.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let log = learner.log_text();
+    let lines: Vec<serde_json::Value> =
+        log.lines().map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}"))).collect();
+    assert!(lines.iter().any(|l| l["message"] == "learner serving" && l["level"] == "INFO"), "{log}");
+}

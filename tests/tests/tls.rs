@@ -1,0 +1,131 @@
+//! TLS and mutual TLS between real learner and actor processes, with certificates made by rcgen for the test.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
+use vsn_tests::{LearnerProcess, run, start_actor, stderr, stdout, wait_with_timeout};
+
+/// PEM files of a test CA, a learner certificate for 127.0.0.1 and localhost, and a client certificate.
+struct Pki {
+    ca: PathBuf,
+    server_cert: PathBuf,
+    server_key: PathBuf,
+    client_cert: PathBuf,
+    client_key: PathBuf,
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn make_pki(dir: &Path) -> Pki {
+    let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    let ca = CertifiedIssuer::self_signed(ca_params, KeyPair::generate().unwrap()).unwrap();
+    let server_key = KeyPair::generate().unwrap();
+    let server = CertificateParams::new(vec!["127.0.0.1".to_owned(), "localhost".to_owned()])
+        .unwrap()
+        .signed_by(&server_key, &ca)
+        .unwrap();
+    let client_key = KeyPair::generate().unwrap();
+    let client = CertificateParams::new(vec!["actor".to_owned()]).unwrap().signed_by(&client_key, &ca).unwrap();
+    Pki {
+        ca: write(dir, "ca.pem", &ca.pem()),
+        server_cert: write(dir, "server.pem", &server.pem()),
+        server_key: write(dir, "server.key", &server_key.serialize_pem()),
+        client_cert: write(dir, "client.pem", &client.pem()),
+        client_key: write(dir, "client.key", &client_key.serialize_pem()),
+    }
+}
+
+fn s(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+fn small_config(dir: &Path) -> String {
+    let path = dir.join("run.toml");
+    std::fs::write(
+        &path,
+        "[scenario.sensors]\ncount = [1, 2]\n[scenario.objects]\ncount = [1, 6]\n\
+         [scenario.episode]\nagent_steps = [10, 20]\n[training]\nt_max = 5\nenvs_per_actor = 2\n",
+    )
+    .unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+#[test]
+fn actors_train_over_mutual_tls_and_clients_without_a_certificate_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let pki = make_pki(dir.path());
+    let config = small_config(dir.path());
+    let learner = LearnerProcess::start(
+        &dir.path().join("run"),
+        &[
+            "--config",
+            &config,
+            "--tls-cert",
+            s(&pki.server_cert),
+            "--tls-key",
+            s(&pki.server_key),
+            "--tls-client-ca",
+            s(&pki.ca),
+        ],
+    );
+    let https = format!("https://{}", learner.address);
+    let tls = ["--tls-ca", s(&pki.ca), "--tls-cert", s(&pki.client_cert), "--tls-key", s(&pki.client_key)];
+
+    let mut args = tls.to_vec();
+    args.extend(["--max-pushes", "3"]);
+    let mut actor = start_actor(&https, &args);
+    let status = wait_with_timeout(&mut actor, Duration::from_secs(60)).expect("the TLS actor finishes its pushes");
+    assert!(status.success(), "{}", learner.log_text());
+
+    // The health probe speaks TLS too.
+    let mut health_args = vec!["health", "--address", &https];
+    health_args.extend(tls);
+    let health = run("learner", &health_args);
+    assert!(health.status.success(), "{}", stderr(&health));
+    assert_eq!(stdout(&health).trim(), "SERVING");
+
+    // Without a client certificate, or in plain text, nothing gets through.
+    let no_cert = run("learner", &["health", "--address", &https, "--tls-ca", s(&pki.ca)]);
+    assert!(!no_cert.status.success(), "a client without a certificate was let in: {}", stdout(&no_cert));
+    let plain = run("learner", &["health", "--address", &learner.uri()]);
+    assert!(!plain.status.success(), "plain HTTP/2 was let in: {}", stdout(&plain));
+    // A CA that did not sign the learner's certificate does not verify it.
+    let other = make_pki(&{
+        let other = dir.path().join("other");
+        std::fs::create_dir_all(&other).unwrap();
+        other
+    });
+    let wrong_ca = run("learner", &["health", "--address", &https, "--tls-ca", s(&other.ca)]);
+    assert!(!wrong_ca.status.success(), "{}", stdout(&wrong_ca));
+}
+
+#[test]
+fn a_certificate_without_its_key_is_refused_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = run("actor", &["--learner", "https://127.0.0.1:1", "--tls-cert", "client.pem"]);
+    assert!(!output.status.success());
+    assert!(stderr(&output).contains("--tls-key"), "{}", stderr(&output));
+    let missing = dir.path().join("missing.pem");
+    let output = run(
+        "learner",
+        &[
+            "serve",
+            "--run-dir",
+            s(dir.path()),
+            "--listen",
+            "127.0.0.1:0",
+            "--tls-cert",
+            s(&missing),
+            "--tls-key",
+            s(&missing),
+        ],
+    );
+    assert!(!output.status.success());
+    assert!(stderr(&output).contains("cannot read") && stderr(&output).contains("missing.pem"), "{}", stderr(&output));
+}
