@@ -68,34 +68,13 @@ enum LogFormatArg {
     Json,
 }
 
-/// Reads the token file: its content without surrounding whitespace, not empty.
-fn read_token(path: &std::path::Path) -> anyhow::Result<String> {
-    use anyhow::Context;
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read token file {}", path.display()))?;
-    let token = text.trim();
-    anyhow::ensure!(!token.is_empty(), "token file {} is empty", path.display());
-    Ok(token.to_owned())
-}
-
-/// Binds the metrics listener and serves on it; prints `metrics on ADDR` so that port 0 can be found.
-async fn start_metrics(address: &str) -> anyhow::Result<()> {
-    use anyhow::Context;
-    let listener = tokio::net::TcpListener::bind(address)
-        .await
-        .with_context(|| format!("cannot listen for metrics on {address}"))?;
-    let bound = listener.local_addr()?;
-    vsn_common::telemetry::serve_metrics(listener, std::future::pending())?;
-    println!("metrics on {bound}");
-    Ok(())
-}
-
 fn main() -> ExitCode {
     let args = Args::parse();
     vsn_common::telemetry::init_logging(match args.log_format {
         LogFormatArg::Text => vsn_common::telemetry::LogFormat::Text,
         LogFormatArg::Json => vsn_common::telemetry::LogFormat::Json,
     });
-    let token = match args.token_file.as_deref().map(read_token).transpose() {
+    let token = match args.token_file.as_deref().map(vsn_proto::transport::read_token).transpose() {
         Ok(token) => token,
         Err(error) => {
             eprintln!("error: {error:#}");
@@ -140,14 +119,16 @@ fn main() -> ExitCode {
     };
     let stop = Arc::new(AtomicBool::new(false));
     let result = runtime.block_on(async {
+        // Handlers first, then the work: a SIGTERM at any moment stops the actor cleanly.
+        use tokio::signal::unix::{SignalKind, signal};
+        let mut term = signal(SignalKind::terminate()).expect("SIGTERM handler");
+        let mut int = signal(SignalKind::interrupt()).expect("SIGINT handler");
         if let Some(address) = &args.metrics {
-            start_metrics(address).await?;
+            // On stdout, so that a parent process can learn the port when asked for port 0.
+            println!("metrics on {}", vsn_common::telemetry::start_metrics_endpoint(address).await?);
         }
         let flag = stop.clone();
         tokio::spawn(async move {
-            use tokio::signal::unix::{SignalKind, signal};
-            let mut term = signal(SignalKind::terminate()).expect("SIGTERM handler");
-            let mut int = signal(SignalKind::interrupt()).expect("SIGINT handler");
             tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
             tracing::info!("stopping after the current rollout");
             flag.store(true, Ordering::Relaxed);

@@ -12,6 +12,7 @@
 //! - [`a3c`]: the A3C worker (rollouts over several environments, n-step returns, the loss and its gradient)
 //!   and the learned policy for evaluation.
 //! - [`eval`]: runs policies on shared seeds in parallel; per-episode capture ratios, the summary table, traces.
+//! - [`explain`]: relation contributions (the paper's section 5): which relations drive the chosen action.
 //! - [`telemetry`]: logging (text or JSON) and the Prometheus metrics endpoint every binary offers.
 //!
 //! Architecture invariant: this crate knows nothing of gRPC, prost or any wire format (the metrics endpoint is
@@ -20,6 +21,7 @@
 pub mod a3c;
 pub mod config;
 pub mod eval;
+pub mod explain;
 pub mod model;
 pub mod observe;
 pub mod policy;

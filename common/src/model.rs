@@ -140,6 +140,12 @@ impl RelationalNet {
 
     /// One pass over every segment of the batch.
     pub fn forward(&self, input: &RelationInput) -> ForwardOutput {
+        self.forward_scaled(input, None)
+    }
+
+    /// [`Self::forward`] with each row's relation vector (g's output) multiplied by `scale[row]` before the
+    /// segment sums; the paper's section 5 takes the gradient with respect to this vector at 1.
+    pub fn forward_scaled(&self, input: &RelationInput, scale: Option<Tensor<1>>) -> ForwardOutput {
         let device = self.g1.weight.device();
         let (relations, summed) = match (&input.features, &input.segments) {
             (Some(features), Some(segments)) => {
@@ -147,7 +153,11 @@ impl RelationalNet {
                 let h = relu(self.g2.forward(h));
                 let relations = relu(self.g3.forward(h));
                 let zeros = Tensor::<2>::zeros([input.segment_count, RELATION_FEATURES], &device);
-                let summed = zeros.select_assign(0, segments.clone(), relations.clone(), IndexingUpdateOp::Add);
+                let scaled = match scale {
+                    Some(scale) => relations.clone() * scale.unsqueeze_dim::<2>(1),
+                    None => relations.clone(),
+                };
+                let summed = zeros.select_assign(0, segments.clone(), scaled, IndexingUpdateOp::Add);
                 (relations, summed)
             }
             _ => (

@@ -207,6 +207,13 @@ impl RelationBatch {
     }
 }
 
+/// The entity pairs `(i, j)` of a segment's rows, in row order: entities are numbered sensors first, then the
+/// visible objects in [`Episode::visible_objects`] order.
+pub fn relation_pairs(sensors: usize, objects: usize) -> impl Iterator<Item = (usize, usize)> {
+    let n = sensors + objects;
+    (0..n).flat_map(move |i| (0..n).map(move |j| (i, j))).filter(move |&(i, j)| i != j && (i < sensors || j < sensors))
+}
+
 /// Ordered pairs of distinct entities, at least one a sensor, among `sensors` sensors and `objects` objects.
 pub fn relation_count(sensors: usize, objects: usize) -> usize {
     let n = sensors + objects;
@@ -223,5 +230,15 @@ mod tests {
         assert_eq!(relation_count(1, 1), 2);
         assert_eq!(relation_count(2, 0), 2);
         assert_eq!(relation_count(5, 50), 520);
+    }
+
+    #[test]
+    fn relation_pairs_follow_the_row_order() {
+        for (sensors, objects) in [(1, 0), (1, 3), (3, 4), (5, 2)] {
+            let pairs: Vec<_> = relation_pairs(sensors, objects).collect();
+            assert_eq!(pairs.len(), relation_count(sensors, objects));
+            assert!(pairs.windows(2).all(|w| w[0] < w[1]), "i-major, then j");
+            assert!(pairs.iter().all(|&(i, j)| i != j && (i < sensors || j < sensors)));
+        }
     }
 }

@@ -43,7 +43,7 @@ pub fn init_logging(format: LogFormat) {
 /// Bucket bounds per histogram name suffix: staleness in versions, norms, and durations in seconds.
 pub const HISTOGRAM_BUCKETS: &[(&str, &[f64])] = &[
     ("staleness", &[0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0]),
-    ("grad_norm", &[0.01, 0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 40.0, 100.0, 1_000.0, 10_000.0]),
+    ("grad_norm", &[0.01, 0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 40.0, 100.0, 1e3, 1e4, 1e5, 1e6]),
     ("seconds", &[0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0]),
 ];
 
@@ -53,6 +53,25 @@ pub enum TelemetryError {
     /// The Prometheus recorder could not be built or installed (a second install, say).
     #[error("cannot install the Prometheus recorder: {0}")]
     Recorder(#[from] BuildError),
+    /// The endpoint's address could not be bound.
+    #[error("cannot listen for metrics on {address}: {source}")]
+    Bind {
+        /// The address asked for.
+        address: String,
+        /// Why.
+        source: std::io::Error,
+    },
+}
+
+/// Binds `address` and serves the metrics there for the rest of the process; returns the bound address (the
+/// port when `address` asked for port 0). Must be called inside a tokio runtime.
+pub async fn start_metrics_endpoint(address: &str) -> Result<std::net::SocketAddr, TelemetryError> {
+    let bind_error = |source| TelemetryError::Bind { address: address.to_owned(), source };
+    let listener = TcpListener::bind(address).await.map_err(bind_error)?;
+    let bound = listener.local_addr().map_err(bind_error)?;
+    serve_metrics(listener, std::future::pending())?;
+    tracing::info!(address = %bound, "Prometheus metrics served");
+    Ok(bound)
 }
 
 /// Installs the global Prometheus recorder, without an endpoint.

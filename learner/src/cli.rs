@@ -29,6 +29,8 @@ pub enum Command {
     Serve(ServeArgs),
     /// Runs policies on the same episode seeds and prints the paper's Table 1 layout.
     Eval(EvalArgs),
+    /// Relation contributions of a learned policy at chosen steps of an episode (the paper's Fig. 4, as numbers).
+    Explain(crate::explain_cmd::ExplainArgs),
     /// Asks a learner's gRPC health service whether it serves; exits 0 when it does (for container probes).
     Health(crate::health_cmd::HealthArgs),
 }
@@ -54,6 +56,7 @@ pub fn main() -> ExitCode {
         Command::Train(args) => crate::train_cmd::run(&args, &mut stdout).map(|_| ()),
         Command::Serve(args) => crate::serve_cmd::run(&args),
         Command::Eval(args) => crate::eval_cmd::run(&args, &mut stdout),
+        Command::Explain(args) => crate::explain_cmd::run(&args, &mut stdout),
         Command::Health(args) => crate::health_cmd::run(&args, &mut stdout),
     };
     match result {

@@ -6,12 +6,14 @@
 //! - [`serve_cmd`]: `learner serve` and the run-config options it shares with `train`.
 //! - [`server`]: the gRPC service, the single apply thread, weight broadcast, metrics.
 //! - [`checkpoint`]: safetensors checkpoints, written atomically, resumed from the newest valid one.
+//! - [`explain_cmd`]: `learner explain`, relation contributions of a learned policy.
 //! - [`health_cmd`]: `learner health`, one gRPC health check for container probes.
 //! - [`train_cmd`]: `learner train`, a learner and actor processes on loopback, then the evaluation.
 
 pub mod checkpoint;
 pub mod cli;
 pub mod eval_cmd;
+pub mod explain_cmd;
 pub mod health_cmd;
 pub mod serve_cmd;
 pub mod server;

@@ -217,47 +217,34 @@ pub struct ServeArgs {
     pub learner: LearnerArgs,
 }
 
-/// A future that completes on SIGINT or SIGTERM.
-pub async fn shutdown_signal() {
+/// A future that completes on SIGINT or SIGTERM. The handlers are installed when this is called, not when the
+/// future is first polled, so that a signal that comes right after startup is not the default one that kills.
+/// Must be called inside a tokio runtime.
+pub fn shutdown_signal() -> impl std::future::Future<Output = ()> {
     use tokio::signal::unix::{SignalKind, signal};
     let mut term = signal(SignalKind::terminate()).expect("SIGTERM handler");
     let mut int = signal(SignalKind::interrupt()).expect("SIGINT handler");
-    tokio::select! {
-        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-        _ = int.recv() => tracing::info!("SIGINT: shutting down"),
+    async move {
+        tokio::select! {
+            _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+            _ = int.recv() => tracing::info!("SIGINT: shutting down"),
+        }
     }
 }
 
-/// Reads a shared-secret token file: its content without surrounding whitespace, which must not be empty.
-pub fn read_token(path: &Path) -> Result<String> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read token file {}", path.display()))?;
-    let token = text.trim();
-    anyhow::ensure!(!token.is_empty(), "token file {} is empty", path.display());
-    anyhow::ensure!(
-        token.bytes().all(|b| b.is_ascii_graphic()),
-        "token file {} holds characters other than printable ASCII (not allowed in gRPC metadata)",
-        path.display()
-    );
-    Ok(token.to_owned())
-}
-
-/// Starts the Prometheus endpoint on `address`, if given, and prints `metrics on ADDR` for port 0.
+/// Starts the Prometheus endpoint on `address`, if given, and prints `metrics on ADDR` (for port 0).
 pub async fn start_metrics(address: Option<&str>) -> Result<()> {
-    let Some(address) = address else { return Ok(()) };
-    let listener = tokio::net::TcpListener::bind(address)
-        .await
-        .with_context(|| format!("cannot listen for metrics on {address}"))?;
-    let bound = listener.local_addr()?;
-    vsn_common::telemetry::serve_metrics(listener, std::future::pending())?;
-    println!("metrics on {bound}");
-    tracing::info!(address = %bound, "Prometheus metrics served");
+    if let Some(address) = address {
+        let bound = vsn_common::telemetry::start_metrics_endpoint(address).await?;
+        println!("metrics on {bound}");
+    }
     Ok(())
 }
 
 /// Runs `learner serve`.
 pub fn run(args: &ServeArgs) -> Result<()> {
     let config = args.learner.run_config(&args.run_dir)?;
-    let token = args.token_file.as_deref().map(read_token).transpose()?;
+    let token = args.token_file.as_deref().map(vsn_proto::transport::read_token).transpose()?;
     let mut options = args.learner.serve_options(&args.run_dir, config, token);
     if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
         options.tls = Some(vsn_proto::transport::server_tls(cert, key, args.tls_client_ca.as_deref())?);
@@ -270,10 +257,11 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         let address = listener.local_addr()?;
         start_metrics(args.learner.metrics.as_deref()).await?;
         let prepared = server::prepare(options)?;
+        let shutdown = shutdown_signal();
         // One line on stdout, so that a parent process can learn the port when listening on port 0.
         println!("listening on {address}");
         tracing::info!(%address, "learner serving");
-        let last = prepared.serve(listener, shutdown_signal()).await?;
+        let last = prepared.serve(listener, shutdown).await?;
         tracing::info!(version = last.version, "learner stopped");
         Ok(())
     })

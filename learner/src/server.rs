@@ -106,9 +106,10 @@ pub struct PushLimits {
 
 impl Default for PushLimits {
     fn default() -> Self {
-        // Far above what training sends (about 2 pushes/s an actor; norms of 0.1–50 before the clip at 40), so
-        // only a broken or hostile actor meets them.
-        Self { max_push_rate: 50.0, max_gradient_norm: 10_000.0 }
+        // Far above what training sends (5–15 pushes/s an actor; pre-clip norms of 0.1–50, and up to 4e4 in the
+        // first rollouts of a fresh network), so only a broken or hostile actor meets them. Every applied gradient
+        // is clipped to `max_grad_norm` anyway; the norm limit catches garbage, the clip bounds the step.
+        Self { max_push_rate: 50.0, max_gradient_norm: 1e6 }
     }
 }
 

@@ -118,3 +118,35 @@ pub fn server_tls(cert: &Path, key: &Path, client_ca: Option<&Path>) -> Result<S
     }
     Ok(config)
 }
+
+/// What is wrong with a token file.
+#[derive(Debug, thiserror::Error)]
+pub enum TokenError {
+    /// It could not be read.
+    #[error("cannot read token file {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// It holds only whitespace.
+    #[error("token file {0} is empty")]
+    Empty(PathBuf),
+    /// It holds characters gRPC metadata cannot carry.
+    #[error("token file {0} holds characters other than printable ASCII (not allowed in gRPC metadata)")]
+    NotAscii(PathBuf),
+}
+
+/// Reads a shared-secret token file: its content without surrounding whitespace, printable ASCII, not empty.
+pub fn read_token(path: &Path) -> Result<String, TokenError> {
+    let text = std::fs::read_to_string(path).map_err(|source| TokenError::Read { path: path.to_owned(), source })?;
+    let token = text.trim();
+    if token.is_empty() {
+        return Err(TokenError::Empty(path.to_owned()));
+    }
+    if !token.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(TokenError::NotAscii(path.to_owned()));
+    }
+    Ok(token.to_owned())
+}

@@ -298,6 +298,39 @@ impl CutProxy {
     }
 }
 
+/// A run config with a tiny scenario (1–2 sensors, 1–6 objects, 10–20 steps) and short rollouts, written to
+/// `dir/run.toml`; its path. Actors on it push many times a second.
+pub fn small_run_config(dir: &Path) -> String {
+    let path = dir.join("run.toml");
+    std::fs::write(
+        &path,
+        "[scenario.sensors]\ncount = [1, 2]\n[scenario.objects]\ncount = [1, 6]\n\
+         [scenario.episode]\nagent_steps = [10, 20]\n[training]\nt_max = 5\nenvs_per_actor = 2\n",
+    )
+    .expect("run config written");
+    path.to_str().expect("UTF-8 path").to_owned()
+}
+
+/// A single-threaded tokio runtime for a test's gRPC client.
+pub fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime")
+}
+
+/// A gradient push from `actor_id` with this build's f32 fingerprint.
+pub fn gradient_push(actor_id: &str, base_version: u64, gradient: Vec<u8>) -> vsn_proto::v1::GradientPush {
+    vsn_proto::v1::GradientPush {
+        actor_id: actor_id.into(),
+        fingerprint: Some(vsn_proto::v1::ModelFingerprint {
+            architecture: vsn_common::model::ARCHITECTURE.to_owned(),
+            parameter_count: vsn_common::model::PARAMETER_COUNT as u64,
+            codec: vsn_proto::v1::Codec::F32Le as i32,
+        }),
+        base_version,
+        gradient: gradient.into(),
+        stats: None,
+    }
+}
+
 /// CRC-32 of bytes, to compare parameter vectors compactly.
 pub fn hash(bytes: &[u8]) -> u32 {
     crc32fast::hash(bytes)

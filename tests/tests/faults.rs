@@ -1,47 +1,20 @@
 //! Training that survives faults, with real processes: a killed actor, a killed learner, bad checkpoints, an actor
 //! cut off from the learner, and hostile messages.
 
-use std::path::Path;
 use std::time::Duration;
 
 use nix::sys::signal::Signal;
 use tonic::Code;
-use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
+use vsn_common::model::PARAMETER_COUNT;
 use vsn_proto::codec;
 use vsn_proto::v1::learner_client::LearnerClient;
-use vsn_proto::v1::{Codec, GradientPush, ModelFingerprint, SubscribeRequest};
-use vsn_tests::{CutProxy, LearnerProcess, hash, metric, signal, start_actor, wait_with_timeout};
+use vsn_proto::v1::{Codec, GradientPush, SubscribeRequest};
+use vsn_tests::{
+    CutProxy, LearnerProcess, gradient_push, hash, metric, runtime, signal, small_run_config, start_actor,
+    wait_with_timeout,
+};
 
 const MINUTE: Duration = Duration::from_secs(60);
-
-fn small_config(dir: &Path) -> String {
-    let path = dir.join("run.toml");
-    std::fs::write(
-        &path,
-        "[scenario.sensors]\ncount = [1, 2]\n[scenario.objects]\ncount = [1, 6]\n\
-         [scenario.episode]\nagent_steps = [10, 20]\n[training]\nt_max = 5\nenvs_per_actor = 2\n",
-    )
-    .unwrap();
-    path.to_str().unwrap().to_owned()
-}
-
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
-}
-
-fn push(base_version: u64, gradient: Vec<u8>) -> GradientPush {
-    GradientPush {
-        actor_id: "test".into(),
-        fingerprint: Some(ModelFingerprint {
-            architecture: ARCHITECTURE.to_owned(),
-            parameter_count: PARAMETER_COUNT as u64,
-            codec: Codec::F32Le as i32,
-        }),
-        base_version,
-        gradient: gradient.into(),
-        stats: None,
-    }
-}
 
 /// The first weights message of a fresh subscription: (version, CRC of the f32 bytes).
 async fn current_weights(client: &mut LearnerClient<tonic::transport::Channel>) -> (u64, u32) {
@@ -72,7 +45,7 @@ fn actor_log(child: &mut std::process::Child) -> String {
 #[test]
 fn a_killed_actor_leaves_the_others_training_and_a_replacement_joins() {
     let dir = tempfile::tempdir().unwrap();
-    let config = small_config(dir.path());
+    let config = small_run_config(dir.path());
     let learner = LearnerProcess::start(&dir.path().join("run"), &["--config", &config]);
     let mut actors: Vec<_> =
         ["a", "b", "c"].iter().map(|id| start_actor(&learner.uri(), &["--id", id, "--seed", "1"])).collect();
@@ -104,7 +77,7 @@ fn a_killed_actor_leaves_the_others_training_and_a_replacement_joins() {
 #[test]
 fn a_killed_learner_restarts_from_its_checkpoint_and_the_actors_reconnect() {
     let dir = tempfile::tempdir().unwrap();
-    let config = small_config(dir.path());
+    let config = small_run_config(dir.path());
     let run_dir = dir.path().join("run");
     let every = 5u64;
     // No push-rate limit: on this tiny scene an actor pushes faster than the default allows.
@@ -161,7 +134,9 @@ fn bad_checkpoints_are_refused_and_the_previous_valid_one_is_used() {
         let mut client = learner.client().await;
         for version in 0..4 {
             let gradient = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
-            assert!(client.push_gradients(push(version, gradient)).await.unwrap().into_inner().applied);
+            assert!(
+                client.push_gradients(gradient_push("test", version, gradient)).await.unwrap().into_inner().applied
+            );
         }
     });
     assert!(learner.terminate());
@@ -197,7 +172,7 @@ fn bad_checkpoints_are_refused_and_the_previous_valid_one_is_used() {
 #[test]
 fn a_cut_off_actor_reconnects_and_its_stale_gradient_is_dropped_and_counted() {
     let dir = tempfile::tempdir().unwrap();
-    let config = small_config(dir.path());
+    let config = small_run_config(dir.path());
     let learner = LearnerProcess::start(&dir.path().join("run"), &["--config", &config, "--max-staleness", "1"]);
     let proxy = CutProxy::start(&learner.address);
     let mut steady = start_actor(&learner.uri(), &["--id", "steady", "--seed", "3"]);
@@ -254,15 +229,27 @@ fn hostile_messages_are_refused_precisely_counted_and_change_nothing() {
         inf[8] = f32::NEG_INFINITY;
         let good = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
         let huge = codec::encode(&vec![10.0; PARAMETER_COUNT], Codec::F32Le); // norm 4,171
-        let mut wrong = push(version, good.clone());
+        let mut wrong = gradient_push("test", version, good.clone());
         wrong.fingerprint.as_mut().unwrap().parameter_count = 99;
         let cases: Vec<(GradientPush, Code, &str)> = vec![
             (wrong, Code::InvalidArgument, "parameter count 99"),
-            (push(version, good[4..].to_vec()), Code::InvalidArgument, "does not hold 173958 values"),
-            (push(version, codec::encode(&nan, Codec::F32Le)), Code::InvalidArgument, "value 7 is not finite"),
-            (push(version, codec::encode(&inf, Codec::F32Le)), Code::InvalidArgument, "value 8 is not finite"),
-            (push(version, huge), Code::OutOfRange, "above the limit 1.0000e3"),
-            (push(version, vec![0x5a; 17 * 1024 * 1024]), Code::OutOfRange, "message length too large"),
+            (gradient_push("test", version, good[4..].to_vec()), Code::InvalidArgument, "does not hold 173958 values"),
+            (
+                gradient_push("test", version, codec::encode(&nan, Codec::F32Le)),
+                Code::InvalidArgument,
+                "value 7 is not finite",
+            ),
+            (
+                gradient_push("test", version, codec::encode(&inf, Codec::F32Le)),
+                Code::InvalidArgument,
+                "value 8 is not finite",
+            ),
+            (gradient_push("test", version, huge), Code::OutOfRange, "above the limit 1.0000e3"),
+            (
+                gradient_push("test", version, vec![0x5a; 17 * 1024 * 1024]),
+                Code::OutOfRange,
+                "message length too large",
+            ),
         ];
         // The client must be allowed to send what the learner refuses.
         let mut loud = client.clone().max_encoding_message_size(64 * 1024 * 1024);
@@ -279,7 +266,7 @@ fn hostile_messages_are_refused_precisely_counted_and_change_nothing() {
         let endpoint = tonic::transport::Endpoint::from_shared(proxy.uri()).unwrap();
         let mut through = LearnerClient::new(endpoint.connect().await.unwrap());
         let gradient = codec::encode(&vec![0.02; PARAMETER_COUNT], Codec::F32Le);
-        let cut = through.push_gradients(push(version, gradient)).await.unwrap_err();
+        let cut = through.push_gradients(gradient_push("test", version, gradient)).await.unwrap_err();
         assert!(matches!(cut.code(), Code::Unavailable | Code::Unknown | Code::Internal), "{cut:?}");
 
         let (after_version, after) = current_weights(client).await;

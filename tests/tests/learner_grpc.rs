@@ -8,7 +8,7 @@ use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
 use vsn_proto::codec;
 use vsn_proto::v1::learner_client::LearnerClient;
 use vsn_proto::v1::{Codec, GradientPush, ModelFingerprint, RegisterRequest, StatusRequest, SubscribeRequest};
-use vsn_tests::{LearnerProcess, hash, start_actor, wait_with_timeout};
+use vsn_tests::{LearnerProcess, gradient_push, hash, runtime, small_run_config, start_actor, wait_with_timeout};
 
 fn fingerprint() -> ModelFingerprint {
     ModelFingerprint {
@@ -27,35 +27,10 @@ async fn current_weights(client: &mut LearnerClient<tonic::transport::Channel>) 
     (weights.version, hash(&weights.parameters), params)
 }
 
-fn push(base_version: u64, gradient: Vec<u8>) -> GradientPush {
-    GradientPush {
-        actor_id: "test".into(),
-        fingerprint: Some(fingerprint()),
-        base_version,
-        gradient: gradient.into(),
-        stats: None,
-    }
-}
-
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
-}
-
-fn small_scenario(dir: &std::path::Path) -> String {
-    let path = dir.join("run.toml");
-    std::fs::write(
-        &path,
-        "[scenario.sensors]\ncount = [1, 2]\n[scenario.objects]\ncount = [1, 6]\n\
-         [scenario.episode]\nagent_steps = [10, 20]\n[training]\nt_max = 5\nenvs_per_actor = 2\n",
-    )
-    .unwrap();
-    path.to_str().unwrap().to_owned()
-}
-
 #[test]
 fn actors_train_over_grpc_and_the_learner_checkpoints_at_shutdown() {
     let dir = tempfile::tempdir().unwrap();
-    let config = small_scenario(dir.path());
+    let config = small_run_config(dir.path());
     let run_dir = dir.path().join("run");
     let mut learner = LearnerProcess::start(&run_dir, &["--config", &config, "--checkpoint-every", "4"]);
     let mut actors: Vec<_> =
@@ -109,19 +84,25 @@ fn wrong_fingerprints_and_bad_gradients_are_refused_and_change_nothing() {
         let mut inf = vec![0.0f32; PARAMETER_COUNT];
         inf[0] = f32::INFINITY;
         let cases: Vec<(GradientPush, &str)> = vec![
-            (push(version, codec::encode(&nan, Codec::F32Le)), "value 1234 is not finite"),
-            (push(version, codec::encode(&inf, Codec::F32Le)), "value 0 is not finite"),
-            (push(version, good[..good.len() - 4].to_vec()), "does not hold 173958 values"),
-            (push(version, b"garbage".to_vec()), "does not hold"),
-            (GradientPush { fingerprint: Some(wrong), ..push(version, good.clone()) }, "fingerprint mismatch"),
-            (GradientPush { fingerprint: None, ..push(version, good.clone()) }, "no model fingerprint"),
+            (gradient_push("test", version, codec::encode(&nan, Codec::F32Le)), "value 1234 is not finite"),
+            (gradient_push("test", version, codec::encode(&inf, Codec::F32Le)), "value 0 is not finite"),
+            (gradient_push("test", version, good[..good.len() - 4].to_vec()), "does not hold 173958 values"),
+            (gradient_push("test", version, b"garbage".to_vec()), "does not hold"),
+            (
+                GradientPush { fingerprint: Some(wrong), ..gradient_push("test", version, good.clone()) },
+                "fingerprint mismatch",
+            ),
+            (
+                GradientPush { fingerprint: None, ..gradient_push("test", version, good.clone()) },
+                "no model fingerprint",
+            ),
         ];
         for (message, expected) in cases {
             let status = client.push_gradients(message).await.unwrap_err();
             assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
             assert!(status.message().contains(expected), "expected {expected:?} in {:?}", status.message());
         }
-        let future = client.push_gradients(push(version + 5, good.clone())).await.unwrap_err();
+        let future = client.push_gradients(gradient_push("test", version + 5, good.clone())).await.unwrap_err();
         assert_eq!(future.code(), Code::FailedPrecondition, "{future:?}");
         assert!(future.message().contains("newer than the learner's"), "{future:?}");
         let (after_version, after, _) = current_weights(&mut client).await;
@@ -131,7 +112,7 @@ fn wrong_fingerprints_and_bad_gradients_are_refused_and_change_nothing() {
         assert_eq!(status.updates_applied, 0);
 
         // A valid gradient does change them.
-        let reply = client.push_gradients(push(version, good)).await.unwrap().into_inner();
+        let reply = client.push_gradients(gradient_push("test", version, good)).await.unwrap().into_inner();
         assert!(reply.applied);
         let (new_version, new_hash, _) = current_weights(&mut client).await;
         assert_eq!(new_version, version + 1);
@@ -148,7 +129,9 @@ fn stale_gradients_are_dropped_and_counted() {
         let gradient = codec::encode(&vec![0.001; PARAMETER_COUNT], Codec::F32Le);
         let mut applied = Vec::new();
         for _ in 0..4 {
-            applied.push(client.push_gradients(push(0, gradient.clone())).await.unwrap().into_inner().applied);
+            applied.push(
+                client.push_gradients(gradient_push("test", 0, gradient.clone())).await.unwrap().into_inner().applied,
+            );
         }
         assert_eq!(applied, vec![true, true, true, false]);
         let status = client.status(StatusRequest {}).await.unwrap().into_inner();
@@ -166,7 +149,7 @@ fn checkpoint_then_resume_gives_the_same_parameters_and_version() {
         let mut client = learner.client().await;
         for step in 0..3u64 {
             let gradient: Vec<f32> = (0..PARAMETER_COUNT).map(|i| ((i as f32 + step as f32) * 0.37).sin()).collect();
-            client.push_gradients(push(step, codec::encode(&gradient, Codec::F32Le))).await.unwrap();
+            client.push_gradients(gradient_push("test", step, codec::encode(&gradient, Codec::F32Le))).await.unwrap();
         }
         let (version, digest, _) = current_weights(&mut client).await;
         (version, digest)

@@ -5,41 +5,15 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use tonic::Code;
-use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
+use vsn_common::model::PARAMETER_COUNT;
 use vsn_proto::codec;
-use vsn_proto::v1::{Codec, GradientPush, ModelFingerprint, RegisterRequest, StatusRequest, SubscribeRequest};
-use vsn_tests::{LearnerProcess, binary, metric, run, scrape, start_actor, stderr, stdout, wait_with_timeout};
+use vsn_proto::v1::{Codec, RegisterRequest, StatusRequest, SubscribeRequest};
+use vsn_tests::{
+    LearnerProcess, binary, gradient_push, metric, run, runtime, scrape, small_run_config, start_actor, stderr, stdout,
+    wait_with_timeout,
+};
 
 const MINUTE: Duration = Duration::from_secs(60);
-
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
-}
-
-fn push(actor_id: &str, gradient: Vec<u8>) -> GradientPush {
-    GradientPush {
-        actor_id: actor_id.into(),
-        fingerprint: Some(ModelFingerprint {
-            architecture: ARCHITECTURE.to_owned(),
-            parameter_count: PARAMETER_COUNT as u64,
-            codec: Codec::F32Le as i32,
-        }),
-        base_version: 0,
-        gradient: gradient.into(),
-        stats: None,
-    }
-}
-
-fn small_config(dir: &std::path::Path) -> String {
-    let path = dir.join("run.toml");
-    std::fs::write(
-        &path,
-        "[scenario.sensors]\ncount = [1, 2]\n[scenario.objects]\ncount = [1, 6]\n\
-         [scenario.episode]\nagent_steps = [10, 20]\n[training]\nt_max = 5\nenvs_per_actor = 2\n",
-    )
-    .unwrap();
-    path.to_str().unwrap().to_owned()
-}
 
 #[test]
 fn with_a_token_every_learner_rpc_requires_it_and_health_stays_open() {
@@ -48,7 +22,7 @@ fn with_a_token_every_learner_rpc_requires_it_and_health_stays_open() {
     std::fs::write(&token_file, "s3cret-token\n").unwrap();
     let wrong_file = dir.path().join("wrong");
     std::fs::write(&wrong_file, "not-the-token").unwrap();
-    let config = small_config(dir.path());
+    let config = small_run_config(dir.path());
     let token = token_file.to_str().unwrap();
     let learner = LearnerProcess::start(&dir.path().join("run"), &["--token-file", token, "--config", &config]);
 
@@ -59,7 +33,7 @@ fn with_a_token_every_learner_rpc_requires_it_and_health_stays_open() {
         assert_eq!(refused.code(), Code::Unauthenticated, "{refused:?}");
         assert!(refused.message().contains("missing authorization token"), "{refused:?}");
         let gradient = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
-        let refused = client.push_gradients(push("x", gradient)).await.unwrap_err();
+        let refused = client.push_gradients(gradient_push("x", 0, gradient)).await.unwrap_err();
         assert_eq!(refused.code(), Code::Unauthenticated);
         let request = SubscribeRequest { actor_id: "x".into(), codec: Codec::F32Le as i32 };
         assert_eq!(client.subscribe_weights(request).await.unwrap_err().code(), Code::Unauthenticated);
@@ -110,14 +84,14 @@ fn pushes_above_the_per_actor_rate_are_refused_and_counted() {
         let gradient = codec::encode(&vec![0.001; PARAMETER_COUNT], Codec::F32Le);
         let mut codes = Vec::new();
         for _ in 0..4 {
-            let result = client.push_gradients(push("greedy", gradient.clone())).await;
+            let result = client.push_gradients(gradient_push("greedy", 0, gradient.clone())).await;
             codes.push(result.map_or_else(|status| status.code(), |_| Code::Ok));
         }
         // A burst of 2, then refusals; another actor id has its own budget.
         assert_eq!(codes, vec![Code::Ok, Code::Ok, Code::ResourceExhausted, Code::ResourceExhausted]);
-        assert!(client.push_gradients(push("polite", gradient.clone())).await.is_ok());
+        assert!(client.push_gradients(gradient_push("polite", 0, gradient.clone())).await.is_ok());
         tokio::time::sleep(Duration::from_millis(600)).await;
-        assert!(client.push_gradients(push("greedy", gradient)).await.is_ok(), "the bucket refills at 2/s");
+        assert!(client.push_gradients(gradient_push("greedy", 0, gradient)).await.is_ok(), "the bucket refills at 2/s");
     });
     let text = learner.scrape();
     assert_eq!(metric(&text, "vsn_learner_rejected_total{reason=\"rate\"}"), Some(2.0), "{text}");
@@ -127,7 +101,7 @@ fn pushes_above_the_per_actor_rate_are_refused_and_counted() {
 #[test]
 fn learner_and_actor_export_prometheus_metrics_with_real_histogram_buckets() {
     let dir = tempfile::tempdir().unwrap();
-    let config = small_config(dir.path());
+    let config = small_run_config(dir.path());
     let learner = LearnerProcess::start(&dir.path().join("run"), &["--config", &config, "--metrics", "127.0.0.1:0"]);
     let mut actor = Command::new(binary("actor"))
         .args(["--learner", &learner.uri(), "--metrics", "127.0.0.1:0", "--max-pushes", "400"])

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
-use vsn_tests::{LearnerProcess, run, start_actor, stderr, stdout, wait_with_timeout};
+use vsn_tests::{LearnerProcess, run, small_run_config, start_actor, stderr, stdout, wait_with_timeout};
 
 /// PEM files of a test CA, a learner certificate for 127.0.0.1 and localhost, and a client certificate.
 struct Pki {
@@ -45,22 +45,11 @@ fn s(path: &Path) -> &str {
     path.to_str().unwrap()
 }
 
-fn small_config(dir: &Path) -> String {
-    let path = dir.join("run.toml");
-    std::fs::write(
-        &path,
-        "[scenario.sensors]\ncount = [1, 2]\n[scenario.objects]\ncount = [1, 6]\n\
-         [scenario.episode]\nagent_steps = [10, 20]\n[training]\nt_max = 5\nenvs_per_actor = 2\n",
-    )
-    .unwrap();
-    path.to_str().unwrap().to_owned()
-}
-
 #[test]
 fn actors_train_over_mutual_tls_and_clients_without_a_certificate_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let pki = make_pki(dir.path());
-    let config = small_config(dir.path());
+    let config = small_run_config(dir.path());
     let learner = LearnerProcess::start(
         &dir.path().join("run"),
         &[

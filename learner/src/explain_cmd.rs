@@ -1,0 +1,88 @@
+//! `learner explain`: relation contributions of a learned policy (the paper's section 5, Fig. 4), as numbers.
+
+use std::io::Write;
+use std::ops::Range;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use vsn_common::ScenarioConfig;
+use vsn_common::explain::{StepExplanation, explain_episode};
+
+/// Options of `learner explain`.
+#[derive(Debug, Args)]
+pub struct ExplainArgs {
+    /// A checkpoint file, or a run dir (its newest valid checkpoint).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The episode seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Agent steps to explain, `FIRST..END` (END excluded), e.g. 10..20.
+    #[arg(long, default_value = "10..20", value_parser = parse_steps)]
+    pub steps: Range<u32>,
+    /// The sensor whose relations are explained.
+    #[arg(long, default_value_t = 0)]
+    pub sensor: usize,
+    /// Sample the actions instead of taking the most likely one.
+    #[arg(long)]
+    pub stochastic: bool,
+    /// Scenario config (TOML); the calibrated defaults otherwise.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Prints every relation's contribution as JSON (one object a step, in an array).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Parses `FIRST..END` with FIRST < END.
+fn parse_steps(text: &str) -> Result<Range<u32>, String> {
+    let (first, end) = text.split_once("..").ok_or_else(|| format!("{text:?} is not FIRST..END, e.g. 10..20"))?;
+    let first: u32 = first.trim().parse().map_err(|_| format!("{first:?} in {text:?} is not a step number"))?;
+    let end: u32 = end.trim().parse().map_err(|_| format!("{end:?} in {text:?} is not a step number"))?;
+    if first >= end {
+        return Err(format!("{text:?} holds no step: FIRST must be below END"));
+    }
+    Ok(first..end)
+}
+
+/// Runs `learner explain`.
+pub fn run(args: &ExplainArgs, out: &mut dyn Write) -> Result<()> {
+    let config = match &args.config {
+        Some(path) => ScenarioConfig::from_file(path)?,
+        None => ScenarioConfig::default(),
+    };
+    let weights = crate::eval_cmd::load_weights(&args.checkpoint)?;
+    let explained = explain_episode(&weights, &config, args.seed, args.steps.clone(), args.sensor, !args.stochastic)
+        .context("cannot explain the episode")?;
+    if explained.is_empty() {
+        bail!("episode {} ends before step {}", args.seed, args.steps.start);
+    }
+    if args.json {
+        serde_json::to_writer_pretty(&mut *out, &explained)?;
+        writeln!(out)?;
+    } else {
+        for step in &explained {
+            write_summary(step, out)?;
+        }
+    }
+    Ok(())
+}
+
+/// One line a step: the action, and the three relations that contribute most either way.
+fn write_summary(step: &StepExplanation, out: &mut dyn Write) -> Result<()> {
+    let mut ranked: Vec<_> = step.relations.iter().collect();
+    ranked.sort_by(|a, b| b.contribution.abs().total_cmp(&a.contribution.abs()));
+    let top: Vec<String> =
+        ranked.iter().take(3).map(|r| format!("{:?}→{:?} {:+.3e}", r.from, r.to, r.contribution)).collect();
+    writeln!(
+        out,
+        "step {:>3} sensor {} {:<5} {} relations; strongest: {}",
+        step.step,
+        step.sensor,
+        step.action,
+        step.relations.len(),
+        top.join(", ")
+    )?;
+    Ok(())
+}

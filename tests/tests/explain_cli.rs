@@ -1,0 +1,50 @@
+//! `learner explain` through the built binary, on a checkpoint a real learner wrote.
+
+use vsn_common::observe::relation_count;
+use vsn_tests::{LearnerProcess, run, stderr, stdout};
+
+#[test]
+fn explain_prints_each_relations_contribution_as_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut learner = LearnerProcess::start(dir.path(), &["--seed", "5"]);
+    assert!(learner.terminate(), "the learner writes its checkpoint at shutdown");
+    let run_dir = dir.path().to_str().unwrap();
+
+    let output = run("learner", &["explain", "--checkpoint", run_dir, "--seed", "4", "--steps", "2..5", "--json"]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let steps: Vec<serde_json::Value> = serde_json::from_str(&stdout(&output)).unwrap();
+    assert_eq!(steps.iter().map(|s| s["step"].as_u64().unwrap()).collect::<Vec<_>>(), vec![2, 3, 4]);
+    for step in &steps {
+        let probabilities: Vec<f64> =
+            step["action_probabilities"].as_array().unwrap().iter().map(|p| p.as_f64().unwrap()).collect();
+        assert_eq!(probabilities.len(), 5);
+        assert!((probabilities.iter().sum::<f64>() - 1.0).abs() < 1e-4, "{probabilities:?}");
+        let relations = step["relations"].as_array().unwrap();
+        let sensors = relations
+            .iter()
+            .filter(|r| r["from"]["kind"] == "sensor")
+            .map(|r| r["from"]["index"].as_u64().unwrap())
+            .max()
+            .unwrap() as usize
+            + 1;
+        let objects = relations.iter().filter(|r| r["to"]["kind"] == "object").count() / sensors;
+        assert_eq!(relations.len(), relation_count(sensors, objects), "one entry a relation row");
+        assert!(relations.iter().all(|r| r["contribution"].as_f64().unwrap().is_finite()));
+        assert!(relations.iter().any(|r| r["contribution"].as_f64().unwrap() != 0.0));
+    }
+
+    let text = run("learner", &["explain", "--checkpoint", run_dir, "--steps", "0..2"]);
+    assert!(text.status.success(), "{}", stderr(&text));
+    assert_eq!(stdout(&text).lines().filter(|l| l.starts_with("step")).count(), 2, "{}", stdout(&text));
+
+    for (steps, expected) in
+        [("5..5", "FIRST must be below END"), ("x..3", "not a step number"), ("7", "not FIRST..END")]
+    {
+        let refused = run("learner", &["explain", "--checkpoint", run_dir, "--steps", steps]);
+        assert!(!refused.status.success());
+        assert!(stderr(&refused).contains(expected), "{steps}: {}", stderr(&refused));
+    }
+    let refused = run("learner", &["explain", "--checkpoint", run_dir, "--sensor", "9"]);
+    assert!(!refused.status.success());
+    assert!(stderr(&refused).contains("sensor 9 asked for"), "{}", stderr(&refused));
+}
