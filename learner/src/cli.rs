@@ -31,6 +31,8 @@ pub enum Command {
     Eval(EvalArgs),
     /// Relation contributions of a learned policy at chosen steps of an episode (the paper's Fig. 4, as numbers).
     Explain(crate::explain_cmd::ExplainArgs),
+    /// Hyperparameter search: trials with random lr, entropy β and γ, trained, evaluated and ranked.
+    Sweep(crate::sweep_cmd::SweepArgs),
     /// Asks a learner's gRPC health service whether it serves; exits 0 when it does (for container probes).
     Health(crate::health_cmd::HealthArgs),
 }
@@ -57,6 +59,7 @@ pub fn main() -> ExitCode {
         Command::Serve(args) => crate::serve_cmd::run(&args),
         Command::Eval(args) => crate::eval_cmd::run(&args, &mut stdout),
         Command::Explain(args) => crate::explain_cmd::run(&args, &mut stdout),
+        Command::Sweep(args) => crate::sweep_cmd::run(&args, &mut stdout).map(|_| ()),
         Command::Health(args) => crate::health_cmd::run(&args, &mut stdout),
     };
     match result {

@@ -8,6 +8,7 @@
 //! - [`checkpoint`]: safetensors checkpoints, written atomically, resumed from the newest valid one.
 //! - [`explain_cmd`]: `learner explain`, relation contributions of a learned policy.
 //! - [`health_cmd`]: `learner health`, one gRPC health check for container probes.
+//! - [`sweep_cmd`]: `learner sweep`, the hyperparameter search of the paper's section 5.
 //! - [`train_cmd`]: `learner train`, a learner and actor processes on loopback, then the evaluation.
 
 pub mod checkpoint;
@@ -17,4 +18,5 @@ pub mod explain_cmd;
 pub mod health_cmd;
 pub mod serve_cmd;
 pub mod server;
+pub mod sweep_cmd;
 pub mod train_cmd;

@@ -115,7 +115,7 @@ impl TrainingOverrides {
 }
 
 /// The learner options `serve` and `train` share: the run config, staleness, checkpoints, codec, seed.
-#[derive(Debug, Args)]
+#[derive(Debug, Clone, Args)]
 pub struct LearnerArgs {
     /// Run config (TOML with [scenario] and [training]); otherwise the run dir's config.toml, else the defaults.
     #[arg(long)]
