@@ -13,6 +13,7 @@
 //!   and the learned policy for evaluation.
 //! - [`eval`]: runs policies on shared seeds in parallel; per-episode capture ratios, the summary table, traces.
 //! - [`explain`]: relation contributions (the paper's section 5): which relations drive the chosen action.
+//! - [`replay`]: real tracker output (MOTChallenge files) as the objects of an episode.
 //! - [`telemetry`]: logging (text or JSON) and the Prometheus metrics endpoint every binary offers.
 //!
 //! Architecture invariant: this crate knows nothing of gRPC, prost or any wire format (the metrics endpoint is
@@ -25,6 +26,7 @@ pub mod explain;
 pub mod model;
 pub mod observe;
 pub mod policy;
+pub mod replay;
 pub mod sim;
 pub mod telemetry;
 pub mod training;

@@ -279,10 +279,21 @@ pub struct TickReport {
     pub reward: u32,
 }
 
+/// The boxes of one replayed object, tick by tick from its entry: `boxes[k]` is its box at tick
+/// `entry_tick + k`, `None` where the tracker missed it (the object keeps its last box). It leaves after the
+/// last tick.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScriptedTrack {
+    /// Boxes from the entry tick on.
+    pub boxes: Vec<Option<Aabb>>,
+}
+
 /// One running episode.
 #[derive(Debug, Clone)]
 pub struct Episode {
     seed: u64,
+    /// Replayed objects move along these instead of by the dynamics; indexed by object id.
+    script: Option<std::sync::Arc<Vec<ScriptedTrack>>>,
     rng: Pcg64Mcg,
     sensors: Vec<Sensor>,
     objects: Vec<SceneObject>,
@@ -315,6 +326,19 @@ impl Episode {
         Self::with_rng(layout, seed, Pcg64Mcg::seed_from_u64(seed))
     }
 
+    /// An episode whose objects follow recorded tracks (real tracker output, say) instead of the dynamics: object
+    /// `i` of `layout` enters at its `entry_tick` and then takes the boxes of `tracks[i]`, one a tick.
+    ///
+    /// # Panics
+    /// If `tracks` and `layout.objects` differ in length, or a track is empty.
+    pub fn from_tracks(layout: EpisodeLayout, tracks: Vec<ScriptedTrack>, seed: u64) -> Self {
+        assert_eq!(tracks.len(), layout.objects.len(), "one track an object");
+        assert!(tracks.iter().all(|t| !t.boxes.is_empty()), "every track has a box");
+        let mut episode = Self::with_rng(layout, seed, Pcg64Mcg::seed_from_u64(seed));
+        episode.script = Some(std::sync::Arc::new(tracks));
+        episode
+    }
+
     fn with_rng(layout: EpisodeLayout, seed: u64, rng: Pcg64Mcg) -> Self {
         assert!(layout.ticks_per_step >= 1, "an agent step needs at least one tick");
         let objects: Vec<SceneObject> = layout
@@ -340,6 +364,7 @@ impl Episode {
         let mut episode = Self {
             sensor_rewards: vec![0; sensor_count],
             seed,
+            script: None,
             rng,
             sensors: layout.sensors,
             present: Vec::with_capacity(objects.len()),
@@ -466,6 +491,30 @@ impl Episode {
     }
 
     fn run_tick(&mut self) -> u32 {
+        if let Some(script) = self.script.clone() {
+            // A replayed tick moves the scene to the next recorded frame: tick t shows frame `first + t`.
+            self.tick += 1;
+            self.admit_arrivals();
+            let tick = self.tick;
+            let objects = &mut self.objects;
+            self.present.retain(|&id| {
+                let object = &mut objects[id as usize];
+                let track = &script[id as usize].boxes;
+                match track.get((tick - object.entry_tick) as usize) {
+                    Some(seen) => {
+                        if let Some(bbox) = seen {
+                            object.bbox = *bbox;
+                        }
+                        true
+                    }
+                    None => {
+                        object.phase = ObjectPhase::Left;
+                        false
+                    }
+                }
+            });
+            return self.capture_visible();
+        }
         self.admit_arrivals();
         for &id in &self.present {
             advance(&mut self.objects[id as usize], &self.dynamics, &mut self.rng);

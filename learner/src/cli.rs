@@ -33,6 +33,8 @@ pub enum Command {
     Explain(crate::explain_cmd::ExplainArgs),
     /// Hyperparameter search: trials with random lr, entropy β and γ, trained, evaluated and ranked.
     Sweep(crate::sweep_cmd::SweepArgs),
+    /// Real tracker output (MOTChallenge) as the scene: policies control simulated sensors over tracked objects.
+    Replay(crate::replay_cmd::ReplayArgs),
     /// Asks a learner's gRPC health service whether it serves; exits 0 when it does (for container probes).
     Health(crate::health_cmd::HealthArgs),
 }
@@ -60,6 +62,7 @@ pub fn main() -> ExitCode {
         Command::Eval(args) => crate::eval_cmd::run(&args, &mut stdout),
         Command::Explain(args) => crate::explain_cmd::run(&args, &mut stdout),
         Command::Sweep(args) => crate::sweep_cmd::run(&args, &mut stdout).map(|_| ()),
+        Command::Replay(args) => crate::replay_cmd::run(&args, &mut stdout).map(|_| ()),
         Command::Health(args) => crate::health_cmd::run(&args, &mut stdout),
     };
     match result {

@@ -8,6 +8,7 @@
 //! - [`checkpoint`]: safetensors checkpoints, written atomically, resumed from the newest valid one.
 //! - [`explain_cmd`]: `learner explain`, relation contributions of a learned policy.
 //! - [`health_cmd`]: `learner health`, one gRPC health check for container probes.
+//! - [`replay_cmd`]: `learner replay`, policies over real tracker output.
 //! - [`sweep_cmd`]: `learner sweep`, the hyperparameter search of the paper's section 5.
 //! - [`train_cmd`]: `learner train`, a learner and actor processes on loopback, then the evaluation.
 
@@ -16,6 +17,7 @@ pub mod cli;
 pub mod eval_cmd;
 pub mod explain_cmd;
 pub mod health_cmd;
+pub mod replay_cmd;
 pub mod serve_cmd;
 pub mod server;
 pub mod sweep_cmd;

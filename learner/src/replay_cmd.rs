@@ -1,0 +1,128 @@
+//! `learner replay`: real tracker output (MOTChallenge format) as the overview camera; policies control simulated
+//! sensors over the tracked objects (the paper's section 5, Fig. 5). The mapping is in `vsn_common::replay`.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, ValueEnum};
+use vsn_common::ScenarioConfig;
+use vsn_common::eval::{EpisodeOutcome, PolicySummary, format_table, policy_seed};
+use vsn_common::replay::{ReplaySettings, build_tracks, parse_mot};
+use vsn_common::sim::Action;
+
+use crate::eval_cmd::{load_weights, resolve_policies};
+
+/// Tracker file formats.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum TrackFormat {
+    /// MOTChallenge: `frame,id,x,y,w,h,conf,…`, pixels, frames from 1.
+    Mot,
+}
+
+/// Options of `learner replay`.
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// The tracker output file.
+    #[arg(long)]
+    pub tracks: PathBuf,
+    /// Its format.
+    #[arg(long, value_enum, default_value = "mot")]
+    pub format: TrackFormat,
+    /// Frame size in pixels, WIDTHxHEIGHT.
+    #[arg(long, default_value = "640x480", value_parser = parse_frame_size)]
+    pub frame_size: (f64, f64),
+    /// A checkpoint file or run dir, for the rl-* policies.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Policies, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "random,random-no-stay,lawn-mower,greedy")]
+    pub policy: Vec<String>,
+    /// Episodes per policy: the same tracks, with sensors drawn from seeds SEED, SEED+1, ….
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
+    pub episodes: u64,
+    /// First seed of the sensor draws.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Frames per agent step.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    pub ticks_per_step: u32,
+    /// Frames an id may go unseen before it counts as a new object when it comes back.
+    #[arg(long, default_value_t = 10)]
+    pub max_gap: u32,
+    /// Factor for the drawn view sizes and sensor speeds; by default the mean view side is twice the median
+    /// tracked box side.
+    #[arg(long)]
+    pub view_scale: Option<f64>,
+    /// Scenario config for the sensors (count, view sizes, speeds); the calibrated defaults otherwise.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Prints the figures as JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Parses `WIDTHxHEIGHT`.
+fn parse_frame_size(text: &str) -> Result<(f64, f64), String> {
+    let (w, h) = text.split_once(['x', 'X']).ok_or_else(|| format!("{text:?} is not WIDTHxHEIGHT, e.g. 640x480"))?;
+    let parse = |v: &str| v.trim().parse::<f64>().ok().filter(|v| *v > 0.0 && v.is_finite());
+    match (parse(w), parse(h)) {
+        (Some(w), Some(h)) => Ok((w, h)),
+        _ => Err(format!("{text:?}: width and height must be positive numbers")),
+    }
+}
+
+/// Runs `learner replay`; returns one summary a policy.
+pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>> {
+    let scenario = match &args.config {
+        Some(path) => ScenarioConfig::from_file(path)?,
+        None => ScenarioConfig::default(),
+    };
+    let text = std::fs::read_to_string(&args.tracks)
+        .with_context(|| format!("cannot read tracker output {}", args.tracks.display()))?;
+    let TrackFormat::Mot = args.format;
+    let detections = parse_mot(&text).with_context(|| format!("{}", args.tracks.display()))?;
+    let tracks = build_tracks(&detections, args.frame_size.0, args.frame_size.1, args.max_gap)?;
+    tracing::info!(
+        detections = detections.len(),
+        objects = tracks.tracks.len(),
+        frames = tracks.ticks,
+        view_scale = args.view_scale.unwrap_or_else(|| tracks.view_scale(&scenario)),
+        "tracks loaded"
+    );
+    let weights = args.checkpoint.as_deref().map(load_weights).transpose()?.map(Arc::new);
+    let policies = resolve_policies(&args.policy, weights)?;
+    if let Some(scale) = args.view_scale {
+        anyhow::ensure!(scale > 0.0 && scale.is_finite(), "--view-scale must be a positive number, got {scale}");
+    }
+    let settings = ReplaySettings { scenario, ticks_per_step: args.ticks_per_step, view_scale: args.view_scale };
+    let last = args.seed.checked_add(args.episodes - 1).context("--seed + --episodes overflows")?;
+    let mut summaries = Vec::new();
+    for named in &policies {
+        let outcomes: Vec<EpisodeOutcome> = (args.seed..=last)
+            .map(|seed| {
+                let mut episode = tracks.episode(&settings, seed);
+                let mut policy = (named.factory)();
+                policy.begin_episode(&episode, policy_seed(seed));
+                let mut actions = vec![Action::Stay; episode.sensors().len()];
+                while !episode.is_done() {
+                    policy.act(&episode, &mut actions);
+                    episode.step(&actions);
+                }
+                EpisodeOutcome { seed, captured: episode.captured(), appeared: episode.appeared() }
+            })
+            .collect();
+        summaries.push(PolicySummary::from_outcomes(&named.name, &outcomes));
+    }
+    if summaries.iter().all(|s| s.appeared == 0) {
+        bail!("no object appeared in the replay");
+    }
+    if args.json {
+        serde_json::to_writer_pretty(&mut *out, &summaries)?;
+        writeln!(out)?;
+    } else {
+        write!(out, "{}", format_table(&summaries))?;
+    }
+    Ok(summaries)
+}
