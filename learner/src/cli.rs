@@ -35,6 +35,8 @@ pub enum Command {
     Sweep(crate::sweep_cmd::SweepArgs),
     /// Real tracker output (MOTChallenge) as the scene: policies control simulated sensors over tracked objects.
     Replay(crate::replay_cmd::ReplayArgs),
+    /// Draws an episode as an animated GIF or PNG frames (the paper's Fig. 1).
+    Render(crate::render_cmd::RenderArgs),
     /// Asks a learner's gRPC health service whether it serves; exits 0 when it does (for container probes).
     Health(crate::health_cmd::HealthArgs),
 }
@@ -63,6 +65,7 @@ pub fn main() -> ExitCode {
         Command::Explain(args) => crate::explain_cmd::run(&args, &mut stdout),
         Command::Sweep(args) => crate::sweep_cmd::run(&args, &mut stdout).map(|_| ()),
         Command::Replay(args) => crate::replay_cmd::run(&args, &mut stdout).map(|_| ()),
+        Command::Render(args) => crate::render_cmd::run(&args, &mut stdout).map(|_| ()),
         Command::Health(args) => crate::health_cmd::run(&args, &mut stdout),
     };
     match result {

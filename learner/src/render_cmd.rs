@@ -1,0 +1,106 @@
+//! `learner render`: one episode as an animated GIF (the paper's Fig. 1) or as PNG frames.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{Result, bail};
+use clap::Args;
+use vsn_common::ScenarioConfig;
+use vsn_common::eval::policy_seed;
+use vsn_common::sim::{Action, Episode};
+
+use crate::draw::{Canvas, GifWriter};
+use crate::eval_cmd::{RL_DETERMINISTIC, load_weights, resolve_policies};
+
+/// Options of `learner render`.
+#[derive(Debug, Args)]
+pub struct RenderArgs {
+    /// The policy in control: a baseline, rl-deterministic or rl-stochastic (rl-deterministic with --checkpoint).
+    #[arg(long)]
+    pub policy: Option<String>,
+    /// A checkpoint file or run dir for the rl-* policies.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// The episode seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Write an animated GIF here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Write one PNG a frame into this directory (frame-0000.png, …).
+    #[arg(long)]
+    pub frames: Option<PathBuf>,
+    /// Stop after this many agent steps (the whole episode by default).
+    #[arg(long)]
+    pub max_steps: Option<u32>,
+    /// Side of the scene in pixels.
+    #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u32).range(64..=4096))]
+    pub size: u32,
+    /// Hundredths of a second a frame is shown.
+    #[arg(long, default_value_t = 10)]
+    pub delay_cs: u16,
+    /// Scenario config (TOML); the calibrated defaults otherwise.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+/// Runs `learner render`; returns the number of frames.
+pub fn run(args: &RenderArgs, out: &mut dyn Write) -> Result<usize> {
+    if args.out.is_none() && args.frames.is_none() {
+        bail!("give --out FILE.gif or --frames DIR (or both)");
+    }
+    let config = match &args.config {
+        Some(path) => ScenarioConfig::from_file(path)?,
+        None => ScenarioConfig::default(),
+    };
+    let name = match (&args.policy, &args.checkpoint) {
+        (Some(name), _) => name.clone(),
+        (None, Some(_)) => RL_DETERMINISTIC.to_owned(),
+        (None, None) => bail!("give --policy NAME or --checkpoint C"),
+    };
+    let weights = args.checkpoint.as_deref().map(load_weights).transpose()?.map(Arc::new);
+    let policy = resolve_policies(&[name.clone()], weights)?.remove(0);
+    let mut controller = (policy.factory)();
+    if let Some(dir) = &args.frames {
+        std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
+    }
+    let mut episode = Episode::new(&config, args.seed);
+    controller.begin_episode(&episode, policy_seed(args.seed));
+    let mut gif = match &args.out {
+        Some(path) => Some(GifWriter::create(path, Canvas::new(args.size).dimensions(), args.delay_cs)?),
+        None => None,
+    };
+    let mut actions = vec![Action::Stay; episode.sensors().len()];
+    let mut frames = 0usize;
+    loop {
+        let mut canvas = Canvas::new(args.size);
+        canvas.draw_scene(&episode);
+        let pct = if episode.appeared() > 0 {
+            100.0 * f64::from(episode.captured()) / f64::from(episode.appeared())
+        } else {
+            0.0
+        };
+        canvas.caption(&format!(
+            "{name}  seed {}  step {:>3}  captured {}/{} ({pct:.1}%)",
+            args.seed,
+            episode.agent_step(),
+            episode.captured(),
+            episode.appeared()
+        ));
+        if let Some(gif) = &mut gif {
+            gif.push(&canvas)?;
+        }
+        if let Some(dir) = &args.frames {
+            canvas.save_png(&dir.join(format!("frame-{frames:04}.png")))?;
+        }
+        frames += 1;
+        if episode.is_done() || args.max_steps.is_some_and(|m| episode.agent_step() >= m) {
+            break;
+        }
+        controller.act(&episode, &mut actions);
+        episode.step(&actions);
+    }
+    writeln!(out, "{frames} frames, {} of {} objects captured", episode.captured(), episode.appeared())?;
+    Ok(frames)
+}
