@@ -60,7 +60,7 @@ pub fn run(args: &RenderArgs, out: &mut dyn Write) -> Result<usize> {
         (None, None) => bail!("give --policy NAME or --checkpoint C"),
     };
     let weights = args.checkpoint.as_deref().map(load_weights).transpose()?.map(Arc::new);
-    let policy = resolve_policies(&[name.clone()], weights)?.remove(0);
+    let policy = resolve_policies(std::slice::from_ref(&name), weights)?.remove(0);
     let mut controller = (policy.factory)();
     if let Some(dir) = &args.frames {
         std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
