@@ -94,6 +94,10 @@ pub struct StepExplanation {
     pub action: String,
     /// Every relation of the sensor's segment, in row order.
     pub relations: Vec<RelationContribution>,
+    /// Every sensor's view, `[x0, y0, x1, y1]`, in sensor order.
+    pub sensor_views: Vec<[f64; 4]>,
+    /// Every visible (present, uncaptured) object's box, `[x0, y0, x1, y1]`.
+    pub object_boxes: Vec<[f64; 4]>,
 }
 
 /// What can stop an explanation.
@@ -167,6 +171,8 @@ pub fn explain_episode(
                 action_probabilities,
                 action: format!("{:?}", actions[sensor]).to_lowercase(),
                 relations,
+                sensor_views: episode.sensors().iter().map(|s| s.view.corners()).collect(),
+                object_boxes: episode.visible_objects().map(|o| o.bbox.corners()).collect(),
             });
         }
         episode.step(&actions);

@@ -8,6 +8,9 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use vsn_common::ScenarioConfig;
 use vsn_common::explain::{StepExplanation, explain_episode};
+use vsn_common::sim::Aabb;
+
+use crate::draw::{self, Canvas, GifWriter};
 
 /// Options of `learner explain`.
 #[derive(Debug, Args)]
@@ -33,6 +36,13 @@ pub struct ExplainArgs {
     /// Prints every relation's contribution as JSON (one object a step, in an array).
     #[arg(long)]
     pub json: bool,
+    /// Draws the steps as an animated GIF: relations as lines, green positive and red negative, width by
+    /// magnitude; the explained sensor cyan, the others blue; uncaptured objects black, captured ones hidden.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Side of the scene in pixels, for --out.
+    #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u32).range(64..=4096))]
+    pub size: u32,
 }
 
 /// Parses `FIRST..END` with FIRST < END.
@@ -58,6 +68,12 @@ pub fn run(args: &ExplainArgs, out: &mut dyn Write) -> Result<()> {
     if explained.is_empty() {
         bail!("episode {} ends before step {}", args.seed, args.steps.start);
     }
+    if let Some(path) = &args.out {
+        let mut gif = GifWriter::create(path, Canvas::new(args.size).dimensions(), 50)?;
+        for step in &explained {
+            gif.push(&draw_step(step, args.size))?;
+        }
+    }
     if args.json {
         serde_json::to_writer_pretty(&mut *out, &explained)?;
         writeln!(out)?;
@@ -67,6 +83,32 @@ pub fn run(args: &ExplainArgs, out: &mut dyn Write) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// One step as the paper's Fig. 4 draws it.
+fn draw_step(step: &StepExplanation, size: u32) -> Canvas {
+    let mut canvas = Canvas::new(size);
+    let corners = |c: &[f64; 4]| Aabb { x0: c[0], y0: c[1], x1: c[2], y1: c[3] };
+    for (index, view) in step.sensor_views.iter().enumerate() {
+        let colour = if index == step.sensor { draw::CYAN } else { draw::BLUE };
+        canvas.draw_box(&corners(view), None, Some(colour));
+    }
+    for object in &step.object_boxes {
+        canvas.draw_box(&corners(object), Some(draw::BLACK), None);
+    }
+    let largest = step.relations.iter().map(|r| r.contribution.abs()).fold(0.0f32, f32::max);
+    if largest > 0.0 {
+        for relation in &step.relations {
+            let share = relation.contribution.abs() / largest;
+            if share < 0.05 {
+                continue; // too faint to see; keeps the picture readable
+            }
+            let colour = if relation.contribution > 0.0 { draw::GREEN } else { draw::RED };
+            canvas.draw_line(relation.from_centre, relation.to_centre, colour, 1 + (share * 4.0).round() as u32);
+        }
+    }
+    canvas.caption(&format!("step {:>3}  sensor {}  action {}", step.step, step.sensor, step.action));
+    canvas
 }
 
 /// One line a step: the action, and the three relations that contribute most either way.

@@ -33,6 +33,26 @@ fn explain_prints_each_relations_contribution_as_json() {
         assert!(relations.iter().any(|r| r["contribution"].as_f64().unwrap() != 0.0));
     }
 
+    let gif_path = dir.path().join("explain.gif");
+    let drawn = run(
+        "learner",
+        &["explain", "--checkpoint", run_dir, "--steps", "3..7", "--size", "160", "--out", gif_path.to_str().unwrap()],
+    );
+    assert!(drawn.status.success(), "{}", stderr(&drawn));
+    let mut options = gif::DecodeOptions::new();
+    options.set_color_output(gif::ColorOutput::Indexed);
+    let mut decoder = options.read_info(std::fs::File::open(&gif_path).unwrap()).unwrap();
+    assert_eq!((decoder.width(), decoder.height()), (160, 176));
+    let mut frames = 0;
+    let mut colours = std::collections::BTreeSet::new();
+    while let Some(frame) = decoder.read_next_frame().unwrap() {
+        colours.extend(frame.buffer.iter().copied());
+        frames += 1;
+    }
+    assert_eq!(frames, 4, "one frame a step");
+    assert!(colours.contains(&3), "the explained sensor is drawn in cyan: {colours:?}");
+    assert!(colours.contains(&5) || colours.contains(&6), "relations are drawn green or red: {colours:?}");
+
     let text = run("learner", &["explain", "--checkpoint", run_dir, "--steps", "0..2"]);
     assert!(text.status.success(), "{}", stderr(&text));
     assert_eq!(stdout(&text).lines().filter(|l| l.starts_with("step")).count(), 2, "{}", stdout(&text));
