@@ -12,6 +12,7 @@ use vsn_common::eval::{EpisodeOutcome, PolicySummary, format_table, policy_seed}
 use vsn_common::replay::{ReplaySettings, build_tracks, parse_mot};
 use vsn_common::sim::Action;
 
+use crate::draw::{Canvas, GifWriter};
 use crate::eval_cmd::{load_weights, resolve_policies};
 
 /// Tracker file formats.
@@ -61,6 +62,9 @@ pub struct ReplayArgs {
     /// Prints the figures as JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Draws the first policy's first episode over the tracks as an animated GIF (one frame an agent step).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 /// Parses `WIDTHxHEIGHT`.
@@ -99,20 +103,41 @@ pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>>
     let settings = ReplaySettings { scenario, ticks_per_step: args.ticks_per_step, view_scale: args.view_scale };
     let last = args.seed.checked_add(args.episodes - 1).context("--seed + --episodes overflows")?;
     let mut summaries = Vec::new();
+    let mut overlay = match &args.out {
+        Some(path) => Some(GifWriter::create(path, Canvas::new(400).dimensions(), 8)?),
+        None => None,
+    };
     for named in &policies {
-        let outcomes: Vec<EpisodeOutcome> = (args.seed..=last)
-            .map(|seed| {
-                let mut episode = tracks.episode(&settings, seed);
-                let mut policy = (named.factory)();
-                policy.begin_episode(&episode, policy_seed(seed));
-                let mut actions = vec![Action::Stay; episode.sensors().len()];
-                while !episode.is_done() {
-                    policy.act(&episode, &mut actions);
-                    episode.step(&actions);
+        let mut outcomes = Vec::new();
+        for seed in args.seed..=last {
+            let mut episode = tracks.episode(&settings, seed);
+            let mut policy = (named.factory)();
+            policy.begin_episode(&episode, policy_seed(seed));
+            let mut actions = vec![Action::Stay; episode.sensors().len()];
+            let mut drawing = overlay.take();
+            loop {
+                if let Some(gif) = &mut drawing {
+                    let mut canvas = Canvas::new(400);
+                    canvas.draw_scene(&episode);
+                    canvas.caption(&format!(
+                        "{} on tracks  frame {:>4}  captured {}/{}",
+                        named.name,
+                        episode.tick() + 1,
+                        episode.captured(),
+                        episode.appeared()
+                    ));
+                    gif.push(&canvas)?;
                 }
-                EpisodeOutcome { seed, captured: episode.captured(), appeared: episode.appeared() }
-            })
-            .collect();
+                if episode.is_done() {
+                    break;
+                }
+                policy.act(&episode, &mut actions);
+                episode.step(&actions);
+            }
+            // Only the first episode is drawn; `overlay` stays empty after it.
+            drop(drawing);
+            outcomes.push(EpisodeOutcome { seed, captured: episode.captured(), appeared: episode.appeared() });
+        }
         summaries.push(PolicySummary::from_outcomes(&named.name, &outcomes));
     }
     if summaries.iter().all(|s| s.appeared == 0) {

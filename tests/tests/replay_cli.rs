@@ -60,6 +60,23 @@ fn replay_scores_every_policy_on_tracker_output_with_its_quirks() {
     assert_eq!(with_rl.len(), 2);
     assert_eq!(with_rl[0]["policy"], "rl-deterministic");
 
+    // The overlay: one frame an agent step of the first episode (61 frames, 1 a tick: the initial one and 60 steps).
+    let overlay = dir.path().join("overlay.gif");
+    let output = run(
+        "learner",
+        &["replay", "--tracks", path, "--episodes", "1", "--policy", "greedy", "--out", overlay.to_str().unwrap()],
+    );
+    assert!(output.status.success(), "{}", stderr(&output));
+    let mut options = gif::DecodeOptions::new();
+    options.set_color_output(gif::ColorOutput::Indexed);
+    let mut decoder = options.read_info(std::fs::File::open(&overlay).unwrap()).unwrap();
+    assert_eq!((decoder.width(), decoder.height()), (400, 416));
+    let mut frames = 0;
+    while decoder.read_next_frame().unwrap().is_some() {
+        frames += 1;
+    }
+    assert_eq!(frames, 61);
+
     let bad = dir.path().join("bad.txt");
     std::fs::write(&bad, "1,1,10,10,5,5\n\n2,1,ten,10,5,5\n").unwrap();
     let output = run("learner", &["replay", "--tracks", bad.to_str().unwrap()]);
