@@ -37,6 +37,8 @@ pub enum Command {
     Replay(crate::replay_cmd::ReplayArgs),
     /// Draws an episode as an animated GIF or PNG frames (the paper's Fig. 1).
     Render(crate::render_cmd::RenderArgs),
+    /// Training curves of run dirs as a PNG (the paper's Fig. 3).
+    Plot(crate::plot_cmd::PlotArgs),
     /// Asks a learner's gRPC health service whether it serves; exits 0 when it does (for container probes).
     Health(crate::health_cmd::HealthArgs),
 }
@@ -66,6 +68,7 @@ pub fn main() -> ExitCode {
         Command::Sweep(args) => crate::sweep_cmd::run(&args, &mut stdout).map(|_| ()),
         Command::Replay(args) => crate::replay_cmd::run(&args, &mut stdout).map(|_| ()),
         Command::Render(args) => crate::render_cmd::run(&args, &mut stdout).map(|_| ()),
+        Command::Plot(args) => crate::plot_cmd::run(&args, &mut stdout),
         Command::Health(args) => crate::health_cmd::run(&args, &mut stdout),
     };
     match result {

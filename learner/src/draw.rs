@@ -47,12 +47,14 @@ pub const HEADER: u32 = 16;
 /// An RGB picture: a caption strip on top of a square scene.
 pub struct Canvas {
     side: u32,
+    width: u32,
+    height: u32,
     pixels: Vec<Rgb888>,
 }
 
 impl OriginDimensions for Canvas {
     fn size(&self) -> Size {
-        Size::new(self.side, self.side + HEADER)
+        Size::new(self.width, self.height)
     }
 }
 
@@ -61,7 +63,7 @@ impl DrawTarget for Canvas {
     type Error = Infallible;
 
     fn draw_iter<I: IntoIterator<Item = Pixel<Rgb888>>>(&mut self, pixels: I) -> Result<(), Infallible> {
-        let (width, height) = (self.side as i32, (self.side + HEADER) as i32);
+        let (width, height) = (self.width as i32, self.height as i32);
         for Pixel(point, color) in pixels {
             if (0..width).contains(&point.x) && (0..height).contains(&point.y) {
                 self.pixels[(point.y * width + point.x) as usize] = color;
@@ -74,12 +76,29 @@ impl DrawTarget for Canvas {
 impl Canvas {
     /// A white canvas with a scene `side` pixels square.
     pub fn new(side: u32) -> Self {
-        Self { side, pixels: vec![WHITE; (side * (side + HEADER)) as usize] }
+        Self { side, width: side, height: side + HEADER, pixels: vec![WHITE; (side * (side + HEADER)) as usize] }
+    }
+
+    /// A white canvas of any size, for charts drawn in pixel coordinates.
+    pub fn blank(width: u32, height: u32) -> Self {
+        Self { side: width.min(height), width, height, pixels: vec![WHITE; (width * height) as usize] }
     }
 
     /// Width and height in pixels.
     pub fn dimensions(&self) -> (u32, u32) {
-        (self.side, self.side + HEADER)
+        (self.width, self.height)
+    }
+
+    /// A polyline through pixel points.
+    pub fn polyline(&mut self, points: &[Point], color: Rgb888, width: u32) {
+        for pair in points.windows(2) {
+            let _ = Line::new(pair[0], pair[1]).into_styled(PrimitiveStyle::with_stroke(color, width)).draw(self);
+        }
+    }
+
+    /// Text with its top-left corner at a pixel point.
+    pub fn text(&mut self, at: Point, text: &str, color: Rgb888) {
+        let _ = Text::with_baseline(text, at, MonoTextStyle::new(&FONT_6X10, color), Baseline::Top).draw(self);
     }
 
     /// A scene point ([-1, 1], y up) in pixels.
@@ -117,7 +136,7 @@ impl Canvas {
     pub fn caption(&mut self, text: &str) {
         let style = MonoTextStyle::new(&FONT_6X10, GREY);
         let _ = Text::with_baseline(text, Point::new(4, 3), style, Baseline::Top).draw(self);
-        let _ = Line::new(Point::new(0, HEADER as i32 - 1), Point::new(self.side as i32, HEADER as i32 - 1))
+        let _ = Line::new(Point::new(0, HEADER as i32 - 1), Point::new(self.width as i32, HEADER as i32 - 1))
             .into_styled(PrimitiveStyle::with_stroke(GREY, 1))
             .draw(self);
     }

@@ -9,6 +9,7 @@
 //! - [`checkpoint`]: safetensors checkpoints, written atomically, resumed from the newest valid one.
 //! - [`explain_cmd`]: `learner explain`, relation contributions of a learned policy.
 //! - [`health_cmd`]: `learner health`, one gRPC health check for container probes.
+//! - [`plot_cmd`]: `learner plot`, training curves of run dirs.
 //! - [`render_cmd`]: `learner render`, an episode as a GIF or PNG frames.
 //! - [`replay_cmd`]: `learner replay`, policies over real tracker output.
 //! - [`sweep_cmd`]: `learner sweep`, the hyperparameter search of the paper's section 5.
@@ -20,6 +21,7 @@ pub mod draw;
 pub mod eval_cmd;
 pub mod explain_cmd;
 pub mod health_cmd;
+pub mod plot_cmd;
 pub mod render_cmd;
 pub mod replay_cmd;
 pub mod serve_cmd;
