@@ -331,6 +331,21 @@ pub fn gradient_push(actor_id: &str, base_version: u64, gradient: Vec<u8>) -> vs
     }
 }
 
+/// An animated GIF's frames: (frame count, width, height, every palette index used).
+pub fn gif_summary(path: &Path) -> (usize, u16, u16, std::collections::BTreeSet<u8>) {
+    let mut options = gif::DecodeOptions::new();
+    options.set_color_output(gif::ColorOutput::Indexed);
+    let file = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut decoder = options.read_info(file).expect("a GIF");
+    let (width, height) = (decoder.width(), decoder.height());
+    let (mut frames, mut colours) = (0, std::collections::BTreeSet::new());
+    while let Some(frame) = decoder.read_next_frame().expect("a GIF frame") {
+        colours.extend(frame.buffer.iter().copied());
+        frames += 1;
+    }
+    (frames, width, height, colours)
+}
+
 /// CRC-32 of bytes, to compare parameter vectors compactly.
 pub fn hash(bytes: &[u8]) -> u32 {
     crc32fast::hash(bytes)

@@ -1,7 +1,7 @@
 //! `learner explain` through the built binary, on a checkpoint a real learner wrote.
 
 use vsn_common::observe::relation_count;
-use vsn_tests::{LearnerProcess, run, stderr, stdout};
+use vsn_tests::{LearnerProcess, gif_summary, run, stderr, stdout};
 
 #[test]
 fn explain_prints_each_relations_contribution_as_json() {
@@ -39,16 +39,8 @@ fn explain_prints_each_relations_contribution_as_json() {
         &["explain", "--checkpoint", run_dir, "--steps", "3..7", "--size", "160", "--out", gif_path.to_str().unwrap()],
     );
     assert!(drawn.status.success(), "{}", stderr(&drawn));
-    let mut options = gif::DecodeOptions::new();
-    options.set_color_output(gif::ColorOutput::Indexed);
-    let mut decoder = options.read_info(std::fs::File::open(&gif_path).unwrap()).unwrap();
-    assert_eq!((decoder.width(), decoder.height()), (160, 176));
-    let mut frames = 0;
-    let mut colours = std::collections::BTreeSet::new();
-    while let Some(frame) = decoder.read_next_frame().unwrap() {
-        colours.extend(frame.buffer.iter().copied());
-        frames += 1;
-    }
+    let (frames, width, height, colours) = gif_summary(&gif_path);
+    assert_eq!((width, height), (160, 176));
     assert_eq!(frames, 4, "one frame a step");
     assert!(colours.contains(&3), "the explained sensor is drawn in cyan: {colours:?}");
     assert!(colours.contains(&5) || colours.contains(&6), "relations are drawn green or red: {colours:?}");

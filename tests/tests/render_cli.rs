@@ -1,16 +1,9 @@
 //! `learner render` through the built binary: the GIF's frame count and size, and the PNG frames.
 
-use vsn_tests::{LearnerProcess, run, stderr, stdout};
+use vsn_tests::{LearnerProcess, gif_summary, run, stderr, stdout};
 
 fn gif_frames(path: &std::path::Path) -> (usize, u16, u16) {
-    let mut options = gif::DecodeOptions::new();
-    options.set_color_output(gif::ColorOutput::Indexed);
-    let mut decoder = options.read_info(std::fs::File::open(path).unwrap()).unwrap();
-    let (width, height) = (decoder.width(), decoder.height());
-    let mut frames = 0;
-    while decoder.read_next_frame().unwrap().is_some() {
-        frames += 1;
-    }
+    let (frames, width, height, _) = gif_summary(path);
     (frames, width, height)
 }
 

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use vsn_tests::{LearnerProcess, run, stderr, stdout};
+use vsn_tests::{LearnerProcess, gif_summary, run, stderr, stdout};
 
 fn replay_json(args: &[&str]) -> Vec<serde_json::Value> {
     let mut all = vec!["replay", "--json"];
@@ -67,15 +67,8 @@ fn replay_scores_every_policy_on_tracker_output_with_its_quirks() {
         &["replay", "--tracks", path, "--episodes", "1", "--policy", "greedy", "--out", overlay.to_str().unwrap()],
     );
     assert!(output.status.success(), "{}", stderr(&output));
-    let mut options = gif::DecodeOptions::new();
-    options.set_color_output(gif::ColorOutput::Indexed);
-    let mut decoder = options.read_info(std::fs::File::open(&overlay).unwrap()).unwrap();
-    assert_eq!((decoder.width(), decoder.height()), (400, 416));
-    let mut frames = 0;
-    while decoder.read_next_frame().unwrap().is_some() {
-        frames += 1;
-    }
-    assert_eq!(frames, 61);
+    let (frames, width, height, _) = gif_summary(&overlay);
+    assert_eq!((frames, width, height), (61, 400, 416));
 
     let bad = dir.path().join("bad.txt");
     std::fs::write(&bad, "1,1,10,10,5,5\n\n2,1,ten,10,5,5\n").unwrap();
