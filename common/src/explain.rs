@@ -42,18 +42,27 @@ pub fn kl_from_uniform(params: &[f32], batch: &RelationBatch, scale: &[f32]) -> 
 /// The contribution of every row of `batch` to its own segment's action distribution: d KL(uniform ‖ π) / d s_row
 /// at `s = 1`. Segments do not share rows, so one backward pass of the summed KL gives every row's own gradient.
 pub fn relation_contributions(params: &[f32], batch: &RelationBatch) -> Result<Vec<f32>, LayoutMismatch> {
-    if batch.rows() == 0 {
-        return Ok(Vec::new());
-    }
     let device = Device::flex().autodiff();
-    // Frozen: no parameter gradients, and dropout off (it is on for autodiff models otherwise).
-    let model = RelationalNet::new(&device).with_flat(params)?.freeze();
-    let input = RelationInput::from_batch(batch, &device);
-    let scale = Tensor::<1>::ones([batch.rows()], &device).require_grad();
+    Ok(contributions_with(&frozen_autodiff_model(params, &device)?, batch, &device))
+}
+
+/// The network on an autodiff device, frozen: no parameter gradients, and dropout off (it is on for autodiff
+/// models otherwise).
+fn frozen_autodiff_model(params: &[f32], device: &Device) -> Result<RelationalNet, LayoutMismatch> {
+    Ok(RelationalNet::new(device).with_flat(params)?.freeze())
+}
+
+/// [`relation_contributions`] with a model from [`frozen_autodiff_model`] on `device`.
+fn contributions_with(model: &RelationalNet, batch: &RelationBatch, device: &Device) -> Vec<f32> {
+    if batch.rows() == 0 {
+        return Vec::new();
+    }
+    let input = RelationInput::from_batch(batch, device);
+    let scale = Tensor::<1>::ones([batch.rows()], device).require_grad();
     let output = model.forward_scaled(&input, Some(scale.clone()));
     let gradients = kl_per_segment(output.logits).sum().backward();
     let gradient = scale.grad(&gradients).expect("the scale takes part in the KL");
-    Ok(gradient.try_into_vec_as::<f32>().expect("contributions read back"))
+    gradient.try_into_vec_as::<f32>().expect("contributions read back")
 }
 
 /// An entity of the scene: a sensor by index, or an object by id.
@@ -140,6 +149,8 @@ pub fn explain_episode(
     let mut actions = vec![Action::Stay; count];
     let device = Device::flex();
     let model = RelationalNet::new(&device).with_flat(params)?;
+    let autodiff = Device::flex().autodiff();
+    let differentiable = frozen_autodiff_model(params, &autodiff)?;
     let mut explained = Vec::new();
     while !episode.is_done() && episode.agent_step() < steps.end {
         policy.act(&episode, &mut actions);
@@ -147,7 +158,7 @@ pub fn explain_episode(
         if steps.contains(&step) {
             batch.clear();
             batch.push_environment(&episode, &history, [sensor]);
-            let contributions = relation_contributions(params, &batch)?;
+            let contributions = contributions_with(&differentiable, &batch, &autodiff);
             let centres: Vec<(EntityRef, (f64, f64))> = (0..count)
                 .map(|i| (EntityRef::Sensor(i), episode.sensors()[i].view.centre()))
                 .chain(episode.visible_objects().map(|o| (EntityRef::Object(o.id), o.bbox.centre())))

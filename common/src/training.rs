@@ -321,11 +321,16 @@ pub fn global_norm(values: &[f32]) -> f64 {
 /// Scales `gradient` in place so that its global norm is at most `max_norm` (0 disables); returns the norm before.
 pub fn clip_global_norm(gradient: &mut [f32], max_norm: f64) -> f64 {
     let norm = global_norm(gradient);
+    clip_to_norm(gradient, norm, max_norm);
+    norm
+}
+
+/// [`clip_global_norm`] for a gradient whose global norm `norm` is already known.
+pub fn clip_to_norm(gradient: &mut [f32], norm: f64, max_norm: f64) {
     if max_norm > 0.0 && norm > max_norm {
         let scale = (max_norm / norm) as f32;
         gradient.iter_mut().for_each(|g| *g *= scale);
     }
-    norm
 }
 
 #[cfg(test)]

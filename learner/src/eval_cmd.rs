@@ -123,12 +123,28 @@ pub fn evaluate_on_pool(
     Ok(summaries)
 }
 
-/// Runs `learner eval`, writing the table or JSON to `out`.
-pub fn run(args: &EvalArgs, out: &mut dyn Write) -> Result<()> {
-    let config = match &args.config {
+/// The scenario of `--config`, or the calibrated defaults without one.
+pub fn scenario_or_default(path: Option<&Path>) -> Result<ScenarioConfig> {
+    Ok(match path {
         Some(path) => ScenarioConfig::from_file(path)?,
         None => ScenarioConfig::default(),
-    };
+    })
+}
+
+/// Writes policy summaries as pretty JSON or as the Table 1 layout.
+pub fn write_summaries(out: &mut dyn Write, summaries: &[PolicySummary], json: bool) -> Result<()> {
+    if json {
+        serde_json::to_writer_pretty(&mut *out, summaries)?;
+        writeln!(out)?;
+    } else {
+        write!(out, "{}", format_table(summaries))?;
+    }
+    Ok(())
+}
+
+/// Runs `learner eval`, writing the table or JSON to `out`.
+pub fn run(args: &EvalArgs, out: &mut dyn Write) -> Result<()> {
+    let config = scenario_or_default(args.config.as_deref())?;
     let weights = match &args.checkpoint {
         Some(path) => Some(Arc::new(load_weights(path)?)),
         None => None,
@@ -138,11 +154,5 @@ pub fn run(args: &EvalArgs, out: &mut dyn Write) -> Result<()> {
     let seeds: Vec<u64> = (args.seed..=last).collect();
     let summaries = evaluate_on_pool(&config, &policies, &seeds, args.threads, args.trace.as_deref())?;
 
-    if args.json {
-        serde_json::to_writer_pretty(&mut *out, &summaries)?;
-        writeln!(out)?;
-    } else {
-        write!(out, "{}", format_table(&summaries))?;
-    }
-    Ok(())
+    write_summaries(out, &summaries, args.json)
 }

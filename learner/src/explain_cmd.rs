@@ -6,7 +6,6 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use vsn_common::ScenarioConfig;
 use vsn_common::explain::{StepExplanation, explain_episode};
 use vsn_common::sim::Aabb;
 
@@ -58,10 +57,7 @@ fn parse_steps(text: &str) -> Result<Range<u32>, String> {
 
 /// Runs `learner explain`.
 pub fn run(args: &ExplainArgs, out: &mut dyn Write) -> Result<()> {
-    let config = match &args.config {
-        Some(path) => ScenarioConfig::from_file(path)?,
-        None => ScenarioConfig::default(),
-    };
+    let config = crate::eval_cmd::scenario_or_default(args.config.as_deref())?;
     let weights = crate::eval_cmd::load_weights(&args.checkpoint)?;
     let explained = explain_episode(&weights, &config, args.seed, args.steps.clone(), args.sensor, !args.stochastic)
         .context("cannot explain the episode")?;

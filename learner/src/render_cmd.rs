@@ -6,7 +6,6 @@ use std::sync::Arc;
 
 use anyhow::{Result, bail};
 use clap::Args;
-use vsn_common::ScenarioConfig;
 use vsn_common::eval::policy_seed;
 use vsn_common::sim::{Action, Episode};
 
@@ -50,10 +49,7 @@ pub fn run(args: &RenderArgs, out: &mut dyn Write) -> Result<usize> {
     if args.out.is_none() && args.frames.is_none() {
         bail!("give --out FILE.gif or --frames DIR (or both)");
     }
-    let config = match &args.config {
-        Some(path) => ScenarioConfig::from_file(path)?,
-        None => ScenarioConfig::default(),
-    };
+    let config = crate::eval_cmd::scenario_or_default(args.config.as_deref())?;
     let name = match (&args.policy, &args.checkpoint) {
         (Some(name), _) => name.clone(),
         (None, Some(_)) => RL_DETERMINISTIC.to_owned(),

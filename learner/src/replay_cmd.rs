@@ -7,8 +7,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
-use vsn_common::ScenarioConfig;
-use vsn_common::eval::{EpisodeOutcome, PolicySummary, format_table, policy_seed};
+use vsn_common::eval::{EpisodeOutcome, PolicySummary, policy_seed};
 use vsn_common::replay::{ReplaySettings, build_tracks, parse_mot};
 use vsn_common::sim::Action;
 
@@ -79,10 +78,7 @@ fn parse_frame_size(text: &str) -> Result<(f64, f64), String> {
 
 /// Runs `learner replay`; returns one summary a policy.
 pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>> {
-    let scenario = match &args.config {
-        Some(path) => ScenarioConfig::from_file(path)?,
-        None => ScenarioConfig::default(),
-    };
+    let scenario = crate::eval_cmd::scenario_or_default(args.config.as_deref())?;
     let text = std::fs::read_to_string(&args.tracks)
         .with_context(|| format!("cannot read tracker output {}", args.tracks.display()))?;
     let TrackFormat::Mot = args.format;
@@ -143,11 +139,6 @@ pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>>
     if summaries.iter().all(|s| s.appeared == 0) {
         bail!("no object appeared in the replay");
     }
-    if args.json {
-        serde_json::to_writer_pretty(&mut *out, &summaries)?;
-        writeln!(out)?;
-    } else {
-        write!(out, "{}", format_table(&summaries))?;
-    }
+    crate::eval_cmd::write_summaries(out, &summaries, args.json)?;
     Ok(summaries)
 }

@@ -23,7 +23,7 @@ use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
 use tonic::{Request, Response, Status};
 use vsn_common::a3c::RolloutStats;
 use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT, RelationalNet};
-use vsn_common::training::{OptimizerState, RunConfig, clip_global_norm};
+use vsn_common::training::{OptimizerState, RunConfig, clip_to_norm, global_norm};
 use vsn_proto::MAX_MESSAGE_BYTES;
 use vsn_proto::codec;
 use vsn_proto::v1::learner_server::{Learner, LearnerServer};
@@ -232,6 +232,8 @@ enum ApplyMessage {
 struct ApplyRequest {
     actor_id: String,
     gradient: Vec<f32>,
+    /// Its global norm, taken once by the handler for the norm limit.
+    norm: f64,
     base_version: u64,
     stats: RolloutStats,
     reply: oneshot::Sender<PushReply>,
@@ -296,7 +298,7 @@ impl Learner for Service {
                 return Err(Status::invalid_argument(format!("gradient refused: {error}")));
             }
         };
-        let norm = vsn_common::training::global_norm(&gradient);
+        let norm = global_norm(&gradient);
         if self.limits.max_gradient_norm > 0.0 && norm > self.limits.max_gradient_norm {
             self.counters.reject("norm");
             return Err(Status::out_of_range(format!(
@@ -334,6 +336,7 @@ impl Learner for Service {
             .send(ApplyMessage::Gradient(ApplyRequest {
                 actor_id: push.actor_id,
                 gradient,
+                norm,
                 base_version: push.base_version,
                 stats,
                 reply,
@@ -480,7 +483,8 @@ fn apply_loop(
             let _ = request.reply.send(PushReply { applied: false, version: state.version });
             continue;
         }
-        let norm = clip_global_norm(&mut request.gradient, training.max_grad_norm);
+        let norm = request.norm;
+        clip_to_norm(&mut request.gradient, norm, training.max_grad_norm);
         let lr = training.lr_at(state.updates);
         state.optimizer.apply(&training, lr, &mut state.params, &request.gradient);
         state.version += 1;
@@ -592,17 +596,17 @@ pub const LEARNER_SERVICE: &str = "vsn.v1.Learner";
 /// for probes.
 #[derive(Clone)]
 struct TokenCheck {
-    token: Option<Arc<str>>,
+    /// `Bearer TOKEN`, the whole expected header value.
+    expected: Option<Arc<[u8]>>,
     counters: Arc<Counters>,
 }
 
 impl tonic::service::Interceptor for TokenCheck {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
-        let Some(token) = &self.token else { return Ok(request) };
+        let Some(expected) = &self.expected else { return Ok(request) };
         let given = request.metadata().get("authorization").map(|v| v.as_bytes()).unwrap_or_default();
-        let expected = format!("Bearer {token}");
         // Constant time, so that the time of a refusal tells nothing of how much of the token was right.
-        if bool::from(given.ct_eq(expected.as_bytes())) {
+        if bool::from(given.ct_eq(expected)) {
             Ok(request)
         } else {
             self.counters.reject("token");
@@ -689,11 +693,11 @@ impl Prepared {
     pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()> + Send) -> Result<Checkpoint> {
         let Prepared { service, token, tls, apply_thread, apply_stop, shutdown_tx, metrics_path, counters } = self;
         let metrics = tokio::spawn(write_metrics(metrics_path, counters.clone(), shutdown_tx.subscribe()));
+        let expected = token.map(|t| Arc::from(format!("Bearer {t}").into_bytes()));
         let server = LearnerServer::new(service)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
-        let server =
-            InterceptedService::new(server, TokenCheck { token: token.map(Arc::from), counters: counters.clone() });
+        let server = InterceptedService::new(server, TokenCheck { expected, counters: counters.clone() });
         let (health, health_service) = tonic_health::server::health_reporter();
         health.set_service_status(LEARNER_SERVICE, ServingStatus::Serving).await;
         let stop_streams = shutdown_tx.clone();

@@ -12,7 +12,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use tokio::process::{Child, Command};
-use vsn_common::eval::{PolicySummary, format_table};
+use vsn_common::eval::PolicySummary;
 
 use crate::eval_cmd::{RL_DETERMINISTIC, RL_STOCHASTIC, evaluate_on_pool, resolve_policies};
 use crate::serve_cmd::{CodecArg, LearnerArgs};
@@ -223,11 +223,6 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
     let eval_path = args.run_dir.join("eval.json");
     std::fs::write(&eval_path, serde_json::to_string_pretty(&summaries)?)
         .with_context(|| format!("cannot write {}", eval_path.display()))?;
-    if args.json {
-        serde_json::to_writer_pretty(&mut *out, &summaries)?;
-        writeln!(out)?;
-    } else {
-        write!(out, "{}", format_table(&summaries))?;
-    }
+    crate::eval_cmd::write_summaries(out, &summaries, args.json)?;
     Ok(summaries)
 }
