@@ -1,11 +1,14 @@
 //! The A3C worker of the paper's section 4.2: several environments, every sensor controlled by the same policy,
 //! and one main agent per environment whose transitions are trained on.
 //!
-//! One call of [`A3cWorker::rollout`] runs `t_max` agent steps in every environment, with one batched inference
-//! pass per step over all sensors of all environments. Then it re-runs the stored relation rows of the trained
-//! transitions through the autodiff model in one batch and returns the flat gradient of
-//! `−log π(a|s)·A − β·H(π) + c_v·(R − V)²`, averaged over the transitions, where `R` is the n-step return
-//! bootstrapped from `V` at the end of the rollout (never past the end of an episode) and `A = R − V`.
+//! One call of [`A3cWorker::rollout`] runs `t_max` agent steps in every environment, with two batched inference
+//! passes per step: one over the trained segments (the main agents'), whose g activations are kept, and one over
+//! the other sensors. Then it returns the flat gradient of `−log π(a|s)·A − β·H(π) + c_v·(R − V)²`, averaged over
+//! the transitions, where `R` is the n-step return bootstrapped from `V` at the end of the rollout (never past the
+//! end of an episode) and `A = R − V`. f and the heads are differentiated by burn's autodiff from the kept segment
+//! sums; g's gradient is taken from the kept activations by [`crate::kernel::backward`], so g runs once per row
+//! and step and never a second time for the update (one row pass in eight saved at five sensors), and no update
+//! materialises all of a rollout's rows at once. g itself runs as [`crate::kernel`]'s fused layers.
 //!
 //! The main agent, drawn per episode and fixed for it, is credited with the team reward (all captures). With
 //! `train_all_sensors` every sensor's transitions are trained on instead, an option beyond the paper.
@@ -17,7 +20,8 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
 use crate::config::ScenarioConfig;
-use crate::model::{RELATION_FEATURES, RelationInput, RelationalNet};
+use crate::kernel::{self, BackwardScratch, RelationActivations, RelationWeights};
+use crate::model::{RELATION_FEATURES, RELATION_PARAMETER_COUNT, RelationalNet};
 use crate::observe::{ObservationHistory, RelationBatch};
 use crate::policy::Policy;
 use crate::sim::{Action, Episode};
@@ -62,11 +66,46 @@ struct EnvSlot {
     main: usize,
 }
 
+/// What one agent step kept of its trained segments for the update. Kept in a pool: its buffers only grow.
+#[derive(Clone, Default)]
+struct TrainedStep {
+    /// The trained rows, 60 values each, and the segment of each.
+    features: Vec<f32>,
+    row_segments: Vec<u32>,
+    /// g's activations of those rows.
+    activations: RelationActivations,
+    /// The trained segments' relation sums, `[segments × 256]`, one segment per transition of the step in order.
+    summed: Vec<f32>,
+    segments: usize,
+}
+
+/// g over a batch with the fused kernels, and each segment's sum of relations into `summed`.
+fn relation_sums(
+    weights: &RelationWeights,
+    features: &[f32],
+    row_segments: &[u32],
+    segments: usize,
+    activations: &mut RelationActivations,
+    summed: &mut Vec<f32>,
+) {
+    kernel::forward(weights, features, activations);
+    summed.clear();
+    summed.resize(segments * RELATION_FEATURES, 0.0);
+    kernel::add_segment_sums(activations, row_segments, summed);
+}
+
+/// f and the heads of the inference model on segment sums: 5 action probabilities a segment, and the values.
+fn heads(model: &RelationalNet, summed: &[f32], segments: usize, device: &Device) -> (Vec<f32>, Vec<f32>) {
+    let summed = Tensor::<2>::from_data(TensorData::new(summed.to_vec(), [segments, RELATION_FEATURES]), device);
+    let (logits, values) = model.heads(summed);
+    let probabilities = softmax(logits, 1).try_into_vec_as::<f32>().expect("probabilities read back");
+    (probabilities, values.try_into_vec_as::<f32>().expect("values read back"))
+}
+
 /// Stored transitions of one rollout, step-major.
 #[derive(Default)]
 struct Rollout {
-    features: Vec<f32>,
-    row_segments: Vec<u32>,
+    steps: Vec<TrainedStep>,
     actions: Vec<i32>,
     rewards: Vec<f32>,
     dones: Vec<bool>,
@@ -76,8 +115,7 @@ struct Rollout {
 
 impl Rollout {
     fn clear(&mut self) {
-        self.features.clear();
-        self.row_segments.clear();
+        self.steps.clear();
         self.actions.clear();
         self.rewards.clear();
         self.dones.clear();
@@ -111,10 +149,17 @@ fn choose(probabilities: &[f32], deterministic: bool, rng: &mut Pcg64Mcg) -> usi
     probabilities.len() - 1
 }
 
-/// Runs the inference model over a batch and returns the action probabilities, 5 per segment.
-fn action_probabilities(model: &RelationalNet, batch: &RelationBatch, device: &Device) -> Vec<f32> {
-    let output = model.forward(&RelationInput::from_batch(batch, device));
-    softmax(output.logits, 1).try_into_vec_as::<f32>().expect("probabilities read back")
+/// The action probabilities of every segment of a batch, 5 a segment; `scratch` holds g's activations.
+fn action_probabilities(
+    model: &RelationalNet,
+    weights: &RelationWeights,
+    batch: &RelationBatch,
+    scratch: &mut (RelationActivations, Vec<f32>),
+    device: &Device,
+) -> Vec<f32> {
+    let (activations, summed) = scratch;
+    relation_sums(weights, batch.features(), batch.row_segments(), batch.segments(), activations, summed);
+    heads(model, summed, batch.segments(), device).0
 }
 
 /// Several environments, a local copy of the network, and the A3C loss.
@@ -124,11 +169,22 @@ pub struct A3cWorker {
     device: Device,
     inference_device: Device,
     model: RelationalNet,
+    /// The same weights without autodiff, for f and the heads when acting.
     inference: RelationalNet,
+    /// g's weights for the fused kernels.
+    weights: RelationWeights,
     envs: Vec<EnvSlot>,
     max_sensors: usize,
     rng: Pcg64Mcg,
+    /// The trained segments of a step (the main agents', or all with `train_all_sensors`).
     batch: RelationBatch,
+    /// The segments of a step that only act.
+    acting: RelationBatch,
+    /// g's activations and segment sums of passes that keep nothing.
+    acting_scratch: (RelationActivations, Vec<f32>),
+    /// Steps' buffers from earlier rollouts, reused.
+    step_pool: Vec<TrainedStep>,
+    backward_scratch: BackwardScratch,
     rollout: Rollout,
     actions: Vec<Action>,
     pending: RolloutStats,
@@ -143,6 +199,7 @@ impl A3cWorker {
         let inference_device = Device::flex();
         let model = RelationalNet::new(&device);
         let inference = model.valid();
+        let weights = RelationWeights::from_flat(&model.to_flat());
         let mut rng = Pcg64Mcg::seed_from_u64(seed);
         let envs = (0..training.envs_per_actor).map(|_| Self::fresh_env(&scenario, &mut rng)).collect();
         let max_sensors = scenario.sensors.count.max as usize;
@@ -153,10 +210,15 @@ impl A3cWorker {
             inference_device,
             model,
             inference,
+            weights,
             envs,
             max_sensors,
             rng,
             batch: RelationBatch::new(),
+            acting: RelationBatch::new(),
+            acting_scratch: Default::default(),
+            step_pool: Vec::new(),
+            backward_scratch: BackwardScratch::default(),
             rollout: Rollout::default(),
             actions: Vec::new(),
             pending: RolloutStats::default(),
@@ -176,6 +238,7 @@ impl A3cWorker {
         let model = std::mem::replace(&mut self.model, RelationalNet::new(&self.device));
         self.model = model.with_flat(flat)?;
         self.inference = self.model.valid();
+        self.weights = RelationWeights::from_flat(flat);
         Ok(())
     }
 
@@ -187,37 +250,73 @@ impl A3cWorker {
     /// Runs `t_max` steps in every environment and returns the gradient of the A3C loss on the trained
     /// transitions.
     pub fn rollout(&mut self) -> RolloutGradient {
-        self.rollout.clear();
         let mut stats = std::mem::take(&mut self.pending);
-        let mut first_segments = Vec::with_capacity(self.envs.len());
+        self.act(&mut stats);
+        let returns = self.returns();
+        let gradient = self.gradient(&returns, &mut stats);
+        RolloutGradient { gradient, stats }
+    }
+
+    /// The acting part of a rollout: `t_max` steps in every environment, transitions stored.
+    fn act(&mut self, stats: &mut RolloutStats) {
+        self.step_pool.append(&mut self.rollout.steps);
+        self.rollout.clear();
+        let all = self.training.train_all_sensors;
+        // Per environment: its first trained segment and its first acting-only segment.
+        let mut firsts = Vec::with_capacity(self.envs.len());
         for _ in 0..self.training.t_max {
             self.batch.clear();
-            first_segments.clear();
+            self.acting.clear();
+            firsts.clear();
             for env in &self.envs {
                 let sensors = env.episode.sensors().len();
-                first_segments.push(self.batch.push_environment(&env.episode, &env.history, 0..sensors));
+                let (episode, history) = (&env.episode, &env.history);
+                firsts.push(if all {
+                    (self.batch.push_environment(episode, history, 0..sensors), 0)
+                } else {
+                    let main = env.main;
+                    (
+                        self.batch.push_environment(episode, history, [main]),
+                        self.acting.push_environment(episode, history, (0..sensors).filter(|&s| s != main)),
+                    )
+                });
             }
-            let probabilities = action_probabilities(&self.inference, &self.batch, &self.inference_device);
+            let mut step = self.step_pool.pop().unwrap_or_default();
+            step.features.clear();
+            step.features.extend_from_slice(self.batch.features());
+            step.row_segments.clear();
+            step.row_segments.extend_from_slice(self.batch.row_segments());
+            step.segments = self.batch.segments();
+            let TrainedStep { features, row_segments, activations, summed, segments } = &mut step;
+            relation_sums(&self.weights, features, row_segments, *segments, activations, summed);
+            let trained_probabilities = heads(&self.inference, summed, *segments, &self.inference_device).0;
+            self.rollout.steps.push(step);
+            let acting_probabilities = if self.acting.segments() == 0 {
+                Vec::new()
+            } else {
+                let device = &self.inference_device;
+                action_probabilities(&self.inference, &self.weights, &self.acting, &mut self.acting_scratch, device)
+            };
             for (e, env) in self.envs.iter_mut().enumerate() {
-                let first = first_segments[e];
+                let (trained_first, acting_first) = firsts[e];
                 let sensors = env.episode.sensors().len();
                 self.actions.clear();
                 for s in 0..sensors {
-                    let p = &probabilities[(first + s) * Action::COUNT..(first + s + 1) * Action::COUNT];
+                    let (probabilities, segment) = if all {
+                        (&trained_probabilities, trained_first + s)
+                    } else if s == env.main {
+                        (&trained_probabilities, trained_first)
+                    } else {
+                        (&acting_probabilities, acting_first + s - usize::from(s > env.main))
+                    };
+                    let p = &probabilities[segment * Action::COUNT..(segment + 1) * Action::COUNT];
                     let index = choose(p, false, &mut self.rng);
                     self.actions.push(Action::from_index(index).expect("5 actions"));
                 }
                 let trained: &mut dyn Iterator<Item = usize> =
-                    if self.training.train_all_sensors { &mut (0..sensors) } else { &mut std::iter::once(env.main) };
+                    if all { &mut (0..sensors) } else { &mut std::iter::once(env.main) };
                 let step_start = self.rollout.len();
                 for s in trained {
-                    let transition = u32::try_from(self.rollout.len()).expect("fewer than 2^32 transitions");
-                    let rows = self.batch.segment_rows(first + s);
-                    self.rollout.features.extend_from_slice(
-                        &self.batch.features()
-                            [rows.start * crate::observe::RELATION_DIM..rows.end * crate::observe::RELATION_DIM],
-                    );
-                    self.rollout.row_segments.extend(std::iter::repeat_n(transition, rows.len()));
                     self.rollout.actions.push(self.actions[s].index() as i32);
                     self.rollout.keys.push(e * self.max_sensors + s);
                 }
@@ -242,9 +341,6 @@ impl A3cWorker {
             }
             stats.agent_steps += self.envs.len() as u64;
         }
-        let returns = self.returns();
-        let gradient = self.gradient(&returns, &mut stats);
-        RolloutGradient { gradient, stats }
     }
 
     /// n-step returns of every stored transition, bootstrapped from the value of each trajectory's current state.
@@ -268,8 +364,10 @@ impl A3cWorker {
         for env in &self.envs {
             firsts.push(self.batch.push_environment(&env.episode, &env.history, 0..env.episode.sensors().len()));
         }
-        let output = self.inference.forward(&RelationInput::from_batch(&self.batch, &self.inference_device));
-        let values = output.values.try_into_vec_as::<f32>().expect("values read back");
+        let (activations, summed) = &mut self.acting_scratch;
+        let batch = &self.batch;
+        relation_sums(&self.weights, batch.features(), batch.row_segments(), batch.segments(), activations, summed);
+        let values = heads(&self.inference, summed, batch.segments(), &self.inference_device).1;
         let mut running = vec![0.0f32; self.envs.len() * self.max_sensors];
         for (e, env) in self.envs.iter().enumerate() {
             for s in 0..env.episode.sensors().len() {
@@ -279,36 +377,70 @@ impl A3cWorker {
         running
     }
 
-    fn gradient(&mut self, returns: &[f32], stats: &mut RolloutStats) -> Vec<f32> {
+    /// The A3C loss of the stored transitions from their action logits and values, `[n, 5]` and `[n]`: the loss,
+    /// the mean entropy and the mean squared value error.
+    fn loss(&self, logits: Tensor<2>, values: Tensor<1>, returns: &[f32]) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
         let n = self.rollout.len();
-        let input = RelationInput::new(&self.rollout.features, &self.rollout.row_segments, n, &self.device);
-        let output = self.model.forward(&input);
-        let log_probs = log_softmax(output.logits, 1);
+        let log_probs = log_softmax(logits, 1);
         let probs = log_probs.clone().exp();
         let actions = Tensor::<1, Int>::from_data(TensorData::new(self.rollout.actions.clone(), [n]), &self.device);
         let chosen = log_probs.clone().gather(1, actions.unsqueeze_dim::<2>(1)).squeeze_dim::<1>(1);
         let entropy = (probs * log_probs).sum_dim(1).squeeze_dim::<1>(1).neg();
         let returns = Tensor::<1>::from_data(TensorData::new(returns.to_vec(), [n]), &self.device);
-        let advantage = (returns.clone() - output.values.clone()).detach();
-        let value_error = (returns - output.values).powf_scalar(2.0).mean();
+        let advantage = (returns.clone() - values.clone()).detach();
+        let value_error = (returns - values).powf_scalar(2.0).mean();
         let policy_loss = (chosen * advantage).mean().neg();
         let entropy_mean = entropy.mean();
         let loss = policy_loss - entropy_mean.clone().mul_scalar(self.training.entropy_beta)
             + value_error.clone().mul_scalar(self.training.value_coef);
+        (loss, entropy_mean, value_error)
+    }
+
+    fn gradient(&mut self, returns: &[f32], stats: &mut RolloutStats) -> Vec<f32> {
+        let n = self.rollout.len();
+        let steps = &self.rollout.steps;
+        let mut summed = Vec::with_capacity(n * RELATION_FEATURES);
+        for step in steps {
+            summed.extend_from_slice(&step.summed);
+        }
+        // The segment sums are where autodiff starts: burn differentiates f and the heads, the kernel g.
+        let summed_leaf = Tensor::<2>::from_data(TensorData::new(summed.clone(), [n, RELATION_FEATURES]), &self.device)
+            .require_grad();
+        let (logits, values) = self.model.heads(summed_leaf.clone());
+        let (loss, entropy_mean, value_error) = self.loss(logits, values, returns);
         let gradients = loss.backward();
-        let flat = self.model.flat_gradients(&gradients);
+        let mut flat = self.model.flat_gradients(&gradients);
+        let d_summed = summed_leaf
+            .grad(&gradients)
+            .expect("the segment sums are a leaf of the loss")
+            .try_into_vec_as::<f32>()
+            .expect("gradients read back as f32");
+        let relation_gradient = &mut flat[..RELATION_PARAMETER_COUNT];
+        let mut first = 0;
+        let mut live = [false; RELATION_FEATURES];
+        for step in steps {
+            let d_step = &d_summed[first * RELATION_FEATURES..(first + step.segments) * RELATION_FEATURES];
+            first += step.segments;
+            kernel::backward(
+                &self.weights,
+                &step.features,
+                &step.row_segments,
+                &step.activations,
+                d_step,
+                relation_gradient,
+                &mut self.backward_scratch,
+            );
+            step.activations.mark_live_units(&mut live);
+        }
 
         stats.entropy = f64::from(entropy_mean.inner().into_scalar::<f32>());
         stats.value_loss = f64::from(value_error.inner().into_scalar::<f32>());
-        let relations = output.relations.inner();
-        stats.live_g_fraction = if relations.dims()[0] == 0 {
-            0.0
-        } else {
-            let live = relations.max_dim(0).greater_elem(0.0).int().sum().into_scalar::<i64>();
-            live as f64 / RELATION_FEATURES as f64
-        };
-        let norms = output.summed.inner().powf_scalar(2.0).sum_dim(1).sqrt();
-        stats.summed_feature_norm = f64::from(norms.mean().into_scalar::<f32>());
+        stats.live_g_fraction = live.iter().filter(|&&l| l).count() as f64 / RELATION_FEATURES as f64;
+        let norms: f64 = summed
+            .chunks_exact(RELATION_FEATURES)
+            .map(|segment| f64::from(segment.iter().map(|v| v * v).sum::<f32>().sqrt()))
+            .sum();
+        stats.summed_feature_norm = if n == 0 { 0.0 } else { norms / n as f64 };
         flat
     }
 }
@@ -316,6 +448,8 @@ impl A3cWorker {
 /// The learned policy as a [`Policy`] for evaluation: every sensor acts on its own relations.
 pub struct NetworkPolicy {
     model: RelationalNet,
+    weights: RelationWeights,
+    scratch: (RelationActivations, Vec<f32>),
     device: Device,
     deterministic: bool,
     rng: Pcg64Mcg,
@@ -331,6 +465,8 @@ impl NetworkPolicy {
         let model = RelationalNet::new(&device).with_flat(weights)?;
         Ok(Self {
             model,
+            weights: RelationWeights::from_flat(weights),
+            scratch: Default::default(),
             device,
             deterministic,
             rng: Pcg64Mcg::seed_from_u64(0),
@@ -359,7 +495,8 @@ impl Policy for NetworkPolicy {
         }
         self.batch.clear();
         self.batch.push_environment(episode, history, 0..episode.sensors().len());
-        let probabilities = action_probabilities(&self.model, &self.batch, &self.device);
+        let probabilities =
+            action_probabilities(&self.model, &self.weights, &self.batch, &mut self.scratch, &self.device);
         for (s, action) in actions.iter_mut().enumerate() {
             let p = &probabilities[s * Action::COUNT..(s + 1) * Action::COUNT];
             *action = Action::from_index(choose(p, self.deterministic, &mut self.rng)).expect("5 actions");
@@ -411,6 +548,60 @@ mod tests {
         assert_eq!(returns[0], 1.0 + 0.5 * 2.0);
         let bootstrap = worker.bootstrap_values()[0];
         assert!((returns[2] - (4.0 + 0.5 * bootstrap)).abs() < 1e-6, "{returns:?} with V = {bootstrap}");
+    }
+}
+
+#[cfg(test)]
+mod update_tests {
+    use super::*;
+    use crate::config::Span;
+    use crate::model::RelationInput;
+
+    impl A3cWorker {
+        /// The update as it was before activations were kept: g run again on the stored rows under autodiff.
+        fn gradient_by_rerun(&mut self, returns: &[f32]) -> Vec<f32> {
+            let sums = self
+                .rollout
+                .steps
+                .iter()
+                .map(|step| {
+                    let input = RelationInput::new(&step.features, &step.row_segments, step.segments, &self.device);
+                    self.model.relation_sums(&input, None).1
+                })
+                .collect();
+            let (logits, values) = self.model.heads(Tensor::cat(sums, 0));
+            let (loss, _, _) = self.loss(logits, values, returns);
+            self.model.flat_gradients(&loss.backward())
+        }
+    }
+
+    #[test]
+    fn the_update_from_kept_activations_equals_a_rerun_under_autodiff() {
+        let mut scenario = ScenarioConfig::default();
+        scenario.sensors.count = Span::new(1, 4);
+        scenario.objects.count = Span::new(0, 10);
+        scenario.episode.agent_steps = Span::new(4, 9);
+        for train_all_sensors in [false, true] {
+            let training =
+                TrainingConfig { envs_per_actor: 4, t_max: 6, train_all_sensors, ..TrainingConfig::default() };
+            let mut worker = A3cWorker::new(scenario.clone(), training, 17);
+            let mut stats = RolloutStats::default();
+            worker.act(&mut stats);
+            let returns = worker.returns();
+            // Dropout off in both: its generator is shared by every thread of the test binary, so seeding it
+            // would not give both the same mask.
+            let model = std::mem::replace(&mut worker.model, RelationalNet::new(&worker.device));
+            worker.model = model.without_dropout();
+            let got = worker.gradient(&returns, &mut stats);
+            let expected = worker.gradient_by_rerun(&returns);
+            let scale = expected.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+            assert!(scale > 0.0);
+            let worst = expected.iter().zip(&got).map(|(e, g)| (e - g).abs()).fold(0.0f32, f32::max);
+            assert!(
+                worst <= 1e-5 * scale,
+                "train_all_sensors {train_all_sensors}: largest difference {worst} against largest gradient {scale}"
+            );
+        }
     }
 }
 

@@ -8,6 +8,8 @@
 //! - [`observe`]: entity vectors stacked over 4 agent steps, and relation rows batched for one matrix product.
 //! - [`policy`]: the paper's baselines (`random`, `random-no-stay`, `lawn-mower`) and `greedy`.
 //! - [`model`]: the relational network on burn, and its flat parameter vector in a fixed order.
+//! - [`kernel`]: g's layers as fused `gemm` kernels on reusable buffers, with their backward written out: the
+//!   hot path of acting and of A3C updates.
 //! - [`training`]: A3C settings and the optimizers for flat parameters.
 //! - [`a3c`]: the A3C worker (rollouts over several environments, n-step returns, the loss and its gradient)
 //!   and the learned policy for evaluation.
@@ -23,6 +25,7 @@ pub mod a3c;
 pub mod config;
 pub mod eval;
 pub mod explain;
+pub mod kernel;
 pub mod model;
 pub mod observe;
 pub mod policy;

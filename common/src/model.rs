@@ -47,6 +47,17 @@ pub const PARAMETER_COUNT: usize = {
     total
 };
 
+/// Parameters of g (`g1` … `g3`), the head of the flat vector: 106,624.
+pub const RELATION_PARAMETER_COUNT: usize = {
+    let mut total = 0;
+    let mut i = 0;
+    while i < 3 {
+        total += LAYERS[i].1 * LAYERS[i].2 + LAYERS[i].2;
+        i += 1;
+    }
+    total
+};
+
 /// Every parameter tensor in order: its name (`g1.weight`, `g1.bias`, …) and shape.
 pub fn parameter_layout() -> Vec<(String, Vec<usize>)> {
     LAYERS
@@ -146,8 +157,15 @@ impl RelationalNet {
     /// [`Self::forward`] with each row's relation vector (g's output) multiplied by `scale[row]` before the
     /// segment sums; the paper's section 5 takes the gradient with respect to this vector at 1.
     pub fn forward_scaled(&self, input: &RelationInput, scale: Option<Tensor<1>>) -> ForwardOutput {
+        let (relations, summed) = self.relation_sums(input, scale);
+        let (logits, values) = self.heads(summed.clone());
+        ForwardOutput { logits, values, relations, summed }
+    }
+
+    /// g over every row and the (scaled) segment sums: `[rows, 256]` and `[segments, 256]`.
+    pub(crate) fn relation_sums(&self, input: &RelationInput, scale: Option<Tensor<1>>) -> (Tensor<2>, Tensor<2>) {
         let device = self.g1.weight.device();
-        let (relations, summed) = match (&input.features, &input.segments) {
+        match (&input.features, &input.segments) {
             (Some(features), Some(segments)) => {
                 let h = relu(self.g1.forward(features.clone()));
                 let h = relu(self.g2.forward(h));
@@ -164,11 +182,23 @@ impl RelationalNet {
                 Tensor::<2>::zeros([0, RELATION_FEATURES], &device),
                 Tensor::<2>::zeros([input.segment_count, RELATION_FEATURES], &device),
             ),
-        };
-        let hidden = self.dropout.forward(relu(self.f.forward(summed.clone())));
+        }
+    }
+
+    /// f and the two heads on summed relation features `[segments, 256]`: the action logits `[segments, 5]` and
+    /// the values `[segments]`.
+    pub fn heads(&self, summed: Tensor<2>) -> (Tensor<2>, Tensor<1>) {
+        let hidden = self.dropout.forward(relu(self.f.forward(summed)));
         let logits = self.policy.forward(hidden.clone());
         let values = self.value.forward(hidden).squeeze_dim::<1>(1);
-        ForwardOutput { logits, values, relations, summed }
+        (logits, values)
+    }
+
+    /// This network with dropout off, in training mode too: for comparing gradients computed two ways.
+    #[cfg(test)]
+    pub(crate) fn without_dropout(mut self) -> Self {
+        self.dropout = DropoutConfig::new(0.0).init();
+        self
     }
 
     /// The parameters as one flat vector in the fixed order.
