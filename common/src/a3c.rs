@@ -149,17 +149,20 @@ fn choose(probabilities: &[f32], deterministic: bool, rng: &mut Pcg64Mcg) -> usi
     probabilities.len() - 1
 }
 
-/// The action probabilities of every segment of a batch, 5 a segment; `scratch` holds g's activations.
+/// The action probabilities and values of every segment of a batch (5 probabilities a segment); `scratch` holds
+/// one block of g's activations and the segment sums.
 fn action_probabilities(
     model: &RelationalNet,
     weights: &RelationWeights,
     batch: &RelationBatch,
     scratch: &mut (RelationActivations, Vec<f32>),
     device: &Device,
-) -> Vec<f32> {
+) -> (Vec<f32>, Vec<f32>) {
     let (activations, summed) = scratch;
-    relation_sums(weights, batch.features(), batch.row_segments(), batch.segments(), activations, summed);
-    heads(model, summed, batch.segments(), device).0
+    summed.clear();
+    summed.resize(batch.segments() * RELATION_FEATURES, 0.0);
+    kernel::forward_sums(weights, batch.features(), batch.row_segments(), summed, activations);
+    heads(model, summed, batch.segments(), device)
 }
 
 /// Several environments, a local copy of the network, and the A3C loss.
@@ -180,7 +183,7 @@ pub struct A3cWorker {
     batch: RelationBatch,
     /// The segments of a step that only act.
     acting: RelationBatch,
-    /// g's activations and segment sums of passes that keep nothing.
+    /// One block of g's activations and the segment sums, for passes that keep nothing.
     acting_scratch: (RelationActivations, Vec<f32>),
     /// Steps' buffers from earlier rollouts, reused.
     step_pool: Vec<TrainedStep>,
@@ -295,7 +298,7 @@ impl A3cWorker {
                 Vec::new()
             } else {
                 let device = &self.inference_device;
-                action_probabilities(&self.inference, &self.weights, &self.acting, &mut self.acting_scratch, device)
+                action_probabilities(&self.inference, &self.weights, &self.acting, &mut self.acting_scratch, device).0
             };
             for (e, env) in self.envs.iter_mut().enumerate() {
                 let (trained_first, acting_first) = firsts[e];
@@ -364,10 +367,8 @@ impl A3cWorker {
         for env in &self.envs {
             firsts.push(self.batch.push_environment(&env.episode, &env.history, 0..env.episode.sensors().len()));
         }
-        let (activations, summed) = &mut self.acting_scratch;
-        let batch = &self.batch;
-        relation_sums(&self.weights, batch.features(), batch.row_segments(), batch.segments(), activations, summed);
-        let values = heads(&self.inference, summed, batch.segments(), &self.inference_device).1;
+        let device = &self.inference_device;
+        let values = action_probabilities(&self.inference, &self.weights, &self.batch, &mut self.acting_scratch, device).1;
         let mut running = vec![0.0f32; self.envs.len() * self.max_sensors];
         for (e, env) in self.envs.iter().enumerate() {
             for s in 0..env.episode.sensors().len() {
@@ -496,7 +497,7 @@ impl Policy for NetworkPolicy {
         self.batch.clear();
         self.batch.push_environment(episode, history, 0..episode.sensors().len());
         let probabilities =
-            action_probabilities(&self.model, &self.weights, &self.batch, &mut self.scratch, &self.device);
+            action_probabilities(&self.model, &self.weights, &self.batch, &mut self.scratch, &self.device).0;
         for (s, action) in actions.iter_mut().enumerate() {
             let p = &probabilities[s * Action::COUNT..(s + 1) * Action::COUNT];
             *action = Action::from_index(choose(p, self.deterministic, &mut self.rng)).expect("5 actions");

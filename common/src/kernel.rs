@@ -194,6 +194,25 @@ pub fn forward(weights: &RelationWeights, features: &[f32], activations: &mut Re
     }
 }
 
+/// g over `rows` relation rows and each row's relations added onto its segment's sum (`summed`,
+/// `[segments × 256]`), keeping only one block's activations in `scratch`: for passes whose activations are not
+/// needed later, which then never write them out of the cache.
+pub fn forward_sums(
+    weights: &RelationWeights,
+    features: &[f32],
+    row_segments: &[u32],
+    summed: &mut [f32],
+    scratch: &mut RelationActivations,
+) {
+    assert_eq!(features.len(), row_segments.len() * RELATION_DIM, "60 values and a segment per row");
+    let rows = row_segments.len();
+    for start in (0..rows).step_by(BLOCK_ROWS) {
+        let n = BLOCK_ROWS.min(rows - start);
+        forward(weights, &features[start * RELATION_DIM..(start + n) * RELATION_DIM], scratch);
+        add_segment_sums(scratch, &row_segments[start..start + n], summed);
+    }
+}
+
 /// Adds each row's relations onto its segment's sum; `summed` is `[segments × 256]`.
 pub fn add_segment_sums(activations: &RelationActivations, row_segments: &[u32], summed: &mut [f32]) {
     assert_eq!(row_segments.len(), activations.rows, "a segment per row");
@@ -205,12 +224,10 @@ pub fn add_segment_sums(activations: &RelationActivations, row_segments: &[u32],
     }
 }
 
-/// `d = d ⊙ [activation > 0]`.
+/// `d = d ⊙ [activation > 0]`, written as a select so that it vectorises.
 fn mask_by_relu(d: &mut [f32], activations: &[f32]) {
     for (d, &a) in d.iter_mut().zip(activations) {
-        if a <= 0.0 {
-            *d = 0.0;
-        }
+        *d = if a > 0.0 { *d } else { 0.0 };
     }
 }
 
@@ -259,11 +276,13 @@ pub fn backward(
         let hidden2 = block(&activations.hidden2, HIDDEN2, start, n);
         let hidden1 = block(&activations.hidden1, HIDDEN1, start, n);
         let segments = &row_segments[start..start + n];
-        for (d_row, &segment) in d_relations.chunks_exact_mut(RELATION_FEATURES).zip(segments) {
+        let rows = d_relations.chunks_exact_mut(RELATION_FEATURES).zip(relations.chunks_exact(RELATION_FEATURES));
+        for ((d_row, row), &segment) in rows.zip(segments) {
             let first = segment as usize * RELATION_FEATURES;
-            d_row.copy_from_slice(&d_summed[first..first + RELATION_FEATURES]);
+            for ((d, &a), &g) in d_row.iter_mut().zip(row).zip(&d_summed[first..first + RELATION_FEATURES]) {
+                *d = if a > 0.0 { g } else { 0.0 };
+            }
         }
-        mask_by_relu(d_relations, relations);
         add_layer_gradient(gradient, 2, hidden2, n, d_relations);
         let w3 = Operand::transposed(weights.weight(2), RELATION_FEATURES);
         matmul(n, HIDDEN2, RELATION_FEATURES, d_hidden2, false, Operand::rows(d_relations, RELATION_FEATURES), w3);
@@ -368,6 +387,21 @@ mod tests {
                 offset += n;
             }
         }
+    }
+
+    #[test]
+    fn sums_without_kept_activations_match_the_kept_pass() {
+        let weights = RelationWeights::from_flat(&RelationalNet::new(&Device::flex()).to_flat());
+        // More rows than a block, so that the sums run over several blocks.
+        let (features, segments) = random_rows(2 * BLOCK_ROWS + 77, 5);
+        let mut activations = RelationActivations::default();
+        forward(&weights, &features, &mut activations);
+        let mut expected = vec![0.0; SEGMENTS * RELATION_FEATURES];
+        add_segment_sums(&activations, &segments, &mut expected);
+        let mut got = vec![0.0; SEGMENTS * RELATION_FEATURES];
+        forward_sums(&weights, &features, &segments, &mut got, &mut RelationActivations::default());
+        let (worst, scale) = largest_difference(&expected, &got);
+        assert!(scale > 0.0 && worst <= 1e-5 * scale, "largest difference {worst} against {scale}");
     }
 
     #[test]
