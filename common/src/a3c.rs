@@ -368,7 +368,8 @@ impl A3cWorker {
             firsts.push(self.batch.push_environment(&env.episode, &env.history, 0..env.episode.sensors().len()));
         }
         let device = &self.inference_device;
-        let values = action_probabilities(&self.inference, &self.weights, &self.batch, &mut self.acting_scratch, device).1;
+        let values =
+            action_probabilities(&self.inference, &self.weights, &self.batch, &mut self.acting_scratch, device).1;
         let mut running = vec![0.0f32; self.envs.len() * self.max_sensors];
         for (e, env) in self.envs.iter().enumerate() {
             for s in 0..env.episode.sensors().len() {
