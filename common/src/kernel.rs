@@ -353,7 +353,8 @@ mod tests {
         let autodiff = Device::flex().autodiff();
         let model = RelationalNet::new(&autodiff);
         let weights = RelationWeights::from_flat(&model.to_flat());
-        let batches = [random_rows(37, 1), random_rows(23, 2)];
+        // A small batch, and one of several blocks with a partial last one.
+        let batches = [random_rows(37, 1), random_rows(2 * BLOCK_ROWS + 23, 2)];
         let d_summed: Vec<f32> =
             (0..SEGMENTS * RELATION_FEATURES).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect();
 

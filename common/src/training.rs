@@ -34,7 +34,10 @@ pub enum Credit {
 pub struct TrainingConfig {
     /// Learning rate at the start.
     pub lr: f64,
-    /// Learning rate reached at `lr_anneal_updates`, linearly; equal to `lr` for no annealing.
+    /// Learning rate reached at `lr_anneal_updates`, linearly, and kept after; equal to `lr` for no annealing.
+    /// By default a tenth of `lr`, reached at 30,000 updates: at a constant 7e-4 a 30-minute run on machine C
+    /// (20 updates/s) learned to 87% and then diverged after 27,000 updates (the summed relation features grew
+    /// from 11 to thousands, entropy to 0); annealed, the same run did not (BENCHMARKS.md).
     pub lr_final: f64,
     /// Updates over which the learning rate anneals; 0 for none.
     pub lr_anneal_updates: u64,
@@ -75,8 +78,8 @@ impl Default for TrainingConfig {
     fn default() -> Self {
         Self {
             lr: 7e-4,
-            lr_final: 7e-4,
-            lr_anneal_updates: 0,
+            lr_final: 7e-5,
+            lr_anneal_updates: 30_000,
             entropy_beta: 0.01,
             gamma: 0.95,
             t_max: 20,

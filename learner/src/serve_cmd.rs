@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use vsn_common::ScenarioConfig;
-use vsn_common::training::{Credit, OptimizerKind, RunConfig};
+use vsn_common::training::{Credit, OptimizerKind, RunConfig, TrainingConfig};
 use vsn_proto::v1::Codec;
 
 use crate::server::{self, PushLimits, ServeOptions};
@@ -108,8 +108,10 @@ impl TrainingOverrides {
                 OptimizerArg::Adam => OptimizerKind::Adam,
             };
         }
-        if self.lr.is_some() && self.lr_final.is_none() && t.lr_anneal_updates == 0 {
-            t.lr_final = t.lr;
+        if self.lr.is_some() && self.lr_final.is_none() {
+            // A new starting rate keeps the default schedule's shape: the same final fraction of it.
+            let defaults = TrainingConfig::default();
+            t.lr_final = if t.lr_anneal_updates == 0 { t.lr } else { t.lr * defaults.lr_final / defaults.lr };
         }
     }
 }
