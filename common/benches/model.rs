@@ -5,8 +5,10 @@
 //! - `model/train_step_8x20`: forward and backward of one A3C update on the stored rows of 8 environments × 20
 //!   steps of main-agent transitions on the default scenario (about 100 rows a transition).
 //!
-//! - `kernel/inference_5x50`: the same pass as the A3C worker and the evaluation run it: g through
-//!   [`vsn_common::kernel`]'s fused layers on reused buffers, f and the heads in burn.
+//! - `kernel/inference_5x50`: the A3C worker's pass over its trained segments: g through
+//!   [`vsn_common::kernel`]'s fused layers on reused buffers with every activation kept (`kernel::forward`), the
+//!   segment sums, f and the heads in burn. Acting-only passes and the evaluation use `kernel::forward_sums`,
+//!   which keeps one block instead.
 //! - `kernel/update_8x20`: the update as the A3C worker runs it on the same 160 transitions, kept as 20 steps of
 //!   8 segments with g's activations from acting: f and the heads under burn's autodiff, then g's written-out
 //!   backward; no second forward of g.

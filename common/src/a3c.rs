@@ -405,9 +405,14 @@ impl A3cWorker {
         for step in steps {
             summed.extend_from_slice(&step.summed);
         }
+        let norms: f64 = summed
+            .chunks_exact(RELATION_FEATURES)
+            .map(|segment| f64::from(segment.iter().map(|v| v * v).sum::<f32>().sqrt()))
+            .sum();
+        stats.summed_feature_norm = if n == 0 { 0.0 } else { norms / n as f64 };
         // The segment sums are where autodiff starts: burn differentiates f and the heads, the kernel g.
-        let summed_leaf = Tensor::<2>::from_data(TensorData::new(summed.clone(), [n, RELATION_FEATURES]), &self.device)
-            .require_grad();
+        let summed_leaf =
+            Tensor::<2>::from_data(TensorData::new(summed, [n, RELATION_FEATURES]), &self.device).require_grad();
         let (logits, values) = self.model.heads(summed_leaf.clone());
         let (loss, entropy_mean, value_error) = self.loss(logits, values, returns);
         let gradients = loss.backward();
@@ -438,11 +443,6 @@ impl A3cWorker {
         stats.entropy = f64::from(entropy_mean.inner().into_scalar::<f32>());
         stats.value_loss = f64::from(value_error.inner().into_scalar::<f32>());
         stats.live_g_fraction = live.iter().filter(|&&l| l).count() as f64 / RELATION_FEATURES as f64;
-        let norms: f64 = summed
-            .chunks_exact(RELATION_FEATURES)
-            .map(|segment| f64::from(segment.iter().map(|v| v * v).sum::<f32>().sqrt()))
-            .sum();
-        stats.summed_feature_norm = if n == 0 { 0.0 } else { norms / n as f64 };
         flat
     }
 }
