@@ -133,6 +133,22 @@ impl LearnerProcess {
         }
     }
 
+    /// Polls the log until `done` holds for its text, at most `timeout`; returns the text.
+    ///
+    /// # Panics
+    /// On timeout, with the log.
+    pub fn wait_for_log(&self, what: &str, timeout: Duration, done: impl Fn(&str) -> bool) -> String {
+        let start = Instant::now();
+        loop {
+            let text = self.log_text();
+            if done(&text) {
+                return text;
+            }
+            assert!(start.elapsed() < timeout, "timed out waiting for {what} in the learner's log:\n{text}");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
     /// `http://127.0.0.1:PORT`.
     pub fn uri(&self) -> String {
         format!("http://{}", self.address)
@@ -186,6 +202,18 @@ pub fn wait_with_timeout(child: &mut Child, timeout: Duration) -> Option<std::pr
     None
 }
 
+/// Polls `done` until it holds, at most `timeout`.
+///
+/// # Panics
+/// On timeout, naming `what`.
+pub fn wait_until(what: &str, timeout: Duration, done: impl Fn() -> bool) {
+    let start = Instant::now();
+    while !done() {
+        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// Starts an `actor` against `uri` with extra arguments.
 pub fn start_actor(uri: &str, extra: &[&str]) -> Child {
     Command::new(binary("actor"))
@@ -221,6 +249,11 @@ pub struct CutProxy {
     pub address: String,
     open: std::sync::Arc<tokio::sync::watch::Sender<bool>>,
     accepted: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// Client-to-server bytes forwarded so far, over all connections.
+    forwarded: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// The value of `forwarded` at which the link is cut by itself ([`CutProxy::cut_mid_message`]); `u64::MAX`
+    /// when not armed.
+    cut_at: std::sync::Arc<std::sync::atomic::AtomicU64>,
     _runtime: tokio::runtime::Runtime,
 }
 
@@ -239,7 +272,10 @@ impl CutProxy {
         let address = listener.local_addr().expect("address").to_string();
         let open = Arc::new(tokio::sync::watch::channel(true).0);
         let accepted = Arc::new(AtomicU64::new(0));
+        let forwarded = Arc::new(AtomicU64::new(0));
+        let cut_at = Arc::new(AtomicU64::new(u64::MAX));
         let (target, state, count) = (target.to_owned(), open.clone(), accepted.clone());
+        let (total, threshold) = (forwarded.clone(), cut_at.clone());
         runtime.spawn(async move {
             while let Ok((mut inbound, _)) = listener.accept().await {
                 if !*state.borrow() {
@@ -248,6 +284,7 @@ impl CutProxy {
                 count.fetch_add(1, Ordering::Relaxed);
                 let mut cut = state.subscribe();
                 let target = target.clone();
+                let (total, threshold, state) = (total.clone(), threshold.clone(), state.clone());
                 tokio::spawn(async move {
                     use tokio::io::{AsyncReadExt, AsyncWriteExt};
                     let Ok(mut outbound) = tokio::net::TcpStream::connect(&target).await else { return };
@@ -260,6 +297,16 @@ impl CutProxy {
                             let n = limit.map_or(n, |limit| n.min((limit - sent) as usize));
                             if n == 0 {
                                 return Ok::<_, std::io::Error>(());
+                            }
+                            // Armed: forward up to the threshold, then cut every connection, this one mid-message.
+                            let before = total.fetch_add(n as u64, Ordering::SeqCst);
+                            let at = threshold.load(Ordering::SeqCst);
+                            if before + n as u64 >= at {
+                                let head = at.saturating_sub(before) as usize;
+                                to_server.write_all(&buffer[..head]).await?;
+                                threshold.store(u64::MAX, Ordering::SeqCst);
+                                state.send_replace(false);
+                                return Ok(());
                             }
                             to_server.write_all(&buffer[..n]).await?;
                             sent += n as u64;
@@ -274,7 +321,7 @@ impl CutProxy {
                 });
             }
         });
-        Self { address, open, accepted, _runtime: runtime }
+        Self { address, open, accepted, forwarded, cut_at, _runtime: runtime }
     }
 
     /// `http://` and the proxy's address.
@@ -285,6 +332,20 @@ impl CutProxy {
     /// Drops every open connection and refuses new ones.
     pub fn cut(&self) {
         self.open.send_replace(false);
+    }
+
+    /// Arms a cut in the middle of the next large client message: once `bytes` more bytes went from clients to
+    /// the server, the proxy forwards no more and cuts every connection, as [`CutProxy::cut`] does. With `bytes`
+    /// above every small message (a registration, a subscription) and below a gradient push, the cut lands while
+    /// a push is on the wire, so the actor has a push to send again. [`CutProxy::is_cut`] tells when it happened.
+    pub fn cut_mid_message(&self, bytes: u64) {
+        let now = self.forwarded.load(std::sync::atomic::Ordering::SeqCst);
+        self.cut_at.store(now + bytes, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    /// Whether the link is cut now.
+    pub fn is_cut(&self) -> bool {
+        !*self.open.borrow()
     }
 
     /// Accepts connections again.

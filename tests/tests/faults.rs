@@ -10,7 +10,7 @@ use vsn_proto::codec;
 use vsn_proto::v1::learner_client::LearnerClient;
 use vsn_proto::v1::{Codec, GradientPush, SubscribeRequest};
 use vsn_tests::{
-    CutProxy, LearnerProcess, gradient_push, hash, metric, runtime, signal, small_run_config, start_actor,
+    CutProxy, LearnerProcess, gradient_push, hash, metric, runtime, signal, small_run_config, start_actor, wait_until,
     wait_with_timeout,
 };
 
@@ -173,36 +173,37 @@ fn bad_checkpoints_are_refused_and_the_previous_valid_one_is_used() {
 fn a_cut_off_actor_reconnects_and_its_stale_gradient_is_dropped_and_counted() {
     let dir = tempfile::tempdir().unwrap();
     let config = small_run_config(dir.path());
-    let learner = LearnerProcess::start(&dir.path().join("run"), &["--config", &config, "--max-staleness", "1"]);
+    // No push-rate limit: the gradient sent again must meet only the staleness check.
+    let args = ["--config", config.as_str(), "--max-staleness", "1", "--max-push-rate", "0"];
+    let learner = LearnerProcess::start(&dir.path().join("run"), &args);
     let proxy = CutProxy::start(&learner.address);
     let mut steady = start_actor(&learner.uri(), &["--id", "steady", "--seed", "3"]);
     let mut cut_off = start_actor(&proxy.uri(), &["--id", "cut-off", "--seed", "4"]);
     learner.wait_for("both actors training", MINUTE, |s| s.actors_connected == 2 && s.updates_applied >= 6);
 
-    proxy.cut();
+    // Cut the link 200 kB into the cut-off actor's next push (a push is 0.7 MB; nothing else it sends comes
+    // near 200 kB): the push is on the wire, so the actor has exactly one gradient to send again.
+    proxy.cut_mid_message(200_000);
+    wait_until("the cut in the middle of a push", MINUTE, || proxy.is_cut());
     let at_cut = learner.status();
     // While it is cut off, the other actor moves the weights on by more than the staleness bound.
     learner.wait_for("updates during the cut", MINUTE, |s| {
         s.actors_connected == 1 && s.updates_applied >= at_cut.updates_applied + 6
     });
-    std::thread::sleep(Duration::from_millis(500));
     proxy.restore();
-    let after = learner.wait_for("the cut-off actor to come back", MINUTE, |s| s.actors_connected == 2);
+    // The gradient cut off on the wire was computed from weights of at most the version at the cut; it is sent
+    // again after reconnecting and dropped as at least the 6 versions old that the steady actor made meanwhile.
+    // (Before the cut both actors train and a push 2 versions old is dropped now and then.)
+    let resent_and_dropped = |log: &str| {
+        log.lines()
+            .filter(|l| l.contains("stale gradient dropped") && l.contains("actor=cut-off"))
+            .any(|l| field(l, "staleness=") >= 6)
+    };
+    learner.wait_for_log("the resent gradient dropped as stale", MINUTE, resent_and_dropped);
     assert!(proxy.connections() >= 2, "the actor reconnected through the proxy");
-    // Its gradient from before the cut is sent again and dropped as stale; later ones train.
-    let end = learner.wait_for("stale drops and more training", MINUTE, |s| {
-        s.stale_dropped > at_cut.stale_dropped && s.updates_applied >= after.updates_applied + 6
-    });
-    assert!(end.stale_dropped >= 1, "{end:?}");
-    let log = learner.log_text();
-    // Before the cut both actors train and a push 2 versions old is dropped now and then; the one sent again
-    // after the cut is at least the 6 versions that the steady actor made meanwhile.
-    let dropped = log
-        .lines()
-        .filter(|l| l.contains("stale gradient dropped") && l.contains("actor=cut-off"))
-        .map(|l| field(l, "staleness="))
-        .max();
-    assert!(dropped.is_some_and(|staleness| staleness >= 6), "no old gradient of the cut-off actor dropped:\n{log}");
+    let after = learner.wait_for("the cut-off actor to come back", MINUTE, |s| s.actors_connected == 2);
+    assert!(after.stale_dropped > at_cut.stale_dropped, "{after:?}");
+    learner.wait_for("more training after the cut", MINUTE, |s| s.updates_applied >= after.updates_applied + 6);
     for actor in [&mut steady, &mut cut_off] {
         signal(actor, Signal::SIGTERM);
         let status = wait_with_timeout(actor, MINUTE).expect("actor stops");

@@ -78,24 +78,27 @@ fn with_a_token_every_learner_rpc_requires_it_and_health_stays_open() {
 #[test]
 fn pushes_above_the_per_actor_rate_are_refused_and_counted() {
     let dir = tempfile::tempdir().unwrap();
-    let learner = LearnerProcess::start(dir.path(), &["--max-push-rate", "2", "--metrics", "127.0.0.1:0"]);
+    // 0.5 pushes/s: a burst of one, then one more every 2 s. The three pushes of the burst are far closer together
+    // than 2 s, however slow the machine; the unit tests of the rate limiter cover larger bursts with a clock of
+    // their own.
+    let learner = LearnerProcess::start(dir.path(), &["--max-push-rate", "0.5", "--metrics", "127.0.0.1:0"]);
     runtime().block_on(async {
         let mut client = learner.client().await;
         let gradient = codec::encode(&vec![0.001; PARAMETER_COUNT], Codec::F32Le);
         let mut codes = Vec::new();
-        for _ in 0..4 {
+        for _ in 0..3 {
             let result = client.push_gradients(gradient_push("greedy", 0, gradient.clone())).await;
             codes.push(result.map_or_else(|status| status.code(), |_| Code::Ok));
         }
-        // A burst of 2, then refusals; another actor id has its own budget.
-        assert_eq!(codes, vec![Code::Ok, Code::Ok, Code::ResourceExhausted, Code::ResourceExhausted]);
+        // One, then refusals; another actor id has its own budget.
+        assert_eq!(codes, vec![Code::Ok, Code::ResourceExhausted, Code::ResourceExhausted]);
         assert!(client.push_gradients(gradient_push("polite", 0, gradient.clone())).await.is_ok());
-        tokio::time::sleep(Duration::from_millis(600)).await;
-        assert!(client.push_gradients(gradient_push("greedy", 0, gradient)).await.is_ok(), "the bucket refills at 2/s");
+        tokio::time::sleep(Duration::from_millis(2100)).await;
+        assert!(client.push_gradients(gradient_push("greedy", 0, gradient)).await.is_ok(), "the bucket refills");
     });
     let text = learner.scrape();
     assert_eq!(metric(&text, "vsn_learner_rejected_total{reason=\"rate\"}"), Some(2.0), "{text}");
-    assert_eq!(metric(&text, "vsn_learner_updates_applied_total"), Some(4.0), "{text}");
+    assert_eq!(metric(&text, "vsn_learner_updates_applied_total"), Some(3.0), "{text}");
 }
 
 #[test]
