@@ -4,7 +4,7 @@
 //! - [`run`]: connect (with backoff), register, subscribe to weights, then loop: take the latest weights, run a
 //!   rollout, push its gradient. Whenever the learner goes away the loop reconnects; the simulators keep their
 //!   episodes across reconnects.
-//! - [`proto_stats`]: the one place where `common`'s rollout statistics become the wire type.
+//! - [`cli`]: the `actor` command line and process set-up (ids, seeds, runtime, signals); `main.rs` only calls it.
 //!
 //! The rollouts run on one blocking thread (burn's flex backend single-threaded: one actor process per core is
 //! what scales), the gRPC client on a small tokio runtime.
@@ -20,12 +20,15 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 use vsn_common::ScenarioConfig;
 use vsn_common::a3c::{A3cWorker, RolloutStats};
-use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
-use vsn_common::training::TrainingConfig;
+use vsn_common::config::TrainingConfig;
+use vsn_common::model::PARAMETER_COUNT;
 use vsn_proto::MAX_MESSAGE_BYTES;
 use vsn_proto::codec;
+use vsn_proto::convert::fingerprint;
 use vsn_proto::v1::learner_client::LearnerClient;
-use vsn_proto::v1::{Codec, GradientPush, ModelFingerprint, RegisterRequest, SubscribeRequest};
+use vsn_proto::v1::{Codec, GradientPush, RegisterRequest, SubscribeRequest};
+
+pub mod cli;
 
 /// How an actor runs.
 #[derive(Debug, Clone)]
@@ -86,29 +89,6 @@ pub struct ActorSummary {
     pub connections: u64,
 }
 
-/// The wire form of rollout statistics.
-pub fn proto_stats(stats: &RolloutStats) -> vsn_proto::v1::RolloutStats {
-    vsn_proto::v1::RolloutStats {
-        agent_steps: stats.agent_steps,
-        episodes: stats.episodes,
-        captured: stats.captured,
-        appeared: stats.appeared,
-        entropy: stats.entropy,
-        grad_norm: 0.0,
-        live_g_fraction: stats.live_g_fraction,
-        summed_feature_norm: stats.summed_feature_norm,
-        value_loss: stats.value_loss,
-    }
-}
-
-fn fingerprint(codec: Codec) -> ModelFingerprint {
-    ModelFingerprint {
-        architecture: ARCHITECTURE.to_owned(),
-        parameter_count: PARAMETER_COUNT as u64,
-        codec: codec as i32,
-    }
-}
-
 /// Statuses that mean "the learner is not there right now", as opposed to "the learner refused this".
 fn is_transient(status: &tonic::Status) -> bool {
     matches!(
@@ -117,8 +97,16 @@ fn is_transient(status: &tonic::Status) -> bool {
     )
 }
 
-/// The latest weights received: (version, flat parameters).
-type Latest = Option<Arc<(u64, Vec<f32>)>>;
+/// Weights received from the learner.
+struct VersionedWeights {
+    /// Their version.
+    version: u64,
+    /// The flat parameters.
+    params: Vec<f32>,
+}
+
+/// The latest weights received, if any yet.
+type Latest = Option<Arc<VersionedWeights>>;
 
 async fn connect(endpoint: &Endpoint, auth: &AuthToken, stop: &AtomicBool) -> Option<Client> {
     let mut delay = Duration::from_millis(100);
@@ -157,7 +145,7 @@ async fn follow_weights(mut client: Client, actor_id: String, codec: Codec, late
         match stream.message().await {
             Ok(Some(weights)) => match codec::decode(&weights.parameters, weights.codec, PARAMETER_COUNT) {
                 Ok(params) => {
-                    latest.send_replace(Some(Arc::new((weights.version, params))));
+                    latest.send_replace(Some(Arc::new(VersionedWeights { version: weights.version, params })));
                 }
                 Err(error) => tracing::warn!(%error, "weights refused"),
             },
@@ -215,12 +203,11 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
         tracing::info!(actor = %options.actor_id, version = reply.version, "registered with the learner");
         if worker.is_none() {
             let scenario = ScenarioConfig::from_toml_str(&reply.scenario_toml).context("the learner's scenario")?;
-            let mut training: TrainingConfig =
-                toml::from_str(&reply.training_toml).context("the learner's training settings")?;
+            let mut training =
+                TrainingConfig::from_toml_str(&reply.training_toml).context("the learner's training settings")?;
             if let Some(envs) = options.envs {
                 training.envs_per_actor = envs;
             }
-            training.validate()?;
             worker = Some(A3cWorker::new(scenario, training, options.seed));
         }
         let (latest_tx, mut latest) = watch::channel::<Latest>(None);
@@ -257,14 +244,24 @@ struct Connection {
     latest: watch::Receiver<Latest>,
 }
 
+/// How a connection's push loop ended.
 enum PushOutcome {
+    /// Stopped or `max_pushes` reached: the actor is done.
     Done,
+    /// The learner went away or restarted: register again.
     Reconnect,
 }
 
-/// Sends one push; `Ok(None)` when the actor must reconnect (resending the push unless the learner's version went
-/// back, see [`run`]).
-async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSummary) -> Result<Option<()>> {
+/// What became of one push.
+enum Sent {
+    /// The learner answered: applied, dropped, or refused in a way the actor goes on from.
+    Answered,
+    /// The connection failed: reconnect and send it again (unless the learner's version went back, see [`run`]).
+    Reconnect,
+}
+
+/// Sends one push and counts what the learner did with it.
+async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSummary) -> Result<Sent> {
     match client.push_gradients(push.clone()).await {
         Ok(reply) => {
             if reply.into_inner().applied {
@@ -274,11 +271,11 @@ async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSumma
                 summary.dropped += 1;
                 metrics::counter!("vsn_actor_pushes_total", "outcome" => "stale").increment(1);
             }
-            Ok(Some(()))
+            Ok(Sent::Answered)
         }
         Err(status) if is_transient(&status) => {
             tracing::info!(%status, "push failed; reconnecting");
-            Ok(None)
+            Ok(Sent::Reconnect)
         }
         Err(status) if status.code() == Code::ResourceExhausted => {
             // Over the learner's per-actor push rate: this gradient is lost, the next one waits a little.
@@ -286,7 +283,7 @@ async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSumma
             metrics::counter!("vsn_actor_pushes_total", "outcome" => "rate_limited").increment(1);
             tracing::warn!(status = %status.message(), "push refused for rate; slowing down");
             tokio::time::sleep(Duration::from_millis(500)).await;
-            Ok(Some(()))
+            Ok(Sent::Answered)
         }
         Err(status) if status.code() == Code::FailedPrecondition => {
             // The learner is at an older version than these weights: it restarted from a checkpoint while the
@@ -294,19 +291,21 @@ async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSumma
             summary.dropped += 1;
             metrics::counter!("vsn_actor_pushes_total", "outcome" => "version_gone").increment(1);
             tracing::info!(status = %status.message(), "learner went back to an older checkpoint; resubscribing");
-            Ok(None)
+            Ok(Sent::Reconnect)
         }
         Err(status) if status.code() == Code::OutOfRange => {
             // A gradient norm over the learner's limit: one bad rollout, not a broken actor.
             summary.dropped += 1;
             metrics::counter!("vsn_actor_pushes_total", "outcome" => "norm_refused").increment(1);
             tracing::warn!(status = %status.message(), "gradient refused; going on");
-            Ok(Some(()))
+            Ok(Sent::Answered)
         }
         Err(status) => bail!("the learner refused a gradient: {}", status.message()),
     }
 }
 
+/// Pushes over one registered connection: the gradient left over from a broken connection first, then one
+/// rollout after another from the newest weights, until the actor is done or must reconnect.
 async fn push_loop(
     options: &ActorOptions,
     worker_slot: &mut Option<A3cWorker>,
@@ -317,7 +316,7 @@ async fn push_loop(
 ) -> Result<PushOutcome> {
     let Connection { client, follower, latest } = connection;
     if let Some(push) = pending.take()
-        && send(client, &push, summary).await?.is_none()
+        && let Sent::Reconnect = send(client, &push, summary).await?
     {
         *pending = Some(push);
         return Ok(PushOutcome::Reconnect);
@@ -336,12 +335,12 @@ async fn push_loop(
         }
         let weights = latest.borrow_and_update().clone().expect("weights arrived before the loop");
         let mut worker = worker_slot.take().expect("the worker exists");
-        let version = weights.0;
+        let version = weights.version;
         let started = std::time::Instant::now();
         // The rollout is CPU work: run it off the async threads.
         let (worker, result) = tokio::task::spawn_blocking(move || {
             if loaded_version != Some(version) {
-                worker_set(&mut worker, &weights.1);
+                worker.set_weights(&weights.params).expect("decoded weights have the model's length");
             }
             let result = worker.rollout();
             (worker, result)
@@ -356,9 +355,9 @@ async fn push_loop(
             fingerprint: Some(fingerprint(options.codec)),
             base_version: version,
             gradient: codec::encode(&result.gradient, options.codec).into(),
-            stats: Some(proto_stats(&result.stats)),
+            stats: Some((&result.stats).into()),
         };
-        if send(client, &push, summary).await?.is_none() {
+        if let Sent::Reconnect = send(client, &push, summary).await? {
             *pending = Some(push);
             return Ok(PushOutcome::Reconnect);
         }
@@ -368,7 +367,7 @@ async fn push_loop(
 /// Exports one rollout to Prometheus.
 fn record_rollout(stats: &RolloutStats, gradient: &[f32], took: Duration) {
     metrics::histogram!("vsn_actor_rollout_seconds").record(took.as_secs_f64());
-    metrics::histogram!("vsn_actor_grad_norm").record(vsn_common::training::global_norm(gradient));
+    metrics::histogram!("vsn_actor_grad_norm").record(vsn_common::optim::global_norm(gradient));
     metrics::counter!("vsn_actor_env_steps_total").increment(stats.agent_steps);
     metrics::counter!("vsn_actor_episodes_total").increment(stats.episodes);
     metrics::counter!("vsn_actor_captured_total").increment(stats.captured);
@@ -376,8 +375,4 @@ fn record_rollout(stats: &RolloutStats, gradient: &[f32], took: Duration) {
     if stats.appeared > 0 {
         metrics::gauge!("vsn_actor_capture_ratio").set(stats.captured as f64 / stats.appeared as f64);
     }
-}
-
-fn worker_set(worker: &mut A3cWorker, params: &[f32]) {
-    worker.set_weights(params).expect("decoded weights have the model's length");
 }

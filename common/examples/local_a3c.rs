@@ -8,9 +8,10 @@ use std::time::Instant;
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use vsn_common::a3c::{A3cWorker, NetworkPolicy};
+use vsn_common::config::TrainingConfig;
 use vsn_common::eval::{NamedPolicy, evaluate, format_table};
+use vsn_common::optim::{OptimizerState, clip_global_norm};
 use vsn_common::policy::Baseline;
-use vsn_common::training::{OptimizerState, TrainingConfig, clip_global_norm};
 use vsn_common::{ScenarioConfig, model::PARAMETER_COUNT};
 
 fn main() {

@@ -20,12 +20,12 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
 use crate::config::ScenarioConfig;
+use crate::config::{Credit, TrainingConfig};
 use crate::kernel::{self, BackwardScratch, RelationActivations, RelationWeights};
 use crate::model::{RELATION_FEATURES, RELATION_PARAMETER_COUNT, RelationalNet};
 use crate::observe::{ObservationHistory, RelationBatch};
 use crate::policy::Policy;
 use crate::sim::{Action, Episode};
-use crate::training::{Credit, TrainingConfig};
 
 /// Training episodes draw seeds with the top bit set, so they never meet evaluation seeds (small numbers).
 pub const TRAINING_SEED_BIT: u64 = 1 << 63;
@@ -190,7 +190,6 @@ pub struct A3cWorker {
     backward_scratch: BackwardScratch,
     rollout: Rollout,
     actions: Vec<Action>,
-    pending: RolloutStats,
 }
 
 impl A3cWorker {
@@ -224,7 +223,6 @@ impl A3cWorker {
             backward_scratch: BackwardScratch::default(),
             rollout: Rollout::default(),
             actions: Vec::new(),
-            pending: RolloutStats::default(),
         }
     }
 
@@ -253,7 +251,7 @@ impl A3cWorker {
     /// Runs `t_max` steps in every environment and returns the gradient of the A3C loss on the trained
     /// transitions.
     pub fn rollout(&mut self) -> RolloutGradient {
-        let mut stats = std::mem::take(&mut self.pending);
+        let mut stats = RolloutStats::default();
         self.act(&mut stats);
         let returns = self.returns();
         let gradient = self.gradient(&returns, &mut stats);

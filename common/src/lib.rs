@@ -2,7 +2,8 @@
 //! and relation encoding, the baseline policies and the evaluation metric.
 //!
 //! # Layout
-//! - [`config`]: the scenario config (TOML), its calibrated defaults and its validation.
+//! - [`config`]: the scenario, training and run configs (TOML), their defaults and their validation, with one
+//!   error type.
 //! - [`sim`]: the abstract scene: objects that move, stop, turn, reverse, enter and leave; sensors with narrow views
 //!   that take one of 5 actions per agent step; captures and the team reward.
 //! - [`observe`]: entity vectors stacked over 4 agent steps, and relation rows batched for one matrix product.
@@ -10,7 +11,7 @@
 //! - [`model`]: the relational network on burn, and its flat parameter vector in a fixed order.
 //! - [`kernel`]: g's layers as fused `gemm` kernels on reusable buffers, with their backward written out: the
 //!   hot path of acting and of A3C updates.
-//! - [`training`]: A3C settings and the optimizers for flat parameters.
+//! - [`optim`]: the optimizers for flat parameters (A3C's shared RMSProp, Adam), the global norm and its clip.
 //! - [`a3c`]: the A3C worker (rollouts over several environments, n-step returns, the loss and its gradient)
 //!   and the learned policy for evaluation.
 //! - [`eval`]: runs policies on shared seeds in parallel; per-episode capture ratios, the summary table, traces.
@@ -28,11 +29,11 @@ pub mod explain;
 pub mod kernel;
 pub mod model;
 pub mod observe;
+pub mod optim;
 pub mod policy;
 pub mod replay;
 pub mod sim;
 pub mod telemetry;
-pub mod training;
 
 pub use config::{ConfigError, ScenarioConfig};
 pub use sim::{Action, Episode};

@@ -7,13 +7,14 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
-use vsn_common::training::RunConfig;
+use vsn_common::config::RunConfig;
+use vsn_common::model::PARAMETER_COUNT;
 use vsn_learner::server::{self, PushLimits, ServeOptions};
 use vsn_proto::MAX_MESSAGE_BYTES;
 use vsn_proto::codec;
+use vsn_proto::convert::fingerprint;
 use vsn_proto::v1::learner_client::LearnerClient;
-use vsn_proto::v1::{Codec, GradientPush, ModelFingerprint, SubscribeRequest};
+use vsn_proto::v1::{Codec, GradientPush, SubscribeRequest};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -51,11 +52,11 @@ async fn measure(seconds: f64, clients: usize, subscribers: usize) -> (f64, f64)
     let received = Arc::new(AtomicU64::new(0));
     let mut tasks = Vec::new();
     for _ in 0..subscribers {
-        let mut c = client(&uri).await;
+        let mut subscriber = client(&uri).await;
         let (stop, received) = (stop.clone(), received.clone());
         tasks.push(tokio::spawn(async move {
             let request = SubscribeRequest { actor_id: "sub".into(), codec: Codec::F32Le as i32 };
-            let mut stream = c.subscribe_weights(request).await.unwrap().into_inner();
+            let mut stream = subscriber.subscribe_weights(request).await.unwrap().into_inner();
             while !stop.load(Ordering::Relaxed) {
                 match stream.message().await {
                     Ok(Some(_)) => received.fetch_add(1, Ordering::Relaxed),
@@ -67,24 +68,20 @@ async fn measure(seconds: f64, clients: usize, subscribers: usize) -> (f64, f64)
     let gradient: bytes::Bytes = codec::encode(&vec![1e-6; PARAMETER_COUNT], Codec::F32Le).into();
     let pushed = Arc::new(AtomicU64::new(0));
     let start = Instant::now();
-    for i in 0..clients {
-        let mut c = client(&uri).await;
+    for index in 0..clients {
+        let mut pusher = client(&uri).await;
         let (stop, pushed, gradient) = (stop.clone(), pushed.clone(), gradient.clone());
         tasks.push(tokio::spawn(async move {
             let mut version = 0;
             while !stop.load(Ordering::Relaxed) {
                 let push = GradientPush {
-                    actor_id: format!("bench-{i}"),
-                    fingerprint: Some(ModelFingerprint {
-                        architecture: ARCHITECTURE.to_owned(),
-                        parameter_count: PARAMETER_COUNT as u64,
-                        codec: Codec::F32Le as i32,
-                    }),
+                    actor_id: format!("bench-{index}"),
+                    fingerprint: Some(fingerprint(Codec::F32Le)),
                     base_version: version,
                     gradient: gradient.clone(),
                     stats: None,
                 };
-                version = c.push_gradients(push).await.unwrap().into_inner().version;
+                version = pusher.push_gradients(push).await.unwrap().into_inner().version;
                 pushed.fetch_add(1, Ordering::Relaxed);
             }
         }));

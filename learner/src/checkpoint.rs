@@ -16,8 +16,9 @@ use std::path::{Path, PathBuf};
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use thiserror::Error;
-use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT, parameter_layout};
-use vsn_common::training::OptimizerState;
+use vsn_common::config::OptimizerKind;
+use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT, RelationalNet, parameter_layout};
+use vsn_common::optim::OptimizerState;
 
 /// File name prefix and suffix: `checkpoint-000000001234.safetensors`.
 const PREFIX: &str = "checkpoint-";
@@ -64,6 +65,24 @@ pub enum CheckpointError {
         path: PathBuf,
         /// What is wrong.
         message: String,
+    },
+    /// The newest valid checkpoint holds another optimizer's state than the config asks for.
+    #[error("{} holds {found:?} optimizer state but the config asks for {wanted:?}; use --fresh to start over", path.display())]
+    OptimizerMismatch {
+        /// The checkpoint.
+        path: PathBuf,
+        /// The optimizer its state is for.
+        found: OptimizerKind,
+        /// The optimizer of the config.
+        wanted: OptimizerKind,
+    },
+    /// Checkpoints exist but none reads back.
+    #[error("{} holds checkpoints but none is readable (newest: {newest}); use --fresh to start over", dir.display())]
+    NoneReadable {
+        /// The checkpoint folder.
+        dir: PathBuf,
+        /// Why the newest was refused.
+        newest: Box<CheckpointError>,
     },
 }
 
@@ -221,20 +240,64 @@ pub fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>, CheckpointError> {
     Ok(found)
 }
 
-/// What [`load_newest_valid`] found: the newest readable checkpoint with its path, if any, and why each newer
-/// file was refused.
-pub type NewestValid = (Option<(PathBuf, Checkpoint)>, Vec<CheckpointError>);
+/// What [`load_newest_valid`] found.
+#[derive(Debug)]
+pub struct NewestValid {
+    /// The newest checkpoint that reads back whole, and its file; `None` when none does.
+    pub found: Option<(PathBuf, Checkpoint)>,
+    /// The newer files refused on the way, with why.
+    pub refused: Vec<CheckpointError>,
+}
 
 /// The newest checkpoint of `dir` that reads back whole, and the newer ones refused on the way, with why.
 pub fn load_newest_valid(dir: &Path) -> Result<NewestValid, CheckpointError> {
     let mut refused = Vec::new();
     for (_, path) in list(dir)? {
         match load(&path) {
-            Ok(checkpoint) => return Ok((Some((path, checkpoint)), refused)),
+            Ok(checkpoint) => return Ok(NewestValid { found: Some((path, checkpoint)), refused }),
             Err(error) => refused.push(error),
         }
     }
-    Ok((None, refused))
+    Ok(NewestValid { found: None, refused })
+}
+
+impl Checkpoint {
+    /// Version 0: weights initialised from `seed`, a zero optimizer state of `kind`.
+    pub fn fresh(seed: u64, kind: OptimizerKind) -> Self {
+        let device = burn::tensor::Device::flex();
+        device.seed(seed);
+        Checkpoint {
+            version: 0,
+            updates: 0,
+            params: RelationalNet::new(&device).to_flat(),
+            optimizer: OptimizerState::new(kind, PARAMETER_COUNT),
+        }
+    }
+}
+
+/// The state a learner starts from: the newest valid checkpoint of `dir`, or [`Checkpoint::fresh`] when there
+/// is none or `fresh` asks for it. Checkpoints that exist but none of which reads back are an error, never a
+/// silent fresh start, and so is a checkpoint of another optimizer than `kind`.
+pub fn resume(dir: &Path, fresh: bool, seed: u64, kind: OptimizerKind) -> Result<Checkpoint, CheckpointError> {
+    if fresh {
+        tracing::info!("starting from fresh weights (--fresh)");
+        return Ok(Checkpoint::fresh(seed, kind));
+    }
+    let NewestValid { found, mut refused } = load_newest_valid(dir)?;
+    for error in &refused {
+        tracing::warn!(%error, "checkpoint refused");
+    }
+    match found {
+        Some((path, checkpoint)) if checkpoint.optimizer.kind() != kind => {
+            Err(CheckpointError::OptimizerMismatch { path, found: checkpoint.optimizer.kind(), wanted: kind })
+        }
+        Some((path, checkpoint)) => {
+            tracing::info!(path = %path.display(), version = checkpoint.version, "resumed from checkpoint");
+            Ok(checkpoint)
+        }
+        None if refused.is_empty() => Ok(Checkpoint::fresh(seed, kind)),
+        None => Err(CheckpointError::NoneReadable { dir: dir.to_owned(), newest: Box::new(refused.swap_remove(0)) }),
+    }
 }
 
 /// Writes a checkpoint atomically into `dir` and keeps only the newest `keep`; returns its path.
@@ -264,7 +327,6 @@ pub fn save(dir: &Path, checkpoint: &Checkpoint, keep: usize) -> Result<PathBuf,
 #[cfg(test)]
 mod tests {
     use super::*;
-    use vsn_common::training::OptimizerKind;
 
     fn sample(version: u64) -> Checkpoint {
         let params: Vec<f32> = (0..PARAMETER_COUNT).map(|i| (i as f32 * 0.001).sin()).collect();
@@ -283,7 +345,7 @@ mod tests {
         }
         let listed: Vec<u64> = list(dir.path()).unwrap().into_iter().map(|(v, _)| v).collect();
         assert_eq!(listed, vec![10, 7], "keeps the newest two");
-        let (found, refused) = load_newest_valid(dir.path()).unwrap();
+        let NewestValid { found, refused } = load_newest_valid(dir.path()).unwrap();
         assert!(refused.is_empty());
         assert_eq!(found.unwrap().1, sample(10));
     }
@@ -301,7 +363,7 @@ mod tests {
         let bytes = fs::read(&truncated).unwrap();
         fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
 
-        let (found, refused) = load_newest_valid(dir.path()).unwrap();
+        let NewestValid { found, refused } = load_newest_valid(dir.path()).unwrap();
         assert_eq!(found.unwrap().1.version, 1);
         let messages: Vec<String> = refused.iter().map(ToString::to_string).collect();
         assert_eq!(messages.len(), 2, "{messages:?}");

@@ -2,8 +2,17 @@
 //!
 //! Generated at build time from `proto/vsn/v1/learner.proto` by tonic-prost-build. Only `learner` and `actor`
 //! use this crate; `common` never sees a wire type.
+//!
+//! # Layout
+//! - [`v1`]: the generated messages and the `Learner` service.
+//! - [`codec`]: flat `f32` vectors as f32 or bf16 bytes, checked on decode.
+//! - [`convert`]: this build's model fingerprint and its check; rollout statistics to and from the wire.
+//! - [`transport`]: HTTP/2 settings both ends share, TLS from PEM files, token files.
+//! - [`cli`]: the command-line options and process plumbing both binaries share.
 
+pub mod cli;
 pub mod codec;
+pub mod convert;
 pub mod transport;
 
 /// Package `vsn.v1`, generated; the .proto file documents the messages.

@@ -1,4 +1,4 @@
-//! Support for the integration tests in `tests/tests/`: they start the project's real binaries as processes.
+//! Support for the integration tests in `tests/tests/integration/`: they start the project's real binaries as processes.
 //!
 //! The binaries are the ones cargo built in the same profile as the test itself. `cargo test --workspace` builds
 //! them before any test runs, because the `learner` and `actor` packages have integration tests of their own;
@@ -377,15 +377,37 @@ pub fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime")
 }
 
+/// The weights a learner holds now, as the first message of a fresh subscription shows them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CurrentWeights {
+    /// Their version.
+    pub version: u64,
+    /// CRC-32 of their f32 bytes, to compare whole parameter vectors cheaply.
+    pub digest: u32,
+    /// The parameters.
+    pub params: Vec<f32>,
+}
+
+/// The learner's current weights: the first message of a fresh f32 subscription (at most 10 s away).
+pub async fn current_weights(client: &mut LearnerClient<tonic::transport::Channel>) -> CurrentWeights {
+    use vsn_proto::v1::{Codec, SubscribeRequest};
+    let request = SubscribeRequest { actor_id: "test".into(), codec: Codec::F32Le as i32 };
+    let mut stream = client.subscribe_weights(request).await.expect("subscription").into_inner();
+    let weights = tokio::time::timeout(Duration::from_secs(10), stream.message())
+        .await
+        .expect("weights within 10 s")
+        .expect("the stream holds")
+        .expect("a first message");
+    let params = vsn_proto::codec::decode(&weights.parameters, weights.codec, vsn_common::model::PARAMETER_COUNT)
+        .expect("the learner sends whole, finite weights");
+    CurrentWeights { version: weights.version, digest: hash(&weights.parameters), params }
+}
+
 /// A gradient push from `actor_id` with this build's f32 fingerprint.
 pub fn gradient_push(actor_id: &str, base_version: u64, gradient: Vec<u8>) -> vsn_proto::v1::GradientPush {
     vsn_proto::v1::GradientPush {
         actor_id: actor_id.into(),
-        fingerprint: Some(vsn_proto::v1::ModelFingerprint {
-            architecture: vsn_common::model::ARCHITECTURE.to_owned(),
-            parameter_count: vsn_common::model::PARAMETER_COUNT as u64,
-            codec: vsn_proto::v1::Codec::F32Le as i32,
-        }),
+        fingerprint: Some(vsn_proto::convert::fingerprint(vsn_proto::v1::Codec::F32Le)),
         base_version,
         gradient: gradient.into(),
         stats: None,

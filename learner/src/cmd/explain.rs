@@ -57,8 +57,8 @@ fn parse_steps(text: &str) -> Result<Range<u32>, String> {
 
 /// Runs `learner explain`.
 pub fn run(args: &ExplainArgs, out: &mut dyn Write) -> Result<()> {
-    let config = crate::eval_cmd::scenario_or_default(args.config.as_deref())?;
-    let weights = crate::eval_cmd::load_weights(&args.checkpoint)?;
+    let config = super::support::scenario_or_default(args.config.as_deref())?;
+    let weights = super::support::load_weights(&args.checkpoint)?;
     let explained = explain_episode(&weights, &config, args.seed, args.steps.clone(), args.sensor, !args.stochastic)
         .context("cannot explain the episode")?;
     if explained.is_empty() {

@@ -8,21 +8,13 @@ use tonic::Code;
 use vsn_common::model::PARAMETER_COUNT;
 use vsn_proto::codec;
 use vsn_proto::v1::learner_client::LearnerClient;
-use vsn_proto::v1::{Codec, GradientPush, SubscribeRequest};
+use vsn_proto::v1::{Codec, GradientPush};
 use vsn_tests::{
-    CutProxy, LearnerProcess, gradient_push, hash, metric, runtime, signal, small_run_config, start_actor, wait_until,
-    wait_with_timeout,
+    CurrentWeights, CutProxy, LearnerProcess, current_weights, gradient_push, hash, metric, runtime, signal,
+    small_run_config, start_actor, wait_until, wait_with_timeout,
 };
 
 const MINUTE: Duration = Duration::from_secs(60);
-
-/// The first weights message of a fresh subscription: (version, CRC of the f32 bytes).
-async fn current_weights(client: &mut LearnerClient<tonic::transport::Channel>) -> (u64, u32) {
-    let request = SubscribeRequest { actor_id: "test".into(), codec: Codec::F32Le as i32 };
-    let mut stream = client.subscribe_weights(request).await.unwrap().into_inner();
-    let weights = tokio::time::timeout(Duration::from_secs(10), stream.message()).await.unwrap().unwrap().unwrap();
-    (weights.version, hash(&weights.parameters))
-}
 
 /// The number after `key` in a log line, e.g. `applied=` in `actor stopped applied=3 dropped=1`.
 fn field(text: &str, key: &str) -> u64 {
@@ -109,7 +101,8 @@ fn a_killed_learner_restarts_from_its_checkpoint_and_the_actors_reconnect() {
     actors.iter().for_each(|a| signal(a, Signal::SIGSTOP));
     let restarted = LearnerProcess::start_on(&address, &run_dir, &args);
     assert!(restarted.log_text().contains("resumed from checkpoint"), "{}", restarted.log_text());
-    let (version, digest) = runtime().block_on(async { current_weights(&mut restarted.client().await).await });
+    let CurrentWeights { version, digest, .. } =
+        runtime().block_on(async { current_weights(&mut restarted.client().await).await });
     assert_eq!(version, saved_version, "resumes at the checkpointed version");
     assert_eq!(digest, hash(&codec::encode(&saved.params, Codec::F32Le)), "and with the checkpointed parameters");
 
@@ -223,7 +216,7 @@ fn hostile_messages_are_refused_precisely_counted_and_change_nothing() {
     runtime().block_on(async {
         let mut client = learner.client().await;
         let client = &mut client;
-        let (version, before) = current_weights(client).await;
+        let CurrentWeights { version, digest: before, .. } = current_weights(client).await;
         let mut nan = vec![0.01f32; PARAMETER_COUNT];
         nan[7] = f32::NAN;
         let mut inf = vec![0.01f32; PARAMETER_COUNT];
@@ -270,8 +263,8 @@ fn hostile_messages_are_refused_precisely_counted_and_change_nothing() {
         let cut = through.push_gradients(gradient_push("test", version, gradient)).await.unwrap_err();
         assert!(matches!(cut.code(), Code::Unavailable | Code::Unknown | Code::Internal), "{cut:?}");
 
-        let (after_version, after) = current_weights(client).await;
-        assert_eq!((after_version, after), (version, before), "refused messages changed the parameters");
+        let after = current_weights(client).await;
+        assert_eq!((after.version, after.digest), (version, before), "refused messages changed the parameters");
     });
     let text = learner.scrape();
     for reason in ["fingerprint", "length", "not_finite", "norm", "oversized", "malformed"] {

@@ -1,32 +1,15 @@
-//! `learner serve` and the options it shares with `learner train`.
+//! The learner options `serve`, `train` and `sweep` share: the run config and its command-line overrides,
+//! staleness, checkpoints, codec, seed and the push limits.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use vsn_common::ScenarioConfig;
-use vsn_common::training::{Credit, OptimizerKind, RunConfig, TrainingConfig};
-use vsn_proto::v1::Codec;
+use vsn_common::config::{Credit, OptimizerKind, RunConfig, TrainingConfig};
+use vsn_proto::cli::CodecArg;
 
-use crate::server::{self, PushLimits, ServeOptions};
-
-/// The codec for gradients and weights.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum CodecArg {
-    /// Little-endian f32.
-    F32,
-    /// bfloat16, half the bytes.
-    Bf16,
-}
-
-impl From<CodecArg> for Codec {
-    fn from(value: CodecArg) -> Self {
-        match value {
-            CodecArg::F32 => Codec::F32Le,
-            CodecArg::Bf16 => Codec::Bf16Le,
-        }
-    }
-}
+use crate::server::{PushLimits, ServeOptions};
 
 /// The optimizer, on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -90,20 +73,20 @@ pub enum CreditArg {
 impl TrainingOverrides {
     /// Applies the given overrides to `config`.
     pub fn apply(&self, config: &mut RunConfig) {
-        let t = &mut config.training;
+        let training = &mut config.training;
         macro_rules! set {
-            ($($field:ident),*) => { $(if let Some(v) = self.$field { t.$field = v; })* };
+            ($($field:ident),*) => { $(if let Some(value) = self.$field { training.$field = value; })* };
         }
         set!(lr, lr_final, lr_anneal_updates, entropy_beta, gamma, t_max, value_coef, max_grad_norm);
         set!(envs_per_actor, train_all_sensors);
         if let Some(credit) = self.credit {
-            t.credit = match credit {
+            training.credit = match credit {
                 CreditArg::Team => Credit::Team,
                 CreditArg::Sensor => Credit::Sensor,
             };
         }
         if let Some(optimizer) = self.optimizer {
-            t.optimizer = match optimizer {
+            training.optimizer = match optimizer {
                 OptimizerArg::Rmsprop => OptimizerKind::Rmsprop,
                 OptimizerArg::Adam => OptimizerKind::Adam,
             };
@@ -111,7 +94,11 @@ impl TrainingOverrides {
         if self.lr.is_some() && self.lr_final.is_none() {
             // A new starting rate keeps the default schedule's shape: the same final fraction of it.
             let defaults = TrainingConfig::default();
-            t.lr_final = if t.lr_anneal_updates == 0 { t.lr } else { t.lr * defaults.lr_final / defaults.lr };
+            training.lr_final = if training.lr_anneal_updates == 0 {
+                training.lr
+            } else {
+                training.lr * defaults.lr_final / defaults.lr
+            };
         }
     }
 }
@@ -171,7 +158,7 @@ impl LearnerArgs {
             run_config.scenario = ScenarioConfig::from_file(path)?;
         }
         self.training.apply(&mut run_config);
-        run_config.validate("the command line")?;
+        run_config.validate().context("invalid run config from the command line")?;
         Ok(run_config)
     }
 
@@ -191,80 +178,4 @@ impl LearnerArgs {
             seed: self.seed,
         }
     }
-}
-
-/// Options of `learner serve`.
-#[derive(Debug, Args)]
-pub struct ServeArgs {
-    /// Address to listen on; 127.0.0.1 unless asked otherwise.
-    #[arg(long, default_value = "127.0.0.1:50051")]
-    pub listen: String,
-    /// Run dir for the config, checkpoints and metrics.
-    #[arg(long)]
-    pub run_dir: PathBuf,
-    /// File holding a shared secret; every Learner RPC must then carry it as `authorization: Bearer TOKEN`.
-    #[arg(long)]
-    pub token_file: Option<PathBuf>,
-    /// PEM certificate (chain) of the learner: serve TLS (actors then connect to https://…).
-    #[arg(long, requires = "tls_key")]
-    pub tls_cert: Option<PathBuf>,
-    /// PEM private key of --tls-cert.
-    #[arg(long, requires = "tls_cert")]
-    pub tls_key: Option<PathBuf>,
-    /// PEM CA certificate: require client certificates it signed (mutual TLS).
-    #[arg(long, requires = "tls_cert")]
-    pub tls_client_ca: Option<PathBuf>,
-    /// The learner.
-    #[command(flatten)]
-    pub learner: LearnerArgs,
-}
-
-/// A future that completes on SIGINT or SIGTERM. The handlers are installed when this is called, not when the
-/// future is first polled, so that a signal that comes right after startup is not the default one that kills.
-/// Must be called inside a tokio runtime.
-pub fn shutdown_signal() -> impl std::future::Future<Output = ()> {
-    use tokio::signal::unix::{SignalKind, signal};
-    let mut term = signal(SignalKind::terminate()).expect("SIGTERM handler");
-    let mut int = signal(SignalKind::interrupt()).expect("SIGINT handler");
-    async move {
-        tokio::select! {
-            _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-            _ = int.recv() => tracing::info!("SIGINT: shutting down"),
-        }
-    }
-}
-
-/// Starts the Prometheus endpoint on `address`, if given, and prints `metrics on ADDR` (for port 0).
-pub async fn start_metrics(address: Option<&str>) -> Result<()> {
-    if let Some(address) = address {
-        let bound = vsn_common::telemetry::start_metrics_endpoint(address).await?;
-        println!("metrics on {bound}");
-    }
-    Ok(())
-}
-
-/// Runs `learner serve`.
-pub fn run(args: &ServeArgs) -> Result<()> {
-    let config = args.learner.run_config(&args.run_dir)?;
-    let token = args.token_file.as_deref().map(vsn_proto::transport::read_token).transpose()?;
-    let mut options = args.learner.serve_options(&args.run_dir, config, token);
-    if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
-        options.tls = Some(vsn_proto::transport::server_tls(cert, key, args.tls_client_ca.as_deref())?);
-    }
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    runtime.block_on(async {
-        let listener = tokio::net::TcpListener::bind(&args.listen)
-            .await
-            .with_context(|| format!("cannot listen on {}", args.listen))?;
-        let address = listener.local_addr()?;
-        start_metrics(args.learner.metrics.as_deref()).await?;
-        let prepared = server::prepare(options)?;
-        let shutdown = shutdown_signal();
-        // One line on stdout, so that a parent process can learn the port when listening on port 0.
-        println!("listening on {address}");
-        tracing::info!(%address, "learner serving");
-        let last = prepared.serve(listener, shutdown).await?;
-        tracing::info!(version = last.version, "learner stopped");
-        Ok(())
-    })
 }

@@ -4,28 +4,14 @@
 use std::time::Duration;
 
 use tonic::Code;
-use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
+use vsn_common::model::PARAMETER_COUNT;
 use vsn_proto::codec;
-use vsn_proto::v1::learner_client::LearnerClient;
-use vsn_proto::v1::{Codec, GradientPush, ModelFingerprint, RegisterRequest, StatusRequest, SubscribeRequest};
-use vsn_tests::{LearnerProcess, gradient_push, hash, runtime, small_run_config, start_actor, wait_with_timeout};
-
-fn fingerprint() -> ModelFingerprint {
-    ModelFingerprint {
-        architecture: ARCHITECTURE.to_owned(),
-        parameter_count: PARAMETER_COUNT as u64,
-        codec: Codec::F32Le as i32,
-    }
-}
-
-/// The first weights message of a fresh subscription: (version, CRC of the bytes).
-async fn current_weights(client: &mut LearnerClient<tonic::transport::Channel>) -> (u64, u32, Vec<f32>) {
-    let request = SubscribeRequest { actor_id: "test".into(), codec: Codec::F32Le as i32 };
-    let mut stream = client.subscribe_weights(request).await.unwrap().into_inner();
-    let weights = tokio::time::timeout(Duration::from_secs(10), stream.message()).await.unwrap().unwrap().unwrap();
-    let params = codec::decode(&weights.parameters, weights.codec, PARAMETER_COUNT).unwrap();
-    (weights.version, hash(&weights.parameters), params)
-}
+use vsn_proto::convert::fingerprint;
+use vsn_proto::v1::{Codec, GradientPush, RegisterRequest, StatusRequest, SubscribeRequest};
+use vsn_tests::{
+    CurrentWeights, LearnerProcess, current_weights, gradient_push, runtime, small_run_config, start_actor,
+    wait_with_timeout,
+};
 
 #[test]
 fn actors_train_over_grpc_and_the_learner_checkpoints_at_shutdown() {
@@ -66,9 +52,9 @@ fn wrong_fingerprints_and_bad_gradients_are_refused_and_change_nothing() {
     let learner = LearnerProcess::start(dir.path(), &[]);
     runtime().block_on(async {
         let mut client = learner.client().await;
-        let (version, before, _) = current_weights(&mut client).await;
+        let CurrentWeights { version, digest: before, .. } = current_weights(&mut client).await;
 
-        let mut wrong = fingerprint();
+        let mut wrong = fingerprint(Codec::F32Le);
         wrong.architecture = "rn-v0 g:60-64".into();
         wrong.parameter_count = 12;
         let refused = client
@@ -105,8 +91,8 @@ fn wrong_fingerprints_and_bad_gradients_are_refused_and_change_nothing() {
         let future = client.push_gradients(gradient_push("test", version + 5, good.clone())).await.unwrap_err();
         assert_eq!(future.code(), Code::FailedPrecondition, "{future:?}");
         assert!(future.message().contains("newer than the learner's"), "{future:?}");
-        let (after_version, after, _) = current_weights(&mut client).await;
-        assert_eq!((after_version, after), (version, before), "refused messages changed the parameters");
+        let after = current_weights(&mut client).await;
+        assert_eq!((after.version, after.digest), (version, before), "refused messages changed the parameters");
         let status = client.status(StatusRequest {}).await.unwrap().into_inner();
         assert_eq!(status.rejected, 8);
         assert_eq!(status.updates_applied, 0);
@@ -114,9 +100,9 @@ fn wrong_fingerprints_and_bad_gradients_are_refused_and_change_nothing() {
         // A valid gradient does change them.
         let reply = client.push_gradients(gradient_push("test", version, good)).await.unwrap().into_inner();
         assert!(reply.applied);
-        let (new_version, new_hash, _) = current_weights(&mut client).await;
-        assert_eq!(new_version, version + 1);
-        assert_ne!(new_hash, before);
+        let new = current_weights(&mut client).await;
+        assert_eq!(new.version, version + 1);
+        assert_ne!(new.digest, before);
     });
 }
 
@@ -151,7 +137,7 @@ fn checkpoint_then_resume_gives_the_same_parameters_and_version() {
             let gradient: Vec<f32> = (0..PARAMETER_COUNT).map(|i| ((i as f32 + step as f32) * 0.37).sin()).collect();
             client.push_gradients(gradient_push("test", step, codec::encode(&gradient, Codec::F32Le))).await.unwrap();
         }
-        let (version, digest, _) = current_weights(&mut client).await;
+        let CurrentWeights { version, digest, .. } = current_weights(&mut client).await;
         (version, digest)
     });
     assert_eq!(version, 3);
@@ -161,8 +147,8 @@ fn checkpoint_then_resume_gives_the_same_parameters_and_version() {
     let resumed = LearnerProcess::start(dir.path(), &[]);
     let (resumed_version, resumed_digest) = rt.block_on(async {
         let mut client = resumed.client().await;
-        let (v, d, _) = current_weights(&mut client).await;
-        (v, d)
+        let weights = current_weights(&mut client).await;
+        (weights.version, weights.digest)
     });
     assert_eq!((resumed_version, resumed_digest), (version, digest));
     assert!(resumed.log_text().contains("resumed from checkpoint"), "{}", resumed.log_text());
@@ -171,7 +157,7 @@ fn checkpoint_then_resume_gives_the_same_parameters_and_version() {
         drop(resumed);
         LearnerProcess::start(dir.path(), &["--fresh"])
     };
-    let fresh_version = rt.block_on(async { current_weights(&mut fresh.client().await).await.0 });
+    let fresh_version = rt.block_on(async { current_weights(&mut fresh.client().await).await.version });
     assert_eq!(fresh_version, 0, "--fresh starts over");
 }
 
@@ -193,7 +179,7 @@ fn weights_stream_in_bf16_on_request() {
     let learner = LearnerProcess::start(dir.path(), &[]);
     runtime().block_on(async {
         let mut client = learner.client().await;
-        let (_, _, exact) = current_weights(&mut client).await;
+        let exact = current_weights(&mut client).await.params;
         let request = SubscribeRequest { actor_id: "half".into(), codec: Codec::Bf16Le as i32 };
         let mut stream = client.subscribe_weights(request).await.unwrap().into_inner();
         let weights = stream.message().await.unwrap().unwrap();

@@ -11,8 +11,8 @@ use vsn_common::eval::{EpisodeOutcome, PolicySummary, policy_seed};
 use vsn_common::replay::{ReplaySettings, build_tracks, parse_mot};
 use vsn_common::sim::Action;
 
+use super::support::{PolicyName, load_weights, resolve_policies, scenario_or_default, seed_range, write_summaries};
 use crate::draw::{Canvas, GifWriter};
-use crate::eval_cmd::{load_weights, resolve_policies};
 
 /// Tracker file formats.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -38,7 +38,7 @@ pub struct ReplayArgs {
     pub checkpoint: Option<PathBuf>,
     /// Policies, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "random,random-no-stay,lawn-mower,greedy")]
-    pub policy: Vec<String>,
+    pub policy: Vec<PolicyName>,
     /// Episodes per policy: the same tracks, with sensors drawn from seeds SEED, SEED+1, ….
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
     pub episodes: u64,
@@ -78,7 +78,7 @@ fn parse_frame_size(text: &str) -> Result<(f64, f64), String> {
 
 /// Runs `learner replay`; returns one summary a policy.
 pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>> {
-    let scenario = crate::eval_cmd::scenario_or_default(args.config.as_deref())?;
+    let scenario = scenario_or_default(args.config.as_deref())?;
     let text = std::fs::read_to_string(&args.tracks)
         .with_context(|| format!("cannot read tracker output {}", args.tracks.display()))?;
     let TrackFormat::Mot = args.format;
@@ -97,7 +97,7 @@ pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>>
         anyhow::ensure!(scale > 0.0 && scale.is_finite(), "--view-scale must be a positive number, got {scale}");
     }
     let settings = ReplaySettings { scenario, ticks_per_step: args.ticks_per_step, view_scale: args.view_scale };
-    let last = args.seed.checked_add(args.episodes - 1).context("--seed + --episodes overflows")?;
+    let seeds = seed_range(args.seed, args.episodes, "--seed")?;
     let mut summaries = Vec::new();
     let mut overlay = match &args.out {
         Some(path) => Some(GifWriter::create(path, Canvas::new(400).dimensions(), 8)?),
@@ -105,7 +105,7 @@ pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>>
     };
     for named in &policies {
         let mut outcomes = Vec::new();
-        for seed in args.seed..=last {
+        for &seed in &seeds {
             let mut episode = tracks.episode(&settings, seed);
             let mut policy = (named.factory)();
             policy.begin_episode(&episode, policy_seed(seed));
@@ -139,6 +139,6 @@ pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>>
     if summaries.iter().all(|s| s.appeared == 0) {
         bail!("no object appeared in the replay");
     }
-    crate::eval_cmd::write_summaries(out, &summaries, args.json)?;
+    write_summaries(out, &summaries, args.json)?;
     Ok(summaries)
 }

@@ -11,6 +11,7 @@ use clap::Args;
 use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
+use vsn_proto::cli::ClientTlsArgs;
 
 /// Options of `learner health`.
 #[derive(Debug, Args)]
@@ -24,18 +25,9 @@ pub struct HealthArgs {
     /// Give up after this many seconds.
     #[arg(long, default_value_t = 3.0)]
     pub timeout_s: f64,
-    /// TLS: the CA of the learner's certificate (the address is then https://…).
-    #[arg(long)]
-    pub tls_ca: Option<std::path::PathBuf>,
-    /// Mutual TLS: this client's certificate.
-    #[arg(long)]
-    pub tls_cert: Option<std::path::PathBuf>,
-    /// Mutual TLS: this client's key.
-    #[arg(long)]
-    pub tls_key: Option<std::path::PathBuf>,
-    /// TLS: the name to verify in the learner's certificate.
-    #[arg(long)]
-    pub tls_domain: Option<String>,
+    /// TLS to the learner.
+    #[command(flatten)]
+    pub tls: ClientTlsArgs,
 }
 
 /// Checks once; prints the status and fails unless it is SERVING.
@@ -48,13 +40,7 @@ pub fn run(args: &HealthArgs, out: &mut impl Write) -> Result<()> {
             .with_context(|| format!("invalid --address {:?}", args.address))?
             .connect_timeout(timeout)
             .timeout(timeout);
-        let files = vsn_proto::transport::ClientTlsFiles {
-            ca: args.tls_ca.clone(),
-            cert: args.tls_cert.clone(),
-            key: args.tls_key.clone(),
-            domain: args.tls_domain.clone(),
-        };
-        let endpoint = match vsn_proto::transport::client_tls(&files)? {
+        let endpoint = match vsn_proto::transport::client_tls(&args.tls.clone().into())? {
             Some(tls) => endpoint.tls_config(tls).context("invalid TLS settings")?,
             None => endpoint,
         };

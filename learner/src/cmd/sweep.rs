@@ -14,10 +14,10 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::Serialize;
 
+use super::learner_args::LearnerArgs;
+use super::support::PolicyName;
+use super::train::{self, TrainArgs};
 use crate::checkpoint;
-use crate::eval_cmd::{RL_DETERMINISTIC, RL_STOCHASTIC};
-use crate::serve_cmd::LearnerArgs;
-use crate::train_cmd::{self, TrainArgs};
 
 /// Options of `learner sweep`.
 #[derive(Debug, Args)]
@@ -132,16 +132,18 @@ pub fn run(args: &SweepArgs, out: &mut dyn Write) -> Result<Vec<Trial>> {
             actor_bin: None,
             json: false,
         };
-        let summaries = train_cmd::run(&train, &mut std::io::sink())
+        let summaries = train::run(&train, &mut std::io::sink())
             .with_context(|| format!("trial {trial} failed (its logs are in {})", run_dir.display()))?;
-        let pct = |name: &str| summaries.iter().find(|s| s.policy == name).map_or(f64::NAN, |s| s.mean_capture_pct);
+        let pct = |name: PolicyName| {
+            summaries.iter().find(|s| s.policy == name.as_str()).map_or(f64::NAN, |s| s.mean_capture_pct)
+        };
         let result = Trial {
             trial,
             lr,
             entropy_beta,
             gamma,
-            rl_deterministic_pct: pct(RL_DETERMINISTIC),
-            rl_stochastic_pct: pct(RL_STOCHASTIC),
+            rl_deterministic_pct: pct(PolicyName::RlDeterministic),
+            rl_stochastic_pct: pct(PolicyName::RlStochastic),
             run_dir,
         };
         writeln!(

@@ -9,15 +9,15 @@ use clap::Args;
 use vsn_common::eval::policy_seed;
 use vsn_common::sim::{Action, Episode};
 
+use super::support::{PolicyName, load_weights, resolve_policies, scenario_or_default};
 use crate::draw::{Canvas, GifWriter};
-use crate::eval_cmd::{RL_DETERMINISTIC, load_weights, resolve_policies};
 
 /// Options of `learner render`.
 #[derive(Debug, Args)]
 pub struct RenderArgs {
     /// The policy in control: a baseline, rl-deterministic or rl-stochastic (rl-deterministic with --checkpoint).
     #[arg(long)]
-    pub policy: Option<String>,
+    pub policy: Option<PolicyName>,
     /// A checkpoint file or run dir for the rl-* policies.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
@@ -49,14 +49,14 @@ pub fn run(args: &RenderArgs, out: &mut dyn Write) -> Result<usize> {
     if args.out.is_none() && args.frames.is_none() {
         bail!("give --out FILE.gif or --frames DIR (or both)");
     }
-    let config = crate::eval_cmd::scenario_or_default(args.config.as_deref())?;
+    let config = scenario_or_default(args.config.as_deref())?;
     let name = match (&args.policy, &args.checkpoint) {
-        (Some(name), _) => name.clone(),
-        (None, Some(_)) => RL_DETERMINISTIC.to_owned(),
+        (Some(name), _) => *name,
+        (None, Some(_)) => PolicyName::RlDeterministic,
         (None, None) => bail!("give --policy NAME or --checkpoint C"),
     };
     let weights = args.checkpoint.as_deref().map(load_weights).transpose()?.map(Arc::new);
-    let policy = resolve_policies(std::slice::from_ref(&name), weights)?.remove(0);
+    let policy = resolve_policies(&[name], weights)?.remove(0);
     let mut controller = (policy.factory)();
     if let Some(dir) = &args.frames {
         std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;

@@ -1,0 +1,127 @@
+//! The `actor` command line: parses the options, builds the actor's id and seed, starts a small runtime and the
+//! signal handlers, and runs [`crate::run`] until SIGTERM, SIGINT or `--max-pushes`.
+
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use vsn_proto::cli::{ClientTlsArgs, CodecArg, LogFormatArg, shutdown_signal, start_metrics};
+
+use crate::{ActorOptions, ActorSummary, run};
+
+/// Runs simulators, computes A3C gradients and pushes them to a learner.
+#[derive(Debug, Parser)]
+#[command(name = "actor", version, about)]
+pub struct Args {
+    /// The learner's address, e.g. http://127.0.0.1:50051.
+    #[arg(long)]
+    pub learner: String,
+    /// Environments to simulate (the learner's envs_per_actor by default).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    pub envs: Option<u32>,
+    /// This actor's name in the learner's logs; host name and process id by default.
+    #[arg(long)]
+    pub id: Option<String>,
+    /// Codec of gradients and weights; must match the learner's.
+    #[arg(long, value_enum, default_value = "f32")]
+    pub codec: CodecArg,
+    /// Seed of episodes and action draws; random by default.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Stop after this many pushes.
+    #[arg(long)]
+    pub max_pushes: Option<u64>,
+    /// File holding the learner's shared secret (see `learner serve --token-file`).
+    #[arg(long)]
+    pub token_file: Option<std::path::PathBuf>,
+    /// Serve Prometheus metrics over HTTP on this address (e.g. 127.0.0.1:9101; port 0 picks one).
+    #[arg(long)]
+    pub metrics: Option<String>,
+    /// Log lines as text or as JSON objects (RUST_LOG filters them).
+    #[arg(long, value_enum, default_value = "text")]
+    pub log_format: LogFormatArg,
+    /// TLS to the learner.
+    #[command(flatten)]
+    pub tls: ClientTlsArgs,
+}
+
+/// This process's name when `--id` gives none: the host name and the process id. The host name matters in
+/// containers, where every actor is pid 1.
+fn default_id() -> String {
+    let pid = std::process::id();
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    match host.trim() {
+        "" => format!("actor-{pid}"),
+        host => format!("{host}-{pid}"),
+    }
+}
+
+/// A seed when `--seed` gives none: the clock and the process id, so that actors started together differ.
+fn random_seed() -> u64 {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    (nanos as u64) ^ (u64::from(std::process::id()) << 32)
+}
+
+impl Args {
+    /// The actor's options: ids and seeds filled in, the token read.
+    pub fn options(self) -> Result<ActorOptions> {
+        let token = self.token_file.as_deref().map(vsn_proto::transport::read_token).transpose()?;
+        Ok(ActorOptions {
+            learner: self.learner,
+            actor_id: self.id.unwrap_or_else(default_id),
+            envs: self.envs,
+            codec: self.codec.into(),
+            seed: self.seed.unwrap_or_else(random_seed),
+            max_pushes: self.max_pushes,
+            token,
+            tls: self.tls.into(),
+        })
+    }
+}
+
+/// Runs the actor of `args` on a one-thread runtime until a signal or `--max-pushes`.
+pub fn run_actor(args: Args) -> Result<ActorSummary> {
+    let metrics = args.metrics.clone();
+    let options = args.options()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("cannot start the runtime")?;
+    runtime.block_on(async {
+        // Handlers first, then the work: a SIGTERM at any moment stops the actor cleanly.
+        let signal = shutdown_signal();
+        start_metrics(metrics.as_deref()).await?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        tokio::spawn(async move {
+            signal.await;
+            tracing::info!("stopping after the current rollout");
+            flag.store(true, Ordering::Relaxed);
+        });
+        run(options, stop).await
+    })
+}
+
+/// Parses the process arguments, runs the actor, and maps errors to a message and a non-zero exit code.
+pub fn main() -> ExitCode {
+    let args = Args::parse();
+    vsn_common::telemetry::init_logging(args.log_format.into());
+    match run_actor(args) {
+        Ok(summary) => {
+            tracing::info!(
+                applied = summary.applied,
+                dropped = summary.dropped,
+                connections = summary.connections,
+                "actor stopped"
+            );
+            ExitCode::SUCCESS
+        }
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,179 @@
+//! The A3C settings: rollouts, losses, the optimizer and the learning-rate schedule. The optimizers themselves
+//! are in [`crate::optim`].
+
+use serde::{Deserialize, Serialize};
+
+use super::{ConfigError, load};
+
+/// Which optimizer the learner applies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OptimizerKind {
+    /// A3C's RMSProp with statistics shared by all actors.
+    Rmsprop,
+    /// Adam with bias correction.
+    Adam,
+}
+
+/// Who is credited with a capture in the trained transitions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Credit {
+    /// The paper's rule: every trained sensor gets the team reward, all captures.
+    Team,
+    /// Each sensor gets the captures its own view made (beyond the paper).
+    Sensor,
+}
+
+/// The A3C settings: rollouts, losses and the optimizer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainingConfig {
+    /// Learning rate at the start.
+    pub lr: f64,
+    /// Learning rate reached at `lr_anneal_updates`, linearly, and kept after; equal to `lr` for no annealing.
+    /// By default a tenth of `lr`: a constant rate diverged late in a long run where the annealed one did not
+    /// (BENCHMARKS.md has the runs).
+    pub lr_final: f64,
+    /// Updates over which the learning rate anneals; 0 for none.
+    pub lr_anneal_updates: u64,
+    /// Entropy regularisation weight β.
+    pub entropy_beta: f64,
+    /// Reward discount γ; 0.95 by default (with sensor credit), the paper tuned it per run.
+    pub gamma: f64,
+    /// Agent steps per rollout.
+    pub t_max: u32,
+    /// Weight of the value loss c_v.
+    pub value_coef: f64,
+    /// Global-norm clip applied to each gradient before it is applied; 0 for none.
+    pub max_grad_norm: f64,
+    /// The optimizer.
+    pub optimizer: OptimizerKind,
+    /// RMSProp decay α.
+    pub rmsprop_alpha: f64,
+    /// RMSProp ε, inside the square root. Small: the loss is a mean over transitions, so gradient entries are
+    /// small, and an ε of 0.1 (a common A3C value for summed losses) turns RMSProp into plain SGD with a tiny
+    /// step (BENCHMARKS.md).
+    pub rmsprop_eps: f64,
+    /// Adam β₁.
+    pub adam_beta1: f64,
+    /// Adam β₂.
+    pub adam_beta2: f64,
+    /// Adam ε.
+    pub adam_eps: f64,
+    /// Train on the transitions of every sensor instead of the paper's one main agent per environment.
+    pub train_all_sensors: bool,
+    /// Reward credit of the trained transitions. The default is `sensor` (beyond the paper), which learns far
+    /// faster than the paper's `team` rule (BENCHMARKS.md).
+    pub credit: Credit,
+    /// Environments simulated by each actor.
+    pub envs_per_actor: u32,
+}
+
+impl Default for TrainingConfig {
+    fn default() -> Self {
+        Self {
+            lr: 7e-4,
+            lr_final: 7e-5,
+            lr_anneal_updates: 30_000,
+            entropy_beta: 0.01,
+            gamma: 0.95,
+            t_max: 20,
+            value_coef: 0.5,
+            max_grad_norm: 40.0,
+            optimizer: OptimizerKind::Rmsprop,
+            rmsprop_alpha: 0.99,
+            rmsprop_eps: 1e-5,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_eps: 1e-8,
+            train_all_sensors: false,
+            credit: Credit::Sensor,
+            envs_per_actor: 8,
+        }
+    }
+}
+
+impl TrainingConfig {
+    /// Parses the `[training]` table's keys from a TOML string (as the learner sends them to actors) and
+    /// validates them.
+    pub fn from_toml_str(text: &str) -> Result<Self, ConfigError> {
+        load(text, None, Self::validate)
+    }
+
+    /// Checks every value; the error names the first field at fault, as `training.FIELD`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let err = |field: &str, value: f64, expected| ConfigError::OutOfRange {
+            field: format!("training.{field}"),
+            value: value.to_string(),
+            expected,
+        };
+        let positive = [("lr", self.lr), ("rmsprop_eps", self.rmsprop_eps), ("adam_eps", self.adam_eps)];
+        for (field, value) in positive {
+            if !(value > 0.0 && value.is_finite()) {
+                return Err(err(field, value, "a finite value above 0"));
+            }
+        }
+        let non_negative = [
+            ("lr_final", self.lr_final),
+            ("entropy_beta", self.entropy_beta),
+            ("value_coef", self.value_coef),
+            ("max_grad_norm", self.max_grad_norm),
+        ];
+        for (field, value) in non_negative {
+            if !(value >= 0.0 && value.is_finite()) {
+                return Err(err(field, value, "a finite value of at least 0"));
+            }
+        }
+        let unit = [
+            ("gamma", self.gamma),
+            ("rmsprop_alpha", self.rmsprop_alpha),
+            ("adam_beta1", self.adam_beta1),
+            ("adam_beta2", self.adam_beta2),
+        ];
+        for (field, value) in unit {
+            // γ may be 1 (no discount); the decay rates must stay below 1.
+            let allowed = (0.0..1.0).contains(&value) || (field == "gamma" && value == 1.0);
+            if !allowed {
+                return Err(err(field, value, "between 0 and 1"));
+            }
+        }
+        if self.t_max == 0 {
+            return Err(err("t_max", 0.0, "at least 1"));
+        }
+        if self.envs_per_actor == 0 {
+            return Err(err("envs_per_actor", 0.0, "at least 1"));
+        }
+        Ok(())
+    }
+
+    /// The learning rate for the update that follows `updates` applied ones.
+    pub fn lr_at(&self, updates: u64) -> f64 {
+        if self.lr_anneal_updates == 0 {
+            return self.lr;
+        }
+        let progress = (updates as f64 / self.lr_anneal_updates as f64).min(1.0);
+        self.lr + (self.lr_final - self.lr) * progress
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lr_anneals_linearly() {
+        let config = TrainingConfig { lr: 1.0, lr_final: 0.0, lr_anneal_updates: 10, ..TrainingConfig::default() };
+        assert_eq!(config.lr_at(0), 1.0);
+        assert!((config.lr_at(5) - 0.5).abs() < 1e-12);
+        assert_eq!(config.lr_at(20), 0.0);
+    }
+
+    #[test]
+    fn errors_name_the_training_field() {
+        let message = TrainingConfig::from_toml_str("gamma = 1.5\n").unwrap_err().to_string();
+        assert!(message.contains("training.gamma: 1.5"), "{message}");
+        let message = TrainingConfig::from_toml_str("colour = 1\n").unwrap_err().to_string();
+        assert!(message.contains("colour"), "{message}");
+    }
+}

@@ -1,0 +1,137 @@
+//! The optimizers that apply gradients to the flat global parameters, and the global norm and its clip.
+//!
+//! They work on flat `f32` slices in the model's fixed parameter order rather than on burn modules: the learner
+//! holds the global parameters as one vector (that is what crosses the wire), and A3C's RMSProp with shared
+//! statistics is `g ← α·g + (1−α)·Δ²; θ ← θ − lr·Δ/√(g + ε)`, with ε inside the root and no momentum, which is
+//! not what burn's `RmsProp` computes (momentum 0.9 by default, ε added outside the root).
+
+use crate::config::{OptimizerKind, TrainingConfig};
+
+/// The optimizer state for the flat global parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub enum OptimizerState {
+    /// Running mean of squared gradients.
+    Rmsprop {
+        /// g, one per parameter.
+        square_avg: Vec<f32>,
+    },
+    /// Adam moments.
+    Adam {
+        /// First moment.
+        m: Vec<f32>,
+        /// Second moment.
+        v: Vec<f32>,
+        /// Steps taken, for bias correction.
+        steps: u64,
+    },
+}
+
+impl OptimizerState {
+    /// A zero state for `len` parameters.
+    pub fn new(kind: OptimizerKind, len: usize) -> Self {
+        match kind {
+            OptimizerKind::Rmsprop => OptimizerState::Rmsprop { square_avg: vec![0.0; len] },
+            OptimizerKind::Adam => OptimizerState::Adam { m: vec![0.0; len], v: vec![0.0; len], steps: 0 },
+        }
+    }
+
+    /// The kind of this state.
+    pub fn kind(&self) -> OptimizerKind {
+        match self {
+            OptimizerState::Rmsprop { .. } => OptimizerKind::Rmsprop,
+            OptimizerState::Adam { .. } => OptimizerKind::Adam,
+        }
+    }
+
+    /// Applies one gradient in place.
+    pub fn apply(&mut self, config: &TrainingConfig, lr: f64, params: &mut [f32], gradient: &[f32]) {
+        assert_eq!(params.len(), gradient.len(), "gradient length");
+        let lr = lr as f32;
+        match self {
+            OptimizerState::Rmsprop { square_avg } => {
+                let alpha = config.rmsprop_alpha as f32;
+                let eps = config.rmsprop_eps as f32;
+                for ((p, &d), g) in params.iter_mut().zip(gradient).zip(square_avg.iter_mut()) {
+                    *g = alpha * *g + (1.0 - alpha) * d * d;
+                    *p -= lr * d / (*g + eps).sqrt();
+                }
+            }
+            OptimizerState::Adam { m, v, steps } => {
+                *steps += 1;
+                let (b1, b2) = (config.adam_beta1 as f32, config.adam_beta2 as f32);
+                let eps = config.adam_eps as f32;
+                let c1 = 1.0 - b1.powi(i32::try_from(*steps).unwrap_or(i32::MAX));
+                let c2 = 1.0 - b2.powi(i32::try_from(*steps).unwrap_or(i32::MAX));
+                for (((p, &d), m), v) in params.iter_mut().zip(gradient).zip(m.iter_mut()).zip(v.iter_mut()) {
+                    *m = b1 * *m + (1.0 - b1) * d;
+                    *v = b2 * *v + (1.0 - b2) * d * d;
+                    *p -= lr * (*m / c1) / ((*v / c2).sqrt() + eps);
+                }
+            }
+        }
+    }
+}
+
+/// The L2 norm of a flat vector, accumulated in f64.
+pub fn global_norm(values: &[f32]) -> f64 {
+    // Eight independent partial sums: a single running sum is a serial dependency chain the compiler may not
+    // reorder, and the learner takes this norm of every gradient.
+    let mut lanes = [0.0f64; 8];
+    let chunks = values.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+    for chunk in chunks {
+        for (lane, &v) in lanes.iter_mut().zip(chunk) {
+            *lane += f64::from(v) * f64::from(v);
+        }
+    }
+    (lanes.iter().sum::<f64>() + tail).sqrt()
+}
+
+/// Scales `gradient` in place so that its global norm is at most `max_norm` (0 disables); returns the norm before.
+pub fn clip_global_norm(gradient: &mut [f32], max_norm: f64) -> f64 {
+    let norm = global_norm(gradient);
+    clip_to_norm(gradient, norm, max_norm);
+    norm
+}
+
+/// [`clip_global_norm`] for a gradient whose global norm `norm` is already known.
+pub fn clip_to_norm(gradient: &mut [f32], norm: f64, max_norm: f64) {
+    if max_norm > 0.0 && norm > max_norm {
+        let scale = (max_norm / norm) as f32;
+        gradient.iter_mut().for_each(|g| *g *= scale);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rmsprop_matches_the_a3c_formula() {
+        let config = TrainingConfig { rmsprop_eps: 0.1, ..TrainingConfig::default() };
+        let mut state = OptimizerState::new(OptimizerKind::Rmsprop, 2);
+        let mut params = vec![1.0f32, -1.0];
+        state.apply(&config, 0.1, &mut params, &[2.0, 0.0]);
+        // g = 0.01 · 4 = 0.04; step = 0.1 · 2 / √(0.04 + 0.1).
+        let expected = 1.0 - 0.1 * 2.0 / (0.04f32 + 0.1).sqrt();
+        assert!((params[0] - expected).abs() < 1e-6, "{params:?}");
+        assert_eq!(params[1], -1.0);
+    }
+
+    #[test]
+    fn adam_first_step_moves_by_lr() {
+        let mut config = TrainingConfig { optimizer: OptimizerKind::Adam, ..TrainingConfig::default() };
+        config.adam_eps = 1e-12;
+        let mut state = OptimizerState::new(OptimizerKind::Adam, 1);
+        let mut params = vec![0.0f32];
+        state.apply(&config, 0.01, &mut params, &[5.0]);
+        assert!((params[0] + 0.01).abs() < 1e-6, "{params:?}");
+    }
+
+    #[test]
+    fn clip_scales_to_the_bound() {
+        let mut g = vec![3.0f32, 4.0];
+        assert_eq!(clip_global_norm(&mut g, 1.0), 5.0);
+        assert!((global_norm(&g) - 1.0).abs() < 1e-6);
+    }
+}

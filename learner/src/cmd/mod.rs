@@ -1,0 +1,25 @@
+//! The `learner` subcommands, one file each, and what they share.
+//!
+//! - [`train`]: the main job; a learner and actor processes on loopback, then the evaluation.
+//! - [`serve`]: the learner alone, for actors on any host.
+//! - [`eval`]: the Table 1 evaluation of baselines and learned policies on shared seeds.
+//! - [`explain`]: relation contributions of a learned policy (Fig. 4).
+//! - [`sweep`]: the hyperparameter search of the paper's section 5.
+//! - [`replay`]: policies over real tracker output (Fig. 5).
+//! - [`render`]: an episode as a GIF or PNG frames (Fig. 1).
+//! - [`plot`]: training curves of run dirs (Fig. 3).
+//! - [`health`]: one gRPC health check, for container probes.
+//! - [`learner_args`]: the learner options `serve`, `train` and `sweep` share.
+//! - [`support`]: policy names, weight loading, scenario loading, evaluation and summary output.
+
+pub mod eval;
+pub mod explain;
+pub mod health;
+pub mod learner_args;
+pub mod plot;
+pub mod render;
+pub mod replay;
+pub mod serve;
+pub mod support;
+pub mod sweep;
+pub mod train;

@@ -1,0 +1,62 @@
+//! `learner serve`: the learner alone, for actors on any host.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use vsn_proto::cli::{shutdown_signal, start_metrics};
+
+use super::learner_args::LearnerArgs;
+use crate::server;
+
+/// Options of `learner serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Address to listen on; 127.0.0.1 unless asked otherwise.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub listen: String,
+    /// Run dir for the config, checkpoints and metrics.
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// File holding a shared secret; every Learner RPC must then carry it as `authorization: Bearer TOKEN`.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// PEM certificate (chain) of the learner: serve TLS (actors then connect to https://…).
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA certificate: require client certificates it signed (mutual TLS).
+    #[arg(long, requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// The learner.
+    #[command(flatten)]
+    pub learner: LearnerArgs,
+}
+
+/// Runs `learner serve`.
+pub fn run(args: &ServeArgs) -> Result<()> {
+    let config = args.learner.run_config(&args.run_dir)?;
+    let token = args.token_file.as_deref().map(vsn_proto::transport::read_token).transpose()?;
+    let mut options = args.learner.serve_options(&args.run_dir, config, token);
+    if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
+        options.tls = Some(vsn_proto::transport::server_tls(cert, key, args.tls_client_ca.as_deref())?);
+    }
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind(&args.listen)
+            .await
+            .with_context(|| format!("cannot listen on {}", args.listen))?;
+        let address = listener.local_addr()?;
+        start_metrics(args.learner.metrics.as_deref()).await?;
+        let prepared = server::prepare(options)?;
+        let shutdown = shutdown_signal();
+        // One line on stdout, so that a parent process can learn the port when listening on port 0.
+        println!("listening on {address}");
+        tracing::info!(%address, "learner serving");
+        let last = prepared.serve(listener, shutdown).await?;
+        tracing::info!(version = last.version, "learner stopped");
+        Ok(())
+    })
+}

@@ -1,0 +1,287 @@
+//! `learner train`: the main job. A learner in this process and `--actors` actor processes on loopback, talking
+//! real gRPC, for `--minutes` or `--updates`; then the final policy against the baselines on held-out seeds.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use tokio::process::{Child, Command};
+use vsn_common::ScenarioConfig;
+use vsn_common::eval::PolicySummary;
+use vsn_proto::cli::{shutdown_signal, start_metrics};
+
+use super::learner_args::LearnerArgs;
+use super::support::{PolicyName, evaluate_on_pool, resolve_policies, seed_range, write_summaries};
+use crate::checkpoint::Checkpoint;
+use crate::server::{self, CaptureMark, Counters};
+
+/// Options of `learner train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Run dir for the config, checkpoints, metrics, actor logs and the evaluation; resumed when it holds
+    /// checkpoints (unless --fresh).
+    #[arg(long, default_value = "runs/latest")]
+    pub run_dir: PathBuf,
+    /// Train for this many minutes.
+    #[arg(long, conflicts_with = "updates")]
+    pub minutes: Option<f64>,
+    /// Train for this many applied updates.
+    #[arg(long)]
+    pub updates: Option<u64>,
+    /// Actor processes; one per core by default.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    pub actors: Option<u32>,
+    /// The learner.
+    #[command(flatten)]
+    pub learner: LearnerArgs,
+    /// Episodes of the final evaluation, on seeds from --eval-seed (training never uses these seeds).
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
+    pub eval_episodes: u64,
+    /// First seed of the final evaluation.
+    #[arg(long, default_value_t = 1)]
+    pub eval_seed: u64,
+    /// The actor binary; the `actor` next to this binary by default.
+    #[arg(long)]
+    pub actor_bin: Option<PathBuf>,
+    /// Prints the final evaluation as JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// How often the progress bar's message, or a progress line without a terminal, is refreshed.
+const BAR_EVERY: Duration = Duration::from_secs(2);
+const LINE_EVERY: Duration = Duration::from_secs(10);
+/// How often the supervisor looks at the actors and the stop conditions.
+const TICK: Duration = Duration::from_millis(500);
+/// How long a stopped actor may take to finish its rollout before it is killed.
+const ACTOR_STOP_GRACE: Duration = Duration::from_secs(10);
+
+/// Runs `learner train`; returns the final evaluation.
+pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicySummary>> {
+    if args.minutes.is_none() && args.updates.is_none() {
+        bail!("give --minutes or --updates");
+    }
+    if args.minutes.is_some_and(|m| !(m > 0.0 && m.is_finite())) {
+        bail!("--minutes must be a positive number");
+    }
+    let config = args.learner.run_config(&args.run_dir)?;
+    let actor_bin = actor_binary(args)?;
+    let actors = args.actors.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() as u32));
+    let options = args.learner.serve_options(&args.run_dir, config.clone(), None);
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let trained = runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.context("cannot bind loopback")?;
+        start_metrics(args.learner.metrics.as_deref()).await?;
+        let address = listener.local_addr()?.to_string();
+        let prepared = server::prepare(options)?;
+        let counters = prepared.counters.clone();
+        let (stop_server, server_stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(prepared.serve(listener, async move {
+            let _ = server_stopped.await;
+        }));
+        tracing::info!(%address, actors, "learner up; starting actors");
+        let mut fleet = Fleet { binary: actor_bin, address, args, children: Vec::new() };
+        for index in 0..actors {
+            let child = fleet.spawn(index)?;
+            fleet.children.push(child);
+        }
+        let start = Instant::now();
+        supervise(&mut fleet, &counters, args).await?;
+        fleet.stop().await;
+        let _ = stop_server.send(());
+        let checkpoint = server.await.context("learner task")??;
+        eprintln!(
+            "trained {} updates in {:.0} s ({} agent steps); final version {}",
+            checkpoint.updates,
+            start.elapsed().as_secs_f64(),
+            counters.agent_steps.load(Ordering::Relaxed),
+            checkpoint.version
+        );
+        anyhow::Ok(checkpoint)
+    })?;
+    let summaries = final_evaluation(&config.scenario, trained, args)?;
+    write_summaries(out, &summaries, args.json)?;
+    Ok(summaries)
+}
+
+/// The `actor` binary: `--actor-bin`, or the one next to this binary.
+fn actor_binary(args: &TrainArgs) -> Result<PathBuf> {
+    let path = match &args.actor_bin {
+        Some(path) => path.clone(),
+        None => std::env::current_exe()?.with_file_name(format!("actor{}", std::env::consts::EXE_SUFFIX)),
+    };
+    if !path.is_file() {
+        bail!("actor binary {} not found; build it (cargo build --release) or pass --actor-bin", path.display());
+    }
+    Ok(path)
+}
+
+/// The actor processes of a local run, each logging to `RUN_DIR/actor-N.log`.
+struct Fleet<'a> {
+    binary: PathBuf,
+    /// The learner's `HOST:PORT`.
+    address: String,
+    args: &'a TrainArgs,
+    children: Vec<Child>,
+}
+
+impl Fleet<'_> {
+    /// Starts actor `index`, with a seed of its own drawn from `--seed`.
+    fn spawn(&self, index: u32) -> Result<Child> {
+        let log_path = self.args.run_dir.join(format!("actor-{index}.log"));
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .with_context(|| format!("cannot open {}", log_path.display()))?;
+        let seed = self.args.learner.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(index) + 1);
+        let mut command = Command::new(&self.binary);
+        command
+            .arg("--learner")
+            .arg(format!("http://{}", self.address))
+            .arg("--id")
+            .arg(format!("actor-{index}"))
+            .arg("--seed")
+            .arg(seed.to_string())
+            .arg("--codec")
+            .arg(self.args.learner.codec.as_flag())
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(log)
+            .kill_on_drop(true);
+        command.spawn().with_context(|| format!("cannot start {}", self.binary.display()))
+    }
+
+    /// Starts again every actor that exited.
+    fn restart_exited(&mut self) -> Result<()> {
+        for index in 0..self.children.len() {
+            if let Ok(Some(status)) = self.children[index].try_wait() {
+                tracing::warn!(actor = index, %status, "actor exited; restarting it");
+                self.children[index] = self.spawn(index as u32)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// SIGTERM to every actor, then waits for each to finish its rollout, killing those that take too long.
+    async fn stop(&mut self) {
+        for child in &self.children {
+            if let Some(pid) = child.id() {
+                let pid = nix::unistd::Pid::from_raw(pid as i32);
+                let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+            }
+        }
+        for child in &mut self.children {
+            if tokio::time::timeout(ACTOR_STOP_GRACE, child.wait()).await.is_err() {
+                let _ = child.kill().await;
+            }
+        }
+    }
+}
+
+/// Keeps the actors running and shows progress until `--minutes` or `--updates` is reached, or SIGINT/SIGTERM.
+async fn supervise(fleet: &mut Fleet<'_>, counters: &Counters, args: &TrainArgs) -> Result<()> {
+    let start_updates = counters.updates_applied.load(Ordering::Relaxed);
+    let deadline = args.minutes.map(|m| Duration::from_secs_f64(m * 60.0));
+    let mut progress = Progress::new(deadline.map(|d| d.as_secs()).or(args.updates));
+    let start = Instant::now();
+    let mut interrupted = std::pin::pin!(shutdown_signal());
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(TICK) => {}
+            _ = &mut interrupted => break,
+        }
+        let elapsed = start.elapsed();
+        let done_updates = counters.updates_applied.load(Ordering::Relaxed) - start_updates;
+        fleet.restart_exited()?;
+        progress.show(counters, elapsed, if deadline.is_some() { elapsed.as_secs() } else { done_updates });
+        if deadline.is_some_and(|d| elapsed >= d) || args.updates.is_some_and(|u| done_updates >= u) {
+            break;
+        }
+    }
+    progress.finish();
+    Ok(())
+}
+
+/// Progress on stderr: a bar with the latest counters on a terminal, a line every 10 s otherwise.
+struct Progress {
+    bar: Option<ProgressBar>,
+    mark: CaptureMark,
+    last_shown: Instant,
+}
+
+impl Progress {
+    /// A bar of `length` (seconds or updates) when stderr is a terminal.
+    fn new(length: Option<u64>) -> Self {
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let bar = ProgressBar::with_draw_target(length, ProgressDrawTarget::stderr());
+            bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {msg}").expect("template"));
+            bar
+        });
+        Self { bar, mark: CaptureMark::default(), last_shown: Instant::now() }
+    }
+
+    /// Moves the bar to `position` and refreshes what it says when it is due.
+    fn show(&mut self, counters: &Counters, elapsed: Duration, position: u64) {
+        let seconds = elapsed.as_secs_f64();
+        match &self.bar {
+            Some(bar) => {
+                bar.set_position(position);
+                if self.last_shown.elapsed() >= BAR_EVERY {
+                    bar.set_message(progress_line(counters, seconds, &mut self.mark));
+                    self.last_shown = Instant::now();
+                }
+            }
+            None if self.last_shown.elapsed() >= LINE_EVERY => {
+                eprintln!("[{seconds:>6.0}s] {}", progress_line(counters, seconds, &mut self.mark));
+                self.last_shown = Instant::now();
+            }
+            None => {}
+        }
+    }
+
+    fn finish(&self) {
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
+        }
+    }
+}
+
+/// One line of progress from the counters.
+fn progress_line(counters: &Counters, elapsed_s: f64, mark: &mut CaptureMark) -> String {
+    let record = counters.record(elapsed_s, mark);
+    let recent = record.recent_capture_pct.map_or_else(|| "-".to_owned(), |p| format!("{p:.1}%"));
+    let vitals = record.vitals;
+    format!(
+        "updates {} ({:.1}/s) | env steps/s {:.0} | staleness {} | capture {recent} | entropy {:.3} | |g| {:.2} | live g {:.2} | Σ {:.1}",
+        record.updates,
+        record.updates as f64 / elapsed_s.max(1e-9),
+        record.agent_steps as f64 / elapsed_s.max(1e-9),
+        vitals.staleness,
+        vitals.entropy,
+        vitals.grad_norm,
+        vitals.live_g_fraction,
+        vitals.summed_feature_norm,
+    )
+}
+
+/// The final policy against the baselines on the held-out seeds, written to `RUN_DIR/eval.json`.
+fn final_evaluation(scenario: &ScenarioConfig, trained: Checkpoint, args: &TrainArgs) -> Result<Vec<PolicySummary>> {
+    let policies = resolve_policies(&PolicyName::TABLE_1, Some(Arc::new(trained.params)))?;
+    let seeds = seed_range(args.eval_seed, args.eval_episodes, "--eval-seed")?;
+    let summaries = evaluate_on_pool(scenario, &policies, &seeds, None, None)?;
+    write_json(&args.run_dir.join("eval.json"), &summaries)?;
+    Ok(summaries)
+}
+
+/// Writes `value` as pretty JSON to `path`.
+fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(value)?)
+        .with_context(|| format!("cannot write {}", path.display()))
+}

@@ -1,0 +1,214 @@
+//! What a running learner counts, as typed values: the counters shared with the service and the train command's
+//! progress display, the record written to `metrics.jsonl`, and the Prometheus export of each update.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use tokio::sync::watch;
+use vsn_common::a3c::RolloutStats;
+
+use super::stopped;
+use super::validate::Reason;
+
+/// How often a line goes to `metrics.jsonl`.
+const METRICS_EVERY: Duration = Duration::from_secs(2);
+
+/// The counters of a running learner, shared with the train command's progress display.
+#[derive(Debug, Default)]
+pub struct Counters {
+    /// Current weight version.
+    pub version: AtomicU64,
+    /// Gradients applied.
+    pub updates_applied: AtomicU64,
+    /// Gradients dropped for staleness.
+    pub stale_dropped: AtomicU64,
+    /// Messages refused, all reasons.
+    pub rejected: AtomicU64,
+    /// Open weight streams.
+    pub subscribers: AtomicUsize,
+    /// Agent steps reported by actors.
+    pub agent_steps: AtomicU64,
+    /// Episodes reported by actors.
+    pub episodes: AtomicU64,
+    /// Captures reported by actors.
+    pub captured: AtomicU64,
+    /// Appearances reported by actors.
+    pub appeared: AtomicU64,
+    /// Refusals by reason.
+    pub rejected_by_reason: Mutex<BTreeMap<Reason, u64>>,
+    /// The latest vital signs.
+    pub vitals: Mutex<Vitals>,
+}
+
+/// Vital signs of the latest applied gradient.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Vitals {
+    /// Mean policy entropy.
+    pub entropy: f64,
+    /// Pre-clip gradient norm.
+    pub grad_norm: f64,
+    /// Fraction of live g units.
+    pub live_g_fraction: f64,
+    /// Norm of the summed relation features.
+    pub summed_feature_norm: f64,
+    /// Value loss.
+    pub value_loss: f64,
+    /// Staleness of the gradient, in versions.
+    pub staleness: u64,
+}
+
+/// The captures and appearances at the previous record, for the capture ratio since then.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CaptureMark {
+    /// Captures counted then.
+    pub captured: u64,
+    /// Appearances counted then.
+    pub appeared: u64,
+}
+
+/// One line of `metrics.jsonl`: the counters at `elapsed_s` and the latest vital signs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetricsRecord {
+    /// Seconds since the learner started serving.
+    pub elapsed_s: f64,
+    /// Weight version.
+    pub version: u64,
+    /// Gradients applied.
+    pub updates: u64,
+    /// Gradients dropped for staleness.
+    pub stale_dropped: u64,
+    /// Messages refused.
+    pub rejected: u64,
+    /// Open weight streams.
+    pub actors_connected: usize,
+    /// Agent steps reported.
+    pub agent_steps: u64,
+    /// Episodes reported.
+    pub episodes: u64,
+    /// Captures reported.
+    pub captured: u64,
+    /// Appearances reported.
+    pub appeared: u64,
+    /// Captures per appearance since the previous record, in percent; `None` when nothing appeared since.
+    pub recent_capture_pct: Option<f64>,
+    /// The latest vital signs, flattened into the line.
+    #[serde(flatten)]
+    pub vitals: Vitals,
+}
+
+impl Counters {
+    /// Counts one refusal, in total, by reason, and in Prometheus.
+    pub fn reject(&self, reason: Reason) {
+        self.rejected.fetch_add(1, Ordering::Relaxed);
+        *self.rejected_by_reason.lock().expect("counters lock").entry(reason).or_default() += 1;
+        metrics::counter!("vsn_learner_rejected_total", "reason" => reason.as_str()).increment(1);
+    }
+
+    /// Counts one applied update at `version` with the rollout's statistics and vital signs.
+    pub fn applied(&self, version: u64, stats: &RolloutStats, vitals: Vitals) {
+        self.version.store(version, Ordering::Relaxed);
+        self.updates_applied.fetch_add(1, Ordering::Relaxed);
+        self.agent_steps.fetch_add(stats.agent_steps, Ordering::Relaxed);
+        self.episodes.fetch_add(stats.episodes, Ordering::Relaxed);
+        let captured = self.captured.fetch_add(stats.captured, Ordering::Relaxed) + stats.captured;
+        let appeared = self.appeared.fetch_add(stats.appeared, Ordering::Relaxed) + stats.appeared;
+        *self.vitals.lock().expect("vitals lock") = vitals;
+        export_update(stats, vitals.grad_norm, version, captured, appeared);
+    }
+
+    /// The record of now, `elapsed_s` after the start; `mark` holds the counts of the previous record and is
+    /// moved on to these.
+    pub fn record(&self, elapsed_s: f64, mark: &mut CaptureMark) -> MetricsRecord {
+        let captured = self.captured.load(Ordering::Relaxed);
+        let appeared = self.appeared.load(Ordering::Relaxed);
+        let recent_capture_pct = (appeared > mark.appeared)
+            .then(|| 100.0 * (captured - mark.captured) as f64 / (appeared - mark.appeared) as f64);
+        *mark = CaptureMark { captured, appeared };
+        MetricsRecord {
+            elapsed_s,
+            version: self.version.load(Ordering::Relaxed),
+            updates: self.updates_applied.load(Ordering::Relaxed),
+            stale_dropped: self.stale_dropped.load(Ordering::Relaxed),
+            rejected: self.rejected.load(Ordering::Relaxed),
+            actors_connected: self.subscribers.load(Ordering::Relaxed),
+            agent_steps: self.agent_steps.load(Ordering::Relaxed),
+            episodes: self.episodes.load(Ordering::Relaxed),
+            captured,
+            appeared,
+            recent_capture_pct,
+            vitals: *self.vitals.lock().expect("vitals lock"),
+        }
+    }
+}
+
+/// Exports one applied update to Prometheus.
+fn export_update(stats: &RolloutStats, norm: f64, version: u64, captured: u64, appeared: u64) {
+    metrics::counter!("vsn_learner_updates_applied_total").increment(1);
+    metrics::gauge!("vsn_learner_weight_version").set(version as f64);
+    metrics::counter!("vsn_learner_env_steps_total").increment(stats.agent_steps);
+    metrics::counter!("vsn_learner_episodes_total").increment(stats.episodes);
+    metrics::counter!("vsn_learner_captured_total").increment(stats.captured);
+    metrics::counter!("vsn_learner_appeared_total").increment(stats.appeared);
+    if appeared > 0 {
+        metrics::gauge!("vsn_learner_capture_ratio").set(captured as f64 / appeared as f64);
+    }
+    metrics::histogram!("vsn_learner_grad_norm").record(norm);
+    metrics::gauge!("vsn_learner_policy_entropy").set(stats.entropy);
+    metrics::gauge!("vsn_learner_live_g_fraction").set(stats.live_g_fraction);
+}
+
+/// Appends one [`MetricsRecord`] line to `path` every 2 s, and a last one at shutdown.
+pub(super) async fn write_metrics(
+    path: PathBuf,
+    counters: std::sync::Arc<Counters>,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    use tokio::io::AsyncWriteExt;
+    let Ok(mut file) = tokio::fs::OpenOptions::new().create(true).append(true).open(&path).await else {
+        tracing::warn!(path = %path.display(), "cannot open the metrics file");
+        return;
+    };
+    let start = Instant::now();
+    let mut ticker = tokio::time::interval(METRICS_EVERY);
+    let mut mark = CaptureMark::default();
+    loop {
+        let stop = tokio::select! {
+            _ = ticker.tick() => false,
+            _ = stopped(&mut shutdown) => true,
+        };
+        let record = counters.record(start.elapsed().as_secs_f64(), &mut mark);
+        let line = serde_json::to_string(&record).expect("a metrics record serialises");
+        if file.write_all(format!("{line}\n").as_bytes()).await.is_err() || stop {
+            let _ = file.flush().await;
+            break;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_carry_the_recent_capture_ratio_and_the_vitals() {
+        let counters = Counters::default();
+        let mut mark = CaptureMark::default();
+        assert_eq!(counters.record(0.0, &mut mark).recent_capture_pct, None, "nothing appeared yet");
+        let stats = RolloutStats { agent_steps: 20, captured: 1, appeared: 4, ..RolloutStats::default() };
+        let vitals = Vitals { entropy: 1.5, staleness: 2, ..Vitals::default() };
+        counters.applied(1, &stats, vitals);
+        let record = counters.record(2.0, &mut mark);
+        assert_eq!((record.version, record.updates, record.agent_steps), (1, 1, 20));
+        assert_eq!((record.recent_capture_pct, record.vitals), (Some(25.0), vitals));
+        counters.applied(2, &RolloutStats { captured: 3, appeared: 4, ..RolloutStats::default() }, vitals);
+        assert_eq!(counters.record(4.0, &mut mark).recent_capture_pct, Some(75.0), "since the last record only");
+        // The line's keys are flat, as metrics.jsonl has always had them.
+        let line = serde_json::to_value(counters.record(6.0, &mut mark)).unwrap();
+        assert_eq!((line["entropy"].as_f64(), line["staleness"].as_u64()), (Some(1.5), Some(2)));
+        assert!(line["recent_capture_pct"].is_null());
+    }
+}

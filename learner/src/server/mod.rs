@@ -1,0 +1,239 @@
+//! `learner serve`: the gRPC `vsn.v1.Learner` service over the global parameters.
+//!
+//! Pushes are validated in the request handlers, so a bad message is refused before it reaches the
+//! parameters. Accepted gradients go, in order of arrival, to one apply thread that owns the parameters and the
+//! optimizer and publishes each new version on a `tokio::sync::watch` channel, which gives every subscriber the
+//! latest weights without queueing stale ones.
+//!
+//! - [`validate`]: the checks of one push, from a `GradientPush` to an accepted gradient or a refusal.
+//! - [`rate`]: the per-actor push rate limit.
+//! - `apply`: the apply thread (staleness, clip, optimizer, version, checkpoints).
+//! - `weights`: weight snapshots, encoded once per version, and their delivery to subscribers.
+//! - [`counters`]: the counters, the `metrics.jsonl` record and the Prometheus export, as typed values.
+//! - `auth`: the token check and the layer that counts refusals tonic makes itself.
+//! - `service`: the RPC handlers.
+//!
+//! This file holds the set-up and the listener: [`prepare`] the state, then [`Prepared::serve`] on a listener
+//! until a shutdown future completes, or both at once with [`run`].
+
+mod apply;
+mod auth;
+pub mod counters;
+pub mod rate;
+mod service;
+pub mod validate;
+mod weights;
+
+use std::future::Future;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use tokio::net::TcpListener;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::service::interceptor::InterceptedService;
+use tonic_health::ServingStatus;
+use vsn_common::config::RunConfig;
+use vsn_proto::MAX_MESSAGE_BYTES;
+use vsn_proto::convert::fingerprint;
+use vsn_proto::v1::Codec;
+use vsn_proto::v1::learner_server::LearnerServer;
+
+use crate::checkpoint::{self, Checkpoint};
+pub use counters::{CaptureMark, Counters, MetricsRecord, Vitals};
+
+use apply::{ApplyMessage, ApplySettings, apply_loop};
+use auth::{TokenCheck, codec_refusal};
+use service::{ConfigToml, Service};
+use weights::WeightSnapshot;
+
+/// The gRPC name of the learner service, as the health service reports it.
+pub const LEARNER_SERVICE: &str = "vsn.v1.Learner";
+
+/// How long connections may stay open after shutdown before they are cut.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(3);
+
+/// Accepted gradients that may wait for the apply thread; a full queue holds handlers back.
+const APPLY_QUEUE: usize = 64;
+
+/// How `learner serve` runs.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    /// Where checkpoints and metrics go.
+    pub run_dir: PathBuf,
+    /// The scenario and A3C settings handed to actors.
+    pub config: RunConfig,
+    /// Gradients computed from weights more than this many versions old are dropped.
+    pub max_staleness: u64,
+    /// Updates between checkpoints.
+    pub checkpoint_every: u64,
+    /// Checkpoints kept.
+    pub keep_checkpoints: usize,
+    /// The gradient codec the actors must use.
+    pub codec: Codec,
+    /// Start from fresh weights even when the run dir holds checkpoints.
+    pub fresh: bool,
+    /// Seed of the initial weights.
+    pub seed: u64,
+    /// Limits on what one actor may push.
+    pub limits: PushLimits,
+    /// The shared secret every Learner RPC must carry as `authorization: Bearer TOKEN`; none when `None`.
+    pub token: Option<String>,
+    /// TLS (and, with a client CA, mutual TLS); plain HTTP/2 when `None`.
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
+}
+
+/// Limits that bound how much one actor, buggy or poisoned, can move the model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PushLimits {
+    /// Pushes per second one actor id may make, with a burst of as many; 0 for no limit.
+    pub max_push_rate: f64,
+    /// Gradients whose global norm (before clipping) exceeds this are refused; 0 for no limit.
+    pub max_gradient_norm: f64,
+}
+
+impl Default for PushLimits {
+    fn default() -> Self {
+        // Far above what training sends (BENCHMARKS.md has actors' push rates and gradient norms), so only a broken
+        // or hostile actor meets them. Every applied gradient is clipped to `max_grad_norm` anyway; the norm limit
+        // catches garbage, the clip bounds the step.
+        Self { max_push_rate: 50.0, max_gradient_norm: 1e6 }
+    }
+}
+
+/// Completes once the shutdown flag is set (or its sender is gone).
+async fn stopped(shutdown: &mut watch::Receiver<bool>) {
+    let _ = shutdown.wait_for(|&stop| stop).await;
+}
+
+/// A learner that has been set up and is ready to serve.
+pub struct Prepared {
+    service: Service,
+    token: Option<String>,
+    tls: Option<tonic::transport::ServerTlsConfig>,
+    apply_thread: std::thread::JoinHandle<Result<Checkpoint, checkpoint::CheckpointError>>,
+    apply_stop: mpsc::Sender<ApplyMessage>,
+    shutdown_tx: watch::Sender<bool>,
+    metrics_path: PathBuf,
+    /// The counters, for progress displays.
+    pub counters: Arc<Counters>,
+}
+
+/// Loads or creates the global state, writes the run dir's config, and starts the apply thread.
+pub fn prepare(options: ServeOptions) -> Result<Prepared> {
+    std::fs::create_dir_all(&options.run_dir)
+        .with_context(|| format!("cannot create run dir {}", options.run_dir.display()))?;
+    let config_path = options.run_dir.join("config.toml");
+    std::fs::write(&config_path, options.config.to_toml_string())
+        .with_context(|| format!("cannot write {}", config_path.display()))?;
+    let checkpoint_dir = options.run_dir.join("checkpoints");
+    let initial = checkpoint::resume(&checkpoint_dir, options.fresh, options.seed, options.config.training.optimizer)?;
+    let counters = Arc::new(Counters::default());
+    counters.version.store(initial.version, Ordering::Relaxed);
+    let (publish, weights) = watch::channel(Arc::new(WeightSnapshot::new(initial.version, &initial.params)));
+    let (apply_tx, apply_rx) = mpsc::channel(APPLY_QUEUE);
+    let (shutdown_tx, shutdown) = watch::channel(false);
+    let config_toml = ConfigToml {
+        scenario: toml::to_string(&options.config.scenario).expect("scenario serialises"),
+        training: toml::to_string(&options.config.training).expect("training serialises"),
+    };
+    let settings = ApplySettings {
+        training: options.config.training.clone(),
+        max_staleness: options.max_staleness,
+        checkpoint_dir,
+        checkpoint_every: options.checkpoint_every,
+        keep_checkpoints: options.keep_checkpoints,
+    };
+    let thread_counters = counters.clone();
+    let apply_thread = std::thread::Builder::new()
+        .name("apply".into())
+        .spawn(move || apply_loop(initial, settings, apply_rx, publish, thread_counters))
+        .context("cannot start the apply thread")?;
+    let service = Service {
+        fingerprint: fingerprint(options.codec),
+        limits: options.limits,
+        rate: Default::default(),
+        config_toml,
+        counters: counters.clone(),
+        apply: apply_tx.clone(),
+        weights,
+        shutdown,
+    };
+    Ok(Prepared {
+        service,
+        token: options.token,
+        tls: options.tls,
+        apply_thread,
+        apply_stop: apply_tx,
+        shutdown_tx,
+        metrics_path: options.run_dir.join("metrics.jsonl"),
+        counters,
+    })
+}
+
+impl Prepared {
+    /// Serves on `listener` until `shutdown` completes; then ends the weight streams, drains the apply queue and
+    /// writes the final checkpoint, which it returns.
+    pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()> + Send) -> Result<Checkpoint> {
+        let Prepared { service, token, tls, apply_thread, apply_stop, shutdown_tx, metrics_path, counters } = self;
+        let metrics = tokio::spawn(counters::write_metrics(metrics_path, counters.clone(), shutdown_tx.subscribe()));
+        let server = LearnerServer::new(service)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let server = InterceptedService::new(server, TokenCheck::new(token.as_deref(), counters.clone()));
+        let (health, health_service) = tonic_health::server::health_reporter();
+        health.set_service_status(LEARNER_SERVICE, ServingStatus::Serving).await;
+        let stop_streams = shutdown_tx.clone();
+        let mut fired = shutdown_tx.subscribe();
+        let signal = async move {
+            shutdown.await;
+            health.set_service_status("", ServingStatus::NotServing).await;
+            health.set_service_status(LEARNER_SERVICE, ServingStatus::NotServing).await;
+            // Weight streams would keep the server from returning: end them first.
+            let _ = stop_streams.send(true);
+        };
+        let mut builder = vsn_proto::transport::server();
+        if let Some(tls) = tls {
+            builder = builder.tls_config(tls).context("invalid TLS certificate or key")?;
+        }
+        let serving = builder
+            .layer(tower::util::MapResponseLayer::new(move |response: http::Response<tonic::body::Body>| {
+                if let Some(reason) = codec_refusal(&response) {
+                    counters.reject(reason);
+                }
+                response
+            }))
+            .add_service(health_service)
+            .add_service(server)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal);
+        // Graceful shutdown waits for clients to close their connections; one that never does must not keep the
+        // learner (and its final checkpoint) from stopping.
+        tokio::select! {
+            served = serving => served.context("the gRPC server failed")?,
+            _ = async { stopped(&mut fired).await; tokio::time::sleep(SHUTDOWN_GRACE).await } => {
+                tracing::warn!("clients still connected {} s after shutdown; closing them", SHUTDOWN_GRACE.as_secs());
+            }
+        }
+        let _ = shutdown_tx.send(true);
+        let _ = metrics.await;
+        let _ = apply_stop.send(ApplyMessage::Stop).await;
+        let joined = tokio::task::spawn_blocking(move || apply_thread.join()).await.context("apply thread join")?;
+        let state = joined.map_err(|_| anyhow::anyhow!("the apply thread panicked"))?;
+        Ok(state?)
+    }
+}
+
+/// Runs a learner on `listener` until `shutdown`; the entry point of `learner serve` and of tests.
+pub async fn run(
+    listener: TcpListener,
+    options: ServeOptions,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<Checkpoint> {
+    prepare(options)?.serve(listener, shutdown).await
+}
+
+#[cfg(test)]
+mod tests;

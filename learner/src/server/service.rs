@@ -1,0 +1,126 @@
+//! The `vsn.v1.Learner` service: each RPC handler checks what it can, hands accepted gradients to the apply
+//! thread and answers from the shared state.
+
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+
+use tokio::sync::{mpsc, oneshot, watch};
+use tonic::{Request, Response, Status};
+use vsn_proto::v1::learner_server::Learner;
+use vsn_proto::v1::{
+    Codec, GradientPush, ModelFingerprint, PushReply, RegisterReply, RegisterRequest, StatusReply, StatusRequest,
+    SubscribeRequest,
+};
+
+use super::PushLimits;
+use super::apply::ApplyMessage;
+use super::counters::Counters;
+use super::rate::RateLimiter;
+use super::validate::{Reason, Refusal, validate};
+use super::weights::{self, WeightSnapshot, WeightStream};
+
+/// The run config as the learner hands it to every actor that registers.
+#[derive(Debug, Clone)]
+pub(super) struct ConfigToml {
+    /// The `[scenario]` table's keys.
+    pub(super) scenario: String,
+    /// The `[training]` table's keys.
+    pub(super) training: String,
+}
+
+/// The state every handler shares.
+pub(super) struct Service {
+    pub(super) fingerprint: ModelFingerprint,
+    pub(super) limits: PushLimits,
+    pub(super) rate: RateLimiter,
+    pub(super) config_toml: ConfigToml,
+    pub(super) counters: Arc<Counters>,
+    pub(super) apply: mpsc::Sender<ApplyMessage>,
+    pub(super) weights: watch::Receiver<Arc<WeightSnapshot>>,
+    pub(super) shutdown: watch::Receiver<bool>,
+}
+
+impl Service {
+    /// Counts a refusal and turns it into the actor's status.
+    fn refuse(&self, refusal: &Refusal) -> Status {
+        self.counters.reject(refusal.reason());
+        refusal.status()
+    }
+}
+
+#[tonic::async_trait]
+impl Learner for Service {
+    async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
+        let request = request.into_inner();
+        if let Err(mismatch) = self.fingerprint.check(request.fingerprint.as_ref()) {
+            self.counters.reject(Reason::Fingerprint);
+            tracing::warn!(actor = %request.actor_id, %mismatch, "registration refused");
+            return Err(Status::invalid_argument(mismatch.to_string()));
+        }
+        tracing::info!(actor = %request.actor_id, "actor registered");
+        Ok(Response::new(RegisterReply {
+            version: self.weights.borrow().version,
+            scenario_toml: self.config_toml.scenario.clone(),
+            training_toml: self.config_toml.training.clone(),
+        }))
+    }
+
+    async fn push_gradients(&self, request: Request<GradientPush>) -> Result<Response<PushReply>, Status> {
+        let push = request.into_inner();
+        if !self.rate.admit(&push.actor_id, self.limits.max_push_rate) {
+            self.counters.reject(Reason::Rate);
+            return Err(Status::resource_exhausted(format!(
+                "push rate of actor {:?} above the limit of {} pushes/s",
+                push.actor_id, self.limits.max_push_rate
+            )));
+        }
+        let current = self.weights.borrow().version;
+        let accepted =
+            validate(push, &self.fingerprint, &self.limits, current).map_err(|refusal| self.refuse(&refusal))?;
+        let (reply, answer) = oneshot::channel();
+        let gone = |_| Status::unavailable("the learner is shutting down");
+        self.apply.send(ApplyMessage::Gradient(accepted, reply)).await.map_err(gone)?;
+        let reply = answer.await.map_err(|_| Status::unavailable("the learner is shutting down"))?;
+        Ok(Response::new(reply))
+    }
+
+    type SubscribeWeightsStream = WeightStream;
+
+    async fn subscribe_weights(
+        &self,
+        request: Request<SubscribeRequest>,
+    ) -> Result<Response<Self::SubscribeWeightsStream>, Status> {
+        let request = request.into_inner();
+        let codec = match Codec::try_from(request.codec) {
+            Ok(Codec::Unspecified) => Codec::F32Le,
+            Ok(codec) => codec,
+            Err(_) => {
+                self.counters.reject(Reason::Codec);
+                return Err(Status::invalid_argument(format!("unknown codec {}", request.codec)));
+            }
+        };
+        let stream = weights::subscribe(
+            self.weights.clone(),
+            codec,
+            request.actor_id,
+            self.counters.clone(),
+            self.shutdown.clone(),
+        );
+        Ok(Response::new(stream))
+    }
+
+    async fn status(&self, _request: Request<StatusRequest>) -> Result<Response<StatusReply>, Status> {
+        let counters = &self.counters;
+        Ok(Response::new(StatusReply {
+            version: counters.version.load(Ordering::Relaxed),
+            updates_applied: counters.updates_applied.load(Ordering::Relaxed),
+            stale_dropped: counters.stale_dropped.load(Ordering::Relaxed),
+            rejected: counters.rejected.load(Ordering::Relaxed),
+            actors_connected: counters.subscribers.load(Ordering::Relaxed) as u32,
+            agent_steps: counters.agent_steps.load(Ordering::Relaxed),
+            episodes: counters.episodes.load(Ordering::Relaxed),
+            captured: counters.captured.load(Ordering::Relaxed),
+            appeared: counters.appeared.load(Ordering::Relaxed),
+        }))
+    }
+}

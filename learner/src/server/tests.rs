@@ -1,0 +1,93 @@
+//! The server in this process on port 0, driven over real gRPC: what needs no separate process.
+
+use tokio::sync::oneshot;
+use tonic::transport::Endpoint;
+use vsn_common::model::PARAMETER_COUNT;
+use vsn_proto::codec;
+use vsn_proto::v1::learner_client::LearnerClient;
+use vsn_proto::v1::{GradientPush, RegisterRequest, StatusRequest, SubscribeRequest};
+
+use super::*;
+
+fn options(run_dir: &std::path::Path) -> ServeOptions {
+    ServeOptions {
+        run_dir: run_dir.to_owned(),
+        config: RunConfig::default(),
+        max_staleness: 1,
+        checkpoint_every: 0,
+        keep_checkpoints: 3,
+        codec: Codec::F32Le,
+        fresh: false,
+        seed: 0,
+        limits: PushLimits::default(),
+        token: Some("secret".into()),
+        tls: None,
+    }
+}
+
+fn push(base_version: u64) -> GradientPush {
+    GradientPush {
+        actor_id: "in-process".into(),
+        fingerprint: Some(fingerprint(Codec::F32Le)),
+        base_version,
+        gradient: codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le).into(),
+        stats: None,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learner_on_port_0_registers_applies_streams_drops_stale_and_checkpoints_at_shutdown() {
+    let dir = tempfile::tempdir().unwrap();
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let (stop, stop_signal) = oneshot::channel::<()>();
+    let server = tokio::spawn(run(listener, options(dir.path()), async {
+        let _ = stop_signal.await;
+    }));
+    let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
+
+    let mut anonymous = LearnerClient::new(channel.clone());
+    let refused = anonymous.status(StatusRequest {}).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::Unauthenticated, "{refused:?}");
+
+    let mut client = LearnerClient::with_interceptor(channel, |mut request: tonic::Request<()>| {
+        request.metadata_mut().insert("authorization", "Bearer secret".parse().unwrap());
+        Ok(request)
+    });
+    let register = RegisterRequest { actor_id: "in-process".into(), fingerprint: Some(fingerprint(Codec::F32Le)) };
+    let registered = client.register(register).await.unwrap().into_inner();
+    assert_eq!(registered.version, 0);
+    assert_eq!(vsn_common::ScenarioConfig::from_toml_str(&registered.scenario_toml).unwrap(), Default::default());
+
+    let subscribe = SubscribeRequest { actor_id: "in-process".into(), codec: Codec::F32Le as i32 };
+    let mut stream = client.subscribe_weights(subscribe).await.unwrap().into_inner();
+    assert_eq!(stream.message().await.unwrap().unwrap().version, 0);
+
+    let reply = client.push_gradients(push(0)).await.unwrap().into_inner();
+    assert_eq!((reply.applied, reply.version), (true, 1));
+    let weights = stream.message().await.unwrap().unwrap();
+    assert_eq!(weights.version, 1, "the new version is streamed");
+    assert_eq!(codec::decode(&weights.parameters, weights.codec, PARAMETER_COUNT).unwrap().len(), PARAMETER_COUNT);
+    let reply = client.push_gradients(push(0)).await.unwrap().into_inner();
+    assert_eq!((reply.applied, reply.version), (true, 2), "1 version old is within --max-staleness 1");
+    let reply = client.push_gradients(push(0)).await.unwrap().into_inner();
+    assert_eq!((reply.applied, reply.version), (false, 2), "2 versions old is dropped");
+    let refused = client.push_gradients(push(3)).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::FailedPrecondition, "{refused:?}");
+
+    let status = client.status(StatusRequest {}).await.unwrap().into_inner();
+    assert_eq!((status.version, status.updates_applied, status.stale_dropped), (2, 2, 1));
+    assert_eq!((status.rejected, status.actors_connected), (2, 1), "the missing token and the future version");
+
+    // Connections still open would hold the graceful shutdown for its grace period.
+    drop((stream, client, anonymous));
+    stop.send(()).unwrap();
+    let last = server.await.unwrap().unwrap();
+    assert_eq!(last.version, 2);
+    let saved = checkpoint::list(&dir.path().join("checkpoints")).unwrap();
+    assert_eq!(saved.iter().map(|(version, _)| *version).collect::<Vec<_>>(), [2], "the final checkpoint");
+    assert_eq!(checkpoint::load(&saved[0].1).unwrap(), last);
+    let metrics = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+    let record: MetricsRecord = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    assert_eq!((record.updates, record.stale_dropped, record.rejected), (2, 1, 2));
+}

@@ -1,0 +1,88 @@
+//! Weight snapshots and their delivery: each version is encoded once and shared by every subscriber, and each
+//! subscription forwards the newest version, skipping the ones a slow subscriber missed.
+
+use std::pin::Pin;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, OnceLock};
+
+use bytes::Bytes;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::Status;
+use vsn_proto::codec;
+use vsn_proto::v1::{Codec, Weights};
+
+use super::counters::Counters;
+use super::stopped;
+
+/// The weights of one version, encoded once and shared by every subscriber.
+pub(super) struct WeightSnapshot {
+    /// The weight version.
+    pub(super) version: u64,
+    f32_bytes: Bytes,
+    /// Encoded on first request, once.
+    bf16_bytes: OnceLock<Bytes>,
+}
+
+impl WeightSnapshot {
+    /// Encodes straight from the parameters: the apply thread's hot path copies them once, into the bytes.
+    pub(super) fn new(version: u64, params: &[f32]) -> Self {
+        let f32_bytes = Bytes::from(codec::encode(params, Codec::F32Le));
+        Self { version, f32_bytes, bf16_bytes: OnceLock::new() }
+    }
+
+    /// The message of this version in `codec`; the bytes are shared, not copied.
+    fn message(&self, codec: Codec) -> Weights {
+        let parameters = match codec {
+            Codec::Bf16Le => self
+                .bf16_bytes
+                .get_or_init(|| {
+                    let params = codec::decode(&self.f32_bytes, Codec::F32Le as i32, self.f32_bytes.len() / 4)
+                        .expect("the snapshot holds finite f32 values");
+                    Bytes::from(codec::encode(&params, Codec::Bf16Le))
+                })
+                .clone(),
+            _ => self.f32_bytes.clone(),
+        };
+        Weights { version: self.version, codec: codec as i32, parameters }
+    }
+}
+
+/// The stream of a weight subscription.
+pub(super) type WeightStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<Weights, Status>> + Send>>;
+
+/// A stream of the newest weights in `codec`, now and after every update, until the subscriber goes or the
+/// learner shuts down. Counts the subscriber in `counters` while it is connected.
+pub(super) fn subscribe(
+    mut weights: watch::Receiver<Arc<WeightSnapshot>>,
+    codec: Codec,
+    actor_id: String,
+    counters: Arc<Counters>,
+    mut shutdown: watch::Receiver<bool>,
+) -> WeightStream {
+    // One slot: while a slow subscriber has not taken the last message, newer versions replace each other in
+    // the watch channel instead of queueing.
+    let (tx, rx) = mpsc::channel(1);
+    tokio::spawn(async move {
+        let connected = counters.subscribers.fetch_add(1, Ordering::Relaxed) + 1;
+        metrics::gauge!("vsn_learner_actors_connected").set(connected as f64);
+        weights.mark_changed();
+        loop {
+            tokio::select! {
+                changed = weights.changed() => {
+                    if changed.is_err() { break; }
+                    let message = weights.borrow_and_update().message(codec);
+                    tokio::select! {
+                        sent = tx.send(Ok(message)) => if sent.is_err() { break },
+                        _ = stopped(&mut shutdown) => break,
+                    }
+                }
+                _ = stopped(&mut shutdown) => break,
+            }
+        }
+        let connected = counters.subscribers.fetch_sub(1, Ordering::Relaxed) - 1;
+        metrics::gauge!("vsn_learner_actors_connected").set(connected as f64);
+        tracing::debug!(actor = %actor_id, "weight stream ended");
+    });
+    Box::pin(ReceiverStream::new(rx))
+}

@@ -1,0 +1,107 @@
+//! Command-line options and process plumbing that the `learner` and `actor` binaries share: the codec, the log
+//! format, the client TLS files, the shutdown signal and the metrics listener. Each is defined once here and
+//! flattened into both command lines.
+
+use std::path::PathBuf;
+
+use clap::{Args, ValueEnum};
+use vsn_common::telemetry::{self, LogFormat, TelemetryError};
+
+use crate::transport::ClientTlsFiles;
+use crate::v1::Codec;
+
+/// The codec of gradients and weights, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum CodecArg {
+    /// Little-endian f32.
+    F32,
+    /// bfloat16, half the bytes.
+    Bf16,
+}
+
+impl CodecArg {
+    /// The value as the command line spells it, for starting another process with the same codec.
+    pub fn as_flag(self) -> &'static str {
+        match self {
+            CodecArg::F32 => "f32",
+            CodecArg::Bf16 => "bf16",
+        }
+    }
+}
+
+impl From<CodecArg> for Codec {
+    fn from(value: CodecArg) -> Self {
+        match value {
+            CodecArg::F32 => Codec::F32Le,
+            CodecArg::Bf16 => Codec::Bf16Le,
+        }
+    }
+}
+
+/// The log format, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormatArg {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+impl From<LogFormatArg> for LogFormat {
+    fn from(value: LogFormatArg) -> Self {
+        match value {
+            LogFormatArg::Text => LogFormat::Text,
+            LogFormatArg::Json => LogFormat::Json,
+        }
+    }
+}
+
+/// The TLS options of a client of the learner (an actor, `learner health`).
+#[derive(Debug, Clone, Default, Args)]
+pub struct ClientTlsArgs {
+    /// TLS: PEM CA certificate of the learner's certificate (use an https:// address).
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// Mutual TLS: this client's PEM certificate.
+    #[arg(long, requires = "tls_key", requires = "tls_ca")]
+    pub tls_cert: Option<PathBuf>,
+    /// Mutual TLS: this client's PEM private key.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// TLS: the name to verify in the learner's certificate, when not the address's host.
+    #[arg(long)]
+    pub tls_domain: Option<String>,
+}
+
+impl From<ClientTlsArgs> for ClientTlsFiles {
+    fn from(args: ClientTlsArgs) -> Self {
+        ClientTlsFiles { ca: args.tls_ca, cert: args.tls_cert, key: args.tls_key, domain: args.tls_domain }
+    }
+}
+
+/// A future that completes on SIGINT or SIGTERM. The handlers are installed when this is called, not when the
+/// future is first polled, so that a signal that comes right after startup is not the default one that kills.
+///
+/// # Panics
+/// Outside a tokio runtime, or when the handlers cannot be installed.
+pub fn shutdown_signal() -> impl std::future::Future<Output = ()> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut term = signal(SignalKind::terminate()).expect("SIGTERM handler");
+    let mut int = signal(SignalKind::interrupt()).expect("SIGINT handler");
+    async move {
+        tokio::select! {
+            _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+            _ = int.recv() => tracing::info!("SIGINT: shutting down"),
+        }
+    }
+}
+
+/// Starts the Prometheus endpoint on `address`, if given, and prints `metrics on ADDR` on stdout, so that a parent
+/// process learns the port it got when it asked for port 0.
+pub async fn start_metrics(address: Option<&str>) -> Result<(), TelemetryError> {
+    if let Some(address) = address {
+        let bound = telemetry::start_metrics_endpoint(address).await?;
+        println!("metrics on {bound}");
+    }
+    Ok(())
+}

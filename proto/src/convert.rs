@@ -1,0 +1,116 @@
+//! The one place where `common`'s types meet the wire: the model fingerprint of this build, its comparison with
+//! a peer's, and rollout statistics both ways.
+//!
+//! Architecture invariant: conversions live here, in `proto`, which depends on `common`; `common` never sees a
+//! wire type.
+
+use vsn_common::a3c::RolloutStats;
+use vsn_common::model::{ARCHITECTURE, PARAMETER_COUNT};
+
+use crate::v1::{self, Codec, ModelFingerprint};
+
+/// The fingerprint of the model this build holds, with gradients and weights in `codec`.
+pub fn fingerprint(codec: Codec) -> ModelFingerprint {
+    ModelFingerprint {
+        architecture: ARCHITECTURE.to_owned(),
+        parameter_count: PARAMETER_COUNT as u64,
+        codec: codec as i32,
+    }
+}
+
+/// A peer's fingerprint that differs from ours; its message lists every difference.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{}", describe(.0))]
+pub struct FingerprintMismatch(Vec<String>);
+
+fn describe(differences: &[String]) -> String {
+    match differences {
+        [] => "no model fingerprint given".to_owned(),
+        _ => format!("model fingerprint mismatch: {}", differences.join("; ")),
+    }
+}
+
+/// The codec's wire name, or `unknown (N)` for a number this build does not know.
+fn codec_name(codec: i32) -> String {
+    Codec::try_from(codec).map_or_else(|_| format!("unknown ({codec})"), |c| c.as_str_name().to_owned())
+}
+
+impl ModelFingerprint {
+    /// Checks a peer's fingerprint (`None` when the message carried none) against this one, ours.
+    pub fn check(&self, theirs: Option<&ModelFingerprint>) -> Result<(), FingerprintMismatch> {
+        let Some(theirs) = theirs else { return Err(FingerprintMismatch(Vec::new())) };
+        let mut differences = Vec::new();
+        if theirs.architecture != self.architecture {
+            differences.push(format!("architecture {:?} (learner: {:?})", theirs.architecture, self.architecture));
+        }
+        if theirs.parameter_count != self.parameter_count {
+            differences.push(format!("parameter count {} (learner: {})", theirs.parameter_count, self.parameter_count));
+        }
+        if theirs.codec != self.codec {
+            differences.push(format!("codec {} (learner: {})", codec_name(theirs.codec), codec_name(self.codec)));
+        }
+        if differences.is_empty() { Ok(()) } else { Err(FingerprintMismatch(differences)) }
+    }
+}
+
+impl From<&RolloutStats> for v1::RolloutStats {
+    fn from(stats: &RolloutStats) -> Self {
+        Self {
+            agent_steps: stats.agent_steps,
+            episodes: stats.episodes,
+            captured: stats.captured,
+            appeared: stats.appeared,
+            entropy: stats.entropy,
+            live_g_fraction: stats.live_g_fraction,
+            summed_feature_norm: stats.summed_feature_norm,
+            value_loss: stats.value_loss,
+        }
+    }
+}
+
+impl From<v1::RolloutStats> for RolloutStats {
+    fn from(stats: v1::RolloutStats) -> Self {
+        Self {
+            agent_steps: stats.agent_steps,
+            episodes: stats.episodes,
+            captured: stats.captured,
+            appeared: stats.appeared,
+            entropy: stats.entropy,
+            live_g_fraction: stats.live_g_fraction,
+            summed_feature_norm: stats.summed_feature_norm,
+            value_loss: stats.value_loss,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_same_fingerprint_passes_and_every_difference_is_named() {
+        let ours = fingerprint(Codec::F32Le);
+        assert_eq!(ours.check(Some(&fingerprint(Codec::F32Le))), Ok(()));
+        let theirs = ModelFingerprint { architecture: "rn-v0".into(), parameter_count: 99, codec: 7 };
+        let message = ours.check(Some(&theirs)).unwrap_err().to_string();
+        for part in ["architecture \"rn-v0\"", "parameter count 99", "codec unknown (7) (learner: CODEC_F32_LE)"] {
+            assert!(message.contains(part), "{message}");
+        }
+        assert_eq!(ours.check(None).unwrap_err().to_string(), "no model fingerprint given");
+    }
+
+    #[test]
+    fn rollout_stats_survive_the_round_trip() {
+        let stats = RolloutStats {
+            agent_steps: 1,
+            episodes: 2,
+            captured: 3,
+            appeared: 4,
+            entropy: 0.5,
+            live_g_fraction: 0.25,
+            summed_feature_norm: 7.0,
+            value_loss: 0.125,
+        };
+        assert_eq!(RolloutStats::from(v1::RolloutStats::from(&stats)), stats);
+    }
+}
