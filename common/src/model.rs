@@ -78,7 +78,8 @@ pub struct LayoutMismatch {
     pub expected: usize,
 }
 
-/// The relational network.
+/// The relational network of the paper's section 4.3: g over every relation row, summed per segment, then f
+/// and the policy and value heads.
 #[derive(Module, Debug)]
 pub struct RelationalNet {
     g1: Linear,

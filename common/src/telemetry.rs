@@ -58,7 +58,7 @@ pub enum TelemetryError {
     Bind {
         /// The address asked for.
         address: String,
-        /// Why.
+        /// What the OS said.
         source: std::io::Error,
     },
 }

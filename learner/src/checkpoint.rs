@@ -29,13 +29,13 @@ const FORMAT: &str = "vsn-checkpoint-v1";
 /// Everything needed to resume training.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Checkpoint {
-    /// The weight version.
+    /// The weight version: updates applied since the run began, across resumes.
     pub version: u64,
     /// Updates applied so far (the learning rate schedule follows it).
     pub updates: u64,
-    /// The flat parameters.
+    /// The global parameters, flat, in the model's `LAYERS` order.
     pub params: Vec<f32>,
-    /// The optimizer state.
+    /// The optimizer's running statistics, so that a resumed run steps as the interrupted one would.
     pub optimizer: OptimizerState,
 }
 
@@ -94,22 +94,35 @@ fn f32_values(bytes: &[u8]) -> Vec<f32> {
     bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
-/// The named tensors of a checkpoint, in a fixed order, as (name, shape, bytes).
-fn tensors(checkpoint: &Checkpoint) -> Vec<(String, Vec<usize>, Vec<u8>)> {
+/// One tensor of a checkpoint file.
+struct NamedTensor {
+    /// Its name in the file, e.g. `g1.weight`.
+    name: String,
+    shape: Vec<usize>,
+    /// Little-endian f32 bytes.
+    bytes: Vec<u8>,
+}
+
+/// The named tensors of a checkpoint, in a fixed order.
+fn tensors(checkpoint: &Checkpoint) -> Vec<NamedTensor> {
     let mut out = Vec::new();
     let mut offset = 0;
     for (name, shape) in parameter_layout() {
         let n: usize = shape.iter().product();
-        out.push((name, shape, f32_bytes(&checkpoint.params[offset..offset + n])));
+        out.push(NamedTensor { name, shape, bytes: f32_bytes(&checkpoint.params[offset..offset + n]) });
         offset += n;
     }
     match &checkpoint.optimizer {
         OptimizerState::Rmsprop { square_avg } => {
-            out.push(("optimizer.square_avg".into(), vec![square_avg.len()], f32_bytes(square_avg)));
+            out.push(NamedTensor {
+                name: "optimizer.square_avg".into(),
+                shape: vec![square_avg.len()],
+                bytes: f32_bytes(square_avg),
+            });
         }
         OptimizerState::Adam { m, v, .. } => {
-            out.push(("optimizer.adam_m".into(), vec![m.len()], f32_bytes(m)));
-            out.push(("optimizer.adam_v".into(), vec![v.len()], f32_bytes(v)));
+            out.push(NamedTensor { name: "optimizer.adam_m".into(), shape: vec![m.len()], bytes: f32_bytes(m) });
+            out.push(NamedTensor { name: "optimizer.adam_v".into(), shape: vec![v.len()], bytes: f32_bytes(v) });
         }
     }
     out
@@ -132,8 +145,8 @@ pub fn encode(checkpoint: &Checkpoint) -> Vec<u8> {
         OptimizerState::Adam { steps, .. } => ("adam", *steps),
     };
     // The CRC covers the tensors in name order, the order safetensors lays them out in.
-    let mut sorted: Vec<&(String, Vec<usize>, Vec<u8>)> = tensors.iter().collect();
-    sorted.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut sorted: Vec<&NamedTensor> = tensors.iter().collect();
+    sorted.sort_by(|a, b| a.name.cmp(&b.name));
     let metadata = HashMap::from([
         ("format".to_owned(), FORMAT.to_owned()),
         ("architecture".to_owned(), ARCHITECTURE.to_owned()),
@@ -141,12 +154,12 @@ pub fn encode(checkpoint: &Checkpoint) -> Vec<u8> {
         ("updates".to_owned(), checkpoint.updates.to_string()),
         ("optimizer".to_owned(), optimizer.to_owned()),
         ("adam_steps".to_owned(), adam_steps.to_string()),
-        ("crc32".to_owned(), checksum(sorted.iter().map(|t| t.2.as_slice()))),
+        ("crc32".to_owned(), checksum(sorted.iter().map(|t| t.bytes.as_slice()))),
     ]);
     let views: Vec<(String, TensorView<'_>)> = tensors
         .iter()
-        .map(|(name, shape, bytes)| {
-            (name.clone(), TensorView::new(Dtype::F32, shape.clone(), bytes).expect("shape matches the bytes"))
+        .map(|t| {
+            (t.name.clone(), TensorView::new(Dtype::F32, t.shape.clone(), &t.bytes).expect("shape matches the bytes"))
         })
         .collect();
     safetensors::serialize(views, Some(metadata)).expect("checkpoint tensors serialise")

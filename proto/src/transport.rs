@@ -2,7 +2,7 @@
 //! weight message moves in few frames.
 //!
 //! h2's defaults (16 KiB frames, 64 KiB–1 MiB windows) split one message into about 44 frames and make the
-//! sender wait for window updates mid-message; on loopback the per-frame and per-syscall cost dominated a push.
+//! sender wait for window updates mid-message; what that cost a push is in BENCHMARKS.md.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -65,7 +65,7 @@ pub enum TlsError {
     Read {
         /// The file.
         path: PathBuf,
-        /// Why.
+        /// What the OS said.
         source: std::io::Error,
     },
     /// A certificate without its key, or a key without its certificate.
@@ -127,7 +127,7 @@ pub enum TokenError {
     Read {
         /// The file.
         path: PathBuf,
-        /// Why.
+        /// What the OS said.
         source: std::io::Error,
     },
     /// It holds only whitespace.

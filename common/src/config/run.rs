@@ -11,9 +11,9 @@ use super::{ConfigError, ScenarioConfig, TrainingConfig, load, read};
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
-    /// The scenario.
+    /// What the actors simulate, under `[scenario]`.
     pub scenario: ScenarioConfig,
-    /// The A3C settings.
+    /// How they compute gradients and how the learner applies them, under `[training]`.
     pub training: TrainingConfig,
 }
 

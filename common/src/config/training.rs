@@ -47,7 +47,7 @@ pub struct TrainingConfig {
     pub value_coef: f64,
     /// Global-norm clip applied to each gradient before it is applied; 0 for none.
     pub max_grad_norm: f64,
-    /// The optimizer.
+    /// The optimizer the learner applies gradients with; its state is checkpointed with the weights.
     pub optimizer: OptimizerKind,
     /// RMSProp decay α.
     pub rmsprop_alpha: f64,

@@ -25,10 +25,19 @@ pub struct PlotArgs {
     pub smooth: f64,
 }
 
-/// One run's curve: (env steps, minutes, smoothed capture %).
+/// One run's curve.
 struct Curve {
+    /// The run dir's name, for the legend.
     name: String,
-    points: Vec<(f64, f64, f64)>,
+    points: Vec<CurvePoint>,
+}
+
+/// One point of a curve, at a metrics record where episodes had finished since the previous one.
+struct CurvePoint {
+    env_steps: f64,
+    minutes: f64,
+    /// The smoothed training capture %.
+    capture_pct: f64,
 }
 
 fn read_curve(dir: &Path, smooth: f64) -> Result<Curve> {
@@ -47,7 +56,11 @@ fn read_curve(dir: &Path, smooth: f64) -> Result<Curve> {
             let recent = 100.0 * (captured - last.0) / (appeared - last.1);
             let smoothed = average.map_or(recent, |a| a + alpha * (recent - a));
             average = Some(smoothed);
-            points.push((field("agent_steps")?, field("elapsed_s")? / 60.0, smoothed));
+            points.push(CurvePoint {
+                env_steps: field("agent_steps")?,
+                minutes: field("elapsed_s")? / 60.0,
+                capture_pct: smoothed,
+            });
         }
         last = (captured, appeared);
     }
@@ -82,7 +95,7 @@ fn panel(
     label: &str,
     curves: &[Curve],
     baselines: &[(String, f64)],
-    x: fn(&(f64, f64, f64)) -> f64,
+    x: fn(&CurvePoint) -> f64,
 ) {
     let (width, height) = PANEL;
     let (x0, y0) = (left + MARGIN.0, MARGIN.1);
@@ -104,7 +117,7 @@ fn panel(
         canvas.text(Point::new(end.x - 6 * name.len() as i32, end.y - 11), name, draw::GREY);
     }
     for (curve, colour) in curves.iter().zip(RUN_COLOURS.iter().cycle()) {
-        let points: Vec<Point> = curve.points.iter().map(|p| to_px(x(p), p.2)).collect();
+        let points: Vec<Point> = curve.points.iter().map(|p| to_px(x(p), p.capture_pct)).collect();
         canvas.polyline(&points, *colour, 2);
     }
     canvas.text(Point::new(x0, y0 + height + 6), &format!("{label} (0 to {})", format_max(x_max)), draw::GREY);
@@ -132,8 +145,8 @@ pub fn run(args: &PlotArgs, out: &mut dyn Write) -> Result<()> {
         canvas.text(Point::new(legend_x, 8), &curve.name, *colour);
         legend_x += 6 * curve.name.len() as i32 + 18;
     }
-    panel(&mut canvas, 0, "env steps", &curves, &baselines, |p| p.0);
-    panel(&mut canvas, PANEL.0 + MARGIN.0 + 20, "minutes", &curves, &baselines, |p| p.1);
+    panel(&mut canvas, 0, "env steps", &curves, &baselines, |p| p.env_steps);
+    panel(&mut canvas, PANEL.0 + MARGIN.0 + 20, "minutes", &curves, &baselines, |p| p.minutes);
     canvas.save_png(&args.out)?;
     let (width, height) = canvas.dimensions();
     writeln!(
