@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use vsn_proto::cli::{ClientTlsArgs, CodecArg, LogFormatArg, shutdown_signal, start_metrics};
+use vsn_proto::cli::{ClientTlsArgs, CodecOption, LogOption, MetricsOption, shutdown_signal};
 
 use crate::{ActorOptions, ActorSummary, run};
 
@@ -24,9 +24,9 @@ pub struct Args {
     /// This actor's name in the learner's logs; host name and process id by default.
     #[arg(long)]
     pub id: Option<String>,
-    /// Codec of gradients and weights; must match the learner's.
-    #[arg(long, value_enum, default_value = "f32")]
-    pub codec: CodecArg,
+    /// The codec.
+    #[command(flatten)]
+    pub codec: CodecOption,
     /// Seed of episodes and action draws; random by default.
     #[arg(long)]
     pub seed: Option<u64>,
@@ -36,12 +36,12 @@ pub struct Args {
     /// File holding the learner's shared secret (see `learner serve --token-file`).
     #[arg(long)]
     pub token_file: Option<std::path::PathBuf>,
-    /// Serve Prometheus metrics over HTTP on this address (e.g. 127.0.0.1:9101; port 0 picks one).
-    #[arg(long)]
-    pub metrics: Option<String>,
-    /// Log lines as text or as JSON objects (RUST_LOG filters them).
-    #[arg(long, value_enum, default_value = "text")]
-    pub log_format: LogFormatArg,
+    /// The Prometheus endpoint.
+    #[command(flatten)]
+    pub metrics: MetricsOption,
+    /// The log format.
+    #[command(flatten)]
+    pub log: LogOption,
     /// TLS to the learner.
     #[command(flatten)]
     pub tls: ClientTlsArgs,
@@ -72,7 +72,7 @@ impl Args {
             learner: self.learner,
             actor_id: self.id.unwrap_or_else(default_id),
             envs: self.envs,
-            codec: self.codec.into(),
+            codec: self.codec.codec.into(),
             seed: self.seed.unwrap_or_else(random_seed),
             max_pushes: self.max_pushes,
             token,
@@ -93,7 +93,7 @@ pub fn run_actor(args: Args) -> Result<ActorSummary> {
     runtime.block_on(async {
         // Handlers first, then the work: a SIGTERM at any moment stops the actor cleanly.
         let signal = shutdown_signal();
-        start_metrics(metrics.as_deref()).await?;
+        metrics.start().await?;
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
         tokio::spawn(async move {
@@ -108,7 +108,7 @@ pub fn run_actor(args: Args) -> Result<ActorSummary> {
 /// Parses the process arguments, runs the actor, and maps errors to a message and a non-zero exit code.
 pub fn main() -> ExitCode {
     let args = Args::parse();
-    vsn_common::telemetry::init_logging(args.log_format.into());
+    args.log.init();
     match run_actor(args) {
         Ok(summary) => {
             tracing::info!(
@@ -123,5 +123,36 @@ pub fn main() -> ExitCode {
             eprintln!("error: {error:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::{CommandFactory, Parser};
+
+    use super::*;
+
+    #[test]
+    fn the_options_parse_into_the_actor_options() {
+        Args::command().debug_assert();
+        let args = Args::try_parse_from([
+            "actor",
+            "--learner",
+            "http://h:1",
+            "--codec",
+            "bf16",
+            "--id",
+            "a",
+            "--seed",
+            "7",
+            "--metrics",
+            "127.0.0.1:0",
+        ])
+        .unwrap();
+        assert_eq!(args.metrics.metrics.as_deref(), Some("127.0.0.1:0"));
+        let options = args.options().unwrap();
+        assert_eq!((options.actor_id.as_str(), options.seed, options.codec), ("a", 7, vsn_proto::v1::Codec::Bf16Le));
+        let refused = Args::try_parse_from(["actor", "--learner", "http://h:1", "--tls-cert", "c.pem"]).unwrap_err();
+        assert!(refused.to_string().contains("--tls-key"), "{refused}");
     }
 }

@@ -97,11 +97,11 @@ fn is_transient(status: &tonic::Status) -> bool {
     )
 }
 
-/// Weights received from the learner.
+/// Weights received from the learner, decoded.
 struct VersionedWeights {
-    /// Their version.
+    /// The learner's version of them: the base version of the gradient computed from them.
     version: u64,
-    /// The flat parameters.
+    /// Flat, in the model's parameter order.
     params: Vec<f32>,
 }
 
@@ -256,7 +256,8 @@ enum PushOutcome {
 enum Sent {
     /// The learner answered: applied, dropped, or refused in a way the actor goes on from.
     Answered,
-    /// The connection failed: reconnect and send it again (unless the learner's version went back, see [`run`]).
+    /// The connection failed, or the learner went back to an older checkpoint: register again; the push is kept
+    /// and sent again unless the learner's version is now older than its base (see [`run`]).
     Reconnect,
 }
 

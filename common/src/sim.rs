@@ -625,20 +625,20 @@ pub fn draw_layout(config: &ScenarioConfig, rng: &mut Pcg64Mcg) -> EpisodeLayout
         })
         .collect();
 
-    let o = &config.objects;
-    let object_count = draw_span_u32(rng, o.count);
-    let initial_share = draw_span_f64(rng, o.initial_fraction);
+    let rules = &config.objects;
+    let object_count = draw_span_u32(rng, rules.count);
+    let initial_share = draw_span_f64(rng, rules.initial_fraction);
     let initial = ((f64::from(object_count) * initial_share).round() as u32).clamp(1, object_count);
-    let moving_share = if o.start_probability + o.stop_probability > 0.0 {
-        o.start_probability / (o.start_probability + o.stop_probability)
+    let moving_share = if rules.start_probability + rules.stop_probability > 0.0 {
+        rules.start_probability / (rules.start_probability + rules.stop_probability)
     } else {
         1.0
     };
     let objects = (0..object_count)
         .map(|index| {
-            let width = draw_span_f64(rng, o.width) * SCENE_SIDE;
-            let height = draw_span_f64(rng, o.height) * SCENE_SIDE;
-            let speed = draw_span_f64(rng, o.speed) * SCENE_SIDE;
+            let width = draw_span_f64(rng, rules.width) * SCENE_SIDE;
+            let height = draw_span_f64(rng, rules.height) * SCENE_SIDE;
+            let speed = draw_span_f64(rng, rules.speed) * SCENE_SIDE;
             if index < initial {
                 let cx = draw_centre(rng, width);
                 let cy = draw_centre(rng, height);
@@ -679,11 +679,11 @@ pub fn draw_layout(config: &ScenarioConfig, rng: &mut Pcg64Mcg) -> EpisodeLayout
         ticks_per_step,
         required_fraction: config.capture.required_fraction,
         dynamics: ObjectDynamics {
-            stop_probability: o.stop_probability,
-            start_probability: o.start_probability,
-            reverse_probability: o.reverse_probability,
-            max_turn_rate: o.max_turn_rate,
-            turn_rate_jitter: o.turn_rate_jitter,
+            stop_probability: rules.stop_probability,
+            start_probability: rules.start_probability,
+            reverse_probability: rules.reverse_probability,
+            max_turn_rate: rules.max_turn_rate,
+            turn_rate_jitter: rules.turn_rate_jitter,
         },
     }
 }

@@ -69,7 +69,7 @@ pub enum CheckpointError {
     /// The newest valid checkpoint holds another optimizer's state than the config asks for.
     #[error("{} holds {found:?} optimizer state but the config asks for {wanted:?}; use --fresh to start over", path.display())]
     OptimizerMismatch {
-        /// The checkpoint.
+        /// The newest valid checkpoint file.
         path: PathBuf,
         /// The optimizer its state is for.
         found: OptimizerKind,
@@ -274,6 +274,16 @@ pub fn load_newest_valid(dir: &Path) -> Result<NewestValid, CheckpointError> {
     Ok(NewestValid { found: None, refused })
 }
 
+impl NewestValid {
+    /// The same, after a warning for each refused file.
+    pub fn logged(self) -> Self {
+        for error in &self.refused {
+            tracing::warn!(%error, "checkpoint refused");
+        }
+        self
+    }
+}
+
 impl Checkpoint {
     /// Version 0: weights initialised from `seed`, a zero optimizer state of `kind`.
     pub fn fresh(seed: u64, kind: OptimizerKind) -> Self {
@@ -296,10 +306,7 @@ pub fn resume(dir: &Path, fresh: bool, seed: u64, kind: OptimizerKind) -> Result
         tracing::info!("starting from fresh weights (--fresh)");
         return Ok(Checkpoint::fresh(seed, kind));
     }
-    let NewestValid { found, mut refused } = load_newest_valid(dir)?;
-    for error in &refused {
-        tracing::warn!(%error, "checkpoint refused");
-    }
+    let NewestValid { found, mut refused } = load_newest_valid(dir)?.logged();
     match found {
         Some((path, checkpoint)) if checkpoint.optimizer.kind() != kind => {
             Err(CheckpointError::OptimizerMismatch { path, found: checkpoint.optimizer.kind(), wanted: kind })

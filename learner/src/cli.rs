@@ -3,7 +3,7 @@
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use vsn_proto::cli::LogFormatArg;
+use vsn_proto::cli::LogOption;
 
 use crate::cmd;
 
@@ -11,9 +11,9 @@ use crate::cmd;
 #[derive(Debug, Parser)]
 #[command(name = "learner", version, about)]
 pub struct Cli {
-    /// Log lines as text or as JSON objects (RUST_LOG filters them).
-    #[arg(long, value_enum, global = true, default_value = "text")]
-    pub log_format: LogFormatArg,
+    /// The log format.
+    #[command(flatten)]
+    pub log: LogOption,
     /// What to do.
     #[command(subcommand)]
     pub command: Command,
@@ -45,7 +45,7 @@ pub enum Command {
 /// Parses the process arguments, runs the command, and maps errors to a message and a non-zero exit code.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
-    vsn_common::telemetry::init_logging(cli.log_format.into());
+    cli.log.init();
     let mut stdout = std::io::stdout().lock();
     let result = match cli.command {
         Command::Train(args) => cmd::train::run(&args, &mut stdout).map(|_| ()),
@@ -63,6 +63,26 @@ pub fn main() -> ExitCode {
         Err(error) => {
             eprintln!("error: {error:#}");
             ExitCode::FAILURE
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::{CommandFactory, Parser};
+
+    #[test]
+    fn every_subcommand_parses_its_options_without_clashes() {
+        // clap's own consistency checks, over every subcommand with the flattened shared options and the global
+        // --log-format.
+        super::Cli::command().debug_assert();
+        for args in [
+            &["learner", "--log-format", "json", "eval", "--policy", "greedy"][..],
+            &["learner", "replay", "--tracks", "t.txt", "--format", "mot", "--log-format", "json"],
+            &["learner", "serve", "--run-dir", "r", "--codec", "bf16", "--metrics", "127.0.0.1:0"],
+            &["learner", "health", "--address", "http://127.0.0.1:1", "--tls-ca", "ca.pem"],
+        ] {
+            super::Cli::try_parse_from(args).unwrap_or_else(|error| panic!("{args:?}: {error}"));
         }
     }
 }

@@ -1,6 +1,6 @@
 //! Command-line options and process plumbing that the `learner` and `actor` binaries share: the codec, the log
-//! format, the client TLS files, the shutdown signal and the metrics listener. Each is defined once here and
-//! flattened into both command lines.
+//! format, the metrics listener, the client TLS files and the shutdown signal. Each option is defined once here,
+//! as a small `Args` struct that both command lines flatten in.
 
 use std::path::PathBuf;
 
@@ -56,6 +56,50 @@ impl From<LogFormatArg> for LogFormat {
     }
 }
 
+/// `--codec`: how gradients and weights travel. Field names are the flags' (clap's argument ids), so that no two
+/// flattened options clash.
+#[derive(Debug, Clone, Copy, Args)]
+pub struct CodecOption {
+    /// Codec of gradients and weights; a learner and its actors must use the same.
+    #[arg(long, value_enum, default_value = "f32")]
+    pub codec: CodecArg,
+}
+
+/// `--log-format`, for every subcommand.
+#[derive(Debug, Clone, Copy, Args)]
+pub struct LogOption {
+    /// Log lines as text or as JSON objects (RUST_LOG filters them).
+    #[arg(long, value_enum, global = true, default_value = "text")]
+    pub log_format: LogFormatArg,
+}
+
+impl LogOption {
+    /// Starts logging to stderr in this format.
+    pub fn init(self) {
+        telemetry::init_logging(self.log_format.into());
+    }
+}
+
+/// `--metrics`: the Prometheus endpoint.
+#[derive(Debug, Clone, Default, Args)]
+pub struct MetricsOption {
+    /// Serve Prometheus metrics over HTTP on this address (e.g. 127.0.0.1:9100; port 0 picks one).
+    #[arg(long)]
+    pub metrics: Option<String>,
+}
+
+impl MetricsOption {
+    /// Starts the endpoint, if asked for, and prints `metrics on ADDR` on stdout, so that a parent process learns
+    /// the port it got when it asked for port 0.
+    pub async fn start(&self) -> Result<(), TelemetryError> {
+        if let Some(address) = &self.metrics {
+            let bound = telemetry::start_metrics_endpoint(address).await?;
+            println!("metrics on {bound}");
+        }
+        Ok(())
+    }
+}
+
 /// The TLS options of a client of the learner (an actor, `learner health`).
 #[derive(Debug, Clone, Default, Args)]
 pub struct ClientTlsArgs {
@@ -94,14 +138,4 @@ pub fn shutdown_signal() -> impl std::future::Future<Output = ()> {
             _ = int.recv() => tracing::info!("SIGINT: shutting down"),
         }
     }
-}
-
-/// Starts the Prometheus endpoint on `address`, if given, and prints `metrics on ADDR` on stdout, so that a parent
-/// process learns the port it got when it asked for port 0.
-pub async fn start_metrics(address: Option<&str>) -> Result<(), TelemetryError> {
-    if let Some(address) = address {
-        let bound = telemetry::start_metrics_endpoint(address).await?;
-        println!("metrics on {bound}");
-    }
-    Ok(())
 }

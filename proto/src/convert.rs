@@ -18,16 +18,18 @@ pub fn fingerprint(codec: Codec) -> ModelFingerprint {
     }
 }
 
-/// A peer's fingerprint that differs from ours; its message lists every difference.
+/// A peer's fingerprint that is missing or differs from ours.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("{}", describe(.0))]
-pub struct FingerprintMismatch(Vec<String>);
-
-fn describe(differences: &[String]) -> String {
-    match differences {
-        [] => "no model fingerprint given".to_owned(),
-        _ => format!("model fingerprint mismatch: {}", differences.join("; ")),
-    }
+pub enum FingerprintMismatch {
+    /// The message carried no fingerprint.
+    #[error("no model fingerprint given")]
+    Missing,
+    /// Every field that differs, with the peer's value and ours.
+    #[error("model fingerprint mismatch: {}", differences.join("; "))]
+    Differs {
+        /// One line a field, e.g. `parameter count 99 (learner: 173958)`.
+        differences: Vec<String>,
+    },
 }
 
 /// The codec's wire name, or `unknown (N)` for a number this build does not know.
@@ -38,7 +40,7 @@ fn codec_name(codec: i32) -> String {
 impl ModelFingerprint {
     /// Checks a peer's fingerprint (`None` when the message carried none) against this one, ours.
     pub fn check(&self, theirs: Option<&ModelFingerprint>) -> Result<(), FingerprintMismatch> {
-        let Some(theirs) = theirs else { return Err(FingerprintMismatch(Vec::new())) };
+        let Some(theirs) = theirs else { return Err(FingerprintMismatch::Missing) };
         let mut differences = Vec::new();
         if theirs.architecture != self.architecture {
             differences.push(format!("architecture {:?} (learner: {:?})", theirs.architecture, self.architecture));
@@ -49,7 +51,7 @@ impl ModelFingerprint {
         if theirs.codec != self.codec {
             differences.push(format!("codec {} (learner: {})", codec_name(theirs.codec), codec_name(self.codec)));
         }
-        if differences.is_empty() { Ok(()) } else { Err(FingerprintMismatch(differences)) }
+        if differences.is_empty() { Ok(()) } else { Err(FingerprintMismatch::Differs { differences }) }
     }
 }
 

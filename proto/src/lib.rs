@@ -1,7 +1,7 @@
 //! gRPC wire types of the `vsn.v1` package, shared by the learner and the actors.
 //!
-//! Generated at build time from `proto/vsn/v1/learner.proto` by tonic-prost-build. Only `learner` and `actor`
-//! use this crate; `common` never sees a wire type.
+//! Generated at build time from `proto/vsn/v1/learner.proto` by tonic-prost-build. The binaries (and their
+//! tests) use this crate; `common` never sees a wire type.
 //!
 //! # Layout
 //! - [`v1`]: the generated messages and the `Learner` service.

@@ -68,25 +68,32 @@ pub enum TlsError {
         /// What the OS said.
         source: std::io::Error,
     },
-    /// A certificate without its key, or a key without its certificate.
-    #[error("{0} needs {1} as well")]
-    Incomplete(&'static str, &'static str),
+    /// A certificate without its key, a key without its certificate, or either without a CA.
+    #[error("{given} needs {missing} as well")]
+    Incomplete {
+        /// The option given.
+        given: &'static str,
+        /// The option it cannot go without.
+        missing: &'static str,
+    },
+}
+
+/// The command-line names of a certificate option and its key option, for [`TlsError::Incomplete`].
+struct PairNames {
+    cert: &'static str,
+    key: &'static str,
 }
 
 fn read(path: &Path) -> Result<Vec<u8>, TlsError> {
     std::fs::read(path).map_err(|source| TlsError::Read { path: path.to_owned(), source })
 }
 
-fn identity(
-    cert: Option<&Path>,
-    key: Option<&Path>,
-    names: (&'static str, &'static str),
-) -> Result<Option<Identity>, TlsError> {
+fn identity(cert: Option<&Path>, key: Option<&Path>, names: PairNames) -> Result<Option<Identity>, TlsError> {
     match (cert, key) {
         (Some(cert), Some(key)) => Ok(Some(Identity::from_pem(read(cert)?, read(key)?))),
         (None, None) => Ok(None),
-        (Some(_), None) => Err(TlsError::Incomplete(names.0, names.1)),
-        (None, Some(_)) => Err(TlsError::Incomplete(names.1, names.0)),
+        (Some(_), None) => Err(TlsError::Incomplete { given: names.cert, missing: names.key }),
+        (None, Some(_)) => Err(TlsError::Incomplete { given: names.key, missing: names.cert }),
     }
 }
 
@@ -94,12 +101,14 @@ fn identity(
 pub fn client_tls(files: &ClientTlsFiles) -> Result<Option<ClientTlsConfig>, TlsError> {
     let Some(ca) = &files.ca else {
         if files.cert.is_some() || files.key.is_some() {
-            return Err(TlsError::Incomplete("--tls-cert/--tls-key", "--tls-ca"));
+            return Err(TlsError::Incomplete { given: "--tls-cert/--tls-key", missing: "--tls-ca" });
         }
         return Ok(None);
     };
     let mut config = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(read(ca)?));
-    if let Some(identity) = identity(files.cert.as_deref(), files.key.as_deref(), ("--tls-cert", "--tls-key"))? {
+    if let Some(identity) =
+        identity(files.cert.as_deref(), files.key.as_deref(), PairNames { cert: "--tls-cert", key: "--tls-key" })?
+    {
         config = config.identity(identity);
     }
     if let Some(domain) = &files.domain {
@@ -111,7 +120,8 @@ pub fn client_tls(files: &ClientTlsFiles) -> Result<Option<ClientTlsConfig>, Tls
 /// The server TLS config: the learner's certificate and key, and optionally the CA whose client certificates it
 /// requires (mutual TLS).
 pub fn server_tls(cert: &Path, key: &Path, client_ca: Option<&Path>) -> Result<ServerTlsConfig, TlsError> {
-    let identity = identity(Some(cert), Some(key), ("--tls-cert", "--tls-key"))?.expect("both given");
+    let identity =
+        identity(Some(cert), Some(key), PairNames { cert: "--tls-cert", key: "--tls-key" })?.expect("both given");
     let mut config = ServerTlsConfig::new().identity(identity);
     if let Some(ca) = client_ca {
         config = config.client_ca_root(Certificate::from_pem(read(ca)?));

@@ -1,4 +1,5 @@
-//! Support for the integration tests in `tests/tests/integration/`: they start the project's real binaries as processes.
+//! Support for the integration tests in `tests/tests/integration/`: they start the project's real binaries as
+//! processes.
 //!
 //! The binaries are the ones cargo built in the same profile as the test itself. `cargo test --workspace` builds
 //! them before any test runs, because the `learner` and `actor` packages have integration tests of their own;
@@ -380,11 +381,11 @@ pub fn runtime() -> tokio::runtime::Runtime {
 /// The weights a learner holds now, as the first message of a fresh subscription shows them.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CurrentWeights {
-    /// Their version.
+    /// The learner's weight version.
     pub version: u64,
     /// CRC-32 of their f32 bytes, to compare whole parameter vectors cheaply.
     pub digest: u32,
-    /// The parameters.
+    /// Decoded, in the model's parameter order.
     pub params: Vec<f32>,
 }
 

@@ -49,7 +49,7 @@ pub fn run(args: &EvalArgs, out: &mut dyn Write) -> Result<()> {
         None => None,
     };
     let policies = resolve_policies(&args.policy, weights)?;
-    let seeds = seed_range(args.seed, args.episodes, "--seed")?;
+    let seeds = seed_range(args.seed, args.episodes, "--seed + --episodes")?;
     let summaries = evaluate_on_pool(&config, &policies, &seeds, args.threads, args.trace.as_deref())?;
 
     write_summaries(out, &summaries, args.json)

@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use vsn_common::ScenarioConfig;
 use vsn_common::config::{Credit, OptimizerKind, RunConfig, TrainingConfig};
-use vsn_proto::cli::CodecArg;
+use vsn_proto::cli::{CodecOption, MetricsOption};
 
 use crate::server::{PushLimits, ServeOptions};
 
@@ -18,6 +18,15 @@ pub enum OptimizerArg {
     Rmsprop,
     /// Adam.
     Adam,
+}
+
+impl From<OptimizerArg> for OptimizerKind {
+    fn from(value: OptimizerArg) -> Self {
+        match value {
+            OptimizerArg::Rmsprop => OptimizerKind::Rmsprop,
+            OptimizerArg::Adam => OptimizerKind::Adam,
+        }
+    }
 }
 
 /// Command-line overrides of the run config's A3C settings.
@@ -70,6 +79,15 @@ pub enum CreditArg {
     Sensor,
 }
 
+impl From<CreditArg> for Credit {
+    fn from(value: CreditArg) -> Self {
+        match value {
+            CreditArg::Team => Credit::Team,
+            CreditArg::Sensor => Credit::Sensor,
+        }
+    }
+}
+
 impl TrainingOverrides {
     /// Applies the given overrides to `config`.
     pub fn apply(&self, config: &mut RunConfig) {
@@ -80,16 +98,10 @@ impl TrainingOverrides {
         set!(lr, lr_final, lr_anneal_updates, entropy_beta, gamma, t_max, value_coef, max_grad_norm);
         set!(envs_per_actor, train_all_sensors);
         if let Some(credit) = self.credit {
-            training.credit = match credit {
-                CreditArg::Team => Credit::Team,
-                CreditArg::Sensor => Credit::Sensor,
-            };
+            training.credit = credit.into();
         }
         if let Some(optimizer) = self.optimizer {
-            training.optimizer = match optimizer {
-                OptimizerArg::Rmsprop => OptimizerKind::Rmsprop,
-                OptimizerArg::Adam => OptimizerKind::Adam,
-            };
+            training.optimizer = optimizer.into();
         }
         if self.lr.is_some() && self.lr_final.is_none() {
             // A new starting rate keeps the default schedule's shape: the same final fraction of it.
@@ -103,7 +115,7 @@ impl TrainingOverrides {
     }
 }
 
-/// The learner options `serve` and `train` share: the run config, staleness, checkpoints, codec, seed.
+/// The learner options `serve`, `train` and `sweep` share: the run config, staleness, checkpoints, codec, seed.
 #[derive(Debug, Clone, Args)]
 pub struct LearnerArgs {
     /// Run config (TOML with [scenario] and [training]); otherwise the run dir's config.toml, else the defaults.
@@ -121,9 +133,9 @@ pub struct LearnerArgs {
     /// Checkpoints kept in the run dir.
     #[arg(long, default_value_t = 3)]
     pub keep_checkpoints: usize,
-    /// Codec of gradients and weights (actors must match).
-    #[arg(long, value_enum, default_value = "f32")]
-    pub codec: CodecArg,
+    /// The codec actors must match.
+    #[command(flatten)]
+    pub codec: CodecOption,
     /// Start from fresh weights even when the run dir holds checkpoints.
     #[arg(long)]
     pub fresh: bool,
@@ -136,9 +148,9 @@ pub struct LearnerArgs {
     /// Gradients with a global norm above this, before clipping, are refused with OUT_OF_RANGE (0: no limit).
     #[arg(long, default_value_t = PushLimits::default().max_gradient_norm)]
     pub max_gradient_norm: f64,
-    /// Serve Prometheus metrics over HTTP on this address (e.g. 127.0.0.1:9100; port 0 picks one).
-    #[arg(long)]
-    pub metrics: Option<String>,
+    /// The Prometheus endpoint.
+    #[command(flatten)]
+    pub metrics: MetricsOption,
     /// A3C settings.
     #[command(flatten)]
     pub training: TrainingOverrides,
@@ -173,7 +185,7 @@ impl LearnerArgs {
             max_staleness: self.max_staleness,
             checkpoint_every: self.checkpoint_every,
             keep_checkpoints: self.keep_checkpoints,
-            codec: self.codec.into(),
+            codec: self.codec.codec.into(),
             fresh: self.fresh,
             seed: self.seed,
         }

@@ -44,7 +44,9 @@ fn read_curve(dir: &Path, smooth: f64) -> Result<Curve> {
     let path = dir.join("metrics.jsonl");
     let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
     let alpha = 1.0 / smooth.max(1.0);
-    let (mut last, mut average, mut points) = ((0.0, 0.0), None::<f64>, Vec::new());
+    // Captures and appearances at the previous record, for the capture ratio in between.
+    let (mut last_captured, mut last_appeared) = (0.0, 0.0);
+    let (mut average, mut points) = (None::<f64>, Vec::new());
     for (number, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         let record: serde_json::Value =
             serde_json::from_str(line).with_context(|| format!("{} line {}: not JSON", path.display(), number + 1))?;
@@ -52,8 +54,8 @@ fn read_curve(dir: &Path, smooth: f64) -> Result<Curve> {
             record[name].as_f64().with_context(|| format!("{} line {}: no number {name:?}", path.display(), number + 1))
         };
         let (captured, appeared) = (field("captured")?, field("appeared")?);
-        if appeared > last.1 {
-            let recent = 100.0 * (captured - last.0) / (appeared - last.1);
+        if appeared > last_appeared {
+            let recent = 100.0 * (captured - last_captured) / (appeared - last_appeared);
             let smoothed = average.map_or(recent, |a| a + alpha * (recent - a));
             average = Some(smoothed);
             points.push(CurvePoint {
@@ -62,7 +64,7 @@ fn read_curve(dir: &Path, smooth: f64) -> Result<Curve> {
                 capture_pct: smoothed,
             });
         }
-        last = (captured, appeared);
+        (last_captured, last_appeared) = (captured, appeared);
     }
     if points.is_empty() {
         bail!("{} holds no finished episode", path.display());

@@ -97,7 +97,7 @@ pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>>
         anyhow::ensure!(scale > 0.0 && scale.is_finite(), "--view-scale must be a positive number, got {scale}");
     }
     let settings = ReplaySettings { scenario, ticks_per_step: args.ticks_per_step, view_scale: args.view_scale };
-    let seeds = seed_range(args.seed, args.episodes, "--seed")?;
+    let seeds = seed_range(args.seed, args.episodes, "--seed + --episodes")?;
     let mut summaries = Vec::new();
     let mut overlay = match &args.out {
         Some(path) => Some(GifWriter::create(path, Canvas::new(400).dimensions(), 8)?),

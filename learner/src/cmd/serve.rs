@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use vsn_proto::cli::{shutdown_signal, start_metrics};
+use vsn_proto::cli::shutdown_signal;
 
 use super::learner_args::LearnerArgs;
 use crate::server;
@@ -49,7 +49,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             .await
             .with_context(|| format!("cannot listen on {}", args.listen))?;
         let address = listener.local_addr()?;
-        start_metrics(args.learner.metrics.as_deref()).await?;
+        args.learner.metrics.start().await?;
         let prepared = server::prepare(options)?;
         let shutdown = shutdown_signal();
         // One line on stdout, so that a parent process can learn the port when listening on port 0.

@@ -14,7 +14,7 @@ use vsn_common::a3c::NetworkPolicy;
 use vsn_common::eval::{NamedPolicy, PolicyFactory, PolicySummary, evaluate, format_table};
 use vsn_common::policy::Baseline;
 
-use crate::checkpoint::{self, NewestValid};
+use crate::checkpoint;
 
 /// A policy as the command line and the tables name it: a baseline, or the learned policy taking its most
 /// likely action (`rl-deterministic`) or sampling (`rl-stochastic`).
@@ -47,11 +47,6 @@ impl PolicyName {
             PolicyName::RlStochastic => "rl-stochastic",
         }
     }
-
-    /// Whether it needs learned weights.
-    pub fn is_learned(self) -> bool {
-        !matches!(self, PolicyName::Baseline(_))
-    }
 }
 
 impl fmt::Display for PolicyName {
@@ -62,10 +57,16 @@ impl fmt::Display for PolicyName {
 
 /// A policy name this build does not know.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown policy {name:?}; known policies: {}", PolicyName::TABLE_1.map(PolicyName::as_str).join(", "))]
+#[error("unknown policy {name:?}; known policies: {}", known_names())]
 pub struct UnknownPolicy {
     /// The name given.
     pub name: String,
+}
+
+/// Every policy name, the baselines first.
+fn known_names() -> String {
+    let learned = [PolicyName::RlDeterministic, PolicyName::RlStochastic].map(PolicyName::as_str);
+    Baseline::ALL.map(Baseline::name).iter().chain(&learned).copied().collect::<Vec<_>>().join(", ")
 }
 
 impl FromStr for PolicyName {
@@ -73,7 +74,11 @@ impl FromStr for PolicyName {
 
     fn from_str(name: &str) -> Result<Self, Self::Err> {
         let name = name.trim();
-        PolicyName::TABLE_1.into_iter().find(|p| p.as_str() == name).ok_or(UnknownPolicy { name: name.to_owned() })
+        match name {
+            "rl-deterministic" => Ok(PolicyName::RlDeterministic),
+            "rl-stochastic" => Ok(PolicyName::RlStochastic),
+            _ => Baseline::from_name(name).map(PolicyName::Baseline).ok_or(UnknownPolicy { name: name.to_owned() }),
+        }
     }
 }
 
@@ -108,11 +113,7 @@ pub fn resolve_policies(names: &[PolicyName], weights: Option<Arc<Vec<f32>>>) ->
 pub fn load_weights(path: &Path) -> Result<Vec<f32>> {
     if path.is_dir() {
         let dir = if path.join("checkpoints").is_dir() { path.join("checkpoints") } else { path.to_owned() };
-        let NewestValid { found, refused } = checkpoint::load_newest_valid(&dir)?;
-        for error in &refused {
-            tracing::warn!(%error, "checkpoint refused");
-        }
-        let Some((_, checkpoint)) = found else {
+        let Some((_, checkpoint)) = checkpoint::load_newest_valid(&dir)?.logged().found else {
             bail!("{} holds no readable checkpoint", dir.display());
         };
         return Ok(checkpoint.params);
@@ -147,10 +148,9 @@ pub fn evaluate_on_pool(
     Ok(summaries)
 }
 
-/// The episode seeds `first`, `first + 1`, … of `episodes` episodes; `flag` names the option in the error.
-pub fn seed_range(first: u64, episodes: u64, flag: &str) -> Result<Vec<u64>> {
-    let last =
-        first.checked_add(episodes.saturating_sub(1)).with_context(|| format!("{flag} + episodes overflows u64"))?;
+/// The episode seeds `first`, `first + 1`, … of `episodes` episodes; `flags` names the options in the error.
+pub fn seed_range(first: u64, episodes: u64, flags: &str) -> Result<Vec<u64>> {
+    let last = first.checked_add(episodes.saturating_sub(1)).with_context(|| format!("{flags} overflows u64"))?;
     Ok((first..=last).collect())
 }
 

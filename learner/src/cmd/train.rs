@@ -14,7 +14,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use tokio::process::{Child, Command};
 use vsn_common::ScenarioConfig;
 use vsn_common::eval::PolicySummary;
-use vsn_proto::cli::{shutdown_signal, start_metrics};
+use vsn_proto::cli::shutdown_signal;
 
 use super::learner_args::LearnerArgs;
 use super::support::{PolicyName, evaluate_on_pool, resolve_policies, seed_range, write_summaries};
@@ -77,7 +77,7 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let trained = runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.context("cannot bind loopback")?;
-        start_metrics(args.learner.metrics.as_deref()).await?;
+        args.learner.metrics.start().await?;
         let address = listener.local_addr()?.to_string();
         let prepared = server::prepare(options)?;
         let counters = prepared.counters.clone();
@@ -85,6 +85,8 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
         let server = tokio::spawn(prepared.serve(listener, async move {
             let _ = server_stopped.await;
         }));
+        // Counted from before the actors start: --updates are this run's updates, a resumed run's included.
+        let start_updates = counters.updates_applied.load(Ordering::Relaxed);
         tracing::info!(%address, actors, "learner up; starting actors");
         let mut fleet = Fleet { binary: actor_bin, address, args, children: Vec::new() };
         for index in 0..actors {
@@ -92,7 +94,7 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
             fleet.children.push(child);
         }
         let start = Instant::now();
-        supervise(&mut fleet, &counters, args).await?;
+        supervise(&mut fleet, &counters, start_updates, args).await?;
         fleet.stop().await;
         let _ = stop_server.send(());
         let checkpoint = server.await.context("learner task")??;
@@ -150,7 +152,7 @@ impl Fleet<'_> {
             .arg("--seed")
             .arg(seed.to_string())
             .arg("--codec")
-            .arg(self.args.learner.codec.as_flag())
+            .arg(self.args.learner.codec.codec.as_flag())
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(log)
@@ -186,8 +188,7 @@ impl Fleet<'_> {
 }
 
 /// Keeps the actors running and shows progress until `--minutes` or `--updates` is reached, or SIGINT/SIGTERM.
-async fn supervise(fleet: &mut Fleet<'_>, counters: &Counters, args: &TrainArgs) -> Result<()> {
-    let start_updates = counters.updates_applied.load(Ordering::Relaxed);
+async fn supervise(fleet: &mut Fleet<'_>, counters: &Counters, start_updates: u64, args: &TrainArgs) -> Result<()> {
     let deadline = args.minutes.map(|m| Duration::from_secs_f64(m * 60.0));
     let mut progress = Progress::new(deadline.map(|d| d.as_secs()).or(args.updates));
     let start = Instant::now();
@@ -274,7 +275,7 @@ fn progress_line(counters: &Counters, elapsed_s: f64, mark: &mut CaptureMark) ->
 /// The final policy against the baselines on the held-out seeds, written to `RUN_DIR/eval.json`.
 fn final_evaluation(scenario: &ScenarioConfig, trained: Checkpoint, args: &TrainArgs) -> Result<Vec<PolicySummary>> {
     let policies = resolve_policies(&PolicyName::TABLE_1, Some(Arc::new(trained.params)))?;
-    let seeds = seed_range(args.eval_seed, args.eval_episodes, "--eval-seed")?;
+    let seeds = seed_range(args.eval_seed, args.eval_episodes, "--eval-seed + --eval-episodes")?;
     let summaries = evaluate_on_pool(scenario, &policies, &seeds, None, None)?;
     write_json(&args.run_dir.join("eval.json"), &summaries)?;
     Ok(summaries)

@@ -83,6 +83,9 @@ pub struct MetricsRecord {
     pub stale_dropped: u64,
     /// Messages refused.
     pub rejected: u64,
+    /// Messages refused, by reason label (`rate`, `not_finite`, …); reasons never met are left out.
+    #[serde(default)]
+    pub rejected_by_reason: BTreeMap<String, u64>,
     /// Open weight streams.
     pub actors_connected: usize,
     /// Agent steps reported.
@@ -134,6 +137,13 @@ impl Counters {
             updates: self.updates_applied.load(Ordering::Relaxed),
             stale_dropped: self.stale_dropped.load(Ordering::Relaxed),
             rejected: self.rejected.load(Ordering::Relaxed),
+            rejected_by_reason: self
+                .rejected_by_reason
+                .lock()
+                .expect("counters lock")
+                .iter()
+                .map(|(reason, count)| (reason.as_str().to_owned(), *count))
+                .collect(),
             actors_connected: self.subscribers.load(Ordering::Relaxed),
             agent_steps: self.agent_steps.load(Ordering::Relaxed),
             episodes: self.episodes.load(Ordering::Relaxed),
@@ -206,6 +216,11 @@ mod tests {
         assert_eq!((record.recent_capture_pct, record.vitals), (Some(25.0), vitals));
         counters.applied(2, &RolloutStats { captured: 3, appeared: 4, ..RolloutStats::default() }, vitals);
         assert_eq!(counters.record(4.0, &mut mark).recent_capture_pct, Some(75.0), "since the last record only");
+        counters.reject(Reason::Rate);
+        counters.reject(Reason::Rate);
+        counters.reject(Reason::Norm);
+        let by_reason = counters.record(5.0, &mut mark).rejected_by_reason;
+        assert_eq!(by_reason, BTreeMap::from([("norm".to_owned(), 1), ("rate".to_owned(), 2)]));
         // The line's keys are flat, as metrics.jsonl has always had them.
         let line = serde_json::to_value(counters.record(6.0, &mut mark)).unwrap();
         assert_eq!((line["entropy"].as_f64(), line["staleness"].as_u64()), (Some(1.5), Some(2)));

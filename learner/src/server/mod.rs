@@ -137,7 +137,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     let (apply_tx, apply_rx) = mpsc::channel(APPLY_QUEUE);
     let (shutdown_tx, shutdown) = watch::channel(false);
     let config_toml = ConfigToml {
-        scenario: toml::to_string(&options.config.scenario).expect("scenario serialises"),
+        scenario: options.config.scenario.to_toml_string(),
         training: toml::to_string(&options.config.training).expect("training serialises"),
     };
     let settings = ApplySettings {

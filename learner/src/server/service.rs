@@ -40,6 +40,11 @@ pub(super) struct Service {
     pub(super) shutdown: watch::Receiver<bool>,
 }
 
+/// What a push gets when the apply thread has stopped taking gradients.
+fn shutting_down() -> Status {
+    Status::unavailable("the learner is shutting down")
+}
+
 impl Service {
     /// Counts a refusal and turns it into the actor's status.
     fn refuse(&self, refusal: &Refusal) -> Status {
@@ -78,9 +83,8 @@ impl Learner for Service {
         let accepted =
             validate(push, &self.fingerprint, &self.limits, current).map_err(|refusal| self.refuse(&refusal))?;
         let (reply, answer) = oneshot::channel();
-        let gone = |_| Status::unavailable("the learner is shutting down");
-        self.apply.send(ApplyMessage::Gradient(accepted, reply)).await.map_err(gone)?;
-        let reply = answer.await.map_err(|_| Status::unavailable("the learner is shutting down"))?;
+        self.apply.send(ApplyMessage::Gradient(accepted, reply)).await.map_err(|_| shutting_down())?;
+        let reply = answer.await.map_err(|_| shutting_down())?;
         Ok(Response::new(reply))
     }
 

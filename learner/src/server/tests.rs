@@ -90,4 +90,6 @@ async fn a_learner_on_port_0_registers_applies_streams_drops_stale_and_checkpoin
     let metrics = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
     let record: MetricsRecord = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
     assert_eq!((record.updates, record.stale_dropped, record.rejected), (2, 1, 2));
+    let by_reason: Vec<(&str, u64)> = record.rejected_by_reason.iter().map(|(r, n)| (r.as_str(), *n)).collect();
+    assert_eq!(by_reason, [("future_version", 1), ("token", 1)]);
 }

@@ -69,7 +69,7 @@ pub enum Refusal {
     /// The global norm is above the limit.
     #[error("gradient refused: global norm {norm:.4e} above the limit {limit:.4e}")]
     Norm {
-        /// The gradient's norm.
+        /// The gradient's global L2 norm, before any clip.
         norm: f64,
         /// `--max-gradient-norm`.
         limit: f64,
