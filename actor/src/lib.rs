@@ -1,9 +1,9 @@
 //! The actor: runs simulator instances, computes A3C gradients and pushes them to the learner over gRPC.
 //!
 //! # Layout
-//! - [`run`]: connect (with backoff), register, subscribe to weights, then loop: take the latest weights, run a
-//!   rollout, push its gradient. Whenever the learner goes away the loop reconnects; the simulators keep their
-//!   episodes across reconnects.
+//! - [`run`]: connect (with backoff), register, hold a presence stream, fetch the newest weights, then loop: run a
+//!   rollout, push its gradient, take the newest weights from the reply. Whenever the learner goes away the loop
+//!   reconnects; the simulators keep their episodes across reconnects.
 //! - [`cli`]: the `actor` command line and process set-up (ids, seeds, runtime, signals); `main.rs` only calls it.
 //!
 //! The rollouts run on one blocking thread (burn's flex backend single-threaded: one actor process per core is
@@ -14,7 +14,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
-use tokio::sync::watch;
 use tonic::Code;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
@@ -26,7 +25,7 @@ use vsn_proto::MAX_MESSAGE_BYTES;
 use vsn_proto::codec;
 use vsn_proto::convert::fingerprint;
 use vsn_proto::v1::learner_client::LearnerClient;
-use vsn_proto::v1::{Codec, GradientPush, RegisterRequest, SubscribeRequest};
+use vsn_proto::v1::{Codec, GetWeightsRequest, GradientPush, RegisterRequest, SubscribeRequest, Weights};
 
 pub mod cli;
 
@@ -105,8 +104,12 @@ struct VersionedWeights {
     params: Vec<f32>,
 }
 
-/// The latest weights received, if any yet.
-type Latest = Option<Arc<VersionedWeights>>;
+/// Decodes a weights message; a message that does not decode is the learner's fault, not the actor's.
+fn decode_weights(weights: &Weights) -> Result<Arc<VersionedWeights>> {
+    let params = codec::decode(&weights.parameters, weights.codec, PARAMETER_COUNT)
+        .with_context(|| format!("the learner sent weights of version {} that do not decode", weights.version))?;
+    Ok(Arc::new(VersionedWeights { version: weights.version, params }))
+}
 
 async fn connect(endpoint: &Endpoint, auth: &AuthToken, stop: &AtomicBool) -> Option<Client> {
     let mut delay = Duration::from_millis(100);
@@ -131,39 +134,63 @@ async fn connect(endpoint: &Endpoint, auth: &AuthToken, stop: &AtomicBool) -> Op
     }
 }
 
-/// Forwards the weight stream into `latest` until it ends.
-async fn follow_weights(mut client: Client, actor_id: String, codec: Codec, latest: watch::Sender<Latest>) {
-    let request = SubscribeRequest { actor_id, codec: codec as i32 };
+/// Holds a presence-only weight stream open until it ends: the learner counts this actor as connected while it
+/// is open and sends nothing on it. Its end (a learner restart, a cut link) tells the actor to register again.
+async fn hold_presence(mut client: Client, actor_id: String, codec: Codec) {
+    let request = SubscribeRequest { actor_id, codec: codec as i32, presence_only: true };
     let mut stream = match client.subscribe_weights(request).await {
         Ok(response) => response.into_inner(),
         Err(status) => {
-            tracing::warn!(%status, "weight subscription failed");
+            tracing::warn!(%status, "presence stream refused");
             return;
         }
     };
     loop {
         match stream.message().await {
-            Ok(Some(weights)) => match codec::decode(&weights.parameters, weights.codec, PARAMETER_COUNT) {
-                Ok(params) => {
-                    latest.send_replace(Some(Arc::new(VersionedWeights { version: weights.version, params })));
-                }
-                Err(error) => tracing::warn!(%error, "weights refused"),
-            },
+            // A learner that does not know `presence_only` streams weights; they are not needed here.
+            Ok(Some(_)) => {}
             Ok(None) => break,
             Err(status) => {
-                tracing::info!(%status, "weight stream broke");
+                tracing::info!(%status, "presence stream broke");
                 break;
             }
         }
     }
 }
 
+/// The learner's newest weights; `held` when they are still the newest (the learner then sends no parameters).
+async fn fetch_weights(
+    client: &mut Client,
+    options: &ActorOptions,
+    held: Option<&Arc<VersionedWeights>>,
+) -> Result<Result<Arc<VersionedWeights>, tonic::Status>> {
+    let request = GetWeightsRequest {
+        actor_id: options.actor_id.clone(),
+        codec: options.codec as i32,
+        known_version: held.map(|weights| weights.version),
+    };
+    let reply = match client.get_weights(request).await {
+        Ok(reply) => reply.into_inner(),
+        Err(status) if status.code() == Code::Unimplemented => {
+            bail!("the learner is older than this actor: it has no GetWeights ({})", status.message())
+        }
+        Err(status) => return Ok(Err(status)),
+    };
+    match (reply.weights, held) {
+        (Some(weights), _) => Ok(Ok(decode_weights(&weights)?)),
+        (None, Some(held)) if held.version == reply.version => Ok(Ok(held.clone())),
+        (None, _) => bail!("the learner sent no weights for version {}", reply.version),
+    }
+}
+
 /// Runs the actor until `stop` is set (SIGTERM in the binary) or `max_pushes` is reached.
 ///
-/// Refusals that retrying cannot fix (a fingerprint mismatch, a wrong token, an invalid gradient) end the actor
-/// with an error; an absent or restarting learner is waited for. A gradient whose push failed because the
-/// connection broke is sent again after reconnecting, so that the learner, not the actor, decides whether it is
-/// too stale to apply.
+/// Weights come with the replies to the actor's own pushes (and from `GetWeights` after connecting or a refused
+/// push), so the learner sends one weight message per push however many actors there are; a presence-only
+/// stream marks the actor as connected. Refusals that retrying cannot fix (a fingerprint mismatch, a wrong
+/// token, an invalid gradient) end the actor with an error; an absent or restarting learner is waited for. A
+/// gradient whose push failed because the connection broke is sent again after reconnecting, so that the
+/// learner, not the actor, decides whether it is too stale to apply.
 pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary> {
     let endpoint = Endpoint::from_shared(options.learner.clone())
         .with_context(|| format!("invalid learner address {:?}", options.learner))?
@@ -177,6 +204,7 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
     let mut summary = ActorSummary::default();
     let mut worker: Option<A3cWorker> = None;
     let mut pending: Option<GradientPush> = None;
+    let mut held: Option<Arc<VersionedWeights>> = None;
     while !stop.load(Ordering::Relaxed) {
         let Some(mut client) = connect(&endpoint, &auth, &stop).await else { break };
         let register =
@@ -210,23 +238,22 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
             }
             worker = Some(A3cWorker::new(scenario, training, options.seed));
         }
-        let (latest_tx, mut latest) = watch::channel::<Latest>(None);
-        let follower = tokio::spawn(follow_weights(client.clone(), options.actor_id.clone(), options.codec, latest_tx));
-
-        // Wait for the first weights of this connection.
-        let first = tokio::select! {
-            changed = latest.wait_for(Option::is_some) => changed.is_ok(),
-            _ = tokio::time::sleep(Duration::from_secs(10)) => false,
+        let presence = tokio::spawn(hold_presence(client.clone(), options.actor_id.clone(), options.codec));
+        let weights = match fetch_weights(&mut client, &options, held.as_ref()).await? {
+            Ok(weights) => weights,
+            Err(status) if is_transient(&status) => {
+                presence.abort();
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                continue;
+            }
+            Err(status) => bail!("the learner refused to send weights: {}", status.message()),
         };
-        if !first {
-            follower.abort();
-            continue;
-        }
         metrics::gauge!("vsn_actor_connected").set(1.0);
-        let mut connection = Connection { client, follower, latest };
+        let mut connection = Connection { client, presence, weights };
         let outcome = push_loop(&options, &mut worker, &mut connection, &stop, &mut summary, &mut pending).await;
         metrics::gauge!("vsn_actor_connected").set(0.0);
-        connection.follower.abort();
+        connection.presence.abort();
+        held = Some(connection.weights);
         match outcome {
             Ok(PushOutcome::Done) => break,
             Ok(PushOutcome::Reconnect) => continue,
@@ -236,12 +263,12 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
     Ok(summary)
 }
 
-/// One registered connection to the learner: the client, the task that follows the weight stream, and the
-/// latest weights it received.
+/// One registered connection to the learner: the client, the task that holds the presence stream, and the
+/// newest weights the actor has.
 struct Connection {
     client: Client,
-    follower: tokio::task::JoinHandle<()>,
-    latest: watch::Receiver<Latest>,
+    presence: tokio::task::JoinHandle<()>,
+    weights: Arc<VersionedWeights>,
 }
 
 /// How a connection's push loop ended.
@@ -254,8 +281,9 @@ enum PushOutcome {
 
 /// What became of one push.
 enum Sent {
-    /// The learner answered: applied, dropped, or refused in a way the actor goes on from.
-    Answered,
+    /// The learner answered: applied, dropped, or refused in a way the actor goes on from; with the newest
+    /// weights when the reply carried them.
+    Answered(Option<Weights>),
     /// The connection failed, or the learner went back to an older checkpoint: register again; the push is kept
     /// and sent again unless the learner's version is now older than its base (see [`run`]).
     Reconnect,
@@ -265,14 +293,15 @@ enum Sent {
 async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSummary) -> Result<Sent> {
     match client.push_gradients(push.clone()).await {
         Ok(reply) => {
-            if reply.into_inner().applied {
+            let reply = reply.into_inner();
+            if reply.applied {
                 summary.applied += 1;
                 metrics::counter!("vsn_actor_pushes_total", "outcome" => "applied").increment(1);
             } else {
                 summary.dropped += 1;
                 metrics::counter!("vsn_actor_pushes_total", "outcome" => "stale").increment(1);
             }
-            Ok(Sent::Answered)
+            Ok(Sent::Answered(reply.weights))
         }
         Err(status) if is_transient(&status) => {
             tracing::info!(%status, "push failed; reconnecting");
@@ -284,14 +313,14 @@ async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSumma
             metrics::counter!("vsn_actor_pushes_total", "outcome" => "rate_limited").increment(1);
             tracing::warn!(status = %status.message(), "push refused for rate; slowing down");
             tokio::time::sleep(Duration::from_millis(500)).await;
-            Ok(Sent::Answered)
+            Ok(Sent::Answered(None))
         }
         Err(status) if status.code() == Code::FailedPrecondition => {
             // The learner is at an older version than these weights: it restarted from a checkpoint while the
-            // channel reconnected underneath. The gradient is meaningless now; resubscribe.
+            // channel reconnected underneath. The gradient is meaningless now; register again.
             summary.dropped += 1;
             metrics::counter!("vsn_actor_pushes_total", "outcome" => "version_gone").increment(1);
-            tracing::info!(status = %status.message(), "learner went back to an older checkpoint; resubscribing");
+            tracing::info!(status = %status.message(), "learner went back to an older checkpoint; reconnecting");
             Ok(Sent::Reconnect)
         }
         Err(status) if status.code() == Code::OutOfRange => {
@@ -299,9 +328,36 @@ async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSumma
             summary.dropped += 1;
             metrics::counter!("vsn_actor_pushes_total", "outcome" => "norm_refused").increment(1);
             tracing::warn!(status = %status.message(), "gradient refused; going on");
-            Ok(Sent::Answered)
+            Ok(Sent::Answered(None))
         }
         Err(status) => bail!("the learner refused a gradient: {}", status.message()),
+    }
+}
+
+/// Sends `push`; on an answer, moves the connection's weights on to the newest (from the reply, or fetched when
+/// the reply carried none). Returns whether the actor must reconnect.
+async fn push_and_refresh(
+    connection: &mut Connection,
+    options: &ActorOptions,
+    push: &GradientPush,
+    summary: &mut ActorSummary,
+) -> Result<bool> {
+    match send(&mut connection.client, push, summary).await? {
+        Sent::Reconnect => Ok(true),
+        Sent::Answered(Some(weights)) => {
+            connection.weights = decode_weights(&weights)?;
+            Ok(false)
+        }
+        Sent::Answered(None) => {
+            match fetch_weights(&mut connection.client, options, Some(&connection.weights)).await? {
+                Ok(weights) => {
+                    connection.weights = weights;
+                    Ok(false)
+                }
+                Err(status) if is_transient(&status) => Ok(true),
+                Err(status) => bail!("the learner refused to send weights: {}", status.message()),
+            }
+        }
     }
 }
 
@@ -315,9 +371,8 @@ async fn push_loop(
     summary: &mut ActorSummary,
     pending: &mut Option<GradientPush>,
 ) -> Result<PushOutcome> {
-    let Connection { client, follower, latest } = connection;
     if let Some(push) = pending.take()
-        && let Sent::Reconnect = send(client, &push, summary).await?
+        && push_and_refresh(connection, options, &push, summary).await?
     {
         *pending = Some(push);
         return Ok(PushOutcome::Reconnect);
@@ -327,14 +382,14 @@ async fn push_loop(
         if stop.load(Ordering::Relaxed) || options.max_pushes.is_some_and(|m| summary.applied + summary.dropped >= m) {
             return Ok(PushOutcome::Done);
         }
-        if follower.is_finished() {
-            // The weight stream ended (the learner restarted, say) while pushes may still get through: tonic's
-            // channel reconnects on its own, the stream does not. Without fresh weights every gradient would be
-            // stale; register and subscribe again.
-            tracing::info!("weight stream ended; reconnecting");
+        if connection.presence.is_finished() {
+            // The presence stream ended (the learner restarted, say) while pushes may still get through: tonic's
+            // channel reconnects on its own, the stream does not. Register again, so the learner counts this
+            // actor and any gradient in doubt is settled.
+            tracing::info!("presence stream ended; reconnecting");
             return Ok(PushOutcome::Reconnect);
         }
-        let weights = latest.borrow_and_update().clone().expect("weights arrived before the loop");
+        let weights = connection.weights.clone();
         let mut worker = worker_slot.take().expect("the worker exists");
         let version = weights.version;
         let started = std::time::Instant::now();
@@ -357,8 +412,9 @@ async fn push_loop(
             base_version: version,
             gradient: codec::encode(&result.gradient, options.codec).into(),
             stats: Some((&result.stats).into()),
+            reply_with_weights: true,
         };
-        if let Sent::Reconnect = send(client, &push, summary).await? {
+        if push_and_refresh(connection, options, &push, summary).await? {
             *pending = Some(push);
             return Ok(PushOutcome::Reconnect);
         }

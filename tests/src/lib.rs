@@ -392,7 +392,7 @@ pub struct CurrentWeights {
 /// The learner's current weights: the first message of a fresh f32 subscription (at most 10 s away).
 pub async fn current_weights(client: &mut LearnerClient<tonic::transport::Channel>) -> CurrentWeights {
     use vsn_proto::v1::{Codec, SubscribeRequest};
-    let request = SubscribeRequest { actor_id: "test".into(), codec: Codec::F32Le as i32 };
+    let request = SubscribeRequest { actor_id: "test".into(), codec: Codec::F32Le as i32, presence_only: false };
     let mut stream = client.subscribe_weights(request).await.expect("subscription").into_inner();
     let weights = tokio::time::timeout(Duration::from_secs(10), stream.message())
         .await
@@ -412,6 +412,7 @@ pub fn gradient_push(actor_id: &str, base_version: u64, gradient: Vec<u8>) -> vs
         base_version,
         gradient: gradient.into(),
         stats: None,
+        reply_with_weights: false,
     }
 }
 

@@ -18,10 +18,19 @@ use crate::checkpoint::{self, Checkpoint, CheckpointError};
 
 /// What the apply thread receives: gradients, then one stop.
 pub(super) enum ApplyMessage {
-    /// An accepted push and where its reply goes.
-    Gradient(Accepted, oneshot::Sender<PushReply>),
+    /// An accepted push and where its outcome goes.
+    Gradient(Accepted, oneshot::Sender<Outcome>),
     /// Everything queued before this is applied; then the final checkpoint.
     Stop,
+}
+
+/// What became of one gradient: the reply (applied or dropped, and the version after it) and the weights of that
+/// version, for a push that asked for them.
+pub(super) struct Outcome {
+    /// The reply, without weights.
+    pub(super) reply: PushReply,
+    /// The newest weights when the gradient was done with.
+    pub(super) snapshot: Arc<WeightSnapshot>,
 }
 
 /// What the apply thread needs besides its queue.
@@ -57,7 +66,9 @@ pub(super) fn apply_loop(
             counters.stale_dropped.fetch_add(1, Ordering::Relaxed);
             metrics::counter!("vsn_learner_stale_dropped_total").increment(1);
             tracing::info!(actor = %push.actor_id, staleness, max = settings.max_staleness, "stale gradient dropped");
-            let _ = reply.send(PushReply { applied: false, version: state.version });
+            let snapshot = publish.borrow().clone();
+            let _ = reply
+                .send(Outcome { reply: PushReply { applied: false, version: state.version, weights: None }, snapshot });
             continue;
         }
         clip_to_norm(&mut push.gradient, push.norm, settings.training.max_grad_norm);
@@ -65,7 +76,8 @@ pub(super) fn apply_loop(
         state.optimizer.apply(&settings.training, lr, &mut state.params, &push.gradient);
         state.version += 1;
         state.updates += 1;
-        publish.send_replace(Arc::new(WeightSnapshot::new(state.version, &state.params)));
+        let snapshot = Arc::new(WeightSnapshot::new(state.version, &state.params));
+        publish.send_replace(snapshot.clone());
 
         let stats = push.stats;
         let vitals = Vitals {
@@ -77,7 +89,8 @@ pub(super) fn apply_loop(
             staleness,
         };
         counters.applied(state.version, &stats, vitals);
-        let _ = reply.send(PushReply { applied: true, version: state.version });
+        let _ =
+            reply.send(Outcome { reply: PushReply { applied: true, version: state.version, weights: None }, snapshot });
 
         if settings.checkpoint_every > 0 && state.version - last_saved >= settings.checkpoint_every {
             checkpoint::save(dir, &state, settings.keep_checkpoints)?;

@@ -40,6 +40,10 @@ pub struct Counters {
     pub appeared: AtomicU64,
     /// Refusals by reason.
     pub rejected_by_reason: Mutex<BTreeMap<Reason, u64>>,
+    /// Weight messages sent, by every path (push replies, `GetWeights`, streams).
+    pub weight_messages_sent: AtomicU64,
+    /// Parameter bytes in those messages.
+    pub weight_bytes_sent: AtomicU64,
     /// The latest vital signs.
     pub vitals: Mutex<Vitals>,
 }
@@ -88,6 +92,12 @@ pub struct MetricsRecord {
     pub rejected_by_reason: BTreeMap<String, u64>,
     /// Open weight streams.
     pub actors_connected: usize,
+    /// Weight messages sent so far, by every path.
+    #[serde(default)]
+    pub weight_messages_sent: u64,
+    /// Parameter bytes in those messages.
+    #[serde(default)]
+    pub weight_bytes_sent: u64,
     /// Agent steps reported.
     pub agent_steps: u64,
     /// Episodes reported.
@@ -109,6 +119,14 @@ impl Counters {
         self.rejected.fetch_add(1, Ordering::Relaxed);
         *self.rejected_by_reason.lock().expect("counters lock").entry(reason).or_default() += 1;
         metrics::counter!("vsn_learner_rejected_total", "reason" => reason.as_str()).increment(1);
+    }
+
+    /// Counts one weight message of `bytes` parameter bytes sent to an actor.
+    pub fn weights_sent(&self, bytes: usize) {
+        self.weight_messages_sent.fetch_add(1, Ordering::Relaxed);
+        self.weight_bytes_sent.fetch_add(bytes as u64, Ordering::Relaxed);
+        metrics::counter!("vsn_learner_weight_messages_sent_total").increment(1);
+        metrics::counter!("vsn_learner_weight_bytes_sent_total").increment(bytes as u64);
     }
 
     /// Counts one applied update at `version` with the rollout's statistics and vital signs.
@@ -145,6 +163,8 @@ impl Counters {
                 .map(|(reason, count)| (reason.as_str().to_owned(), *count))
                 .collect(),
             actors_connected: self.subscribers.load(Ordering::Relaxed),
+            weight_messages_sent: self.weight_messages_sent.load(Ordering::Relaxed),
+            weight_bytes_sent: self.weight_bytes_sent.load(Ordering::Relaxed),
             agent_steps: self.agent_steps.load(Ordering::Relaxed),
             episodes: self.episodes.load(Ordering::Relaxed),
             captured,

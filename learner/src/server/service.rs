@@ -8,8 +8,8 @@ use tokio::sync::{mpsc, oneshot, watch};
 use tonic::{Request, Response, Status};
 use vsn_proto::v1::learner_server::Learner;
 use vsn_proto::v1::{
-    Codec, GradientPush, ModelFingerprint, PushReply, RegisterReply, RegisterRequest, StatusReply, StatusRequest,
-    SubscribeRequest,
+    Codec, GetWeightsReply, GetWeightsRequest, GradientPush, ModelFingerprint, PushReply, RegisterReply,
+    RegisterRequest, StatusReply, StatusRequest, SubscribeRequest,
 };
 
 use super::PushLimits;
@@ -45,7 +45,28 @@ fn shutting_down() -> Status {
     Status::unavailable("the learner is shutting down")
 }
 
+/// The codec a weights request asks for (unset: f32), or its refusal.
+fn requested_codec(codec: i32) -> Result<Codec, Status> {
+    match Codec::try_from(codec) {
+        Ok(Codec::Unspecified) => Ok(Codec::F32Le),
+        Ok(codec) => Ok(codec),
+        Err(_) => Err(Status::invalid_argument(format!("unknown codec {codec}"))),
+    }
+}
+
 impl Service {
+    /// `requested_codec`, counting a refusal.
+    fn codec(&self, codec: i32) -> Result<Codec, Status> {
+        requested_codec(codec).inspect_err(|_| self.counters.reject(Reason::Codec))
+    }
+
+    /// The weights of `snapshot` in `codec`, counted as sent.
+    fn send_weights(&self, snapshot: &WeightSnapshot, codec: Codec) -> vsn_proto::v1::Weights {
+        let message = snapshot.message(codec);
+        self.counters.weights_sent(message.parameters.len());
+        message
+    }
+
     /// Counts a refusal and turns it into the actor's status.
     fn refuse(&self, refusal: &Refusal) -> Status {
         self.counters.reject(refusal.reason());
@@ -72,6 +93,7 @@ impl Learner for Service {
 
     async fn push_gradients(&self, request: Request<GradientPush>) -> Result<Response<PushReply>, Status> {
         let push = request.into_inner();
+        let with_weights = push.reply_with_weights;
         if !self.rate.admit(&push.actor_id, self.limits.max_push_rate) {
             self.counters.reject(Reason::Rate);
             return Err(Status::resource_exhausted(format!(
@@ -84,8 +106,22 @@ impl Learner for Service {
             validate(push, &self.fingerprint, &self.limits, current).map_err(|refusal| self.refuse(&refusal))?;
         let (reply, answer) = oneshot::channel();
         self.apply.send(ApplyMessage::Gradient(accepted, reply)).await.map_err(|_| shutting_down())?;
-        let reply = answer.await.map_err(|_| shutting_down())?;
+        let outcome = answer.await.map_err(|_| shutting_down())?;
+        let mut reply = outcome.reply;
+        if with_weights {
+            // The learner's codec: the fingerprint check made it the actor's too.
+            let codec = Codec::try_from(self.fingerprint.codec).unwrap_or(Codec::F32Le);
+            reply.weights = Some(self.send_weights(&outcome.snapshot, codec));
+        }
         Ok(Response::new(reply))
+    }
+
+    async fn get_weights(&self, request: Request<GetWeightsRequest>) -> Result<Response<GetWeightsReply>, Status> {
+        let request = request.into_inner();
+        let codec = self.codec(request.codec)?;
+        let snapshot = self.weights.borrow().clone();
+        let weights = (request.known_version != Some(snapshot.version)).then(|| self.send_weights(&snapshot, codec));
+        Ok(Response::new(GetWeightsReply { version: snapshot.version, weights }))
     }
 
     type SubscribeWeightsStream = WeightStream;
@@ -95,17 +131,11 @@ impl Learner for Service {
         request: Request<SubscribeRequest>,
     ) -> Result<Response<Self::SubscribeWeightsStream>, Status> {
         let request = request.into_inner();
-        let codec = match Codec::try_from(request.codec) {
-            Ok(Codec::Unspecified) => Codec::F32Le,
-            Ok(codec) => codec,
-            Err(_) => {
-                self.counters.reject(Reason::Codec);
-                return Err(Status::invalid_argument(format!("unknown codec {}", request.codec)));
-            }
-        };
+        let codec = self.codec(request.codec)?;
         let stream = weights::subscribe(
             self.weights.clone(),
             codec,
+            request.presence_only,
             request.actor_id,
             self.counters.clone(),
             self.shutdown.clone(),

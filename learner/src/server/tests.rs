@@ -32,6 +32,7 @@ fn push(base_version: u64) -> GradientPush {
         base_version,
         gradient: codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le).into(),
         stats: None,
+        reply_with_weights: false,
     }
 }
 
@@ -59,7 +60,8 @@ async fn a_learner_on_port_0_registers_applies_streams_drops_stale_and_checkpoin
     assert_eq!(registered.version, 0);
     assert_eq!(vsn_common::ScenarioConfig::from_toml_str(&registered.scenario_toml).unwrap(), Default::default());
 
-    let subscribe = SubscribeRequest { actor_id: "in-process".into(), codec: Codec::F32Le as i32 };
+    let subscribe =
+        SubscribeRequest { actor_id: "in-process".into(), codec: Codec::F32Le as i32, presence_only: false };
     let mut stream = client.subscribe_weights(subscribe).await.unwrap().into_inner();
     assert_eq!(stream.message().await.unwrap().unwrap().version, 0);
 
@@ -92,4 +94,59 @@ async fn a_learner_on_port_0_registers_applies_streams_drops_stale_and_checkpoin
     assert_eq!((record.updates, record.stale_dropped, record.rejected), (2, 1, 2));
     let by_reason: Vec<(&str, u64)> = record.rejected_by_reason.iter().map(|(r, n)| (r.as_str(), *n)).collect();
     assert_eq!(by_reason, [("future_version", 1), ("token", 1)]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn weights_come_with_push_replies_and_get_weights_and_are_counted() {
+    use vsn_proto::v1::GetWeightsRequest;
+    let dir = tempfile::tempdir().unwrap();
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let (stop, stop_signal) = oneshot::channel::<()>();
+    let options = ServeOptions { token: None, ..options(dir.path()) };
+    let server = tokio::spawn(run(listener, options, async {
+        let _ = stop_signal.await;
+    }));
+    let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
+    let mut client = LearnerClient::new(channel);
+
+    // A presence-only stream counts the actor and sends nothing, however many versions pass.
+    let presence = SubscribeRequest { actor_id: "in-process".into(), codec: Codec::F32Le as i32, presence_only: true };
+    let mut stream = client.subscribe_weights(presence).await.unwrap().into_inner();
+
+    let fetched = client.get_weights(GetWeightsRequest { known_version: None, ..Default::default() }).await;
+    let fetched = fetched.unwrap().into_inner();
+    assert_eq!((fetched.version, fetched.weights.as_ref().map(|w| w.version)), (0, Some(0)));
+    let unchanged = client.get_weights(GetWeightsRequest { known_version: Some(0), ..Default::default() }).await;
+    assert_eq!(unchanged.unwrap().into_inner().weights, None, "no parameters for the version the caller holds");
+
+    let reply = client.push_gradients(GradientPush { reply_with_weights: true, ..push(0) }).await.unwrap();
+    let reply = reply.into_inner();
+    let weights = reply.weights.expect("the reply carries the weights");
+    assert_eq!((reply.applied, reply.version, weights.version), (true, 1, 1));
+    let params = codec::decode(&weights.parameters, weights.codec, PARAMETER_COUNT).unwrap();
+    assert_ne!(
+        params,
+        codec::decode(&fetched.weights.unwrap().parameters, Codec::F32Le as i32, PARAMETER_COUNT).unwrap()
+    );
+    let reply = client.push_gradients(push(1)).await.unwrap().into_inner();
+    assert_eq!((reply.version, reply.weights), (2, None), "no weights unless asked for");
+    let dropped = client.push_gradients(GradientPush { reply_with_weights: true, ..push(0) }).await.unwrap();
+    let dropped = dropped.into_inner();
+    assert!(!dropped.applied);
+    assert_eq!(dropped.weights.map(|w| w.version), Some(2), "a dropped push gets the newest weights too");
+
+    let status = client.status(StatusRequest {}).await.unwrap().into_inner();
+    assert_eq!(status.actors_connected, 1, "the presence stream counts");
+    let nothing = tokio::time::timeout(std::time::Duration::from_millis(200), stream.message()).await;
+    assert!(nothing.is_err(), "the presence stream sent {nothing:?}");
+
+    drop((stream, client));
+    stop.send(()).unwrap();
+    server.await.unwrap().unwrap();
+    let metrics = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+    let record: MetricsRecord = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    // GetWeights once with parameters, two push replies: three messages of the whole f32 vector.
+    assert_eq!(record.weight_messages_sent, 3);
+    assert_eq!(record.weight_bytes_sent, 3 * 4 * PARAMETER_COUNT as u64);
 }

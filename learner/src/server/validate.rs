@@ -170,6 +170,7 @@ mod tests {
             base_version,
             gradient: codec::encode(values, Codec::F32Le).into(),
             stats: Some(WireStats { captured: 1, appeared: 2, ..WireStats::default() }),
+            reply_with_weights: false,
         }
     }
 

@@ -32,7 +32,7 @@ impl WeightSnapshot {
     }
 
     /// The message of this version in `codec`; the bytes are shared, not copied.
-    fn message(&self, codec: Codec) -> Weights {
+    pub(super) fn message(&self, codec: Codec) -> Weights {
         let parameters = match codec {
             Codec::Bf16Le => self
                 .bf16_bytes
@@ -52,10 +52,12 @@ impl WeightSnapshot {
 pub(super) type WeightStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<Weights, Status>> + Send>>;
 
 /// A stream of the newest weights in `codec`, now and after every update, until the subscriber goes or the
-/// learner shuts down. Counts the subscriber in `counters` while it is connected.
+/// learner shuts down; with `presence_only`, a stream that sends nothing. Counts the subscriber in `counters`
+/// while it is connected.
 pub(super) fn subscribe(
     mut weights: watch::Receiver<Arc<WeightSnapshot>>,
     codec: Codec,
+    presence_only: bool,
     actor_id: String,
     counters: Arc<Counters>,
     mut shutdown: watch::Receiver<bool>,
@@ -66,23 +68,45 @@ pub(super) fn subscribe(
     tokio::spawn(async move {
         let connected = counters.subscribers.fetch_add(1, Ordering::Relaxed) + 1;
         metrics::gauge!("vsn_learner_actors_connected").set(connected as f64);
-        weights.mark_changed();
-        loop {
+        if presence_only {
             tokio::select! {
-                changed = weights.changed() => {
-                    if changed.is_err() { break; }
-                    let message = weights.borrow_and_update().message(codec);
-                    tokio::select! {
-                        sent = tx.send(Ok(message)) => if sent.is_err() { break },
-                        _ = stopped(&mut shutdown) => break,
-                    }
-                }
-                _ = stopped(&mut shutdown) => break,
+                _ = tx.closed() => {}
+                _ = stopped(&mut shutdown) => {}
             }
+        } else {
+            forward(&mut weights, codec, &tx, &counters, &mut shutdown).await;
         }
         let connected = counters.subscribers.fetch_sub(1, Ordering::Relaxed) - 1;
         metrics::gauge!("vsn_learner_actors_connected").set(connected as f64);
         tracing::debug!(actor = %actor_id, "weight stream ended");
     });
     Box::pin(ReceiverStream::new(rx))
+}
+
+/// Sends the newest weights now and after every update until the subscriber goes or the learner shuts down.
+async fn forward(
+    weights: &mut watch::Receiver<Arc<WeightSnapshot>>,
+    codec: Codec,
+    tx: &mpsc::Sender<Result<Weights, Status>>,
+    counters: &Counters,
+    shutdown: &mut watch::Receiver<bool>,
+) {
+    weights.mark_changed();
+    loop {
+        tokio::select! {
+            changed = weights.changed() => {
+                if changed.is_err() { break; }
+                let message = weights.borrow_and_update().message(codec);
+                let bytes = message.parameters.len();
+                tokio::select! {
+                    sent = tx.send(Ok(message)) => match sent {
+                        Ok(()) => counters.weights_sent(bytes),
+                        Err(_) => break,
+                    },
+                    _ = stopped(shutdown) => break,
+                }
+            }
+            _ = stopped(shutdown) => break,
+        }
+    }
 }

@@ -44,6 +44,11 @@ fn actors_train_over_grpc_and_the_learner_checkpoints_at_shutdown() {
     let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
     let last: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
     assert_eq!(last["updates"], status.updates_applied);
+    // Weights travel with the push replies: one message per push, and one per actor when it connected, whatever
+    // the number of versions; none on the actors' presence streams.
+    let pushes = status.updates_applied + status.stale_dropped;
+    assert_eq!(last["weight_messages_sent"], pushes + 2, "{last}");
+    assert_eq!(last["weight_bytes_sent"], (pushes + 2) * 4 * PARAMETER_COUNT as u64, "{last}");
 }
 
 #[test]
@@ -180,7 +185,7 @@ fn weights_stream_in_bf16_on_request() {
     runtime().block_on(async {
         let mut client = learner.client().await;
         let exact = current_weights(&mut client).await.params;
-        let request = SubscribeRequest { actor_id: "half".into(), codec: Codec::Bf16Le as i32 };
+        let request = SubscribeRequest { actor_id: "half".into(), codec: Codec::Bf16Le as i32, presence_only: false };
         let mut stream = client.subscribe_weights(request).await.unwrap().into_inner();
         let weights = stream.message().await.unwrap().unwrap();
         assert_eq!(weights.codec, Codec::Bf16Le as i32);

@@ -35,7 +35,7 @@ fn with_a_token_every_learner_rpc_requires_it_and_health_stays_open() {
         let gradient = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
         let refused = client.push_gradients(gradient_push("x", 0, gradient)).await.unwrap_err();
         assert_eq!(refused.code(), Code::Unauthenticated);
-        let request = SubscribeRequest { actor_id: "x".into(), codec: Codec::F32Le as i32 };
+        let request = SubscribeRequest { actor_id: "x".into(), codec: Codec::F32Le as i32, presence_only: false };
         assert_eq!(client.subscribe_weights(request).await.unwrap_err().code(), Code::Unauthenticated);
         assert_eq!(client.status(StatusRequest {}).await.unwrap_err().code(), Code::Unauthenticated);
     });
