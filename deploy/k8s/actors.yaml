@@ -19,7 +19,9 @@ spec:
         - name: actor
           image: vsn-actor:latest
           imagePullPolicy: IfNotPresent
-          args: ["--learner", "http://learner:50051", "--metrics", "0.0.0.0:9101"]
+          # The learner through its Service name; the token from the Secret `vsn-token`, as the learner's.
+          args: ["--learner", "http://learner:50051", "--metrics", "0.0.0.0:9101",
+                 "--token-file", "/var/run/secrets/vsn/token"]
           ports:
             - {name: metrics, containerPort: 9101}
           # An actor serves no gRPC; its metrics endpoint answers while the process runs. Readiness is not
@@ -31,3 +33,8 @@ spec:
           resources:
             requests: {cpu: "1", memory: 256Mi}
             limits: {cpu: "1", memory: 1Gi}
+          volumeMounts:
+            - {name: token, mountPath: /var/run/secrets/vsn, readOnly: true}
+      volumes:
+        - name: token
+          secret: {secretName: vsn-token, defaultMode: 0400}

@@ -32,8 +32,10 @@ spec:
         - name: learner
           image: vsn-learner:latest
           imagePullPolicy: IfNotPresent
+          # The shared secret comes from the Secret `vsn-token` (key `token`), made out of band (README):
+          # never a literal in a manifest.
           args: ["serve", "--listen", "0.0.0.0:50051", "--metrics", "0.0.0.0:9100", "--run-dir", "/run-dir",
-                 "--checkpoint-every", "100"]
+                 "--checkpoint-every", "100", "--token-file", "/var/run/secrets/vsn/token"]
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9100}
@@ -50,6 +52,10 @@ spec:
             limits: {memory: 2Gi}
           volumeMounts:
             - {name: run-dir, mountPath: /run-dir}
+            - {name: token, mountPath: /var/run/secrets/vsn, readOnly: true}
+      volumes:
+        - name: token
+          secret: {secretName: vsn-token, defaultMode: 0400}
   volumeClaimTemplates:
     - metadata:
         name: run-dir
