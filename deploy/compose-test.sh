@@ -50,7 +50,17 @@ updates="$(wait_metric vsn_learner_updates_applied_total 30 240)"
 connected="$(wait_metric vsn_learner_actors_connected 3 60)"
 log "training: $updates updates, $connected actors connected"
 
-victim="$(cluster ps -q actor | head -n 1)"
+# The token the one-shot service made at first start: the actors train with it, and one without it is refused.
+docker cp "$(cluster ps -q learner)":/secrets/token target/compose-token >/dev/null 2>&1 || fail "no token in the secrets volume"
+grep -Eq '^[0-9a-f]{64}$' target/compose-token || fail "the generated token is not 64 hex digits"
+if cluster run --rm --no-deps actor --learner http://learner:50051 --max-pushes 1 >/dev/null 2>&1; then
+    fail "an actor without the token was let in"
+fi
+log "token made at first start; an actor without it is refused"
+
+# No `| head`: closing the pipe early would fail the pipeline under pipefail (SIGPIPE, seen).
+victim="$(cluster ps -q actor)"
+victim="${victim%%$'\n'*}"
 [ -n "$victim" ] || fail "no actor container"
 docker kill "$victim" >/dev/null
 log "killed actor container ${victim:0:12}"

@@ -8,7 +8,20 @@
 # The run dir (config, checkpoints, metrics.jsonl) lives in the named volume `run-dir`, so a restarted learner
 # resumes from its newest checkpoint. Ports are published on 127.0.0.1 only; VSN_METRICS_PORT and VSN_GRPC_PORT
 # move them. Actors on other hosts can join through the published gRPC port (see README, "Run a cluster").
+#
+# Every Learner RPC carries the shared secret in the volume `secrets`: the one-shot `token` service makes it at
+# first start (random) and keeps it after; set VSN_TOKEN (for example in an env file next to this one, `.env`) to
+# bring your own. Copy it out for actors on other hosts:
+#   docker cp "$(docker compose -f deploy/docker-compose.yml ps -q learner)":/secrets/token ./token
 services:
+  token:
+    image: vsn-learner:latest
+    command: ["token", "--out", "/secrets/token", "--from-env", "VSN_TOKEN"]
+    environment:
+      VSN_TOKEN: "${VSN_TOKEN:-}"
+    volumes:
+      - secrets:/secrets
+    restart: "no"
   learner:
     image: vsn-learner:latest
     command:
@@ -21,8 +34,14 @@ services:
       - /run-dir
       - --checkpoint-every
       - "${VSN_CHECKPOINT_EVERY:-100}"
+      - --token-file
+      - /secrets/token
     volumes:
       - run-dir:/run-dir
+      - secrets:/secrets:ro
+    depends_on:
+      token:
+        condition: service_completed_successfully
     ports:
       - "127.0.0.1:${VSN_METRICS_PORT:-9100}:9100"
       - "127.0.0.1:${VSN_GRPC_PORT:-50051}:50051"
@@ -38,7 +57,9 @@ services:
     restart: unless-stopped
   actor:
     image: vsn-actor:latest
-    command: ["--learner", "http://learner:50051", "--metrics", "0.0.0.0:9101"]
+    command: ["--learner", "http://learner:50051", "--metrics", "0.0.0.0:9101", "--token-file", "/secrets/token"]
+    volumes:
+      - secrets:/secrets:ro
     depends_on:
       learner:
         condition: service_healthy
@@ -46,3 +67,4 @@ services:
     restart: unless-stopped
 volumes:
   run-dir:
+  secrets:

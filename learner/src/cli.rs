@@ -40,6 +40,8 @@ pub enum Command {
     Plot(cmd::plot::PlotArgs),
     /// Asks a learner's gRPC health service whether it serves; exits 0 when it does (for container probes).
     Health(cmd::health::HealthArgs),
+    /// Makes a cluster's shared-secret token file once (random, or from an environment variable); keeps it after.
+    Token(cmd::token::TokenArgs),
 }
 
 /// Parses the process arguments, runs the command, and maps errors to a message and a non-zero exit code.
@@ -57,6 +59,7 @@ pub fn main() -> ExitCode {
         Command::Render(args) => cmd::render::run(&args, &mut stdout).map(|_| ()),
         Command::Plot(args) => cmd::plot::run(&args, &mut stdout),
         Command::Health(args) => cmd::health::run(&args, &mut stdout),
+        Command::Token(args) => cmd::token::run(&args, &mut stdout),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -9,6 +9,7 @@
 //! - [`render`]: an episode as a GIF or PNG frames (Fig. 1).
 //! - [`plot`]: training curves of run dirs (Fig. 3).
 //! - [`health`]: one gRPC health check, for container probes.
+//! - [`token`]: a cluster's shared secret, made once (compose makes it at first start).
 //! - [`learner_args`]: the learner options `serve`, `train` and `sweep` share.
 //! - [`support`]: policy names, weight loading, scenario loading, evaluation and summary output.
 
@@ -22,4 +23,5 @@ pub mod replay;
 pub mod serve;
 pub mod support;
 pub mod sweep;
+pub mod token;
 pub mod train;

@@ -160,3 +160,31 @@ fn logs_can_be_json_lines() {
         log.lines().map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}"))).collect();
     assert!(lines.iter().any(|l| l["message"] == "learner serving" && l["level"] == "INFO"), "{log}");
 }
+
+#[test]
+fn learner_token_makes_a_token_once_or_takes_the_given_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("token");
+    let make = |env: Option<&str>| {
+        let mut command = Command::new(binary("learner"));
+        command.args(["token", "--out", path.to_str().unwrap(), "--from-env", "VSN_TEST_TOKEN"]);
+        command.env_remove("VSN_TEST_TOKEN");
+        if let Some(value) = env {
+            command.env("VSN_TEST_TOKEN", value);
+        }
+        let output = command.output().unwrap();
+        assert!(output.status.success(), "{}", stderr(&output));
+        std::fs::read_to_string(&path).unwrap()
+    };
+    let made = make(None);
+    assert_eq!(made.len(), 64, "{made}");
+    assert_eq!(make(Some("")), made, "an empty variable keeps the token");
+    assert_eq!(make(Some(" my-own-secret\n")), "my-own-secret", "a given token replaces it");
+    assert_eq!(make(None), "my-own-secret", "and is kept after");
+    let output = Command::new(binary("learner"))
+        .args(["token", "--out", path.to_str().unwrap(), "--from-env", "VSN_TEST_TOKEN"])
+        .env("VSN_TEST_TOKEN", "two words")
+        .output()
+        .unwrap();
+    assert!(!output.status.success() && stderr(&output).contains("printable ASCII"), "{}", stderr(&output));
+}
