@@ -373,6 +373,82 @@ pub fn small_run_config(dir: &Path) -> String {
     path.to_str().expect("UTF-8 path").to_owned()
 }
 
+/// A TCP proxy on loopback that delays every byte by a fixed time in each direction, as a link between hosts
+/// far apart would: latency without a bandwidth limit (data keeps flowing while earlier data waits). This kernel
+/// has no `netem`; this stands in for it.
+pub struct DelayProxy {
+    /// `127.0.0.1:PORT` to connect to instead of the target.
+    pub address: String,
+    _runtime: tokio::runtime::Runtime,
+}
+
+impl DelayProxy {
+    /// Starts forwarding to `target` (`HOST:PORT`) with `delay` added one way, so a round trip takes `2 × delay`
+    /// more.
+    pub fn start(target: &str, delay: Duration) -> Self {
+        let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().expect("rt");
+        let listener = runtime.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).expect("proxy binds");
+        let address = listener.local_addr().expect("address").to_string();
+        let target = target.to_owned();
+        runtime.spawn(async move {
+            while let Ok((inbound, _)) = listener.accept().await {
+                let target = target.clone();
+                tokio::spawn(async move {
+                    let Ok(outbound) = tokio::net::TcpStream::connect(&target).await else { return };
+                    let _ = inbound.set_nodelay(true);
+                    let _ = outbound.set_nodelay(true);
+                    let (from_client, to_client) = inbound.into_split();
+                    let (from_server, to_server) = outbound.into_split();
+                    // Whichever direction ends first drops both connections.
+                    tokio::select! {
+                        _ = delayed_copy(from_client, to_server, delay) => {}
+                        _ = delayed_copy(from_server, to_client, delay) => {}
+                    }
+                });
+            }
+        });
+        Self { address, _runtime: runtime }
+    }
+
+    /// `http://` and the proxy's address.
+    pub fn uri(&self) -> String {
+        format!("http://{}", self.address)
+    }
+}
+
+/// Copies `from` to `to`, each chunk written `delay` after it was read, in order.
+async fn delayed_copy(
+    mut from: tokio::net::tcp::OwnedReadHalf,
+    mut to: tokio::net::tcp::OwnedWriteHalf,
+    delay: Duration,
+) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let (chunks, mut due) = tokio::sync::mpsc::unbounded_channel::<(tokio::time::Instant, Vec<u8>)>();
+    let writer = async move {
+        while let Some((at, chunk)) = due.recv().await {
+            tokio::time::sleep_until(at).await;
+            if to.write_all(&chunk).await.is_err() {
+                break;
+            }
+        }
+    };
+    let reader = async move {
+        let mut buffer = vec![0u8; 64 * 1024];
+        loop {
+            match from.read(&mut buffer).await {
+                Ok(0) | Err(_) => break,
+                Ok(n) => {
+                    if chunks.send((tokio::time::Instant::now() + delay, buffer[..n].to_vec())).is_err() {
+                        break;
+                    }
+                }
+            }
+        }
+    };
+    // The reader ending (a close) still lets what it read arrive: the writer drains the queue, then ends.
+    tokio::join!(reader, writer);
+}
+
 /// A single-threaded tokio runtime for a test's gRPC client.
 pub fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime")

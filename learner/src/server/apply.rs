@@ -65,7 +65,8 @@ pub(super) fn apply_loop(
         if staleness > settings.max_staleness {
             counters.stale_dropped.fetch_add(1, Ordering::Relaxed);
             metrics::counter!("vsn_learner_stale_dropped_total").increment(1);
-            tracing::info!(actor = %push.actor_id, staleness, max = settings.max_staleness, "stale gradient dropped");
+            let base = push.base_version;
+            tracing::info!(actor = %push.actor_id, staleness, base, max = settings.max_staleness, "stale gradient dropped");
             let snapshot = publish.borrow().clone();
             let _ = reply
                 .send(Outcome { reply: PushReply { applied: false, version: state.version, weights: None }, snapshot });

@@ -10,8 +10,8 @@ use vsn_proto::codec;
 use vsn_proto::v1::learner_client::LearnerClient;
 use vsn_proto::v1::{Codec, GradientPush};
 use vsn_tests::{
-    CurrentWeights, CutProxy, LearnerProcess, current_weights, gradient_push, hash, metric, runtime, signal,
-    small_run_config, start_actor, wait_until, wait_with_timeout,
+    CurrentWeights, CutProxy, DelayProxy, LearnerProcess, current_weights, gradient_push, hash, metric, runtime,
+    signal, small_run_config, start_actor, wait_until, wait_with_timeout,
 };
 
 const MINUTE: Duration = Duration::from_secs(60);
@@ -183,14 +183,18 @@ fn a_cut_off_actor_reconnects_and_its_stale_gradient_is_dropped_and_counted() {
     learner.wait_for("updates during the cut", MINUTE, |s| {
         s.actors_connected == 1 && s.updates_applied >= at_cut.updates_applied + 6
     });
+    let lines_at_restore = learner.log_text().lines().count();
     proxy.restore();
     // The gradient cut off on the wire was computed from weights of at most the version at the cut; it is sent
     // again after reconnecting and dropped as at least the 6 versions old that the steady actor made meanwhile.
-    // (Before the cut both actors train and a push 2 versions old is dropped now and then.)
+    // Every other push of the cut-off actor after the restore comes from weights fetched on reconnecting, newer
+    // than the cut; drops of ordinary pushes before the cut (a slow actor's can be several versions old) are
+    // in the lines before the restore.
     let resent_and_dropped = |log: &str| {
         log.lines()
+            .skip(lines_at_restore)
             .filter(|l| l.contains("stale gradient dropped") && l.contains("actor=cut-off"))
-            .any(|l| field(l, "staleness=") >= 6)
+            .any(|l| field(l, "base=") <= at_cut.version && field(l, "staleness=") >= 6)
     };
     learner.wait_for_log("the resent gradient dropped as stale", MINUTE, resent_and_dropped);
     assert!(proxy.connections() >= 2, "the actor reconnected through the proxy");
@@ -205,6 +209,30 @@ fn a_cut_off_actor_reconnects_and_its_stale_gradient_is_dropped_and_counted() {
     let log = actor_log(&mut cut_off);
     assert!(field(&log, "connections=") >= 2, "the cut-off actor registered again: {log}");
     assert!(actor_log(&mut steady).contains("connections=1"));
+}
+
+#[test]
+fn training_goes_on_across_a_link_with_50_ms_of_delay_each_way() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_run_config(dir.path());
+    let learner = LearnerProcess::start(&dir.path().join("run"), &["--config", &config, "--max-push-rate", "0"]);
+    let proxy = DelayProxy::start(&learner.address, Duration::from_millis(50));
+    // The link really delays: a status round trip through it cannot take less than twice the one-way delay.
+    let round_trip = runtime().block_on(async {
+        let endpoint = tonic::transport::Endpoint::from_shared(proxy.uri()).unwrap();
+        let mut client = LearnerClient::new(endpoint.connect().await.unwrap());
+        let start = std::time::Instant::now();
+        client.status(vsn_proto::v1::StatusRequest {}).await.unwrap();
+        start.elapsed()
+    });
+    assert!(round_trip >= Duration::from_millis(100), "a round trip took {round_trip:?}");
+    let mut far = start_actor(&proxy.uri(), &["--id", "far", "--seed", "5"]);
+    let trained = learner
+        .wait_for("training across the delayed link", MINUTE, |s| s.actors_connected == 1 && s.updates_applied >= 10);
+    assert_eq!(trained.rejected, 0, "{trained:?}");
+    signal(&far, Signal::SIGTERM);
+    let status = wait_with_timeout(&mut far, MINUTE).expect("actor stops");
+    assert!(status.success(), "{}", actor_log(&mut far));
 }
 
 #[test]
