@@ -148,15 +148,33 @@ pub enum TokenError {
     NotAscii(PathBuf),
 }
 
-/// Reads a shared-secret token file: its content without surrounding whitespace, printable ASCII, not empty.
-pub fn read_token(path: &Path) -> Result<String, TokenError> {
-    let text = std::fs::read_to_string(path).map_err(|source| TokenError::Read { path: path.to_owned(), source })?;
+/// What keeps a text from being a token.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TokenProblem {
+    /// Only whitespace.
+    Empty,
+    /// Characters other than printable ASCII, which gRPC metadata cannot carry.
+    NotAscii,
+}
+
+/// The token a text holds: the text without surrounding whitespace, when that is printable ASCII and not empty.
+pub fn parse_token(text: &str) -> Result<&str, TokenProblem> {
     let token = text.trim();
     if token.is_empty() {
-        return Err(TokenError::Empty(path.to_owned()));
+        Err(TokenProblem::Empty)
+    } else if !token.bytes().all(|b| b.is_ascii_graphic()) {
+        Err(TokenProblem::NotAscii)
+    } else {
+        Ok(token)
     }
-    if !token.bytes().all(|b| b.is_ascii_graphic()) {
-        return Err(TokenError::NotAscii(path.to_owned()));
+}
+
+/// Reads a shared-secret token file: its content as [`parse_token`] takes it.
+pub fn read_token(path: &Path) -> Result<String, TokenError> {
+    let text = std::fs::read_to_string(path).map_err(|source| TokenError::Read { path: path.to_owned(), source })?;
+    match parse_token(&text) {
+        Ok(token) => Ok(token.to_owned()),
+        Err(TokenProblem::Empty) => Err(TokenError::Empty(path.to_owned())),
+        Err(TokenProblem::NotAscii) => Err(TokenError::NotAscii(path.to_owned())),
     }
-    Ok(token.to_owned())
 }

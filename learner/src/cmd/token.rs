@@ -8,6 +8,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use vsn_proto::transport::{TokenProblem, parse_token};
 
 /// Options of `learner token`.
 #[derive(Debug, Args)]
@@ -35,18 +36,16 @@ fn random_token() -> Result<String> {
 
 /// Makes or keeps the token file; says which on `out`.
 pub fn run(args: &TokenArgs, out: &mut dyn Write) -> Result<()> {
-    let given = args.from_env.as_deref().and_then(|name| std::env::var(name).ok()).filter(|t| !t.trim().is_empty());
-    let token = match given {
-        Some(token) => {
-            let token = token.trim().to_owned();
-            if !token.bytes().all(|b| b.is_ascii_graphic()) {
-                bail!(
-                    "the token in ${} holds characters other than printable ASCII",
-                    args.from_env.as_deref().unwrap_or("")
-                );
-            }
-            token
+    let given = args.from_env.as_deref().and_then(|name| Some((name, std::env::var(name).ok()?)));
+    let given = match given.as_ref().map(|(name, text)| (name, parse_token(text))) {
+        Some((_, Ok(token))) => Some(token.to_owned()),
+        Some((_, Err(TokenProblem::Empty))) | None => None,
+        Some((name, Err(TokenProblem::NotAscii))) => {
+            bail!("the token in ${name} holds characters other than printable ASCII")
         }
+    };
+    let token = match given {
+        Some(token) => token,
         None if args.out.exists() => {
             // Read back as the learner and actors will, so that a broken file is said now.
             vsn_proto::transport::read_token(&args.out)?;
