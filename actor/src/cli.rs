@@ -33,6 +33,9 @@ pub struct Args {
     /// Stop after this many pushes.
     #[arg(long)]
     pub max_pushes: Option<u64>,
+    /// Pushes that may travel unanswered while the next rollout runs (0: wait for each answer first).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(0..=8))]
+    pub pushes_in_flight: u32,
     /// File holding the learner's shared secret (see `learner serve --token-file`).
     #[arg(long)]
     pub token_file: Option<std::path::PathBuf>,
@@ -75,6 +78,7 @@ impl Args {
             codec: self.codec.codec.into(),
             seed: self.seed.unwrap_or_else(random_seed),
             max_pushes: self.max_pushes,
+            pushes_in_flight: self.pushes_in_flight as usize,
             token,
             tls: self.tls.into(),
         })

@@ -2,13 +2,15 @@
 //!
 //! # Layout
 //! - [`run`]: connect (with backoff), register, hold a presence stream, fetch the newest weights, then loop: run a
-//!   rollout, push its gradient, take the newest weights from the reply. Whenever the learner goes away the loop
-//!   reconnects; the simulators keep their episodes across reconnects.
+//!   rollout, push its gradient, take the newest weights from the reply. The push travels while the next rollout
+//!   runs (at most `pushes_in_flight` of them at once). Whenever the learner goes away the loop reconnects; the
+//!   simulators keep their episodes across reconnects.
 //! - [`cli`]: the `actor` command line and process set-up (ids, seeds, runtime, signals); `main.rs` only calls it.
 //!
 //! The rollouts run on one blocking thread (burn's flex backend single-threaded: one actor process per core is
 //! what scales), the gRPC client on a small tokio runtime.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -44,6 +46,10 @@ pub struct ActorOptions {
     pub seed: u64,
     /// Stop after this many pushes (for tests and benchmarks).
     pub max_pushes: Option<u64>,
+    /// Pushes that may still be travelling to the learner, unanswered, while the next rollout runs; 0 waits for
+    /// each answer before the next rollout. Each one in flight makes the next rollout start from weights one push
+    /// older, so staleness stays bounded by it.
+    pub pushes_in_flight: usize,
     /// The learner's shared secret, sent as `authorization: Bearer TOKEN` on every call.
     pub token: Option<String>,
     /// TLS files; plain HTTP/2 when no CA is given.
@@ -161,12 +167,13 @@ async fn hold_presence(mut client: Client, actor_id: String, codec: Codec) {
 /// The learner's newest weights; `held` when they are still the newest (the learner then sends no parameters).
 async fn fetch_weights(
     client: &mut Client,
-    options: &ActorOptions,
+    actor_id: &str,
+    codec: Codec,
     held: Option<&Arc<VersionedWeights>>,
 ) -> Result<Result<Arc<VersionedWeights>, tonic::Status>> {
     let request = GetWeightsRequest {
-        actor_id: options.actor_id.clone(),
-        codec: options.codec as i32,
+        actor_id: actor_id.to_owned(),
+        codec: codec as i32,
         known_version: held.map(|weights| weights.version),
     };
     let reply = match client.get_weights(request).await {
@@ -190,7 +197,9 @@ async fn fetch_weights(
 /// stream marks the actor as connected. Refusals that retrying cannot fix (a fingerprint mismatch, a wrong
 /// token, an invalid gradient) end the actor with an error; an absent or restarting learner is waited for. A
 /// gradient whose push failed because the connection broke is sent again after reconnecting, so that the
-/// learner, not the actor, decides whether it is too stale to apply.
+/// learner, not the actor, decides whether it is too stale to apply. Up to `pushes_in_flight` pushes travel
+/// while the next rollout runs, which starts from the newest weights answered so far; on a stop every push sent
+/// is answered (or found undeliverable) before `run` returns.
 pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary> {
     let endpoint = Endpoint::from_shared(options.learner.clone())
         .with_context(|| format!("invalid learner address {:?}", options.learner))?
@@ -203,7 +212,7 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
     let auth = AuthToken::new(options.token.as_deref())?;
     let mut summary = ActorSummary::default();
     let mut worker: Option<A3cWorker> = None;
-    let mut pending: Option<GradientPush> = None;
+    let mut pending: Vec<GradientPush> = Vec::new();
     let mut held: Option<Arc<VersionedWeights>> = None;
     while !stop.load(Ordering::Relaxed) {
         let Some(mut client) = connect(&endpoint, &auth, &stop).await else { break };
@@ -219,14 +228,16 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
         };
         summary.connections += 1;
         metrics::counter!("vsn_actor_connections_total").increment(1);
-        if pending.as_ref().is_some_and(|push| push.base_version > reply.version) {
-            // The learner restarted from a checkpoint older than the weights this gradient came from: those
-            // updates are gone, and so is the gradient's meaning.
+        let before = pending.len();
+        // The learner restarted from a checkpoint older than the weights these gradients came from: those
+        // updates are gone, and so is the gradients' meaning.
+        pending.retain(|push| push.base_version <= reply.version);
+        if pending.len() < before {
             tracing::info!(
                 learner_version = reply.version,
-                "learner went back to an older checkpoint; gradient dropped"
+                dropped = before - pending.len(),
+                "learner went back to an older checkpoint; gradients dropped"
             );
-            pending = None;
         }
         tracing::info!(actor = %options.actor_id, version = reply.version, "registered with the learner");
         if worker.is_none() {
@@ -239,7 +250,7 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
             worker = Some(A3cWorker::new(scenario, training, options.seed));
         }
         let presence = tokio::spawn(hold_presence(client.clone(), options.actor_id.clone(), options.codec));
-        let weights = match fetch_weights(&mut client, &options, held.as_ref()).await? {
+        let weights = match fetch_weights(&mut client, &options.actor_id, options.codec, held.as_ref()).await? {
             Ok(weights) => weights,
             Err(status) if is_transient(&status) => {
                 presence.abort();
@@ -289,7 +300,7 @@ enum Sent {
     Reconnect,
 }
 
-/// Sends one push and counts what the learner did with it.
+/// Sends one push and counts what the learner did with it in `summary`.
 async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSummary) -> Result<Sent> {
     match client.push_gradients(push.clone()).await {
         Ok(reply) => {
@@ -334,66 +345,134 @@ async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSumma
     }
 }
 
-/// Sends `push`; on an answer, moves the connection's weights on to the newest (from the reply, or fetched when
-/// the reply carried none). Returns whether the actor must reconnect.
+/// What one push, sent and answered, left: its counts, and the newest weights or the push back to resend.
+struct Settled {
+    /// What the learner did with it (one of `applied`, `dropped`), to add to the actor's summary.
+    counts: ActorSummary,
+    /// How it ended.
+    next: Next,
+}
+
+/// How a settled push ended.
+enum Next {
+    /// Answered; the newest weights the learner gave with the answer (or fetched after it).
+    Weights(Arc<VersionedWeights>),
+    /// The connection broke: register again and resend this push.
+    Resend(GradientPush),
+}
+
+/// Sends `push` and takes the newest weights: from the reply, or fetched when the reply carried none (`held`
+/// tells the learner what the actor has, so that an unchanged version costs no parameters). Runs as a task of
+/// its own while the next rollout goes on.
 async fn push_and_refresh(
-    connection: &mut Connection,
-    options: &ActorOptions,
-    push: &GradientPush,
-    summary: &mut ActorSummary,
-) -> Result<bool> {
-    match send(&mut connection.client, push, summary).await? {
-        Sent::Reconnect => Ok(true),
-        Sent::Answered(Some(weights)) => {
-            connection.weights = decode_weights(&weights)?;
-            Ok(false)
+    mut client: Client,
+    who: (String, Codec),
+    push: GradientPush,
+    held: Arc<VersionedWeights>,
+) -> Result<Settled> {
+    let mut counts = ActorSummary::default();
+    let next = match send(&mut client, &push, &mut counts).await? {
+        Sent::Reconnect => Next::Resend(push),
+        Sent::Answered(Some(weights)) => Next::Weights(decode_weights(&weights)?),
+        Sent::Answered(None) => match fetch_weights(&mut client, &who.0, who.1, Some(&held)).await? {
+            Ok(weights) => Next::Weights(weights),
+            Err(status) if is_transient(&status) => Next::Resend(push),
+            Err(status) => bail!("the learner refused to send weights: {}", status.message()),
+        },
+    };
+    Ok(Settled { counts, next })
+}
+
+/// The pushes of one connection still waiting for their answers, oldest first, at most
+/// [`ActorOptions::pushes_in_flight`] of them while a rollout runs.
+struct InFlight {
+    tasks: VecDeque<tokio::task::JoinHandle<Result<Settled>>>,
+    /// Pushes whose connection broke, to send again after registering.
+    resend: Vec<GradientPush>,
+}
+
+impl InFlight {
+    fn new() -> Self {
+        Self { tasks: VecDeque::new(), resend: Vec::new() }
+    }
+
+    /// Waits for the oldest push and takes what it left: the counts into `summary`, newer weights into the
+    /// connection. Returns false when there was none.
+    async fn settle_oldest(&mut self, connection: &mut Connection, summary: &mut ActorSummary) -> Result<bool> {
+        let Some(task) = self.tasks.pop_front() else { return Ok(false) };
+        let settled = task.await.context("a push task panicked")??;
+        summary.applied += settled.counts.applied;
+        summary.dropped += settled.counts.dropped;
+        match settled.next {
+            // Answers can overtake one another; keep the newest weights.
+            Next::Weights(weights) if weights.version >= connection.weights.version => connection.weights = weights,
+            Next::Weights(_) => {}
+            Next::Resend(push) => self.resend.push(push),
         }
-        Sent::Answered(None) => {
-            match fetch_weights(&mut connection.client, options, Some(&connection.weights)).await? {
-                Ok(weights) => {
-                    connection.weights = weights;
-                    Ok(false)
-                }
-                Err(status) if is_transient(&status) => Ok(true),
-                Err(status) => bail!("the learner refused to send weights: {}", status.message()),
-            }
+        Ok(true)
+    }
+
+    /// Settles the pushes already answered, without waiting.
+    async fn settle_answered(&mut self, connection: &mut Connection, summary: &mut ActorSummary) -> Result<()> {
+        while self.tasks.front().is_some_and(|task| task.is_finished()) {
+            self.settle_oldest(connection, summary).await?;
         }
+        Ok(())
+    }
+
+    /// Waits for every push; returns the ones to send again.
+    async fn drain(&mut self, connection: &mut Connection, summary: &mut ActorSummary) -> Result<Vec<GradientPush>> {
+        while self.settle_oldest(connection, summary).await? {}
+        Ok(std::mem::take(&mut self.resend))
     }
 }
 
-/// Pushes over one registered connection: the gradient left over from a broken connection first, then one
-/// rollout after another from the newest weights, until the actor is done or must reconnect.
+/// Pushes over one registered connection: the gradients left over from a broken connection first, then one
+/// rollout after another from the newest weights, each rollout running while up to
+/// [`ActorOptions::pushes_in_flight`] earlier pushes travel, until the actor is done or must reconnect.
 async fn push_loop(
     options: &ActorOptions,
     worker_slot: &mut Option<A3cWorker>,
     connection: &mut Connection,
     stop: &AtomicBool,
     summary: &mut ActorSummary,
-    pending: &mut Option<GradientPush>,
+    pending: &mut Vec<GradientPush>,
 ) -> Result<PushOutcome> {
-    if let Some(push) = pending.take()
-        && push_and_refresh(connection, options, &push, summary).await?
-    {
-        *pending = Some(push);
-        return Ok(PushOutcome::Reconnect);
+    let who = (options.actor_id.clone(), options.codec);
+    let mut in_flight = InFlight::new();
+    // Left over from a broken connection: one at a time, in the order they were computed.
+    let mut leftover = std::mem::take(pending).into_iter();
+    while let Some(push) = leftover.next() {
+        let task = push_and_refresh(connection.client.clone(), who.clone(), push, connection.weights.clone());
+        in_flight.tasks.push_back(tokio::spawn(task));
+        in_flight.settle_oldest(connection, summary).await?;
+        if !in_flight.resend.is_empty() {
+            in_flight.resend.extend(leftover);
+            *pending = in_flight.resend;
+            return Ok(PushOutcome::Reconnect);
+        }
     }
     let mut loaded_version = None;
-    loop {
-        if stop.load(Ordering::Relaxed) || options.max_pushes.is_some_and(|m| summary.applied + summary.dropped >= m) {
-            return Ok(PushOutcome::Done);
+    let outcome = loop {
+        let sent = summary.applied + summary.dropped + in_flight.tasks.len() as u64;
+        if stop.load(Ordering::Relaxed) || options.max_pushes.is_some_and(|m| sent >= m) {
+            break PushOutcome::Done;
         }
         if connection.presence.is_finished() {
             // The presence stream ended (the learner restarted, say) while pushes may still get through: tonic's
             // channel reconnects on its own, the stream does not. Register again, so the learner counts this
             // actor and any gradient in doubt is settled.
             tracing::info!("presence stream ended; reconnecting");
-            return Ok(PushOutcome::Reconnect);
+            break PushOutcome::Reconnect;
+        }
+        if !in_flight.resend.is_empty() {
+            break PushOutcome::Reconnect;
         }
         let weights = connection.weights.clone();
         let mut worker = worker_slot.take().expect("the worker exists");
         let version = weights.version;
         let started = std::time::Instant::now();
-        // The rollout is CPU work: run it off the async threads.
+        // The rollout is CPU work: run it off the async threads, while the pushes in flight travel.
         let (worker, result) = tokio::task::spawn_blocking(move || {
             if loaded_version != Some(version) {
                 worker.set_weights(&weights.params).expect("decoded weights have the model's length");
@@ -414,11 +493,17 @@ async fn push_loop(
             stats: Some((&result.stats).into()),
             reply_with_weights: true,
         };
-        if push_and_refresh(connection, options, &push, summary).await? {
-            *pending = Some(push);
-            return Ok(PushOutcome::Reconnect);
+        in_flight.settle_answered(connection, summary).await?;
+        let task = push_and_refresh(connection.client.clone(), who.clone(), push, connection.weights.clone());
+        in_flight.tasks.push_back(tokio::spawn(task));
+        // At most `pushes_in_flight` stay unanswered while the next rollout runs (none: wait for this one).
+        while in_flight.tasks.len() > options.pushes_in_flight {
+            in_flight.settle_oldest(connection, summary).await?;
         }
-    }
+    };
+    // Every push sent is settled before the loop ends, so none is lost and the summary counts them all.
+    *pending = in_flight.drain(connection, summary).await?;
+    Ok(if pending.is_empty() { outcome } else { PushOutcome::Reconnect })
 }
 
 /// Exports one rollout to Prometheus.

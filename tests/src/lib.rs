@@ -12,6 +12,8 @@ use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use vsn_proto::MAX_MESSAGE_BYTES;
+
+pub mod netns;
 use vsn_proto::v1::learner_client::LearnerClient;
 
 /// The path of one of the workspace's binaries, next to the running test's `deps` folder.
@@ -56,6 +58,8 @@ pub struct LearnerProcess {
     pub metrics_address: Option<String>,
     /// Where its stderr goes.
     pub log: PathBuf,
+    /// The network namespace it runs in ([`netns::NetnsCluster`]); the machine's own when `None`.
+    pub netns: Option<String>,
 }
 
 impl LearnerProcess {
@@ -67,10 +71,21 @@ impl LearnerProcess {
     /// Starts `learner serve --listen LISTEN --run-dir RUN_DIR EXTRA…` (a fixed port, to restart a learner where
     /// its actors look for it) and waits for its address.
     pub fn start_on(listen: &str, run_dir: &Path, extra: &[&str]) -> Self {
+        Self::start_with(Command::new(binary("learner")), None, listen, run_dir, extra)
+    }
+
+    /// Starts `learner serve --listen 0.0.0.0:0 …` inside namespace `netns`, listening on every address of
+    /// that host; [`LearnerProcess::status`] and [`LearnerProcess::scrape`] then enter the namespace to ask it.
+    pub fn start_in(netns: &str, run_dir: &Path, extra: &[&str]) -> Self {
+        let command = netns::NetnsCluster::command_in(netns, &binary("learner"));
+        Self::start_with(command, Some(netns.to_owned()), "0.0.0.0:0", run_dir, extra)
+    }
+
+    fn start_with(mut command: Command, netns: Option<String>, listen: &str, run_dir: &Path, extra: &[&str]) -> Self {
         std::fs::create_dir_all(run_dir).expect("run dir");
         let log = run_dir.join(format!("learner-{}.log", std::process::id()));
         let log_file = std::fs::OpenOptions::new().create(true).append(true).open(&log).expect("log file");
-        let mut child = Command::new(binary("learner"))
+        let mut child = command
             .args(["serve", "--listen", listen, "--run-dir"])
             .arg(run_dir)
             .args(extra)
@@ -93,7 +108,12 @@ impl LearnerProcess {
                 _ => panic!("learner exited before listening: {}", std::fs::read_to_string(&log).unwrap_or_default()),
             }
         };
-        Self { child, address, metrics_address, log }
+        Self { child, address, metrics_address, log, netns }
+    }
+
+    /// The port it listens on.
+    pub fn port(&self) -> u16 {
+        self.address.rsplit(':').next().and_then(|p| p.parse().ok()).expect("address with a port")
     }
 
     /// The Prometheus text of its metrics endpoint.
@@ -101,16 +121,27 @@ impl LearnerProcess {
     /// # Panics
     /// If it was started without `--metrics`.
     pub fn scrape(&self) -> String {
-        scrape(self.metrics_address.as_deref().expect("the learner was started with --metrics"))
+        let address = self.metrics_address.clone().expect("the learner was started with --metrics");
+        match &self.netns {
+            Some(netns) => netns::in_netns(netns, move || scrape(&address)),
+            None => scrape(&address),
+        }
     }
 
     /// Its status, over gRPC.
     pub fn status(&self) -> vsn_proto::v1::StatusReply {
-        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
-        runtime.block_on(async {
-            let mut client = self.client().await;
-            client.status(vsn_proto::v1::StatusRequest {}).await.expect("status").into_inner()
-        })
+        let uri = self.uri();
+        let ask = move || {
+            let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
+            runtime.block_on(async {
+                let mut client = connect(&uri).await;
+                client.status(vsn_proto::v1::StatusRequest {}).await.expect("status").into_inner()
+            })
+        };
+        match &self.netns {
+            Some(netns) => netns::in_netns(netns, ask),
+            None => ask(),
+        }
     }
 
     /// Polls the status until `done` holds, at most `timeout`; returns the last status.
@@ -157,11 +188,7 @@ impl LearnerProcess {
 
     /// A gRPC client with the project's message limits.
     pub async fn client(&self) -> LearnerClient<tonic::transport::Channel> {
-        let endpoint = tonic::transport::Endpoint::from_shared(self.uri()).expect("uri");
-        let channel = vsn_proto::transport::tune(endpoint).connect().await.expect("the learner accepts connections");
-        LearnerClient::new(channel)
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES)
+        connect(&self.uri()).await
     }
 
     /// Sends SIGTERM and waits for the exit; returns whether it exited successfully.
@@ -184,6 +211,15 @@ impl Drop for LearnerProcess {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// A gRPC client of the learner at `uri`, with the project's message limits.
+async fn connect(uri: &str) -> LearnerClient<tonic::transport::Channel> {
+    let endpoint = tonic::transport::Endpoint::from_shared(uri.to_owned()).expect("uri");
+    let channel = vsn_proto::transport::tune(endpoint).connect().await.expect("the learner accepts connections");
+    LearnerClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
 /// Sends a signal to a child process.
@@ -222,6 +258,18 @@ pub fn start_actor(uri: &str, extra: &[&str]) -> Child {
         .args(extra)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
+        .spawn()
+        .expect("actor starts")
+}
+
+/// Starts an `actor` inside namespace `netns` against `uri`, its stderr (the log) to `log`.
+pub fn start_actor_in(netns: &str, uri: &str, log: &Path, extra: &[&str]) -> Child {
+    let log = std::fs::File::create(log).expect("actor log");
+    netns::NetnsCluster::command_in(netns, &binary("actor"))
+        .args(["--learner", uri])
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(log)
         .spawn()
         .expect("actor starts")
 }
@@ -386,8 +434,19 @@ impl DelayProxy {
     /// Starts forwarding to `target` (`HOST:PORT`) with `delay` added one way, so a round trip takes `2 × delay`
     /// more.
     pub fn start(target: &str, delay: Duration) -> Self {
+        Self::start_on("127.0.0.1:0", target, delay)
+    }
+
+    /// The same inside namespace `netns`, listening there on `127.0.0.1`: a process of that host connects to
+    /// the proxy, and the proxy to `target` across the host's link.
+    pub fn start_in(netns: &str, target: &str, delay: Duration) -> Self {
+        let target = target.to_owned();
+        netns::in_netns(netns, move || Self::start_on("127.0.0.1:0", &target, delay))
+    }
+
+    fn start_on(listen: &str, target: &str, delay: Duration) -> Self {
         let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().expect("rt");
-        let listener = runtime.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).expect("proxy binds");
+        let listener = runtime.block_on(tokio::net::TcpListener::bind(listen)).expect("proxy binds");
         let address = listener.local_addr().expect("address").to_string();
         let target = target.to_owned();
         runtime.spawn(async move {

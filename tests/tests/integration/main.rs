@@ -6,6 +6,7 @@ mod eval_cli;
 mod explain_cli;
 mod faults;
 mod learner_grpc;
+mod netns_cluster;
 mod plot_cli;
 mod render_cli;
 mod replay_cli;
