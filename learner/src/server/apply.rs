@@ -51,7 +51,7 @@ pub(super) struct ApplySettings {
 pub(super) fn apply_loop(
     mut state: Checkpoint,
     settings: ApplySettings,
-    mut requests: mpsc::Receiver<ApplyMessage>,
+    requests: &mut mpsc::Receiver<ApplyMessage>,
     publish: watch::Sender<Arc<WeightSnapshot>>,
     counters: Arc<Counters>,
 ) -> Result<Checkpoint, CheckpointError> {

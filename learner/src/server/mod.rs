@@ -56,6 +56,9 @@ pub const LEARNER_SERVICE: &str = "vsn.v1.Learner";
 /// How long connections may stay open after shutdown before they are cut.
 const SHUTDOWN_GRACE: Duration = Duration::from_secs(3);
 
+/// How long a learner whose apply thread stopped goes on answering pushes (with the reason) before it stops.
+const APPLY_FAILURE_NOTICE: Duration = Duration::from_secs(2);
+
 /// Accepted gradients that may wait for the apply thread; a full queue holds handlers back.
 const APPLY_QUEUE: usize = 64;
 
@@ -148,9 +151,30 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         keep_checkpoints: options.keep_checkpoints,
     };
     let thread_counters = counters.clone();
+    let apply_failed = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let thread_failed = apply_failed.clone();
     let apply_thread = std::thread::Builder::new()
         .name("apply".into())
-        .spawn(move || apply_loop(initial, settings, apply_rx, publish, thread_counters))
+        .spawn(move || {
+            // The queue outlives the loop, so that a push refused because the loop ended sees the flag set.
+            let mut queue = apply_rx;
+            let ended = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                apply_loop(initial, settings, &mut queue, publish, thread_counters)
+            }));
+            match ended {
+                Ok(Ok(state)) => Ok(state),
+                Ok(Err(error)) => {
+                    thread_failed.store(true, Ordering::SeqCst);
+                    // Said at once: the server notices the thread is gone and stops, but the reason is here.
+                    tracing::error!(%error, "the apply thread failed; the learner can no longer apply updates");
+                    Err(error)
+                }
+                Err(panic) => {
+                    thread_failed.store(true, Ordering::SeqCst);
+                    std::panic::resume_unwind(panic)
+                }
+            }
+        })
         .context("cannot start the apply thread")?;
     let service = Service {
         fingerprint: fingerprint(options.codec),
@@ -159,6 +183,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         config_toml,
         counters: counters.clone(),
         apply: apply_tx.clone(),
+        apply_failed,
         weights,
         shutdown,
     };
@@ -188,8 +213,20 @@ impl Prepared {
         health.set_service_status(LEARNER_SERVICE, ServingStatus::Serving).await;
         let stop_streams = shutdown_tx.clone();
         let mut fired = shutdown_tx.subscribe();
+        let apply_gone = apply_stop.clone();
         let signal = async move {
-            shutdown.await;
+            // The apply thread drops its queue's receiver when it ends; before a shutdown only a failure or a
+            // panic ends it. Liveness then says so, and the learner stops so that an orchestrator restarts it.
+            tokio::select! {
+                () = shutdown => {}
+                () = apply_gone.closed() => {
+                    tracing::error!("the apply thread stopped: health is NOT_SERVING and the learner exits");
+                    health.set_service_status("", ServingStatus::NotServing).await;
+                    health.set_service_status(LEARNER_SERVICE, ServingStatus::NotServing).await;
+                    // A moment in which pushes still reach the handlers and are told why they fail.
+                    tokio::time::sleep(APPLY_FAILURE_NOTICE).await;
+                }
+            }
             health.set_service_status("", ServingStatus::NotServing).await;
             health.set_service_status(LEARNER_SERVICE, ServingStatus::NotServing).await;
             // Weight streams would keep the server from returning: end them first.

@@ -36,13 +36,22 @@ pub(super) struct Service {
     pub(super) config_toml: ConfigToml,
     pub(super) counters: Arc<Counters>,
     pub(super) apply: mpsc::Sender<ApplyMessage>,
+    /// Set when the apply thread ended with an error or a panic (not at a shutdown).
+    pub(super) apply_failed: Arc<std::sync::atomic::AtomicBool>,
     pub(super) weights: watch::Receiver<Arc<WeightSnapshot>>,
     pub(super) shutdown: watch::Receiver<bool>,
 }
 
-/// What a push gets when the apply thread has stopped taking gradients.
-fn shutting_down() -> Status {
-    Status::unavailable("the learner is shutting down")
+/// What a push gets when the apply thread has stopped taking gradients: at a shutdown, or because it failed.
+fn apply_stopped(failed: &std::sync::atomic::AtomicBool) -> Status {
+    if !failed.load(std::sync::atomic::Ordering::SeqCst) {
+        Status::unavailable("the learner is shutting down")
+    } else {
+        Status::unavailable(
+            "the learner can no longer apply updates: its apply thread stopped (the learner's log says why) and \
+             the learner is exiting",
+        )
+    }
 }
 
 /// The codec a weights request asks for (unset: f32), or its refusal.
@@ -105,8 +114,11 @@ impl Learner for Service {
         let accepted =
             validate(push, &self.fingerprint, &self.limits, current).map_err(|refusal| self.refuse(&refusal))?;
         let (reply, answer) = oneshot::channel();
-        self.apply.send(ApplyMessage::Gradient(accepted, reply)).await.map_err(|_| shutting_down())?;
-        let outcome = answer.await.map_err(|_| shutting_down())?;
+        self.apply
+            .send(ApplyMessage::Gradient(accepted, reply))
+            .await
+            .map_err(|_| apply_stopped(&self.apply_failed))?;
+        let outcome = answer.await.map_err(|_| apply_stopped(&self.apply_failed))?;
         let mut reply = outcome.reply;
         if with_weights {
             // The learner's codec: the fingerprint check made it the actor's too.
@@ -156,5 +168,21 @@ impl Learner for Service {
             captured: counters.captured.load(Ordering::Relaxed),
             appeared: counters.appeared.load(Ordering::Relaxed),
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::AtomicBool;
+
+    use super::*;
+
+    #[test]
+    fn a_push_refused_because_the_apply_thread_failed_says_so() {
+        let failed = apply_stopped(&AtomicBool::new(true));
+        assert_eq!(failed.code(), tonic::Code::Unavailable);
+        assert!(failed.message().contains("can no longer apply updates"), "{failed:?}");
+        let stopping = apply_stopped(&AtomicBool::new(false));
+        assert_eq!((stopping.code(), stopping.message()), (tonic::Code::Unavailable, "the learner is shutting down"));
     }
 }

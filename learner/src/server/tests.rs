@@ -150,3 +150,43 @@ async fn weights_come_with_push_replies_and_get_weights_and_are_counted() {
     assert_eq!(record.weight_messages_sent, 3);
     assert_eq!(record.weight_bytes_sent, 3 * 4 * PARAMETER_COUNT as u64);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learner_whose_apply_thread_fails_turns_not_serving_and_stops_with_the_error() {
+    use tonic_health::pb::HealthCheckRequest;
+    use tonic_health::pb::health_check_response::ServingStatus as Health;
+    use tonic_health::pb::health_client::HealthClient;
+
+    let dir = tempfile::tempdir().unwrap();
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let options = ServeOptions { checkpoint_every: 1, token: None, ..options(dir.path()) };
+    let server = tokio::spawn(run(listener, options, std::future::pending()));
+    let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
+    let mut health = HealthClient::new(channel.clone());
+    let mut liveness = health.watch(HealthCheckRequest { service: String::new() }).await.unwrap().into_inner();
+    assert_eq!(liveness.message().await.unwrap().unwrap().status(), Health::Serving);
+
+    // The first checkpoint (after one update) cannot be written: a file stands where its folder goes.
+    let checkpoints = dir.path().join("checkpoints");
+    assert!(!checkpoints.exists(), "a fresh run dir has no checkpoints yet");
+    std::fs::write(&checkpoints, b"not a folder").unwrap();
+    let mut client = LearnerClient::new(channel);
+    let reply = client.push_gradients(push(0)).await.unwrap().into_inner();
+    assert!(reply.applied, "the update is applied, then its checkpoint fails");
+
+    // Liveness turns NOT_SERVING and the server stops with the error (what pushes are told meanwhile is
+    // `service::apply_stopped`, tested there).
+    let not_serving = async {
+        loop {
+            let status = liveness.message().await.unwrap().expect("the watch goes on until NOT_SERVING").status();
+            if status == Health::NotServing {
+                break;
+            }
+        }
+    };
+    tokio::time::timeout(std::time::Duration::from_secs(60), not_serving).await.expect("liveness turns NOT_SERVING");
+    let ended = tokio::time::timeout(std::time::Duration::from_secs(30), server).await.expect("the server stops");
+    let error = ended.unwrap().expect_err("a failed apply thread is an error");
+    assert!(format!("{error:#}").contains("checkpoint"), "{error:#}");
+}
