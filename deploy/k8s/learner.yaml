@@ -39,6 +39,8 @@ spec:
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9100}
+          # Ready while it takes pushes (vsn.v1.Learner turns NOT_SERVING at shutdown); live while it can apply
+          # them (the whole server turns NOT_SERVING when the apply thread stops, and the learner then exits).
           readinessProbe:
             grpc: {port: 50051, service: vsn.v1.Learner}
             periodSeconds: 5

@@ -1,11 +1,12 @@
 //! Real training across hosts with their own addresses: `learner serve` in one network namespace, one `actor`
 //! in each of two others (`vsn_tests::netns`, so it needs root and iproute2), on the default scenario and
 //! training settings, with the links direct or through a proxy on each actor's host that delays every byte by
-//! DELAY ms each way. Reports env steps/s and updates/s over a window after a warm-up, the mean staleness of
-//! applied gradients and the stale drops, for each delay and each `--pushes-in-flight`, rounds alternating.
+//! DELAY ms each way, and host 1's link limited to RATE Mbit/s each way (`tc tbf`; 0: no limit). Reports env
+//! steps/s and updates/s over a window after a warm-up, the mean staleness of applied gradients and the stale
+//! drops, for each delay and each `--pushes-in-flight`, rounds alternating.
 //!
 //! `cargo build --release && cargo run --release -p vsn-tests --example netns_training -- [SECONDS] [ROUNDS]
-//! [DELAYS_MS,…] [IN_FLIGHT,…]`
+//! [DELAYS_MS,…] [IN_FLIGHT,…] [RATE_MBIT]`
 
 use std::time::{Duration, Instant};
 
@@ -20,8 +21,11 @@ struct Row {
     stale_dropped: u64,
 }
 
-fn measure(seconds: f64, delay_ms: u64, in_flight: u32) -> Row {
+fn measure(seconds: f64, delay_ms: u64, in_flight: u32, rate_mbit: u32) -> Row {
     let cluster = NetnsCluster::create(2);
+    if rate_mbit > 0 {
+        cluster.limit_rate(1, rate_mbit);
+    }
     let dir = tempfile::tempdir().unwrap();
     let learner =
         LearnerProcess::start_in(&cluster.hub, &dir.path().join("run"), &["--fresh", "--metrics", "127.0.0.1:0"]);
@@ -88,14 +92,18 @@ fn main() {
     let rounds: usize = args.next().map_or(1, |s| s.parse().expect("ROUNDS is a number"));
     let delays: Vec<u64> = list(args.next(), &[0, 50]);
     let in_flight: Vec<u32> = list(args.next(), &[0, 1]);
-    println!("| round | one-way delay | pushes in flight | env steps/s | updates/s | mean staleness | stale drops |");
-    println!("| --- | --- | --- | --- | --- | --- | --- |");
+    let rate_mbit: u32 = args.next().map_or(0, |s| s.parse().expect("RATE_MBIT is a number"));
+    let rate = if rate_mbit > 0 { format!("{rate_mbit} Mbit/s") } else { "none".into() };
+    println!(
+        "| round | one-way delay | host 1's rate limit | pushes in flight | env steps/s | updates/s | mean staleness | stale drops |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
     for round in 1..=rounds {
         for &delay in &delays {
             for &depth in &in_flight {
-                let row = measure(seconds, delay, depth);
+                let row = measure(seconds, delay, depth, rate_mbit);
                 println!(
-                    "| {round} | {delay} ms | {depth} | {:.0} | {:.1} | {:.2} | {} |",
+                    "| {round} | {delay} ms | {rate} | {depth} | {:.0} | {:.1} | {:.2} | {} |",
                     row.steps_per_s, row.updates_per_s, row.mean_staleness, row.stale_dropped
                 );
             }
