@@ -303,7 +303,13 @@ impl Checkpoint {
 /// silent fresh start, and so is a checkpoint of another optimizer than `kind`.
 pub fn resume(dir: &Path, fresh: bool, seed: u64, kind: OptimizerKind) -> Result<Checkpoint, CheckpointError> {
     if fresh {
-        tracing::info!("starting from fresh weights (--fresh)");
+        match set_aside(dir)? {
+            Some(aside) => tracing::info!(
+                moved_to = %aside.display(),
+                "starting from fresh weights (--fresh); the run dir's earlier checkpoints were moved aside"
+            ),
+            None => tracing::info!("starting from fresh weights (--fresh)"),
+        }
         return Ok(Checkpoint::fresh(seed, kind));
     }
     let NewestValid { found, mut refused } = load_newest_valid(dir)?.logged();
@@ -320,6 +326,51 @@ pub fn resume(dir: &Path, fresh: bool, seed: u64, kind: OptimizerKind) -> Result
     }
 }
 
+/// Moves the checkpoints in `dir` (an earlier run's) into a new `dir/previous-N/`, so that a fresh run's
+/// checkpoints are the only ones a resume, `eval --checkpoint` or pruning sees; returns that folder, or `None`
+/// when there was nothing to move. Nothing is deleted.
+pub fn set_aside(dir: &Path) -> Result<Option<PathBuf>, CheckpointError> {
+    let found = list(dir)?;
+    if found.is_empty() {
+        return Ok(None);
+    }
+    let io = |path: &Path| {
+        let path = path.to_owned();
+        move |source| CheckpointError::Io { path, source }
+    };
+    let aside = (1..)
+        .map(|n| dir.join(format!("previous-{n}")))
+        .find(|candidate| !candidate.exists())
+        .expect("some previous-N is free");
+    fs::create_dir(&aside).map_err(io(&aside))?;
+    for (_, path) in found {
+        let to = aside.join(path.file_name().expect("a checkpoint file has a name"));
+        fs::rename(&path, &to).map_err(io(&path))?;
+    }
+    File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))?;
+    Ok(Some(aside))
+}
+
+/// Writes `bytes` to `path` so that a crash leaves the old file or the new one, never a part: a hidden temporary
+/// file beside it, fsync, rename over `path`, fsync of the folder.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let io = |path: &Path| {
+        let path = path.to_owned();
+        move |source| CheckpointError::Io { path, source }
+    };
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
+    let temp = dir.join(format!(".{name}.tmp"));
+    {
+        let mut file = File::create(&temp).map_err(io(&temp))?;
+        file.write_all(bytes).map_err(io(&temp))?;
+        file.sync_all().map_err(io(&temp))?;
+    }
+    fs::rename(&temp, path).map_err(io(path))?;
+    File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))?;
+    Ok(())
+}
+
 /// Writes a checkpoint atomically into `dir` and keeps only the newest `keep`; returns its path.
 pub fn save(dir: &Path, checkpoint: &Checkpoint, keep: usize) -> Result<PathBuf, CheckpointError> {
     let io = |path: &Path| {
@@ -328,15 +379,7 @@ pub fn save(dir: &Path, checkpoint: &Checkpoint, keep: usize) -> Result<PathBuf,
     };
     fs::create_dir_all(dir).map_err(io(dir))?;
     let path = dir.join(format!("{PREFIX}{:012}{SUFFIX}", checkpoint.version));
-    let temp = dir.join(format!(".{PREFIX}{:012}{SUFFIX}.tmp", checkpoint.version));
-    let bytes = encode(checkpoint);
-    {
-        let mut file = File::create(&temp).map_err(io(&temp))?;
-        file.write_all(&bytes).map_err(io(&temp))?;
-        file.sync_all().map_err(io(&temp))?;
-    }
-    fs::rename(&temp, &path).map_err(io(&path))?;
-    File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))?;
+    write_atomic(&path, &encode(checkpoint))?;
     for (_, old) in list(dir)?.into_iter().skip(keep.max(1)) {
         // A checkpoint that cannot be pruned only costs disk space.
         let _ = fs::remove_file(old);
@@ -355,6 +398,29 @@ mod tests {
             square_avg[7] = 0.5;
         }
         Checkpoint { version, updates: version * 2, params, optimizer }
+    }
+
+    #[test]
+    fn fresh_moves_an_earlier_runs_checkpoints_aside_so_pruning_keeps_the_new_ones() {
+        let dir = tempfile::tempdir().unwrap();
+        for version in [500, 1000, 1500] {
+            save(dir.path(), &sample(version), 3).unwrap();
+        }
+        let fresh = resume(dir.path(), true, 0, OptimizerKind::Rmsprop).unwrap();
+        assert_eq!(fresh.version, 0);
+        assert!(list(dir.path()).unwrap().is_empty(), "the earlier run's checkpoints are out of the way");
+        let aside = list(&dir.path().join("previous-1")).unwrap();
+        assert_eq!(aside.iter().map(|(v, _)| *v).collect::<Vec<_>>(), [1500, 1000, 500], "nothing deleted");
+        // The new run's checkpoints are kept by pruning, and a resume finds the newest of them.
+        for version in [10, 20, 30, 40] {
+            save(dir.path(), &sample(version), 3).unwrap();
+        }
+        assert_eq!(list(dir.path()).unwrap().iter().map(|(v, _)| *v).collect::<Vec<_>>(), [40, 30, 20]);
+        assert_eq!(resume(dir.path(), false, 0, OptimizerKind::Rmsprop).unwrap().version, 40);
+        // A second fresh start takes the next folder.
+        resume(dir.path(), true, 0, OptimizerKind::Rmsprop).unwrap();
+        assert_eq!(list(&dir.path().join("previous-2")).unwrap().len(), 3);
+        assert_eq!(list(&dir.path().join("previous-1")).unwrap().len(), 3);
     }
 
     #[test]

@@ -130,7 +130,8 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     std::fs::create_dir_all(&options.run_dir)
         .with_context(|| format!("cannot create run dir {}", options.run_dir.display()))?;
     let config_path = options.run_dir.join("config.toml");
-    std::fs::write(&config_path, options.config.to_toml_string())
+    // Atomic, like checkpoints: a crash mid-write must not leave a config that blocks the next start.
+    checkpoint::write_atomic(&config_path, options.config.to_toml_string().as_bytes())
         .with_context(|| format!("cannot write {}", config_path.display()))?;
     let checkpoint_dir = options.run_dir.join("checkpoints");
     let initial = checkpoint::resume(&checkpoint_dir, options.fresh, options.seed, options.config.training.optimizer)?;

@@ -347,3 +347,39 @@ impl tonic::codec::Decoder for RawCodec {
         Ok(Some(src.copy_to_bytes(src.remaining()).to_vec()))
     }
 }
+
+/// Pushes `count` small gradients, each from the version the last reply gave; returns the final version.
+fn push_updates(learner: &LearnerProcess, count: usize) -> u64 {
+    let mut version = learner.status().version;
+    runtime().block_on(async {
+        let mut client = learner.client().await;
+        let gradient = codec::encode(&vec![1e-4; PARAMETER_COUNT], Codec::F32Le);
+        for _ in 0..count {
+            let reply = client.push_gradients(gradient_push("test", version, gradient.clone())).await.unwrap();
+            version = reply.into_inner().version;
+        }
+        version
+    })
+}
+
+#[test]
+fn a_fresh_run_in_a_used_run_dir_keeps_its_own_checkpoints_and_moves_the_old_ones_aside() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let config = small_run_config(dir.path());
+    let args = ["--config", config.as_str(), "--checkpoint-every", "5", "--keep-checkpoints", "2"];
+    // An earlier run up to version 20: checkpoints 15 and 20 kept.
+    let mut first = LearnerProcess::start(&run_dir, &args);
+    assert_eq!(push_updates(&first, 20), 20);
+    assert!(first.terminate());
+    // A fresh run in the same dir, up to version 5.
+    let mut fresh = LearnerProcess::start(&run_dir, &[&args[..], &["--fresh"]].concat());
+    assert_eq!(fresh.status().version, 0);
+    assert_eq!(push_updates(&fresh, 5), 5);
+    assert!(fresh.terminate());
+    // Resuming continues the fresh run, not the older one with higher versions.
+    let resumed = LearnerProcess::start(&run_dir, &args);
+    assert_eq!(resumed.status().version, 5, "{}", resumed.log_text());
+    let aside = vsn_learner::checkpoint::list(&run_dir.join("checkpoints/previous-1")).unwrap();
+    assert_eq!(aside.iter().map(|(v, _)| *v).collect::<Vec<_>>(), [20, 15], "the earlier run's are kept aside");
+}

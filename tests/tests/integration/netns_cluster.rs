@@ -43,12 +43,26 @@ fn read(path: &Path) -> String {
     std::fs::read_to_string(path).unwrap_or_default()
 }
 
-/// Stops every actor with SIGTERM and checks each exits successfully.
-fn stop_all(actors: Vec<(Child, std::path::PathBuf)>) {
-    for (mut actor, log) in actors {
-        signal(&actor, Signal::SIGTERM);
-        let status = vsn_tests::wait_with_timeout(&mut actor, MINUTE).expect("actor stops");
-        assert!(status.success(), "{}", read(&log));
+/// The actor processes and their logs; killed when dropped, so that a failed test leaves none running.
+struct Actors(Vec<(Child, std::path::PathBuf)>);
+
+impl Actors {
+    /// Stops every actor with SIGTERM and checks each exits successfully.
+    fn stop_all(mut self) {
+        for (actor, log) in &mut self.0 {
+            signal(actor, Signal::SIGTERM);
+            let status = vsn_tests::wait_with_timeout(actor, MINUTE).expect("actor stops");
+            assert!(status.success(), "{}", read(log));
+        }
+    }
+}
+
+impl Drop for Actors {
+    fn drop(&mut self) {
+        for (actor, _) in &mut self.0 {
+            let _ = actor.kill();
+            let _ = actor.wait();
+        }
     }
 }
 
@@ -69,7 +83,7 @@ fn namespace_hosts_train_through_a_partition_a_100_mbit_link_and_a_50_ms_delay()
         &format!("{}:{port}", cluster.host(3).hub_address),
         Duration::from_millis(50),
     );
-    let mut actors = Vec::new();
+    let mut actors = Actors(Vec::new());
     for i in 1..=3 {
         let host = cluster.host(i);
         let uri = if i == 3 { proxy.uri() } else { format!("http://{}:{port}", host.hub_address) };
@@ -78,15 +92,17 @@ fn namespace_hosts_train_through_a_partition_a_100_mbit_link_and_a_50_ms_delay()
         let seed = i.to_string();
         let child =
             start_actor_in(&host.netns, &uri, &log, &["--id", &id, "--seed", &seed, "--metrics", ACTOR_METRICS]);
-        actors.push((child, log));
+        actors.0.push((child, log));
     }
     learner.wait_for("three hosts training", MINUTE, |s| s.actors_connected == 3 && s.updates_applied >= 10);
     wait_until("the delayed host's pushes applied", MINUTE, || applied(&cluster.host(3).netns) >= 3.0);
 
     // Partition host 1. It notices when its push or its connection's keep-alive fails; the others train on.
-    let at_cut = learner.status();
+    // Whatever it sent before, it computed from weights it had received before the link went down: of at most
+    // the version read just after.
     cluster.set_link(1, false);
-    let host1_log = &actors[0].1;
+    let at_cut = learner.status();
+    let host1_log = &actors.0[0].1.clone();
     wait_until("the partitioned host to notice", 2 * MINUTE, || read(host1_log).contains("push failed"));
     learner.wait_for("training during the partition past the staleness bound", 2 * MINUTE, |s| {
         s.version > at_cut.version + MAX_STALENESS + 10
@@ -119,5 +135,5 @@ fn namespace_hosts_train_through_a_partition_a_100_mbit_link_and_a_50_ms_delay()
     }
     let status = learner.status();
     assert_eq!(status.actors_connected, 3, "{status:?}");
-    stop_all(actors);
+    actors.stop_all();
 }
