@@ -19,7 +19,7 @@ pub struct Args {
     #[arg(long)]
     pub learner: String,
     /// Environments to simulate (the learner's envs_per_actor by default).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=i64::from(vsn_common::config::MAX_ENVS_PER_ACTOR)))]
     pub envs: Option<u32>,
     /// This actor's name in the learner's logs; host name and process id by default.
     #[arg(long)]

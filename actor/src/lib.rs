@@ -27,7 +27,7 @@ use vsn_proto::MAX_MESSAGE_BYTES;
 use vsn_proto::codec;
 use vsn_proto::convert::fingerprint;
 use vsn_proto::v1::learner_client::LearnerClient;
-use vsn_proto::v1::{Codec, GetWeightsRequest, GradientPush, RegisterRequest, SubscribeRequest, Weights};
+use vsn_proto::v1::{Codec, GetWeightsRequest, GradientPush, PushId, RegisterRequest, SubscribeRequest, Weights};
 
 pub mod cli;
 
@@ -210,6 +210,7 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
         None => endpoint,
     };
     let auth = AuthToken::new(options.token.as_deref())?;
+    let mut identity = PushIdentity::new();
     let mut summary = ActorSummary::default();
     let mut worker: Option<A3cWorker> = None;
     let mut pending: Vec<GradientPush> = Vec::new();
@@ -261,7 +262,8 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
         };
         metrics::gauge!("vsn_actor_connected").set(1.0);
         let mut connection = Connection { client, presence, weights };
-        let outcome = push_loop(&options, &mut worker, &mut connection, &stop, &mut summary, &mut pending).await;
+        let outcome =
+            push_loop(&options, &mut worker, &mut connection, &stop, &mut summary, &mut pending, &mut identity).await;
         metrics::gauge!("vsn_actor_connected").set(0.0);
         connection.presence.abort();
         held = Some(connection.weights);
@@ -272,6 +274,29 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
         }
     }
     Ok(summary)
+}
+
+/// The identities of this process's pushes: one session for the process, a sequence number per gradient. A push
+/// sent again keeps its identity, so the learner applies it at most once.
+struct PushIdentity {
+    session: Vec<u8>,
+    next: u64,
+}
+
+impl PushIdentity {
+    /// A session unique to this process: the clock in nanoseconds and the process id.
+    fn new() -> Self {
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+        let mut session = nanos.to_le_bytes().to_vec();
+        session.extend_from_slice(&std::process::id().to_le_bytes());
+        Self { session, next: 0 }
+    }
+
+    /// The next push's identity.
+    fn next(&mut self) -> PushId {
+        self.next += 1;
+        PushId { session: self.session.clone().into(), sequence: self.next }
+    }
 }
 
 /// One registered connection to the learner: the client, the task that holds the presence stream, and the
@@ -305,6 +330,13 @@ async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSumma
     match client.push_gradients(push.clone()).await {
         Ok(reply) => {
             let reply = reply.into_inner();
+            if reply.duplicate {
+                tracing::info!(
+                    applied = reply.applied,
+                    version = reply.version,
+                    "push sent again had been settled already"
+                );
+            }
             if reply.applied {
                 summary.applied += 1;
                 metrics::counter!("vsn_actor_pushes_total", "outcome" => "applied").increment(1);
@@ -358,7 +390,7 @@ enum Next {
     /// Answered; the newest weights the learner gave with the answer (or fetched after it).
     Weights(Arc<VersionedWeights>),
     /// The connection broke: register again and resend this push.
-    Resend(GradientPush),
+    Resend(Box<GradientPush>),
 }
 
 /// Sends `push` and takes the newest weights: from the reply, or fetched when the reply carried none (`held`
@@ -372,11 +404,11 @@ async fn push_and_refresh(
 ) -> Result<Settled> {
     let mut counts = ActorSummary::default();
     let next = match send(&mut client, &push, &mut counts).await? {
-        Sent::Reconnect => Next::Resend(push),
+        Sent::Reconnect => Next::Resend(Box::new(push)),
         Sent::Answered(Some(weights)) => Next::Weights(decode_weights(&weights)?),
         Sent::Answered(None) => match fetch_weights(&mut client, &who.0, who.1, Some(&held)).await? {
             Ok(weights) => Next::Weights(weights),
-            Err(status) if is_transient(&status) => Next::Resend(push),
+            Err(status) if is_transient(&status) => Next::Resend(Box::new(push)),
             Err(status) => bail!("the learner refused to send weights: {}", status.message()),
         },
     };
@@ -407,7 +439,7 @@ impl InFlight {
             // Answers can overtake one another; keep the newest weights.
             Next::Weights(weights) if weights.version >= connection.weights.version => connection.weights = weights,
             Next::Weights(_) => {}
-            Next::Resend(push) => self.resend.push(push),
+            Next::Resend(push) => self.resend.push(*push),
         }
         Ok(true)
     }
@@ -437,6 +469,7 @@ async fn push_loop(
     stop: &AtomicBool,
     summary: &mut ActorSummary,
     pending: &mut Vec<GradientPush>,
+    identity: &mut PushIdentity,
 ) -> Result<PushOutcome> {
     let who = (options.actor_id.clone(), options.codec);
     let mut in_flight = InFlight::new();
@@ -492,6 +525,7 @@ async fn push_loop(
             gradient: codec::encode(&result.gradient, options.codec).into(),
             stats: Some((&result.stats).into()),
             reply_with_weights: true,
+            id: Some(identity.next()),
         };
         in_flight.settle_answered(connection, summary).await?;
         let task = push_and_refresh(connection.client.clone(), who.clone(), push, connection.weights.clone());

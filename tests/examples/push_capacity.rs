@@ -121,6 +121,7 @@ async fn measure(seconds: f64, actors: usize, delivery: Delivery) -> Row {
                     gradient: gradient.clone(),
                     stats: None,
                     reply_with_weights: delivery == Delivery::Reply,
+                    id: None,
                 };
                 let Ok(reply) = pusher.push_gradients(push).await else { break };
                 let reply = reply.into_inner();

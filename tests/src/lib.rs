@@ -222,6 +222,13 @@ async fn connect(uri: &str) -> LearnerClient<tonic::transport::Channel> {
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
+/// Whether `path` is a mount point: in /proc/self/mountinfo's list of mounts.
+pub fn is_mount_point(path: &Path) -> bool {
+    let Ok(path) = path.canonicalize() else { return false };
+    let mounts = std::fs::read_to_string("/proc/self/mountinfo").unwrap_or_default();
+    mounts.lines().any(|line| line.split_whitespace().nth(4) == path.to_str())
+}
+
 /// Sends a signal to a child process.
 pub fn signal(child: &Child, signal: nix::sys::signal::Signal) {
     let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), signal);
@@ -303,6 +310,9 @@ pub struct CutProxy {
     /// The value of `forwarded` at which the link is cut by itself ([`CutProxy::cut_mid_message`]); `u64::MAX`
     /// when not armed.
     cut_at: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// The value of `forwarded` after which the next bytes from the server are not forwarded but cut the link
+    /// ([`CutProxy::cut_before_reply`]); `u64::MAX` when not armed.
+    reply_cut_at: std::sync::Arc<std::sync::atomic::AtomicU64>,
     _runtime: tokio::runtime::Runtime,
 }
 
@@ -323,8 +333,9 @@ impl CutProxy {
         let accepted = Arc::new(AtomicU64::new(0));
         let forwarded = Arc::new(AtomicU64::new(0));
         let cut_at = Arc::new(AtomicU64::new(u64::MAX));
+        let reply_cut_at = Arc::new(AtomicU64::new(u64::MAX));
         let (target, state, count) = (target.to_owned(), open.clone(), accepted.clone());
-        let (total, threshold) = (forwarded.clone(), cut_at.clone());
+        let (total, threshold, reply_threshold) = (forwarded.clone(), cut_at.clone(), reply_cut_at.clone());
         runtime.spawn(async move {
             while let Ok((mut inbound, _)) = listener.accept().await {
                 if !*state.borrow() {
@@ -334,6 +345,7 @@ impl CutProxy {
                 let mut cut = state.subscribe();
                 let target = target.clone();
                 let (total, threshold, state) = (total.clone(), threshold.clone(), state.clone());
+                let reply_threshold = reply_threshold.clone();
                 tokio::spawn(async move {
                     use tokio::io::{AsyncReadExt, AsyncWriteExt};
                     let Ok(mut outbound) = tokio::net::TcpStream::connect(&target).await else { return };
@@ -361,16 +373,32 @@ impl CutProxy {
                             sent += n as u64;
                         }
                     };
+                    let downstream = async {
+                        let mut buffer = vec![0u8; 64 * 1024];
+                        loop {
+                            let n = from_server.read(&mut buffer).await?;
+                            if n == 0 {
+                                return Ok::<_, std::io::Error>(());
+                            }
+                            // Armed for a reply: the client's request is all through, the server's answer is not.
+                            if total.load(Ordering::SeqCst) >= reply_threshold.load(Ordering::SeqCst) {
+                                reply_threshold.store(u64::MAX, Ordering::SeqCst);
+                                state.send_replace(false);
+                                return Ok(());
+                            }
+                            to_client.write_all(&buffer[..n]).await?;
+                        }
+                    };
                     // Whichever ends first (a close, the byte limit, a cut) drops both connections.
                     tokio::select! {
                         _ = upstream => {}
-                        _ = tokio::io::copy(&mut from_server, &mut to_client) => {}
+                        _ = downstream => {}
                         _ = cut.wait_for(|open| !open) => {}
                     }
                 });
             }
         });
-        Self { address, open, accepted, forwarded, cut_at, _runtime: runtime }
+        Self { address, open, accepted, forwarded, cut_at, reply_cut_at, _runtime: runtime }
     }
 
     /// `http://` and the proxy's address.
@@ -390,6 +418,15 @@ impl CutProxy {
     pub fn cut_mid_message(&self, bytes: u64) {
         let now = self.forwarded.load(std::sync::atomic::Ordering::SeqCst);
         self.cut_at.store(now + bytes, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    /// Arms a cut between a request and its reply: once `bytes` more bytes went from clients to the server, the
+    /// next bytes the server sends are not forwarded, and every connection is cut, as [`CutProxy::cut`] does.
+    /// On a fresh connection the server sends nothing while a large request comes in, so with `bytes` just under
+    /// a push's size the server has the whole push and the client never sees its reply.
+    pub fn cut_before_reply(&self, bytes: u64) {
+        let now = self.forwarded.load(std::sync::atomic::Ordering::SeqCst);
+        self.reply_cut_at.store(now + bytes, std::sync::atomic::Ordering::SeqCst);
     }
 
     /// Whether the link is cut now.
@@ -548,6 +585,7 @@ pub fn gradient_push(actor_id: &str, base_version: u64, gradient: Vec<u8>) -> vs
         gradient: gradient.into(),
         stats: None,
         reply_with_weights: false,
+        id: None,
     }
 }
 

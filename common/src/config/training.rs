@@ -70,6 +70,10 @@ pub struct TrainingConfig {
     pub envs_per_actor: u32,
 }
 
+/// The most environments one actor may simulate (`envs_per_actor`, `actor --envs`); the learner refuses rollout
+/// statistics beyond what so many can produce.
+pub const MAX_ENVS_PER_ACTOR: u32 = 1024;
+
 impl Default for TrainingConfig {
     fn default() -> Self {
         Self {
@@ -141,8 +145,8 @@ impl TrainingConfig {
         if self.t_max == 0 {
             return Err(err("t_max", 0.0, "at least 1"));
         }
-        if self.envs_per_actor == 0 {
-            return Err(err("envs_per_actor", 0.0, "at least 1"));
+        if !(1..=MAX_ENVS_PER_ACTOR).contains(&self.envs_per_actor) {
+            return Err(err("envs_per_actor", f64::from(self.envs_per_actor), "between 1 and 1024"));
         }
         Ok(())
     }

@@ -12,6 +12,7 @@ use vsn_common::optim::clip_to_norm;
 use vsn_proto::v1::PushReply;
 
 use super::counters::{Counters, Vitals};
+use super::dedup::{Settled, SettledPushes};
 use super::validate::Accepted;
 use super::weights::WeightSnapshot;
 use crate::checkpoint::{self, Checkpoint, CheckpointError};
@@ -22,6 +23,9 @@ pub(super) enum ApplyMessage {
     Gradient(Accepted, oneshot::Sender<Outcome>),
     /// Everything queued before this is applied; then the final checkpoint.
     Stop,
+    /// Panics the apply thread: how tests make it die.
+    #[cfg(test)]
+    Panic,
 }
 
 /// What became of one gradient: the reply (applied or dropped, and the version after it) and the weights of that
@@ -57,9 +61,29 @@ pub(super) fn apply_loop(
 ) -> Result<Checkpoint, CheckpointError> {
     let dir = &settings.checkpoint_dir;
     let mut last_saved = state.version;
+    let mut last_tried = state.version;
+    // Outcomes of recent pushes by identity: in this thread, so that checking and applying are one step.
+    let mut settled = SettledPushes::default();
     // Connection tasks may outlive the server and keep senders alive, so the loop ends on `Stop`, not on the
     // channel closing.
-    while let Some(ApplyMessage::Gradient(mut push, reply)) = requests.blocking_recv() {
+    while let Some(message) = requests.blocking_recv() {
+        let (mut push, reply) = match message {
+            ApplyMessage::Gradient(push, reply) => (push, reply),
+            ApplyMessage::Stop => break,
+            #[cfg(test)]
+            ApplyMessage::Panic => panic!("the apply thread was told to panic"),
+        };
+        if let Some(first) = push.id.as_ref().and_then(|id| settled.find(id)) {
+            // Sent again after its reply was lost: answer with what happened the first time, apply nothing.
+            counters.duplicates.fetch_add(1, Ordering::Relaxed);
+            metrics::counter!("vsn_learner_duplicate_pushes_total").increment(1);
+            let sequence = push.id.as_ref().map_or(0, |id| id.sequence);
+            tracing::info!(actor = %push.actor_id, sequence, applied = first.applied, version = first.version, "duplicate push answered with its first outcome");
+            let snapshot = publish.borrow().clone();
+            let reply_to = PushReply { applied: first.applied, version: first.version, weights: None, duplicate: true };
+            let _ = reply.send(Outcome { reply: reply_to, snapshot });
+            continue;
+        }
         let staleness = state.version - push.base_version.min(state.version);
         metrics::histogram!("vsn_learner_staleness").record(staleness as f64);
         if staleness > settings.max_staleness {
@@ -67,9 +91,12 @@ pub(super) fn apply_loop(
             metrics::counter!("vsn_learner_stale_dropped_total").increment(1);
             let base = push.base_version;
             tracing::info!(actor = %push.actor_id, staleness, base, max = settings.max_staleness, "stale gradient dropped");
+            if let Some(id) = push.id.take() {
+                settled.record(id, Settled { applied: false, version: state.version });
+            }
             let snapshot = publish.borrow().clone();
-            let _ = reply
-                .send(Outcome { reply: PushReply { applied: false, version: state.version, weights: None }, snapshot });
+            let reply_to = PushReply { applied: false, version: state.version, ..PushReply::default() };
+            let _ = reply.send(Outcome { reply: reply_to, snapshot });
             continue;
         }
         clip_to_norm(&mut push.gradient, push.norm, settings.training.max_grad_norm);
@@ -90,12 +117,28 @@ pub(super) fn apply_loop(
             staleness,
         };
         counters.applied(state.version, &stats, vitals);
-        let _ =
-            reply.send(Outcome { reply: PushReply { applied: true, version: state.version, weights: None }, snapshot });
+        if let Some(id) = push.id.take() {
+            settled.record(id, Settled { applied: true, version: state.version });
+        }
+        let reply_to = PushReply { applied: true, version: state.version, ..PushReply::default() };
+        let _ = reply.send(Outcome { reply: reply_to, snapshot });
 
-        if settings.checkpoint_every > 0 && state.version - last_saved >= settings.checkpoint_every {
-            checkpoint::save(dir, &state, settings.keep_checkpoints)?;
-            last_saved = state.version;
+        if settings.checkpoint_every > 0 && state.version - last_tried >= settings.checkpoint_every {
+            last_tried = state.version;
+            match checkpoint::save(dir, &state, settings.keep_checkpoints) {
+                Ok(_) => last_saved = state.version,
+                Err(error) => {
+                    // A full disk or an I/O error must not stop training: say so now, count it, and try again
+                    // at the next interval. The final checkpoint at shutdown is not optional.
+                    counters.checkpoint_failed();
+                    tracing::error!(
+                        %error,
+                        version = state.version,
+                        last_saved,
+                        "checkpoint write failed; training goes on and the next interval tries again"
+                    );
+                }
+            }
         }
     }
     if state.version != last_saved || checkpoint::list(dir)?.is_empty() {

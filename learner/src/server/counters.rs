@@ -44,6 +44,10 @@ pub struct Counters {
     pub weight_messages_sent: AtomicU64,
     /// Parameter bytes in those messages.
     pub weight_bytes_sent: AtomicU64,
+    /// Checkpoint writes that failed (training went on; the next interval tried again).
+    pub checkpoint_failures: AtomicU64,
+    /// Pushes sent again after their first outcome, answered with it and not applied.
+    pub duplicates: AtomicU64,
     /// The latest vital signs.
     pub vitals: Mutex<Vitals>,
 }
@@ -98,6 +102,12 @@ pub struct MetricsRecord {
     /// Parameter bytes in those messages.
     #[serde(default)]
     pub weight_bytes_sent: u64,
+    /// Checkpoint writes that failed so far.
+    #[serde(default)]
+    pub checkpoint_failures: u64,
+    /// Duplicate pushes answered without applying them.
+    #[serde(default)]
+    pub duplicates: u64,
     /// Agent steps reported.
     pub agent_steps: u64,
     /// Episodes reported.
@@ -119,6 +129,12 @@ impl Counters {
         self.rejected.fetch_add(1, Ordering::Relaxed);
         *self.rejected_by_reason.lock().expect("counters lock").entry(reason).or_default() += 1;
         metrics::counter!("vsn_learner_rejected_total", "reason" => reason.as_str()).increment(1);
+    }
+
+    /// Counts one failed checkpoint write.
+    pub fn checkpoint_failed(&self) {
+        self.checkpoint_failures.fetch_add(1, Ordering::Relaxed);
+        metrics::counter!("vsn_learner_checkpoint_failures_total").increment(1);
     }
 
     /// Counts one weight message of `bytes` parameter bytes sent to an actor.
@@ -165,6 +181,8 @@ impl Counters {
             actors_connected: self.subscribers.load(Ordering::Relaxed),
             weight_messages_sent: self.weight_messages_sent.load(Ordering::Relaxed),
             weight_bytes_sent: self.weight_bytes_sent.load(Ordering::Relaxed),
+            checkpoint_failures: self.checkpoint_failures.load(Ordering::Relaxed),
+            duplicates: self.duplicates.load(Ordering::Relaxed),
             agent_steps: self.agent_steps.load(Ordering::Relaxed),
             episodes: self.episodes.load(Ordering::Relaxed),
             captured,

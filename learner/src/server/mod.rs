@@ -7,7 +7,8 @@
 //!
 //! - [`validate`]: the checks of one push, from a `GradientPush` to an accepted gradient or a refusal.
 //! - [`rate`]: the per-actor push rate limit.
-//! - `apply`: the apply thread (staleness, clip, optimizer, version, checkpoints).
+//! - `apply`: the apply thread (duplicates, staleness, clip, optimizer, version, checkpoints).
+//! - [`dedup`]: the outcomes of recent pushes by identity, so that a push sent again is applied at most once.
 //! - `weights`: weight snapshots, encoded once per version, and their delivery to subscribers.
 //! - [`counters`]: the counters, the `metrics.jsonl` record and the Prometheus export, as typed values.
 //! - `auth`: the token check and the layer that counts refusals tonic makes itself.
@@ -19,6 +20,7 @@
 mod apply;
 mod auth;
 pub mod counters;
+pub mod dedup;
 pub mod rate;
 mod service;
 pub mod validate;
@@ -180,6 +182,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     let service = Service {
         fingerprint: fingerprint(options.codec),
         limits: options.limits,
+        bounds: validate::StatsBounds::for_t_max(options.config.training.t_max),
         rate: Default::default(),
         config_toml,
         counters: counters.clone(),

@@ -1,4 +1,4 @@
-//! The per-actor push rate limit: a token bucket per actor id.
+//! The per-actor push rate limit: a token bucket per actor id, in a table of bounded size.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -13,36 +13,64 @@ struct Bucket {
     updated: Instant,
 }
 
+/// Actor ids the limiter tracks at most. Ids are at most `validate::MAX_ACTOR_ID_BYTES` long, so the table
+/// stays under a few MiB whatever clients send.
+pub const MAX_TRACKED_ACTORS: usize = 4096;
+
+/// Why a push was not admitted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RateRefusal {
+    /// The actor's bucket is empty: it pushes faster than the rate.
+    OverRate,
+    /// The table is full of actors that pushed within the last burst's refill time: a new id waits.
+    TooManyActors,
+}
+
 /// Token buckets of push rate, one per actor id: each holds up to `max(rate, 1)` pushes and refills at `rate`
-/// per second.
+/// per second. At most [`MAX_TRACKED_ACTORS`] are kept: a bucket idle long enough to be full again is the same as
+/// none, so such buckets are dropped when the table fills; a new id finding only active ones is refused.
 #[derive(Debug, Default)]
 pub struct RateLimiter {
     buckets: Mutex<HashMap<String, Bucket>>,
 }
 
 impl RateLimiter {
-    /// Takes one token from `actor`'s bucket now; false when it is empty. A `rate` of 0 or less admits all.
-    pub fn admit(&self, actor: &str, rate: f64) -> bool {
+    /// Takes one token from `actor`'s bucket now. A `rate` of 0 or less admits all and tracks nothing.
+    pub fn admit(&self, actor: &str, rate: f64) -> Result<(), RateRefusal> {
         self.admit_at(actor, rate, Instant::now())
     }
 
-    /// [`RateLimiter::admit`] at the instant `now`, which never goes back for one actor.
-    pub fn admit_at(&self, actor: &str, rate: f64, now: Instant) -> bool {
+    /// [`RateLimiter::admit`] at the instant `now`, which never goes back.
+    pub fn admit_at(&self, actor: &str, rate: f64, now: Instant) -> Result<(), RateRefusal> {
         if rate <= 0.0 {
-            return true;
+            return Ok(());
         }
         let burst = rate.max(1.0);
         let mut buckets = self.buckets.lock().expect("rate limiter lock");
+        if !buckets.contains_key(actor) && buckets.len() >= MAX_TRACKED_ACTORS {
+            let refilled = |bucket: &Bucket| {
+                bucket.tokens + now.saturating_duration_since(bucket.updated).as_secs_f64() * rate >= burst
+            };
+            buckets.retain(|_, bucket| !refilled(bucket));
+            if buckets.len() >= MAX_TRACKED_ACTORS {
+                return Err(RateRefusal::TooManyActors);
+            }
+        }
         let bucket = buckets.entry(actor.to_owned()).or_insert(Bucket { tokens: burst, updated: now });
         let refill = now.saturating_duration_since(bucket.updated).as_secs_f64() * rate;
         bucket.tokens = (bucket.tokens + refill).min(burst);
         bucket.updated = now;
         if bucket.tokens >= 1.0 {
             bucket.tokens -= 1.0;
-            true
+            Ok(())
         } else {
-            false
+            Err(RateRefusal::OverRate)
         }
+    }
+
+    /// Actor ids tracked now.
+    pub fn tracked(&self) -> usize {
+        self.buckets.lock().expect("rate limiter lock").len()
     }
 }
 
@@ -53,7 +81,7 @@ mod tests {
     use super::*;
 
     fn admitted(limiter: &RateLimiter, actor: &str, rate: f64, at: Instant, pushes: usize) -> usize {
-        (0..pushes).filter(|_| limiter.admit_at(actor, rate, at)).count()
+        (0..pushes).filter(|_| limiter.admit_at(actor, rate, at).is_ok()).count()
     }
 
     #[test]
@@ -80,6 +108,27 @@ mod tests {
         assert_eq!(admitted(&limiter, "a", 0.5, start, 3), 1);
         assert_eq!(admitted(&limiter, "a", 0.5, start + Duration::from_millis(1900), 1), 0);
         assert_eq!(admitted(&limiter, "a", 0.5, start + Duration::from_millis(2100), 1), 1);
+    }
+
+    #[test]
+    fn the_table_is_bounded_idle_buckets_make_room_and_active_ones_keep_theirs() {
+        let limiter = RateLimiter::default();
+        let start = Instant::now();
+        for n in 0..MAX_TRACKED_ACTORS {
+            assert_eq!(limiter.admit_at(&format!("id-{n}"), 2.0, start), Ok(()));
+        }
+        // Full of buckets that pushed just now: a new id waits; known ids go on.
+        assert_eq!(limiter.admit_at("newcomer", 2.0, start), Err(RateRefusal::TooManyActors));
+        assert_eq!(limiter.admit_at("id-7", 2.0, start), Ok(()));
+        assert_eq!(limiter.admit_at("id-7", 2.0, start), Err(RateRefusal::OverRate));
+        assert_eq!(limiter.tracked(), MAX_TRACKED_ACTORS);
+        // 0.6 s later every bucket but id-7's is full again (1 + 1.2 tokens; id-7 has 1.2): those are dropped
+        // and the newcomer gets in.
+        let later = start + Duration::from_millis(600);
+        assert_eq!(limiter.admit_at("newcomer", 2.0, later), Ok(()));
+        assert_eq!(limiter.tracked(), 2, "id-7 (not refilled yet) and the newcomer");
+        assert_eq!(limiter.admit_at("id-7", 2.0, later), Ok(()), "id-7 kept its bucket: 1.2 tokens");
+        assert_eq!(limiter.admit_at("id-7", 2.0, later), Err(RateRefusal::OverRate));
     }
 
     #[test]

@@ -15,8 +15,8 @@ use vsn_proto::v1::{
 use super::PushLimits;
 use super::apply::ApplyMessage;
 use super::counters::Counters;
-use super::rate::RateLimiter;
-use super::validate::{Reason, Refusal, validate};
+use super::rate::{MAX_TRACKED_ACTORS, RateLimiter, RateRefusal};
+use super::validate::{Reason, Refusal, check_actor_id, validate};
 use super::weights::{self, WeightSnapshot, WeightStream};
 
 /// The run config as the learner hands it to every actor that registers.
@@ -32,6 +32,7 @@ pub(super) struct ConfigToml {
 pub(super) struct Service {
     pub(super) fingerprint: ModelFingerprint,
     pub(super) limits: PushLimits,
+    pub(super) bounds: super::validate::StatsBounds,
     pub(super) rate: RateLimiter,
     pub(super) config_toml: ConfigToml,
     pub(super) counters: Arc<Counters>,
@@ -76,6 +77,11 @@ impl Service {
         message
     }
 
+    /// Refuses (and counts) an actor id over the length limit.
+    fn checked_id(&self, id: &str) -> Result<(), Status> {
+        check_actor_id(id).inspect_err(|_| self.counters.reject(Reason::ActorId))
+    }
+
     /// Counts a refusal and turns it into the actor's status.
     fn refuse(&self, refusal: &Refusal) -> Status {
         self.counters.reject(refusal.reason());
@@ -87,6 +93,7 @@ impl Service {
 impl Learner for Service {
     async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
         let request = request.into_inner();
+        self.checked_id(&request.actor_id)?;
         if let Err(mismatch) = self.fingerprint.check(request.fingerprint.as_ref()) {
             self.counters.reject(Reason::Fingerprint);
             tracing::warn!(actor = %request.actor_id, %mismatch, "registration refused");
@@ -103,16 +110,26 @@ impl Learner for Service {
     async fn push_gradients(&self, request: Request<GradientPush>) -> Result<Response<PushReply>, Status> {
         let push = request.into_inner();
         let with_weights = push.reply_with_weights;
-        if !self.rate.admit(&push.actor_id, self.limits.max_push_rate) {
-            self.counters.reject(Reason::Rate);
-            return Err(Status::resource_exhausted(format!(
-                "push rate of actor {:?} above the limit of {} pushes/s",
-                push.actor_id, self.limits.max_push_rate
-            )));
+        self.checked_id(&push.actor_id)?;
+        match self.rate.admit(&push.actor_id, self.limits.max_push_rate) {
+            Ok(()) => {}
+            Err(RateRefusal::OverRate) => {
+                self.counters.reject(Reason::Rate);
+                return Err(Status::resource_exhausted(format!(
+                    "push rate of actor {:?} above the limit of {} pushes/s",
+                    push.actor_id, self.limits.max_push_rate
+                )));
+            }
+            Err(RateRefusal::TooManyActors) => {
+                self.counters.reject(Reason::TooManyActors);
+                return Err(Status::resource_exhausted(format!(
+                    "{MAX_TRACKED_ACTORS} other actors pushed within the last second; try again"
+                )));
+            }
         }
         let current = self.weights.borrow().version;
-        let accepted =
-            validate(push, &self.fingerprint, &self.limits, current).map_err(|refusal| self.refuse(&refusal))?;
+        let accepted = validate(push, &self.fingerprint, &self.limits, &self.bounds, current)
+            .map_err(|refusal| self.refuse(&refusal))?;
         let (reply, answer) = oneshot::channel();
         self.apply
             .send(ApplyMessage::Gradient(accepted, reply))
@@ -130,6 +147,7 @@ impl Learner for Service {
 
     async fn get_weights(&self, request: Request<GetWeightsRequest>) -> Result<Response<GetWeightsReply>, Status> {
         let request = request.into_inner();
+        self.checked_id(&request.actor_id)?;
         let codec = self.codec(request.codec)?;
         let snapshot = self.weights.borrow().clone();
         let weights = (request.known_version != Some(snapshot.version)).then(|| self.send_weights(&snapshot, codec));
@@ -143,6 +161,7 @@ impl Learner for Service {
         request: Request<SubscribeRequest>,
     ) -> Result<Response<Self::SubscribeWeightsStream>, Status> {
         let request = request.into_inner();
+        self.checked_id(&request.actor_id)?;
         let codec = self.codec(request.codec)?;
         let stream = weights::subscribe(
             self.weights.clone(),

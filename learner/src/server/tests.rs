@@ -33,6 +33,7 @@ fn push(base_version: u64) -> GradientPush {
         gradient: codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le).into(),
         stats: None,
         reply_with_weights: false,
+        id: None,
     }
 }
 
@@ -151,8 +152,26 @@ async fn weights_come_with_push_replies_and_get_weights_and_are_counted() {
     assert_eq!(record.weight_bytes_sent, 3 * 4 * PARAMETER_COUNT as u64);
 }
 
+/// Polls `done` until it holds, at most 60 s.
+async fn eventually(what: &str, done: impl Fn() -> bool) {
+    let start = std::time::Instant::now();
+    while !done() {
+        assert!(start.elapsed() < std::time::Duration::from_secs(60), "timed out waiting for {what}");
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+}
+
+/// Waits (at most 60 s) until the health watch says `wanted`.
+async fn health_turns(
+    watch: &mut tonic::Streaming<tonic_health::pb::HealthCheckResponse>,
+    wanted: tonic_health::pb::health_check_response::ServingStatus,
+) {
+    let turned = async { while watch.message().await.unwrap().expect("the watch goes on").status() != wanted {} };
+    tokio::time::timeout(std::time::Duration::from_secs(60), turned).await.expect("the health status turns");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_learner_whose_apply_thread_fails_turns_not_serving_and_stops_with_the_error() {
+async fn a_learner_whose_apply_thread_dies_turns_not_serving_and_stops_with_the_error() {
     use tonic_health::pb::HealthCheckRequest;
     use tonic_health::pb::health_check_response::ServingStatus as Health;
     use tonic_health::pb::health_client::HealthClient;
@@ -160,33 +179,97 @@ async fn a_learner_whose_apply_thread_fails_turns_not_serving_and_stops_with_the
     let dir = tempfile::tempdir().unwrap();
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
-    let options = ServeOptions { checkpoint_every: 1, token: None, ..options(dir.path()) };
-    let server = tokio::spawn(run(listener, options, std::future::pending()));
+    let prepared = prepare(ServeOptions { token: None, ..options(dir.path()) }).unwrap();
+    let apply = prepared.apply_stop.clone();
+    let server = tokio::spawn(prepared.serve(listener, std::future::pending()));
     let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
     let mut health = HealthClient::new(channel.clone());
     let mut liveness = health.watch(HealthCheckRequest { service: String::new() }).await.unwrap().into_inner();
-    assert_eq!(liveness.message().await.unwrap().unwrap().status(), Health::Serving);
-
-    // The first checkpoint (after one update) cannot be written: a file stands where its folder goes.
-    let checkpoints = dir.path().join("checkpoints");
-    assert!(!checkpoints.exists(), "a fresh run dir has no checkpoints yet");
-    std::fs::write(&checkpoints, b"not a folder").unwrap();
+    health_turns(&mut liveness, Health::Serving).await;
     let mut client = LearnerClient::new(channel);
-    let reply = client.push_gradients(push(0)).await.unwrap().into_inner();
-    assert!(reply.applied, "the update is applied, then its checkpoint fails");
+    assert!(client.push_gradients(push(0)).await.unwrap().into_inner().applied);
 
+    // The apply thread dies (a panic: a checkpoint that cannot be written is retried, not fatal).
+    apply.send(ApplyMessage::Panic).await.unwrap();
     // Liveness turns NOT_SERVING and the server stops with the error (what pushes are told meanwhile is
     // `service::apply_stopped`, tested there).
-    let not_serving = async {
-        loop {
-            let status = liveness.message().await.unwrap().expect("the watch goes on until NOT_SERVING").status();
-            if status == Health::NotServing {
-                break;
-            }
-        }
-    };
-    tokio::time::timeout(std::time::Duration::from_secs(60), not_serving).await.expect("liveness turns NOT_SERVING");
+    health_turns(&mut liveness, Health::NotServing).await;
     let ended = tokio::time::timeout(std::time::Duration::from_secs(30), server).await.expect("the server stops");
-    let error = ended.unwrap().expect_err("a failed apply thread is an error");
-    assert!(format!("{error:#}").contains("checkpoint"), "{error:#}");
+    let error = ended.unwrap().expect_err("a dead apply thread is an error");
+    assert!(format!("{error:#}").contains("panicked"), "{error:#}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_checkpoint_that_cannot_be_written_is_counted_and_retried_while_training_goes_on() {
+    use tonic_health::pb::HealthCheckRequest;
+    use tonic_health::pb::health_check_response::ServingStatus as Health;
+    use tonic_health::pb::health_client::HealthClient;
+
+    let dir = tempfile::tempdir().unwrap();
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let options = ServeOptions { checkpoint_every: 2, token: None, ..options(dir.path()) };
+    let prepared = prepare(options).unwrap();
+    let counters = prepared.counters.clone();
+    let (stop, stop_signal) = oneshot::channel::<()>();
+    let server = tokio::spawn(prepared.serve(listener, async {
+        let _ = stop_signal.await;
+    }));
+    // A file stands where the checkpoint folder goes: every write fails until it is gone.
+    let checkpoints = dir.path().join("checkpoints");
+    std::fs::write(&checkpoints, b"not a folder").unwrap();
+    let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
+    let mut client = LearnerClient::new(channel.clone());
+    for version in 0..6 {
+        let reply = client.push_gradients(push(version)).await.unwrap().into_inner();
+        assert_eq!((reply.applied, reply.version), (true, version + 1), "training goes on");
+    }
+    // Each reply goes out before its version's checkpoint is tried: wait for the third try (versions 2, 4, 6).
+    let failures = || counters.checkpoint_failures.load(Ordering::Relaxed);
+    eventually("three failed checkpoint writes", || failures() == 3).await;
+    let status = HealthClient::new(channel).check(HealthCheckRequest { service: String::new() }).await.unwrap();
+    assert_eq!(status.into_inner().status(), Health::Serving);
+    // Space again: the next interval writes it.
+    std::fs::remove_file(&checkpoints).unwrap();
+    for version in 6..8 {
+        assert!(client.push_gradients(push(version)).await.unwrap().into_inner().applied);
+    }
+    let newest = || crate::checkpoint::list(&checkpoints).unwrap().first().map(|(v, _)| *v);
+    eventually("the checkpoint of version 8", || newest() == Some(8)).await;
+    assert_eq!(failures(), 3);
+    let _ = stop.send(());
+    assert_eq!(server.await.unwrap().unwrap().version, 8);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_push_sent_twice_is_applied_once_and_answered_with_its_first_outcome() {
+    let dir = tempfile::tempdir().unwrap();
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let (stop, stop_signal) = oneshot::channel::<()>();
+    let options = ServeOptions { token: None, max_staleness: 0, ..options(dir.path()) };
+    let server = tokio::spawn(run(listener, options, async {
+        let _ = stop_signal.await;
+    }));
+    let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
+    let mut client = LearnerClient::new(channel);
+    let with_id = |base: u64, sequence: u64| GradientPush {
+        id: Some(vsn_proto::v1::PushId { session: b"s".to_vec().into(), sequence }),
+        ..push(base)
+    };
+    let first = client.push_gradients(with_id(0, 1)).await.unwrap().into_inner();
+    assert_eq!((first.applied, first.version, first.duplicate), (true, 1, false));
+    let again = client.push_gradients(with_id(0, 1)).await.unwrap().into_inner();
+    assert_eq!((again.applied, again.version, again.duplicate), (true, 1, true), "its first outcome");
+    // A dropped push is remembered as dropped.
+    let stale = client.push_gradients(with_id(0, 2)).await.unwrap().into_inner();
+    assert_eq!((stale.applied, stale.duplicate), (false, false));
+    let stale_again = client.push_gradients(with_id(0, 2)).await.unwrap().into_inner();
+    assert_eq!((stale_again.applied, stale_again.version, stale_again.duplicate), (false, 1, true));
+    // Pushes without an id are applied as they come.
+    assert!(client.push_gradients(push(1)).await.unwrap().into_inner().applied);
+    let status = client.status(StatusRequest {}).await.unwrap().into_inner();
+    assert_eq!((status.version, status.updates_applied, status.stale_dropped), (2, 2, 1));
+    let _ = stop.send(());
+    server.await.unwrap().unwrap();
 }

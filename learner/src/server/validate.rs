@@ -36,6 +36,12 @@ pub enum Reason {
     Oversized,
     /// Bytes that are no protobuf message (refused by tonic before any handler).
     Malformed,
+    /// An actor id longer than [`MAX_ACTOR_ID_BYTES`].
+    ActorId,
+    /// A new actor id while the rate limiter's table is full of active ones.
+    TooManyActors,
+    /// A push id whose session is too long.
+    PushId,
 }
 
 impl Reason {
@@ -53,8 +59,25 @@ impl Reason {
             Reason::Token => "token",
             Reason::Oversized => "oversized",
             Reason::Malformed => "malformed",
+            Reason::ActorId => "actor_id",
+            Reason::TooManyActors => "too_many_actors",
+            Reason::PushId => "push_id",
         }
     }
+}
+
+/// The longest actor id the learner takes, in bytes; checked before anything is stored or logged under it.
+pub const MAX_ACTOR_ID_BYTES: usize = 128;
+
+/// Refuses an actor id longer than [`MAX_ACTOR_ID_BYTES`].
+pub fn check_actor_id(id: &str) -> Result<(), Status> {
+    if id.len() > MAX_ACTOR_ID_BYTES {
+        return Err(Status::invalid_argument(format!(
+            "actor id of {} bytes refused: at most {MAX_ACTOR_ID_BYTES}",
+            id.len()
+        )));
+    }
+    Ok(())
 }
 
 /// A push refused, with what the actor is told.
@@ -82,9 +105,12 @@ pub enum Refusal {
         /// The learner's version.
         current: u64,
     },
-    /// More captures than appearances.
-    #[error("rollout stats refused: more captures than appearances")]
-    Stats,
+    /// Rollout statistics no rollout of these settings can produce.
+    #[error("rollout stats refused: {0}")]
+    Stats(String),
+    /// A push id whose session is too long.
+    #[error("push id refused: a session of {0} bytes, at most 64")]
+    PushId(usize),
 }
 
 impl Refusal {
@@ -97,7 +123,8 @@ impl Refusal {
             Refusal::Gradient(DecodeError::UnsupportedCodec(_)) => Reason::Codec,
             Refusal::Norm { .. } => Reason::Norm,
             Refusal::FutureVersion { .. } => Reason::FutureVersion,
-            Refusal::Stats => Reason::Stats,
+            Refusal::Stats(_) => Reason::Stats,
+            Refusal::PushId(_) => Reason::PushId,
         }
     }
 
@@ -127,6 +154,62 @@ pub struct Accepted {
     pub base_version: u64,
     /// What the rollout saw.
     pub stats: RolloutStats,
+    /// Its identity, when the actor sent one: what makes applying it at most once possible.
+    pub id: Option<super::dedup::PushId>,
+}
+
+/// Environments one push may report at most: the bound of `envs_per_actor` and of an actor's `--envs`.
+pub const MAX_ENVS_PER_PUSH: u64 = vsn_common::config::MAX_ENVS_PER_ACTOR as u64;
+
+/// Appearances one finished episode may report at most: far above any scenario's object traffic.
+pub const MAX_APPEARED_PER_EPISODE: u64 = 100_000;
+
+/// What one rollout of the learner's settings can report: `t_max` steps of at most [`MAX_ENVS_PER_PUSH`]
+/// environments. The counters and metrics add what pushes claim, so a claim beyond this is refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StatsBounds {
+    /// Agent steps one push may report: `t_max × MAX_ENVS_PER_PUSH`.
+    pub max_agent_steps: u64,
+}
+
+impl StatsBounds {
+    /// The bounds for rollouts of `t_max` steps.
+    pub fn for_t_max(t_max: u32) -> Self {
+        Self { max_agent_steps: u64::from(t_max) * MAX_ENVS_PER_PUSH }
+    }
+
+    /// Checks one push's statistics; the refusal says which claim is impossible.
+    pub fn check(&self, stats: &RolloutStats) -> Result<(), Refusal> {
+        let refuse = |what: String| Err(Refusal::Stats(what));
+        if stats.agent_steps > self.max_agent_steps {
+            return refuse(format!(
+                "{} agent steps, above the {} a rollout can take",
+                stats.agent_steps, self.max_agent_steps
+            ));
+        }
+        if stats.episodes > stats.agent_steps {
+            return refuse(format!("{} episodes finished in {} agent steps", stats.episodes, stats.agent_steps));
+        }
+        if stats.appeared > stats.episodes.saturating_mul(MAX_APPEARED_PER_EPISODE) {
+            return refuse(format!("{} appearances in {} episodes", stats.appeared, stats.episodes));
+        }
+        if stats.captured > stats.appeared {
+            return refuse(format!("{} captures of {} appearances", stats.captured, stats.appeared));
+        }
+        let max_entropy = (vsn_common::sim::Action::COUNT as f64).ln() + 1e-6;
+        let floats = [
+            ("entropy", stats.entropy, 0.0, max_entropy),
+            ("live_g_fraction", stats.live_g_fraction, 0.0, 1.0),
+            ("summed_feature_norm", stats.summed_feature_norm, 0.0, f64::MAX),
+            ("value_loss", stats.value_loss, 0.0, f64::MAX),
+        ];
+        for (name, value, low, high) in floats {
+            if !(value.is_finite() && (low..=high).contains(&value)) {
+                return refuse(format!("{name} {value} outside [{low}, {high}]"));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Checks a push against the learner's fingerprint, the limits and the learner's `current` version: the
@@ -136,6 +219,7 @@ pub fn validate(
     push: GradientPush,
     fingerprint: &ModelFingerprint,
     limits: &PushLimits,
+    bounds: &StatsBounds,
     current: u64,
 ) -> Result<Accepted, Refusal> {
     fingerprint.check(push.fingerprint.as_ref())?;
@@ -148,10 +232,17 @@ pub fn validate(
         return Err(Refusal::FutureVersion { base: push.base_version, current });
     }
     let stats = RolloutStats::from(push.stats.unwrap_or_default());
-    if stats.captured > stats.appeared {
-        return Err(Refusal::Stats);
-    }
-    Ok(Accepted { actor_id: push.actor_id, gradient, norm, base_version: push.base_version, stats })
+    bounds.check(&stats)?;
+    let id = match push.id {
+        Some(id) if id.session.len() > super::dedup::MAX_SESSION_BYTES => {
+            return Err(Refusal::PushId(id.session.len()));
+        }
+        Some(id) if !id.session.is_empty() => {
+            Some(super::dedup::PushId { session: id.session.to_vec(), sequence: id.sequence })
+        }
+        _ => None,
+    };
+    Ok(Accepted { actor_id: push.actor_id, gradient, norm, base_version: push.base_version, stats, id })
 }
 
 #[cfg(test)]
@@ -162,6 +253,7 @@ mod tests {
     use super::*;
 
     const LIMITS: PushLimits = PushLimits { max_push_rate: 0.0, max_gradient_norm: 1000.0 };
+    const BOUNDS: StatsBounds = StatsBounds { max_agent_steps: 160 };
 
     fn push(values: &[f32], base_version: u64) -> GradientPush {
         GradientPush {
@@ -169,24 +261,25 @@ mod tests {
             fingerprint: Some(fingerprint(Codec::F32Le)),
             base_version,
             gradient: codec::encode(values, Codec::F32Le).into(),
-            stats: Some(WireStats { captured: 1, appeared: 2, ..WireStats::default() }),
+            stats: Some(WireStats { agent_steps: 160, episodes: 1, captured: 1, appeared: 2, ..WireStats::default() }),
             reply_with_weights: false,
+            id: None,
         }
     }
 
     fn reason(push: GradientPush) -> Reason {
-        validate(push, &fingerprint(Codec::F32Le), &LIMITS, 5).unwrap_err().reason()
+        validate(push, &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap_err().reason()
     }
 
     #[test]
     fn a_good_push_is_accepted_with_its_norm() {
-        let accepted = validate(push(&vec![0.0; PARAMETER_COUNT], 5), &fingerprint(Codec::F32Le), &LIMITS, 5);
+        let accepted = validate(push(&vec![0.0; PARAMETER_COUNT], 5), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5);
         let accepted = accepted.unwrap();
         assert_eq!((accepted.norm, accepted.base_version, accepted.stats.captured), (0.0, 5, 1));
         let mut values = vec![0.0; PARAMETER_COUNT];
         values[3] = 3.0;
         values[9] = 4.0;
-        assert_eq!(validate(push(&values, 0), &fingerprint(Codec::F32Le), &LIMITS, 5).unwrap().norm, 5.0);
+        assert_eq!(validate(push(&values, 0), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap().norm, 5.0);
     }
 
     #[test]
@@ -200,9 +293,9 @@ mod tests {
         nan[7] = f32::NAN;
         assert_eq!(reason(push(&nan, 0)), Reason::NotFinite);
         let huge = vec![10.0f32; PARAMETER_COUNT];
-        let refusal = validate(push(&huge, 0), &fingerprint(Codec::F32Le), &LIMITS, 5).unwrap_err();
+        let refusal = validate(push(&huge, 0), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap_err();
         assert_eq!((refusal.reason(), refusal.status().code()), (Reason::Norm, tonic::Code::OutOfRange));
-        let refusal = validate(push(&good, 6), &fingerprint(Codec::F32Le), &LIMITS, 5).unwrap_err();
+        let refusal = validate(push(&good, 6), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap_err();
         assert_eq!(
             (refusal.reason(), refusal.status().code()),
             (Reason::FutureVersion, tonic::Code::FailedPrecondition)
@@ -211,14 +304,55 @@ mod tests {
             stats: Some(WireStats { captured: 3, appeared: 2, ..WireStats::default() }),
             ..push(&good, 0)
         };
-        let refusal = validate(lying, &fingerprint(Codec::F32Le), &LIMITS, 5).unwrap_err();
+        let refusal = validate(lying, &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap_err();
         assert_eq!((refusal.reason(), refusal.status().code()), (Reason::Stats, tonic::Code::InvalidArgument));
+    }
+
+    #[test]
+    fn impossible_rollout_stats_are_refused_and_say_which() {
+        let good = vec![0.01f32; PARAMETER_COUNT];
+        let base = WireStats {
+            agent_steps: 160,
+            episodes: 2,
+            captured: 3,
+            appeared: 9,
+            entropy: 1.2,
+            live_g_fraction: 0.5,
+            summed_feature_norm: 4.0,
+            value_loss: 0.1,
+        };
+        let with = |stats: WireStats| GradientPush { stats: Some(stats), ..push(&good, 0) };
+        assert!(validate(with(base), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).is_ok());
+        let lies = [
+            (WireStats { agent_steps: 1_000_000_000_000_000, ..base }, "agent steps"),
+            (WireStats { episodes: 161, ..base }, "episodes finished"),
+            (WireStats { appeared: 200_001, captured: 0, ..base }, "appearances in"),
+            (WireStats { captured: 10, ..base }, "captures of"),
+            (WireStats { entropy: f64::NAN, ..base }, "entropy"),
+            (WireStats { entropy: 2.0, ..base }, "entropy"),
+            (WireStats { live_g_fraction: 1.5, ..base }, "live_g_fraction"),
+            (WireStats { value_loss: f64::INFINITY, ..base }, "value_loss"),
+            (WireStats { summed_feature_norm: -1.0, ..base }, "summed_feature_norm"),
+        ];
+        for (stats, what) in lies {
+            let refusal = validate(with(stats), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap_err();
+            assert_eq!(refusal.reason(), Reason::Stats, "{stats:?}");
+            assert!(refusal.to_string().contains(what), "{refusal} for {stats:?}");
+        }
+    }
+
+    #[test]
+    fn actor_ids_have_a_maximum_length() {
+        assert!(check_actor_id(&"a".repeat(MAX_ACTOR_ID_BYTES)).is_ok());
+        let refused = check_actor_id(&"a".repeat(MAX_ACTOR_ID_BYTES + 1)).unwrap_err();
+        assert_eq!(refused.code(), tonic::Code::InvalidArgument);
+        assert!(refused.message().contains("at most 128"), "{refused:?}");
     }
 
     #[test]
     fn no_norm_limit_when_zero() {
         let limits = PushLimits { max_gradient_norm: 0.0, ..LIMITS };
         let huge = vec![1e6f32; PARAMETER_COUNT];
-        assert!(validate(push(&huge, 0), &fingerprint(Codec::F32Le), &limits, 5).is_ok());
+        assert!(validate(push(&huge, 0), &fingerprint(Codec::F32Le), &limits, &BOUNDS, 5).is_ok());
     }
 }

@@ -38,7 +38,11 @@ fn actor_log(child: &mut std::process::Child) -> String {
 fn a_killed_actor_leaves_the_others_training_and_a_replacement_joins() {
     let dir = tempfile::tempdir().unwrap();
     let config = small_run_config(dir.path());
-    let learner = LearnerProcess::start(&dir.path().join("run"), &["--config", &config]);
+    // Two actors on this tiny scenario make hundreds of versions a second; a newcomer's first pushes, computed
+    // while its rollouts warm up (and with one push in flight), can be more than the default 16 versions old.
+    // The test is about joining, not staleness: a bound the newcomer's pushes stay within.
+    let args = ["--config", config.as_str(), "--max-staleness", "200"];
+    let learner = LearnerProcess::start(&dir.path().join("run"), &args);
     let mut actors: Vec<_> =
         ["a", "b", "c"].iter().map(|id| start_actor(&learner.uri(), &["--id", id, "--seed", "1"])).collect();
     learner.wait_for("first updates", MINUTE, |s| s.updates_applied >= 6 && s.actors_connected == 3);
@@ -382,4 +386,130 @@ fn a_fresh_run_in_a_used_run_dir_keeps_its_own_checkpoints_and_moves_the_old_one
     assert_eq!(resumed.status().version, 5, "{}", resumed.log_text());
     let aside = vsn_learner::checkpoint::list(&run_dir.join("checkpoints/previous-1")).unwrap();
     assert_eq!(aside.iter().map(|(v, _)| *v).collect::<Vec<_>>(), [20, 15], "the earlier run's are kept aside");
+}
+
+/// A 2 MiB tmpfs mounted on a temporary folder (room for one checkpoint, not two), unmounted when dropped.
+struct SmallDisk {
+    path: std::path::PathBuf,
+    _dir: tempfile::TempDir,
+}
+
+impl SmallDisk {
+    /// The mounted disk, or `None` after saying on the test's real stderr (shown in CI output) why not.
+    fn mount(test: &str) -> Option<Self> {
+        use std::io::Write;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("disk");
+        std::fs::create_dir(&path).unwrap();
+        let mounted = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", "size=2m", "tmpfs"])
+            .arg(&path)
+            .output()
+            .map_or_else(|e| e.to_string(), |o| String::from_utf8_lossy(&o.stderr).into_owned());
+        if !vsn_tests::is_mount_point(&path) {
+            let _ = writeln!(std::io::stderr(), "SKIPPED (not passed): {test}: cannot mount a tmpfs: {mounted}");
+            return None;
+        }
+        Some(Self { path, _dir: dir })
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg("-l").arg(&self.path).status();
+    }
+}
+
+#[test]
+fn a_full_disk_fails_checkpoints_loudly_while_training_goes_on() {
+    let Some(disk) = SmallDisk::mount("full-disk checkpoint test") else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_run_config(dir.path());
+    let args = ["--config", config.as_str(), "--checkpoint-every", "5", "--keep-checkpoints", "1", "--metrics"];
+    let mut learner = LearnerProcess::start(&disk.path.join("run"), &[&args[..], &["127.0.0.1:0"]].concat());
+    assert_eq!(push_updates(&learner, 5), 5);
+    let checkpoints = disk.path.join("run/checkpoints");
+    wait_until("the first checkpoint", MINUTE, || {
+        vsn_learner::checkpoint::list(&checkpoints).is_ok_and(|found| found.len() == 1)
+    });
+    // The second does not fit beside the first: it fails, is said and counted, and training goes on.
+    assert_eq!(push_updates(&learner, 10), 15);
+    let failures = || metric(&learner.scrape(), "vsn_learner_checkpoint_failures_total").unwrap_or(0.0);
+    wait_until("failed checkpoint writes counted", MINUTE, || failures() >= 2.0);
+    let log = learner.log_text();
+    assert!(log.contains("checkpoint write failed") && log.contains("No space left"), "{log}");
+    assert_eq!(learner.status().version, 15);
+    // The final checkpoint cannot be written either: the learner says so and exits non-zero.
+    assert!(!learner.terminate(), "a lost final checkpoint is a failure");
+    assert!(learner.log_text().contains("No space left"));
+    let kept = vsn_learner::checkpoint::list(&checkpoints).unwrap();
+    assert_eq!(kept.iter().map(|(v, _)| *v).collect::<Vec<_>>(), [5], "the last good checkpoint is kept whole");
+}
+
+/// The resident memory of process `pid`, in bytes.
+fn rss_bytes(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb = status.lines().find_map(|l| l.strip_prefix("VmRSS:")).expect("VmRSS line");
+    kb.trim().trim_end_matches("kB").trim().parse::<u64>().unwrap() * 1024
+}
+
+#[test]
+fn a_thousand_pushes_with_unique_huge_ids_leave_the_learners_memory_where_it_was() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(dir.path(), &["--metrics", "127.0.0.1:0"]);
+    runtime().block_on(async {
+        let mut client = learner.client().await;
+        let refuse = |reply: Result<tonic::Response<vsn_proto::v1::PushReply>, tonic::Status>| {
+            let status = reply.unwrap_err();
+            assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+            assert!(status.message().contains("actor id of 1048576 bytes refused"), "{status:?}");
+        };
+        // Warm up the allocator with a few of the same size first.
+        for n in 0..20 {
+            let id = format!("{n:08}").repeat(1 << 17);
+            refuse(client.push_gradients(gradient_push(&id, 0, Vec::new())).await);
+        }
+        let before = rss_bytes(learner.child.id());
+        for n in 20..1020 {
+            let id = format!("{n:08}").repeat(1 << 17); // 1 MiB, each unique
+            refuse(client.push_gradients(gradient_push(&id, 0, Vec::new())).await);
+        }
+        let after = rss_bytes(learner.child.id());
+        let grown = after.saturating_sub(before);
+        assert!(grown < 8 << 20, "the learner's RSS grew by {} KiB over 1,000 unique 1 MiB ids", grown >> 10);
+    });
+    let text = learner.scrape();
+    assert_eq!(metric(&text, "vsn_learner_rejected_total{reason=\"actor_id\"}"), Some(1020.0), "{text}");
+}
+
+#[test]
+fn a_push_whose_reply_was_cut_off_is_applied_once_when_sent_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(dir.path(), &[]);
+    let proxy = CutProxy::start(&learner.address);
+    let gradient = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
+    let push = GradientPush {
+        id: Some(vsn_proto::v1::PushId { session: b"session-of-this-test".to_vec().into(), sequence: 1 }),
+        ..gradient_push("test", 0, gradient)
+    };
+    runtime().block_on(async {
+        // Through the proxy on a fresh connection: the learner gets the whole push, the reply never arrives.
+        let channel = tonic::transport::Endpoint::from_shared(proxy.uri()).unwrap().connect().await.unwrap();
+        let mut through_proxy = LearnerClient::new(channel).max_encoding_message_size(vsn_proto::MAX_MESSAGE_BYTES);
+        proxy.cut_before_reply(600_000); // of a 0.7 MB push
+        let lost = through_proxy.push_gradients(push.clone()).await;
+        assert!(lost.is_err(), "the reply was cut off: {lost:?}");
+        assert!(proxy.is_cut());
+        // The actor's move: send the same push again (here straight to the learner).
+        let mut client = learner.client().await;
+        let again = client.push_gradients(push.clone()).await.unwrap().into_inner();
+        assert!(again.duplicate && again.applied && again.version == 1, "{again:?}");
+        let status = client.status(vsn_proto::v1::StatusRequest {}).await.unwrap().into_inner();
+        assert_eq!((status.version, status.updates_applied), (1, 1), "applied once");
+        // A new push of the same session is a new push.
+        let next = GradientPush { id: Some(vsn_proto::v1::PushId { sequence: 2, ..push.id.clone().unwrap() }), ..push };
+        let reply = client.push_gradients(GradientPush { base_version: 1, ..next }).await.unwrap().into_inner();
+        assert!(!reply.duplicate && reply.applied && reply.version == 2, "{reply:?}");
+    });
+    assert!(learner.log_text().contains("duplicate push answered with its first outcome"));
 }

@@ -109,20 +109,24 @@ fn namespace_hosts_train_through_a_partition_a_100_mbit_link_and_a_50_ms_delay()
     });
     let lines_at_restore = learner.log_text().lines().count();
     cluster.set_link(1, true);
-    // Its gradient from before the cut is sent again after reconnecting, and dropped as stale: the others moved
-    // the weights on by more than the staleness bound meanwhile.
-    learner.wait_for_log("the partitioned host's gradient dropped as stale", 2 * MINUTE, |log| {
-        log.lines()
-            .skip(lines_at_restore)
-            .filter(|l| l.contains("stale gradient dropped") && l.contains("actor=host1"))
-            .any(|l| field(l, "base=") <= at_cut.version)
-    });
+    // Its gradient from before the cut is sent again after reconnecting and is not applied now: dropped as stale
+    // (the others moved the weights on by more than the staleness bound meanwhile) when the learner never got
+    // it whole, answered with its first outcome when the learner had it and only the reply was lost.
+    learner.wait_for_log(
+        "the partitioned host's gradient dropped as stale or answered as a duplicate",
+        2 * MINUTE,
+        |log| {
+            log.lines().skip(lines_at_restore).filter(|l| l.contains("actor=host1")).any(|l| {
+                (l.contains("stale gradient dropped") && field(l, "base=") <= at_cut.version)
+                    || l.contains("duplicate push answered")
+            })
+        },
+    );
     wait_until("the partitioned host to register again", MINUTE, || {
         read(host1_log).matches("registered with the learner").count() >= 2
     });
     let back = applied(&cluster.host(1).netns);
     wait_until("the partitioned host's pushes applied again", MINUTE, || applied(&cluster.host(1).netns) > back);
-    assert!(learner.status().stale_dropped > at_cut.stale_dropped);
 
     // 100 Mbit/s each way on host 2's link: a push and its reply (0.7 MB each) take about 56 ms on the wire;
     // training goes on from every host.
