@@ -108,13 +108,15 @@ struct VersionedWeights {
     version: u64,
     /// Flat, in the model's parameter order.
     params: Vec<f32>,
+    /// The learner start that made them: a gradient computed from them names it.
+    lineage: bytes::Bytes,
 }
 
 /// Decodes a weights message; a message that does not decode is the learner's fault, not the actor's.
 fn decode_weights(weights: &Weights) -> Result<Arc<VersionedWeights>> {
     let params = codec::decode(&weights.parameters, weights.codec, PARAMETER_COUNT)
         .with_context(|| format!("the learner sent weights of version {} that do not decode", weights.version))?;
-    Ok(Arc::new(VersionedWeights { version: weights.version, params }))
+    Ok(Arc::new(VersionedWeights { version: weights.version, params, lineage: weights.lineage.clone() }))
 }
 
 async fn connect(endpoint: &Endpoint, auth: &AuthToken, stop: &AtomicBool) -> Option<Client> {
@@ -230,14 +232,17 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
         summary.connections += 1;
         metrics::counter!("vsn_actor_connections_total").increment(1);
         let before = pending.len();
-        // The learner restarted from a checkpoint older than the weights these gradients came from: those
-        // updates are gone, and so is the gradients' meaning.
-        pending.retain(|push| push.base_version <= reply.version);
+        // The learner restarted (from a checkpoint older than the weights these gradients came from, or at all):
+        // those weights are not the learner's any more, and the gradients mean nothing to it. Gradients without
+        // a lineage (from a learner of an earlier build) are kept when their version can still be the learner's.
+        let lineage = reply.lineage.clone();
+        pending
+            .retain(|push| push.base_version <= reply.version && (push.lineage.is_empty() || push.lineage == lineage));
         if pending.len() < before {
             tracing::info!(
                 learner_version = reply.version,
                 dropped = before - pending.len(),
-                "learner went back to an older checkpoint; gradients dropped"
+                "the learner restarted; gradients computed from its earlier weights dropped"
             );
         }
         tracing::info!(actor = %options.actor_id, version = reply.version, "registered with the learner");
@@ -249,6 +254,10 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
                 training.envs_per_actor = envs;
             }
             worker = Some(A3cWorker::new(scenario, training, options.seed));
+        }
+        if held.as_ref().is_some_and(|weights| weights.lineage != reply.lineage) {
+            // Weights of an earlier learner start: the same version number may hold other parameters now.
+            held = None;
         }
         let presence = tokio::spawn(hold_presence(client.clone(), options.actor_id.clone(), options.codec));
         let weights = match fetch_weights(&mut client, &options.actor_id, options.codec, held.as_ref()).await? {
@@ -504,6 +513,7 @@ async fn push_loop(
         let weights = connection.weights.clone();
         let mut worker = worker_slot.take().expect("the worker exists");
         let version = weights.version;
+        let weights_lineage = weights.lineage.clone();
         let started = std::time::Instant::now();
         // The rollout is CPU work: run it off the async threads, while the pushes in flight travel.
         let (worker, result) = tokio::task::spawn_blocking(move || {
@@ -526,6 +536,7 @@ async fn push_loop(
             stats: Some((&result.stats).into()),
             reply_with_weights: true,
             id: Some(identity.next()),
+            lineage: weights_lineage,
         };
         in_flight.settle_answered(connection, summary).await?;
         let task = push_and_refresh(connection.client.clone(), who.clone(), push, connection.weights.clone());

@@ -122,6 +122,7 @@ async fn measure(seconds: f64, actors: usize, delivery: Delivery) -> Row {
                     stats: None,
                     reply_with_weights: delivery == Delivery::Reply,
                     id: None,
+                    lineage: Default::default(),
                 };
                 let Ok(reply) = pusher.push_gradients(push).await else { break };
                 let reply = reply.into_inner();

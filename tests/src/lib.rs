@@ -586,6 +586,7 @@ pub fn gradient_push(actor_id: &str, base_version: u64, gradient: Vec<u8>) -> vs
         stats: None,
         reply_with_weights: false,
         id: None,
+        lineage: Default::default(),
     }
 }
 

@@ -49,6 +49,8 @@ pub(super) struct ApplySettings {
     pub(super) checkpoint_every: u64,
     /// Checkpoints kept.
     pub(super) keep_checkpoints: usize,
+    /// This learner start's lineage, carried by every snapshot.
+    pub(super) lineage: bytes::Bytes,
 }
 
 /// Applies gradients one at a time until `Stop`; then writes the final checkpoint and returns the state.
@@ -104,7 +106,7 @@ pub(super) fn apply_loop(
         state.optimizer.apply(&settings.training, lr, &mut state.params, &push.gradient);
         state.version += 1;
         state.updates += 1;
-        let snapshot = Arc::new(WeightSnapshot::new(state.version, &state.params));
+        let snapshot = Arc::new(WeightSnapshot::new(state.version, &state.params, settings.lineage.clone()));
         publish.send_replace(snapshot.clone());
 
         let stats = push.stats;

@@ -109,6 +109,17 @@ impl Default for PushLimits {
     }
 }
 
+/// A lineage for this learner start: unique to it (the clock in nanoseconds, the process id and a count of the
+/// starts in this process), so that weights, and gradients computed from them, name the start they come from.
+fn new_lineage() -> bytes::Bytes {
+    static STARTS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    let mut lineage = nanos.to_le_bytes().to_vec();
+    lineage.extend_from_slice(&std::process::id().to_le_bytes());
+    lineage.extend_from_slice(&STARTS.fetch_add(1, Ordering::Relaxed).to_le_bytes());
+    lineage.into()
+}
+
 /// Completes once the shutdown flag is set (or its sender is gone).
 async fn stopped(shutdown: &mut watch::Receiver<bool>) {
     let _ = shutdown.wait_for(|&stop| stop).await;
@@ -139,7 +150,9 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     let initial = checkpoint::resume(&checkpoint_dir, options.fresh, options.seed, options.config.training.optimizer)?;
     let counters = Arc::new(Counters::default());
     counters.version.store(initial.version, Ordering::Relaxed);
-    let (publish, weights) = watch::channel(Arc::new(WeightSnapshot::new(initial.version, &initial.params)));
+    let lineage = new_lineage();
+    let initial_snapshot = WeightSnapshot::new(initial.version, &initial.params, lineage.clone());
+    let (publish, weights) = watch::channel(Arc::new(initial_snapshot));
     let (apply_tx, apply_rx) = mpsc::channel(APPLY_QUEUE);
     let (shutdown_tx, shutdown) = watch::channel(false);
     let config_toml = ConfigToml {
@@ -152,6 +165,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         checkpoint_dir,
         checkpoint_every: options.checkpoint_every,
         keep_checkpoints: options.keep_checkpoints,
+        lineage: lineage.clone(),
     };
     let thread_counters = counters.clone();
     let apply_failed = Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -183,6 +197,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         fingerprint: fingerprint(options.codec),
         limits: options.limits,
         bounds: validate::StatsBounds::for_t_max(options.config.training.t_max),
+        lineage,
         rate: Default::default(),
         config_toml,
         counters: counters.clone(),

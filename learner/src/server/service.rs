@@ -33,6 +33,8 @@ pub(super) struct Service {
     pub(super) fingerprint: ModelFingerprint,
     pub(super) limits: PushLimits,
     pub(super) bounds: super::validate::StatsBounds,
+    /// This learner start's lineage (see `RegisterReply.lineage`).
+    pub(super) lineage: bytes::Bytes,
     pub(super) rate: RateLimiter,
     pub(super) config_toml: ConfigToml,
     pub(super) counters: Arc<Counters>,
@@ -104,6 +106,7 @@ impl Learner for Service {
             version: self.weights.borrow().version,
             scenario_toml: self.config_toml.scenario.clone(),
             training_toml: self.config_toml.training.clone(),
+            lineage: self.lineage.clone(),
         }))
     }
 
@@ -128,7 +131,7 @@ impl Learner for Service {
             }
         }
         let current = self.weights.borrow().version;
-        let accepted = validate(push, &self.fingerprint, &self.limits, &self.bounds, current)
+        let accepted = validate(push, &self.fingerprint, &self.limits, &self.bounds, &self.lineage, current)
             .map_err(|refusal| self.refuse(&refusal))?;
         let (reply, answer) = oneshot::channel();
         self.apply

@@ -34,6 +34,7 @@ fn push(base_version: u64) -> GradientPush {
         stats: None,
         reply_with_weights: false,
         id: None,
+        lineage: Default::default(),
     }
 }
 

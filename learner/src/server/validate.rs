@@ -42,6 +42,8 @@ pub enum Reason {
     TooManyActors,
     /// A push id whose session is too long.
     PushId,
+    /// Computed from weights of another learner start.
+    Lineage,
 }
 
 impl Reason {
@@ -62,6 +64,7 @@ impl Reason {
             Reason::ActorId => "actor_id",
             Reason::TooManyActors => "too_many_actors",
             Reason::PushId => "push_id",
+            Reason::Lineage => "lineage",
         }
     }
 }
@@ -111,6 +114,12 @@ pub enum Refusal {
     /// A push id whose session is too long.
     #[error("push id refused: a session of {0} bytes, at most 64")]
     PushId(usize),
+    /// Computed from weights of another learner start.
+    #[error(
+        "gradient refused: computed from weights of another learner start (it restarted, or this is another run); \
+         register again"
+    )]
+    Lineage,
 }
 
 impl Refusal {
@@ -125,6 +134,7 @@ impl Refusal {
             Refusal::FutureVersion { .. } => Reason::FutureVersion,
             Refusal::Stats(_) => Reason::Stats,
             Refusal::PushId(_) => Reason::PushId,
+            Refusal::Lineage => Reason::Lineage,
         }
     }
 
@@ -135,7 +145,7 @@ impl Refusal {
         let message = self.to_string();
         match self {
             Refusal::Norm { .. } => Status::out_of_range(message),
-            Refusal::FutureVersion { .. } => Status::failed_precondition(message),
+            Refusal::FutureVersion { .. } | Refusal::Lineage => Status::failed_precondition(message),
             _ => Status::invalid_argument(message),
         }
     }
@@ -220,9 +230,14 @@ pub fn validate(
     fingerprint: &ModelFingerprint,
     limits: &PushLimits,
     bounds: &StatsBounds,
+    lineage: &[u8],
     current: u64,
 ) -> Result<Accepted, Refusal> {
     fingerprint.check(push.fingerprint.as_ref())?;
+    // Unset from actors of earlier builds, which the version checks alone guard.
+    if !push.lineage.is_empty() && push.lineage != lineage {
+        return Err(Refusal::Lineage);
+    }
     let gradient = codec::decode(&push.gradient, fingerprint.codec, PARAMETER_COUNT)?;
     let norm = global_norm(&gradient);
     if limits.max_gradient_norm > 0.0 && norm > limits.max_gradient_norm {
@@ -264,22 +279,24 @@ mod tests {
             stats: Some(WireStats { agent_steps: 160, episodes: 1, captured: 1, appeared: 2, ..WireStats::default() }),
             reply_with_weights: false,
             id: None,
+            lineage: bytes::Bytes::new(),
         }
     }
 
     fn reason(push: GradientPush) -> Reason {
-        validate(push, &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap_err().reason()
+        validate(push, &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).unwrap_err().reason()
     }
 
     #[test]
     fn a_good_push_is_accepted_with_its_norm() {
-        let accepted = validate(push(&vec![0.0; PARAMETER_COUNT], 5), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5);
+        let accepted =
+            validate(push(&vec![0.0; PARAMETER_COUNT], 5), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5);
         let accepted = accepted.unwrap();
         assert_eq!((accepted.norm, accepted.base_version, accepted.stats.captured), (0.0, 5, 1));
         let mut values = vec![0.0; PARAMETER_COUNT];
         values[3] = 3.0;
         values[9] = 4.0;
-        assert_eq!(validate(push(&values, 0), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap().norm, 5.0);
+        assert_eq!(validate(push(&values, 0), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).unwrap().norm, 5.0);
     }
 
     #[test]
@@ -293,9 +310,9 @@ mod tests {
         nan[7] = f32::NAN;
         assert_eq!(reason(push(&nan, 0)), Reason::NotFinite);
         let huge = vec![10.0f32; PARAMETER_COUNT];
-        let refusal = validate(push(&huge, 0), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap_err();
+        let refusal = validate(push(&huge, 0), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).unwrap_err();
         assert_eq!((refusal.reason(), refusal.status().code()), (Reason::Norm, tonic::Code::OutOfRange));
-        let refusal = validate(push(&good, 6), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap_err();
+        let refusal = validate(push(&good, 6), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).unwrap_err();
         assert_eq!(
             (refusal.reason(), refusal.status().code()),
             (Reason::FutureVersion, tonic::Code::FailedPrecondition)
@@ -304,7 +321,7 @@ mod tests {
             stats: Some(WireStats { captured: 3, appeared: 2, ..WireStats::default() }),
             ..push(&good, 0)
         };
-        let refusal = validate(lying, &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap_err();
+        let refusal = validate(lying, &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).unwrap_err();
         assert_eq!((refusal.reason(), refusal.status().code()), (Reason::Stats, tonic::Code::InvalidArgument));
     }
 
@@ -322,7 +339,7 @@ mod tests {
             value_loss: 0.1,
         };
         let with = |stats: WireStats| GradientPush { stats: Some(stats), ..push(&good, 0) };
-        assert!(validate(with(base), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).is_ok());
+        assert!(validate(with(base), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).is_ok());
         let lies = [
             (WireStats { agent_steps: 1_000_000_000_000_000, ..base }, "agent steps"),
             (WireStats { episodes: 161, ..base }, "episodes finished"),
@@ -335,10 +352,23 @@ mod tests {
             (WireStats { summed_feature_norm: -1.0, ..base }, "summed_feature_norm"),
         ];
         for (stats, what) in lies {
-            let refusal = validate(with(stats), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, 5).unwrap_err();
+            let refusal = validate(with(stats), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).unwrap_err();
             assert_eq!(refusal.reason(), Reason::Stats, "{stats:?}");
             assert!(refusal.to_string().contains(what), "{refusal} for {stats:?}");
         }
+    }
+
+    #[test]
+    fn a_gradient_of_another_lineage_is_refused_and_one_without_a_lineage_is_not() {
+        let good = vec![0.01f32; PARAMETER_COUNT];
+        let ours = GradientPush { lineage: b"ours".to_vec().into(), ..push(&good, 0) };
+        let theirs = GradientPush { lineage: b"theirs".to_vec().into(), ..push(&good, 0) };
+        let check = |push| validate(push, &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"ours", 5);
+        assert!(check(ours).is_ok());
+        assert!(check(push(&good, 0)).is_ok(), "earlier actors send none");
+        let refused = check(theirs).unwrap_err();
+        assert_eq!((refused.reason(), refused.status().code()), (Reason::Lineage, tonic::Code::FailedPrecondition));
+        assert!(refused.to_string().contains("another learner start"), "{refused}");
     }
 
     #[test]
@@ -353,6 +383,6 @@ mod tests {
     fn no_norm_limit_when_zero() {
         let limits = PushLimits { max_gradient_norm: 0.0, ..LIMITS };
         let huge = vec![1e6f32; PARAMETER_COUNT];
-        assert!(validate(push(&huge, 0), &fingerprint(Codec::F32Le), &limits, &BOUNDS, 5).is_ok());
+        assert!(validate(push(&huge, 0), &fingerprint(Codec::F32Le), &limits, &BOUNDS, b"", 5).is_ok());
     }
 }

@@ -19,6 +19,8 @@ use super::stopped;
 pub(super) struct WeightSnapshot {
     /// The weight version.
     pub(super) version: u64,
+    /// The learner start's lineage.
+    lineage: Bytes,
     f32_bytes: Bytes,
     /// Encoded on first request, once.
     bf16_bytes: OnceLock<Bytes>,
@@ -26,9 +28,9 @@ pub(super) struct WeightSnapshot {
 
 impl WeightSnapshot {
     /// Encodes straight from the parameters: the apply thread's hot path copies them once, into the bytes.
-    pub(super) fn new(version: u64, params: &[f32]) -> Self {
+    pub(super) fn new(version: u64, params: &[f32], lineage: Bytes) -> Self {
         let f32_bytes = Bytes::from(codec::encode(params, Codec::F32Le));
-        Self { version, f32_bytes, bf16_bytes: OnceLock::new() }
+        Self { version, lineage, f32_bytes, bf16_bytes: OnceLock::new() }
     }
 
     /// The message of this version in `codec`; the bytes are shared, not copied.
@@ -44,7 +46,7 @@ impl WeightSnapshot {
                 .clone(),
             _ => self.f32_bytes.clone(),
         };
-        Weights { version: self.version, codec: codec as i32, parameters }
+        Weights { version: self.version, codec: codec as i32, parameters, lineage: self.lineage.clone() }
     }
 }
 

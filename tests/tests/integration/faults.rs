@@ -77,7 +77,8 @@ fn a_killed_learner_restarts_from_its_checkpoint_and_the_actors_reconnect() {
     let run_dir = dir.path().join("run");
     let every = 5u64;
     // No push-rate limit: on this tiny scene an actor pushes faster than the default allows.
-    let args = ["--config", config.as_str(), "--checkpoint-every", "5", "--max-push-rate", "0"];
+    let args =
+        ["--config", config.as_str(), "--checkpoint-every", "5", "--max-push-rate", "0", "--metrics", "127.0.0.1:0"];
     let mut learner = LearnerProcess::start(&run_dir, &args);
     let address = learner.address.clone();
     let mut actors: Vec<_> =
@@ -113,7 +114,11 @@ fn a_killed_learner_restarts_from_its_checkpoint_and_the_actors_reconnect() {
     actors.iter().for_each(|a| signal(a, Signal::SIGCONT));
     let trained = restarted
         .wait_for("the actors to reconnect and train", MINUTE, |s| s.actors_connected >= 2 && s.updates_applied >= 10);
-    assert_eq!(trained.rejected, 0, "nothing the actors sent after the restart was refused");
+    // Only gradients computed from the killed learner's weights are refused (a push that went out on the
+    // reconnected channel before its actor registered again); at most a few per actor.
+    let lineage = metric(&restarted.scrape(), "vsn_learner_rejected_total{reason=\"lineage\"}").unwrap_or(0.0);
+    assert_eq!(trained.rejected as f64, lineage, "nothing else the actors sent after the restart was refused");
+    assert!(lineage <= 6.0, "{lineage} gradients of the earlier start refused");
     for actor in &mut actors {
         signal(actor, Signal::SIGTERM);
         let status = wait_with_timeout(actor, MINUTE).expect("actor stops on SIGTERM");
@@ -512,4 +517,46 @@ fn a_push_whose_reply_was_cut_off_is_applied_once_when_sent_again() {
         assert!(!reply.duplicate && reply.applied && reply.version == 2, "{reply:?}");
     });
     assert!(learner.log_text().contains("duplicate push answered with its first outcome"));
+}
+
+#[test]
+fn a_gradient_from_weights_of_an_earlier_learner_start_is_refused_even_at_a_matching_version() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let config = small_run_config(dir.path());
+    let args = ["--config", config.as_str()];
+    let register = |learner: &LearnerProcess| {
+        runtime().block_on(async {
+            let mut client = learner.client().await;
+            let request = vsn_proto::v1::RegisterRequest {
+                actor_id: "test".into(),
+                fingerprint: Some(vsn_proto::convert::fingerprint(Codec::F32Le)),
+            };
+            client.register(request).await.unwrap().into_inner()
+        })
+    };
+    let mut first = LearnerProcess::start(&run_dir, &args);
+    let old = register(&first);
+    assert!(!old.lineage.is_empty());
+    assert_eq!(push_updates(&first, 3), 3);
+    assert!(first.terminate());
+    // The same run dir, resumed at version 3: a gradient computed from the first start's weights of version 3
+    // (the same number, other weights for all the new start knows) is refused, and changes nothing.
+    let restarted = LearnerProcess::start(&run_dir, &args);
+    let new = register(&restarted);
+    assert_eq!(new.version, 3);
+    assert_ne!(new.lineage, old.lineage, "every start has its own lineage");
+    let gradient = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
+    runtime().block_on(async {
+        let mut client = restarted.client().await;
+        let CurrentWeights { digest: before, .. } = current_weights(&mut client).await;
+        let stale = GradientPush { lineage: old.lineage.clone(), ..gradient_push("test", 3, gradient.clone()) };
+        let refused = client.push_gradients(stale).await.unwrap_err();
+        assert_eq!(refused.code(), Code::FailedPrecondition, "{refused:?}");
+        assert!(refused.message().contains("another learner start"), "{refused:?}");
+        let CurrentWeights { version, digest: after, .. } = current_weights(&mut client).await;
+        assert_eq!((version, after), (3, before), "the parameters are untouched");
+        let fresh = GradientPush { lineage: new.lineage.clone(), ..gradient_push("test", 3, gradient) };
+        assert!(client.push_gradients(fresh).await.unwrap().into_inner().applied);
+    });
 }
