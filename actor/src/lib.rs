@@ -372,7 +372,7 @@ async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSumma
             // channel reconnected underneath. The gradient is meaningless now; register again.
             summary.dropped += 1;
             metrics::counter!("vsn_actor_pushes_total", "outcome" => "version_gone").increment(1);
-            tracing::info!(status = %status.message(), "learner went back to an older checkpoint; reconnecting");
+            tracing::info!(status = %status.message(), "the learner restarted or went back to an older checkpoint; reconnecting");
             Ok(Sent::Reconnect)
         }
         Err(status) if status.code() == Code::OutOfRange => {

@@ -109,6 +109,61 @@ impl Default for PushLimits {
     }
 }
 
+/// When the run dir records another run config than `new` (TOML), says which keys changed and keeps the
+/// recorded one as `config-previous-N.toml`, so that a changed scenario or setting is never swapped in silently.
+fn record_config_change(run_dir: &std::path::Path, new: &str) -> Result<()> {
+    let path = run_dir.join("config.toml");
+    let Ok(old) = std::fs::read_to_string(&path) else { return Ok(()) };
+    let changes = config_changes(&old, new);
+    if changes.is_empty() {
+        return Ok(());
+    }
+    let kept = (1..)
+        .map(|n| run_dir.join(format!("config-previous-{n}.toml")))
+        .find(|candidate| !candidate.exists())
+        .expect("some config-previous-N.toml is free");
+    checkpoint::write_atomic(&kept, old.as_bytes()).with_context(|| format!("cannot write {}", kept.display()))?;
+    tracing::warn!(
+        changes = %changes.join(", "),
+        kept = %kept.display(),
+        "the run config differs from the one this run dir recorded; the recorded one is kept"
+    );
+    Ok(())
+}
+
+/// The keys whose values differ between two run configs (TOML), as `key: old → new`; a recorded config that no
+/// longer parses is one change.
+fn config_changes(old: &str, new: &str) -> Vec<String> {
+    fn flatten(prefix: &str, value: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
+        match value {
+            toml::Value::Table(table) => {
+                for (key, value) in table {
+                    let key = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+                    flatten(&key, value, out);
+                }
+            }
+            other => {
+                out.insert(prefix.to_owned(), other.to_string());
+            }
+        }
+    }
+    let parse = |text: &str| text.parse::<toml::Table>().map(toml::Value::Table);
+    let (Ok(old), Ok(new)) = (parse(old), parse(new)) else {
+        return vec!["the recorded config.toml does not parse".into()];
+    };
+    let (mut before, mut after) = Default::default();
+    flatten("", &old, &mut before);
+    flatten("", &new, &mut after);
+    let keys: std::collections::BTreeSet<&String> = before.keys().chain(after.keys()).collect();
+    keys.into_iter()
+        .filter(|key| before.get(*key) != after.get(*key))
+        .map(|key| {
+            let show = |v: Option<&String>| v.cloned().unwrap_or_else(|| "(unset)".into());
+            format!("{key}: {} → {}", show(before.get(key)), show(after.get(key)))
+        })
+        .collect()
+}
+
 /// A lineage for this learner start: unique to it (the clock in nanoseconds, the process id and a count of the
 /// starts in this process), so that weights, and gradients computed from them, name the start they come from.
 fn new_lineage() -> bytes::Bytes {
@@ -143,8 +198,10 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     std::fs::create_dir_all(&options.run_dir)
         .with_context(|| format!("cannot create run dir {}", options.run_dir.display()))?;
     let config_path = options.run_dir.join("config.toml");
+    let config_text = options.config.to_toml_string();
+    record_config_change(&options.run_dir, &config_text)?;
     // Atomic, like checkpoints: a crash mid-write must not leave a config that blocks the next start.
-    checkpoint::write_atomic(&config_path, options.config.to_toml_string().as_bytes())
+    checkpoint::write_atomic(&config_path, config_text.as_bytes())
         .with_context(|| format!("cannot write {}", config_path.display()))?;
     let checkpoint_dir = options.run_dir.join("checkpoints");
     let initial = checkpoint::resume(&checkpoint_dir, options.fresh, options.seed, options.config.training.optimizer)?;
