@@ -74,6 +74,8 @@ async fn measure(seconds: f64, actors: usize, delivery: Delivery) -> Row {
             "127.0.0.1:0",
             "--max-push-rate",
             "0",
+            "--max-host-push-rate",
+            "0",
             "--max-staleness",
             "1000000000",
             "--checkpoint-every",

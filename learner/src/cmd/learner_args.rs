@@ -148,6 +148,9 @@ pub struct LearnerArgs {
     /// Gradients with a global norm above this, before clipping, are refused with OUT_OF_RANGE (0: no limit).
     #[arg(long, default_value_t = PushLimits::default().max_gradient_norm)]
     pub max_gradient_norm: f64,
+    /// Pushes per second from one peer address, whatever actor ids they name (0: no limit).
+    #[arg(long, default_value_t = PushLimits::default().max_host_push_rate)]
+    pub max_host_push_rate: f64,
     /// The Prometheus endpoint.
     #[command(flatten)]
     pub metrics: MetricsOption,
@@ -178,7 +181,11 @@ impl LearnerArgs {
     pub fn serve_options(&self, run_dir: &Path, config: RunConfig, token: Option<String>) -> ServeOptions {
         ServeOptions {
             tls: None,
-            limits: PushLimits { max_push_rate: self.max_push_rate, max_gradient_norm: self.max_gradient_norm },
+            limits: PushLimits {
+                max_push_rate: self.max_push_rate,
+                max_gradient_norm: self.max_gradient_norm,
+                max_host_push_rate: self.max_host_push_rate,
+            },
             token,
             run_dir: run_dir.to_owned(),
             config,

@@ -98,6 +98,9 @@ pub struct PushLimits {
     pub max_push_rate: f64,
     /// Gradients whose global norm (before clipping) exceeds this are refused; 0 for no limit.
     pub max_gradient_norm: f64,
+    /// Pushes per second from one peer address, whatever actor ids they name, with a burst of as many; 0 for no
+    /// limit. What a client cannot step around by choosing new ids.
+    pub max_host_push_rate: f64,
 }
 
 impl Default for PushLimits {
@@ -105,7 +108,9 @@ impl Default for PushLimits {
         // Far above what training sends (BENCHMARKS.md has actors' push rates and gradient norms), so only a broken
         // or hostile actor meets them. Every applied gradient is clipped to `max_grad_norm` anyway; the norm limit
         // catches garbage, the clip bounds the step.
-        Self { max_push_rate: 50.0, max_gradient_norm: 1e6 }
+        // The host limit is above what one learner absorbs (BENCHMARKS.md "Across hosts"), so only a host that
+        // floods it, with one id or many, meets it.
+        Self { max_push_rate: 50.0, max_gradient_norm: 1e6, max_host_push_rate: 2000.0 }
     }
 }
 
@@ -256,6 +261,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         bounds: validate::StatsBounds::for_t_max(options.config.training.t_max),
         lineage,
         rate: Default::default(),
+        host_rate: Default::default(),
         config_toml,
         counters: counters.clone(),
         apply: apply_tx.clone(),

@@ -36,6 +36,8 @@ pub(super) struct Service {
     /// This learner start's lineage (see `RegisterReply.lineage`).
     pub(super) lineage: bytes::Bytes,
     pub(super) rate: RateLimiter,
+    /// The same per peer address.
+    pub(super) host_rate: RateLimiter,
     pub(super) config_toml: ConfigToml,
     pub(super) counters: Arc<Counters>,
     pub(super) apply: mpsc::Sender<ApplyMessage>,
@@ -111,9 +113,19 @@ impl Learner for Service {
     }
 
     async fn push_gradients(&self, request: Request<GradientPush>) -> Result<Response<PushReply>, Status> {
+        let host = request.remote_addr().map(|address| address.ip().to_string());
         let push = request.into_inner();
         let with_weights = push.reply_with_weights;
         self.checked_id(&push.actor_id)?;
+        if let Some(host) = host
+            && self.host_rate.admit(&host, self.limits.max_host_push_rate).is_err()
+        {
+            self.counters.reject(Reason::HostRate);
+            return Err(Status::resource_exhausted(format!(
+                "pushes from {host} above the limit of {} pushes/s for one host",
+                self.limits.max_host_push_rate
+            )));
+        }
         match self.rate.admit(&push.actor_id, self.limits.max_push_rate) {
             Ok(()) => {}
             Err(RateRefusal::OverRate) => {

@@ -44,6 +44,8 @@ pub enum Reason {
     PushId,
     /// Computed from weights of another learner start.
     Lineage,
+    /// Over one peer address's push rate.
+    HostRate,
 }
 
 impl Reason {
@@ -65,6 +67,7 @@ impl Reason {
             Reason::TooManyActors => "too_many_actors",
             Reason::PushId => "push_id",
             Reason::Lineage => "lineage",
+            Reason::HostRate => "host_rate",
         }
     }
 }
@@ -267,7 +270,7 @@ mod tests {
 
     use super::*;
 
-    const LIMITS: PushLimits = PushLimits { max_push_rate: 0.0, max_gradient_norm: 1000.0 };
+    const LIMITS: PushLimits = PushLimits { max_push_rate: 0.0, max_gradient_norm: 1000.0, max_host_push_rate: 0.0 };
     const BOUNDS: StatsBounds = StatsBounds { max_agent_steps: 160 };
 
     fn push(values: &[f32], base_version: u64) -> GradientPush {

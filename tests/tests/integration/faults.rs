@@ -560,3 +560,26 @@ fn a_gradient_from_weights_of_an_earlier_learner_start_is_refused_even_at_a_matc
         assert!(client.push_gradients(fresh).await.unwrap().into_inner().applied);
     });
 }
+
+#[test]
+fn rotating_actor_ids_from_one_host_get_no_more_than_the_hosts_limit() {
+    let dir = tempfile::tempdir().unwrap();
+    // One push per 100 s from one address, a burst of one; no per-id limit.
+    let learner = LearnerProcess::start(
+        dir.path(),
+        &["--max-push-rate", "0", "--max-host-push-rate", "0.01", "--metrics", "127.0.0.1:0"],
+    );
+    let refusals: Vec<tonic::Status> = runtime().block_on(async {
+        let mut client = learner.client().await;
+        let mut refusals = Vec::new();
+        for n in 0..20 {
+            // An empty gradient: refused for its length once past the rate limits.
+            refusals.push(client.push_gradients(gradient_push(&format!("id-{n}"), 0, Vec::new())).await.unwrap_err());
+        }
+        refusals
+    });
+    let over_rate = refusals.iter().filter(|s| s.code() == Code::ResourceExhausted).count();
+    assert_eq!(over_rate, 19, "one push got past the host's limit, whatever its id: {refusals:?}");
+    assert!(refusals[1].message().contains("for one host"), "{:?}", refusals[1]);
+    assert_eq!(metric(&learner.scrape(), "vsn_learner_rejected_total{reason=\"host_rate\"}"), Some(19.0));
+}
