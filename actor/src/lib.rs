@@ -293,12 +293,9 @@ struct PushIdentity {
 }
 
 impl PushIdentity {
-    /// A session unique to this process: the clock in nanoseconds and the process id.
+    /// A session unique to this process.
     fn new() -> Self {
-        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
-        let mut session = nanos.to_le_bytes().to_vec();
-        session.extend_from_slice(&std::process::id().to_le_bytes());
-        Self { session, next: 0 }
+        Self { session: vsn_common::unique_bytes(), next: 0 }
     }
 
     /// The next push's identity.
@@ -437,6 +434,12 @@ impl InFlight {
         Self { tasks: VecDeque::new(), resend: Vec::new() }
     }
 
+    /// Sends `push` over the connection as a task of its own, the newest of those in flight.
+    fn send(&mut self, connection: &Connection, who: &(String, Codec), push: GradientPush) {
+        let task = push_and_refresh(connection.client.clone(), who.clone(), push, connection.weights.clone());
+        self.tasks.push_back(tokio::spawn(task));
+    }
+
     /// Waits for the oldest push and takes what it left: the counts into `summary`, newer weights into the
     /// connection. Returns false when there was none.
     async fn settle_oldest(&mut self, connection: &mut Connection, summary: &mut ActorSummary) -> Result<bool> {
@@ -485,8 +488,7 @@ async fn push_loop(
     // Left over from a broken connection: one at a time, in the order they were computed.
     let mut leftover = std::mem::take(pending).into_iter();
     while let Some(push) = leftover.next() {
-        let task = push_and_refresh(connection.client.clone(), who.clone(), push, connection.weights.clone());
-        in_flight.tasks.push_back(tokio::spawn(task));
+        in_flight.send(connection, &who, push);
         in_flight.settle_oldest(connection, summary).await?;
         if !in_flight.resend.is_empty() {
             in_flight.resend.extend(leftover);
@@ -539,8 +541,7 @@ async fn push_loop(
             lineage: weights_lineage,
         };
         in_flight.settle_answered(connection, summary).await?;
-        let task = push_and_refresh(connection.client.clone(), who.clone(), push, connection.weights.clone());
-        in_flight.tasks.push_back(tokio::spawn(task));
+        in_flight.send(connection, &who, push);
         // At most `pushes_in_flight` stay unanswered while the next rollout runs (none: wait for this one).
         while in_flight.tasks.len() > options.pushes_in_flight {
             in_flight.settle_oldest(connection, summary).await?;

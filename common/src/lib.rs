@@ -35,5 +35,16 @@ pub mod replay;
 pub mod sim;
 pub mod telemetry;
 
+/// Bytes no other call makes, in this process or another (the clock in nanoseconds, the process id and a count
+/// of the calls in this process): an identity for a learner start or an actor's pushes, not a secret.
+pub fn unique_bytes() -> Vec<u8> {
+    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    let mut bytes = nanos.to_le_bytes().to_vec();
+    bytes.extend_from_slice(&std::process::id().to_le_bytes());
+    bytes.extend_from_slice(&CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed).to_le_bytes());
+    bytes
+}
+
 pub use config::{ConfigError, ScenarioConfig};
 pub use sim::{Action, Episode};

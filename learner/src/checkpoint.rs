@@ -326,6 +326,17 @@ pub fn resume(dir: &Path, fresh: bool, seed: u64, kind: OptimizerKind) -> Result
     }
 }
 
+/// An I/O error on `path`, for `map_err`.
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError {
+    let path = path.to_owned();
+    move |source| CheckpointError::Io { path, source }
+}
+
+/// The first of `path(1)`, `path(2)`, … that does not exist yet: where something kept aside goes.
+pub fn first_free(path: impl Fn(u32) -> PathBuf) -> PathBuf {
+    (1..).map(path).find(|candidate| !candidate.exists()).expect("some numbered path is free")
+}
+
 /// Moves the checkpoints in `dir` (an earlier run's) into a new `dir/previous-N/`, so that a fresh run's
 /// checkpoints are the only ones a resume, `eval --checkpoint` or pruning sees; returns that folder, or `None`
 /// when there was nothing to move. Nothing is deleted.
@@ -334,14 +345,7 @@ pub fn set_aside(dir: &Path) -> Result<Option<PathBuf>, CheckpointError> {
     if found.is_empty() {
         return Ok(None);
     }
-    let io = |path: &Path| {
-        let path = path.to_owned();
-        move |source| CheckpointError::Io { path, source }
-    };
-    let aside = (1..)
-        .map(|n| dir.join(format!("previous-{n}")))
-        .find(|candidate| !candidate.exists())
-        .expect("some previous-N is free");
+    let aside = first_free(|n| dir.join(format!("previous-{n}")));
     fs::create_dir(&aside).map_err(io(&aside))?;
     for (_, path) in found {
         let to = aside.join(path.file_name().expect("a checkpoint file has a name"));
@@ -354,10 +358,6 @@ pub fn set_aside(dir: &Path) -> Result<Option<PathBuf>, CheckpointError> {
 /// Writes `bytes` to `path` so that a crash leaves the old file or the new one, never a part: a hidden temporary
 /// file beside it, fsync, rename over `path`, fsync of the folder.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let io = |path: &Path| {
-        let path = path.to_owned();
-        move |source| CheckpointError::Io { path, source }
-    };
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
     let temp = dir.join(format!(".{name}.tmp"));
@@ -377,10 +377,6 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
 
 /// Writes a checkpoint atomically into `dir` and keeps only the newest `keep`; returns its path.
 pub fn save(dir: &Path, checkpoint: &Checkpoint, keep: usize) -> Result<PathBuf, CheckpointError> {
-    let io = |path: &Path| {
-        let path = path.to_owned();
-        move |source| CheckpointError::Io { path, source }
-    };
     fs::create_dir_all(dir).map_err(io(dir))?;
     let path = dir.join(format!("{PREFIX}{:012}{SUFFIX}", checkpoint.version));
     write_atomic(&path, &encode(checkpoint))?;

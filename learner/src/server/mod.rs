@@ -123,10 +123,7 @@ fn record_config_change(run_dir: &std::path::Path, new: &str) -> Result<()> {
     if changes.is_empty() {
         return Ok(());
     }
-    let kept = (1..)
-        .map(|n| run_dir.join(format!("config-previous-{n}.toml")))
-        .find(|candidate| !candidate.exists())
-        .expect("some config-previous-N.toml is free");
+    let kept = checkpoint::first_free(|n| run_dir.join(format!("config-previous-{n}.toml")));
     checkpoint::write_atomic(&kept, old.as_bytes()).with_context(|| format!("cannot write {}", kept.display()))?;
     tracing::warn!(
         changes = %changes.join(", "),
@@ -169,17 +166,6 @@ fn config_changes(old: &str, new: &str) -> Vec<String> {
         .collect()
 }
 
-/// A lineage for this learner start: unique to it (the clock in nanoseconds, the process id and a count of the
-/// starts in this process), so that weights, and gradients computed from them, name the start they come from.
-fn new_lineage() -> bytes::Bytes {
-    static STARTS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
-    let mut lineage = nanos.to_le_bytes().to_vec();
-    lineage.extend_from_slice(&std::process::id().to_le_bytes());
-    lineage.extend_from_slice(&STARTS.fetch_add(1, Ordering::Relaxed).to_le_bytes());
-    lineage.into()
-}
-
 /// Completes once the shutdown flag is set (or its sender is gone).
 async fn stopped(shutdown: &mut watch::Receiver<bool>) {
     let _ = shutdown.wait_for(|&stop| stop).await;
@@ -212,7 +198,8 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     let initial = checkpoint::resume(&checkpoint_dir, options.fresh, options.seed, options.config.training.optimizer)?;
     let counters = Arc::new(Counters::default());
     counters.version.store(initial.version, Ordering::Relaxed);
-    let lineage = new_lineage();
+    // Unique to this start, so that weights, and gradients computed from them, name the start they come from.
+    let lineage = bytes::Bytes::from(vsn_common::unique_bytes());
     let initial_snapshot = WeightSnapshot::new(initial.version, &initial.params, lineage.clone());
     let (publish, weights) = watch::channel(Arc::new(initial_snapshot));
     let (apply_tx, apply_rx) = mpsc::channel(APPLY_QUEUE);
@@ -299,18 +286,19 @@ impl Prepared {
         let signal = async move {
             // The apply thread drops its queue's receiver when it ends; before a shutdown only a failure or a
             // panic ends it. Liveness then says so, and the learner stops so that an orchestrator restarts it.
-            tokio::select! {
-                () = shutdown => {}
-                () = apply_gone.closed() => {
-                    tracing::error!("the apply thread stopped: health is NOT_SERVING and the learner exits");
-                    health.set_service_status("", ServingStatus::NotServing).await;
-                    health.set_service_status(LEARNER_SERVICE, ServingStatus::NotServing).await;
-                    // A moment in which pushes still reach the handlers and are told why they fail.
-                    tokio::time::sleep(APPLY_FAILURE_NOTICE).await;
-                }
+            let apply_died = tokio::select! {
+                () = shutdown => false,
+                () = apply_gone.closed() => true,
+            };
+            if apply_died {
+                tracing::error!("the apply thread stopped: health is NOT_SERVING and the learner exits");
             }
             health.set_service_status("", ServingStatus::NotServing).await;
             health.set_service_status(LEARNER_SERVICE, ServingStatus::NotServing).await;
+            if apply_died {
+                // A moment in which pushes still reach the handlers and are told why they fail.
+                tokio::time::sleep(APPLY_FAILURE_NOTICE).await;
+            }
             // Weight streams would keep the server from returning: end them first.
             let _ = stop_streams.send(true);
         };
