@@ -250,10 +250,28 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
             let scenario = ScenarioConfig::from_toml_str(&reply.scenario_toml).context("the learner's scenario")?;
             let mut training =
                 TrainingConfig::from_toml_str(&reply.training_toml).context("the learner's training settings")?;
-            if let Some(envs) = options.envs {
-                training.envs_per_actor = envs;
-            }
-            worker = Some(A3cWorker::new(scenario, training, options.seed));
+            let seed = match &reply.reproducible {
+                // A reproducible run: the slot's seed and the learner's environment count, whatever this process
+                // was told, so that which process took which slot makes no difference.
+                Some(slot) => {
+                    if options.envs.is_some() {
+                        tracing::warn!("--envs is ignored in a reproducible run: every slot simulates envs_per_actor");
+                    }
+                    tracing::info!(
+                        slot = slot.slot,
+                        slots = slot.slots,
+                        "reproducible run: pushes wait for their turn"
+                    );
+                    slot.seed
+                }
+                None => {
+                    if let Some(envs) = options.envs {
+                        training.envs_per_actor = envs;
+                    }
+                    options.seed
+                }
+            };
+            worker = Some(A3cWorker::new(scenario, training, seed));
         }
         if held.as_ref().is_some_and(|weights| weights.lineage != reply.lineage) {
             // Weights of an earlier learner start: the same version number may hold other parameters now.
@@ -270,7 +288,9 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
             Err(status) => bail!("the learner refused to send weights: {}", status.message()),
         };
         metrics::gauge!("vsn_actor_connected").set(1.0);
-        let mut connection = Connection { client, presence, weights };
+        // In a reproducible run each rollout starts from the weights of the answer to the push before it.
+        let pushes_in_flight = if reply.reproducible.is_some() { 0 } else { options.pushes_in_flight };
+        let mut connection = Connection { client, presence, weights, pushes_in_flight };
         let outcome =
             push_loop(&options, &mut worker, &mut connection, &stop, &mut summary, &mut pending, &mut identity).await;
         metrics::gauge!("vsn_actor_connected").set(0.0);
@@ -311,6 +331,9 @@ struct Connection {
     client: Client,
     presence: tokio::task::JoinHandle<()>,
     weights: Arc<VersionedWeights>,
+    /// Pushes that may travel unanswered while a rollout runs: [`ActorOptions::pushes_in_flight`], or 0 in a
+    /// reproducible run.
+    pushes_in_flight: usize,
 }
 
 /// How a connection's push loop ended.
@@ -543,7 +566,7 @@ async fn push_loop(
         in_flight.settle_answered(connection, summary).await?;
         in_flight.send(connection, &who, push);
         // At most `pushes_in_flight` stay unanswered while the next rollout runs (none: wait for this one).
-        while in_flight.tasks.len() > options.pushes_in_flight {
+        while in_flight.tasks.len() > connection.pushes_in_flight {
             in_flight.settle_oldest(connection, summary).await?;
         }
     };

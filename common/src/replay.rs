@@ -60,10 +60,28 @@ pub enum ReplayError {
     /// No detection at all.
     #[error("the tracker output holds no detection")]
     Empty,
+    /// Frames spanning more than a replay takes.
+    #[error("frames {first} to {last} span more than {MAX_REPLAY_FRAMES} frames")]
+    TooLong {
+        /// The first frame.
+        first: u32,
+        /// The last frame.
+        last: u32,
+    },
+    /// A largest gap beyond [`MAX_GAP`].
+    #[error("a gap of {0} frames is more than the {MAX_GAP} a track may have")]
+    Gap(u32),
     /// A frame size that is not positive.
     #[error("frame size {0}×{1} is not positive")]
     FrameSize(f64, f64),
 }
+
+/// Frames one replay may span: about 9 hours at 30 frames a second. A replay steps through every frame, so a file
+/// whose frame numbers span more would run for days.
+pub const MAX_REPLAY_FRAMES: u32 = 1_000_000;
+
+/// The largest gap (frames an id goes unseen) a track may bridge; a track holds a slot for every frame.
+pub const MAX_GAP: u32 = 1_000;
 
 /// Parses MOTChallenge lines `frame,id,x,y,w,h[,conf,…]`.
 pub fn parse_mot(text: &str) -> Result<Vec<Detection>, ReplayError> {
@@ -140,8 +158,14 @@ pub fn build_tracks(
             y1: (frame_height / 2.0 - y0) * scale,
         })
     };
+    if max_gap > MAX_GAP {
+        return Err(ReplayError::Gap(max_gap));
+    }
     let first = detections.iter().map(|d| d.frame).min().ok_or(ReplayError::Empty)?;
     let last = detections.iter().map(|d| d.frame).max().ok_or(ReplayError::Empty)?;
+    if last - first >= MAX_REPLAY_FRAMES {
+        return Err(ReplayError::TooLong { first, last });
+    }
     // Per id, its boxes by frame (sorted; a duplicate frame keeps the later line).
     let mut by_id: BTreeMap<i64, BTreeMap<u32, Option<Aabb>>> = BTreeMap::new();
     for d in detections {
@@ -291,6 +315,20 @@ mod tests {
             assert!(error.contains(expected), "{bad:?}: {error}");
         }
         assert_eq!(parse_mot("\n\n"), Err(ReplayError::Empty));
+    }
+
+    #[test]
+    fn a_replay_of_days_of_frames_or_an_unbounded_gap_is_refused_before_anything_is_allocated() {
+        // Two lines: frame numbers a file may well hold by mistake; stepping through them would take days, and
+        // a gap this long bridged would be gigabytes of empty slots.
+        let detections = parse_mot("1,1,10,10,20,20\n4000000000,1,10,10,20,20\n").unwrap();
+        let long = build_tracks(&detections, 640.0, 480.0, 10).unwrap_err();
+        assert_eq!(long, ReplayError::TooLong { first: 1, last: 4_000_000_000 });
+        assert!(long.to_string().contains("span more than 1000000 frames"), "{long}");
+        let near = parse_mot("1,1,10,10,20,20\n900,1,10,10,20,20\n").unwrap();
+        assert_eq!(build_tracks(&near, 640.0, 480.0, MAX_GAP + 1).unwrap_err(), ReplayError::Gap(MAX_GAP + 1));
+        let bridged = build_tracks(&near, 640.0, 480.0, MAX_GAP).unwrap();
+        assert_eq!((bridged.tracks.len(), bridged.tracks[0].boxes.len()), (1, 900), "a gap up to the limit is bridged");
     }
 
     #[test]

@@ -162,7 +162,23 @@ pub fn encode(checkpoint: &Checkpoint) -> Vec<u8> {
             (t.name.clone(), TensorView::new(Dtype::F32, t.shape.clone(), &t.bytes).expect("shape matches the bytes"))
         })
         .collect();
-    safetensors::serialize(views, Some(metadata)).expect("checkpoint tensors serialise")
+    canonical_header(safetensors::serialize(views, Some(metadata)).expect("checkpoint tensors serialise"))
+}
+
+/// safetensors writes the metadata from a `HashMap`, whose order differs from one map to the next; a checkpoint's
+/// bytes must depend on its content only (a reproducible run's checkpoints are compared byte for byte). So the
+/// JSON header is written again with its keys sorted (readers take the tensors in any order: each names its
+/// offsets), and padded with spaces to the length it had.
+fn canonical_header(mut bytes: Vec<u8>) -> Vec<u8> {
+    let length: [u8; 8] = bytes[..8].try_into().expect("safetensors starts with the header length");
+    let end = 8 + u64::from_le_bytes(length) as usize;
+    // serde_json's maps are sorted by key (its `preserve_order` feature is off).
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..end]).expect("safetensors writes a JSON header");
+    let mut sorted = serde_json::to_vec(&header).expect("a JSON value serialises");
+    assert!(sorted.len() <= end - 8, "the same JSON, reordered, has the same length");
+    sorted.resize(end - 8, b' ');
+    bytes[8..end].copy_from_slice(&sorted);
+    bytes
 }
 
 /// Reads a checkpoint from safetensors bytes, checking the format, the architecture, every shape and the CRC.
@@ -421,6 +437,17 @@ mod tests {
         resume(dir.path(), true, 0, OptimizerKind::Rmsprop).unwrap();
         assert_eq!(list(&dir.path().join("previous-2")).unwrap().len(), 3);
         assert_eq!(list(&dir.path().join("previous-1")).unwrap().len(), 3);
+    }
+
+    #[test]
+    fn the_same_checkpoint_encodes_to_the_same_bytes_and_decodes_back() {
+        // Seven metadata keys in a `HashMap`: without the sorted header, two encodings almost never agree.
+        let checkpoint = sample(12);
+        let first = encode(&checkpoint);
+        for _ in 0..8 {
+            assert!(encode(&checkpoint) == first, "an encoding differs from the first");
+        }
+        assert_eq!(decode(&first, Path::new("mem")).unwrap(), checkpoint);
     }
 
     #[test]

@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use vsn_proto::MAX_MESSAGE_BYTES;
 
+pub mod fuzz;
 pub mod netns;
 use vsn_proto::v1::learner_client::LearnerClient;
 

@@ -148,9 +148,16 @@ pub struct LearnerArgs {
     /// Gradients with a global norm above this, before clipping, are refused with OUT_OF_RANGE (0: no limit).
     #[arg(long, default_value_t = PushLimits::default().max_gradient_norm)]
     pub max_gradient_norm: f64,
-    /// Pushes per second from one peer address, whatever actor ids they name (0: no limit).
+    /// Pushes per second from one client, whatever actor ids it names (0: no limit). A client is its
+    /// certificate's subject under mutual TLS, else its address.
     #[arg(long, default_value_t = PushLimits::default().max_host_push_rate)]
     pub max_host_push_rate: f64,
+    /// Reproducible: apply pushes round-robin over a fixed set of actor slots, each computed from the weights that
+    /// order implies, so that the same seed, scenario, actor count and binary give bit-identical checkpoints.
+    /// Slower than applying pushes as they come; per-actor rate limits and --max-staleness do not apply. The slots
+    /// are `train`'s --actors, or `serve`'s.
+    #[arg(long)]
+    pub reproducible: bool,
     /// The Prometheus endpoint.
     #[command(flatten)]
     pub metrics: MetricsOption,
@@ -195,6 +202,7 @@ impl LearnerArgs {
             codec: self.codec.codec.into(),
             fresh: self.fresh,
             seed: self.seed,
+            reproducible: None,
         }
     }
 }

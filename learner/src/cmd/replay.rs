@@ -48,8 +48,8 @@ pub struct ReplayArgs {
     /// Frames per agent step.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub ticks_per_step: u32,
-    /// Frames an id may go unseen before it counts as a new object when it comes back.
-    #[arg(long, default_value_t = 10)]
+    /// Frames an id may go unseen before it counts as a new object when it comes back (at most 1,000).
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(..=i64::from(vsn_common::replay::MAX_GAP)))]
     pub max_gap: u32,
     /// Factor for the drawn view sizes and sensor speeds; by default the mean view side is twice the median
     /// tracked box side.

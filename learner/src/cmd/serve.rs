@@ -30,6 +30,9 @@ pub struct ServeArgs {
     /// PEM CA certificate: require client certificates it signed (mutual TLS).
     #[arg(long, requires = "tls_cert")]
     pub tls_client_ca: Option<PathBuf>,
+    /// Actor slots of a --reproducible run: exactly this many actors take part.
+    #[arg(long, requires = "reproducible", value_parser = clap::value_parser!(u32).range(1..))]
+    pub actors: Option<u32>,
     /// The learner.
     #[command(flatten)]
     pub learner: LearnerArgs,
@@ -40,6 +43,12 @@ pub fn run(args: &ServeArgs) -> Result<()> {
     let config = args.learner.run_config(&args.run_dir)?;
     let token = args.token_file.as_deref().map(vsn_proto::transport::read_token).transpose()?;
     let mut options = args.learner.serve_options(&args.run_dir, config, token);
+    if args.learner.reproducible {
+        let Some(slots) = args.actors else {
+            anyhow::bail!("--reproducible needs --actors N: the number of actor slots in the fixed order");
+        };
+        options.reproducible = Some(server::Reproducible { slots, updates: None });
+    }
     if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
         options.tls = Some(vsn_proto::transport::server_tls(cert, key, args.tls_client_ca.as_deref())?);
     }

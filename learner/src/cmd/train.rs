@@ -73,7 +73,13 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
     let config = args.learner.run_config(&args.run_dir)?;
     let actor_bin = actor_binary(args)?;
     let actors = args.actors.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() as u32));
-    let options = args.learner.serve_options(&args.run_dir, config.clone(), None);
+    let mut options = args.learner.serve_options(&args.run_dir, config.clone(), None);
+    if args.learner.reproducible {
+        if args.minutes.is_some() {
+            bail!("--reproducible trains for --updates, not --minutes: how far minutes get depends on the machine");
+        }
+        options.reproducible = Some(server::Reproducible { slots: actors, updates: args.updates });
+    }
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let trained = runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.context("cannot bind loopback")?;
@@ -142,7 +148,7 @@ impl Fleet<'_> {
             .append(true)
             .open(&log_path)
             .with_context(|| format!("cannot open {}", log_path.display()))?;
-        let seed = self.args.learner.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(index) + 1);
+        let seed = server::order::actor_seed(self.args.learner.seed, index);
         let mut command = Command::new(&self.binary);
         command
             .arg("--learner")

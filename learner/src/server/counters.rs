@@ -48,6 +48,8 @@ pub struct Counters {
     pub checkpoint_failures: AtomicU64,
     /// Pushes sent again after their first outcome, answered with it and not applied.
     pub duplicates: AtomicU64,
+    /// Pushes of a reproducible run computed from other weights than the order implies, not applied.
+    pub out_of_step: AtomicU64,
     /// The latest vital signs.
     pub vitals: Mutex<Vitals>,
 }
@@ -108,6 +110,9 @@ pub struct MetricsRecord {
     /// Duplicate pushes answered without applying them.
     #[serde(default)]
     pub duplicates: u64,
+    /// Pushes of a reproducible run out of step with its order, not applied.
+    #[serde(default)]
+    pub out_of_step: u64,
     /// Agent steps reported.
     pub agent_steps: u64,
     /// Episodes reported.
@@ -183,6 +188,7 @@ impl Counters {
             weight_bytes_sent: self.weight_bytes_sent.load(Ordering::Relaxed),
             checkpoint_failures: self.checkpoint_failures.load(Ordering::Relaxed),
             duplicates: self.duplicates.load(Ordering::Relaxed),
+            out_of_step: self.out_of_step.load(Ordering::Relaxed),
             agent_steps: self.agent_steps.load(Ordering::Relaxed),
             episodes: self.episodes.load(Ordering::Relaxed),
             captured,

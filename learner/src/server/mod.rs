@@ -9,6 +9,7 @@
 //! - [`rate`]: the per-actor push rate limit.
 //! - `apply`: the apply thread (duplicates, staleness, clip, optimizer, version, checkpoints).
 //! - [`dedup`]: the outcomes of recent pushes by identity, so that a push sent again is applied at most once.
+//! - [`order`]: the reproducible mode's slots and round-robin order of pushes.
 //! - `weights`: weight snapshots, encoded once per version, and their delivery to subscribers.
 //! - [`counters`]: the counters, the `metrics.jsonl` record and the Prometheus export, as typed values.
 //! - `auth`: the token check and the layer that counts refusals tonic makes itself.
@@ -21,6 +22,7 @@ mod apply;
 mod auth;
 pub mod counters;
 pub mod dedup;
+pub mod order;
 pub mod rate;
 mod service;
 pub mod validate;
@@ -89,6 +91,19 @@ pub struct ServeOptions {
     pub token: Option<String>,
     /// TLS (and, with a client CA, mutual TLS); plain HTTP/2 when `None`.
     pub tls: Option<tonic::transport::ServerTlsConfig>,
+    /// The reproducible mode: pushes applied in a fixed round-robin order over actor slots; in order of arrival
+    /// when `None`.
+    pub reproducible: Option<Reproducible>,
+}
+
+/// A reproducible run (see [`order`]): the same seed, scenario, slot count and binary give the same updates, so
+/// bit-identical checkpoints, run after run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Reproducible {
+    /// Actor slots: exactly this many actors take part, each pushing in its turn.
+    pub slots: u32,
+    /// Updates to apply in this start; pushes after them are answered "not applied". No end when `None`.
+    pub updates: Option<u64>,
 }
 
 /// Limits that bound how much one actor, buggy or poisoned, can move the model.
@@ -215,6 +230,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         checkpoint_every: options.checkpoint_every,
         keep_checkpoints: options.keep_checkpoints,
         lineage: lineage.clone(),
+        reproducible: options.reproducible,
     };
     let thread_counters = counters.clone();
     let apply_failed = Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -249,6 +265,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         lineage,
         rate: Default::default(),
         host_rate: Default::default(),
+        slots: options.reproducible.map(|run| order::SlotTable::new(run.slots, options.seed)),
         config_toml,
         counters: counters.clone(),
         apply: apply_tx.clone(),

@@ -15,6 +15,7 @@ use vsn_proto::v1::{
 use super::PushLimits;
 use super::apply::ApplyMessage;
 use super::counters::Counters;
+use super::order::SlotTable;
 use super::rate::{MAX_TRACKED_ACTORS, RateLimiter, RateRefusal};
 use super::validate::{Reason, Refusal, check_actor_id, validate};
 use super::weights::{self, WeightSnapshot, WeightStream};
@@ -36,8 +37,10 @@ pub(super) struct Service {
     /// This learner start's lineage (see `RegisterReply.lineage`).
     pub(super) lineage: bytes::Bytes,
     pub(super) rate: RateLimiter,
-    /// The same per peer address.
+    /// The same per client: the certificate's subject under mutual TLS, else the peer address.
     pub(super) host_rate: RateLimiter,
+    /// The reproducible mode's actor slots; `None` when pushes are applied in order of arrival.
+    pub(super) slots: Option<SlotTable>,
     pub(super) config_toml: ConfigToml,
     pub(super) counters: Arc<Counters>,
     pub(super) apply: mpsc::Sender<ApplyMessage>,
@@ -57,6 +60,17 @@ fn apply_stopped(failed: &std::sync::atomic::AtomicBool) -> Status {
              the learner is exiting",
         )
     }
+}
+
+/// Who sent `request`, as far as the client cannot choose it: the subject of its certificate under mutual TLS,
+/// else its address. (A shared token names no one: every actor of a run holds the same one.)
+fn client_identity<T>(request: &Request<T>) -> Option<String> {
+    let subject = request.peer_certs().and_then(|chain| {
+        let leaf = chain.first()?;
+        let (_, certificate) = x509_parser::parse_x509_certificate(leaf.as_ref()).ok()?;
+        Some(format!("certificate subject {:?}", certificate.subject().to_string()))
+    });
+    subject.or_else(|| request.remote_addr().map(|address| format!("host {}", address.ip())))
 }
 
 /// The codec a weights request asks for (unset: f32), or its refusal.
@@ -86,6 +100,26 @@ impl Service {
         check_actor_id(id).inspect_err(|_| self.counters.reject(Reason::ActorId))
     }
 
+    /// The per-actor rate limit for `actor`.
+    fn admit_actor(&self, actor: &str) -> Result<(), Status> {
+        match self.rate.admit(actor, self.limits.max_push_rate) {
+            Ok(()) => Ok(()),
+            Err(RateRefusal::OverRate) => {
+                self.counters.reject(Reason::Rate);
+                Err(Status::resource_exhausted(format!(
+                    "push rate of actor {actor:?} above the limit of {} pushes/s",
+                    self.limits.max_push_rate
+                )))
+            }
+            Err(RateRefusal::TooManyActors) => {
+                self.counters.reject(Reason::TooManyActors);
+                Err(Status::resource_exhausted(format!(
+                    "{MAX_TRACKED_ACTORS} other actors pushed within the last second; try again"
+                )))
+            }
+        }
+    }
+
     /// Counts a refusal and turns it into the actor's status.
     fn refuse(&self, refusal: &Refusal) -> Status {
         self.counters.reject(refusal.reason());
@@ -103,54 +137,60 @@ impl Learner for Service {
             tracing::warn!(actor = %request.actor_id, %mismatch, "registration refused");
             return Err(Status::invalid_argument(mismatch.to_string()));
         }
-        tracing::info!(actor = %request.actor_id, "actor registered");
+        let reproducible = match &self.slots {
+            Some(table) => Some(table.assign(&request.actor_id).map_err(|taken| {
+                tracing::warn!(actor = %request.actor_id, %taken, "registration refused");
+                Status::failed_precondition(taken.to_string())
+            })?),
+            None => None,
+        };
+        tracing::info!(actor = %request.actor_id, slot = reproducible.as_ref().map(|r| r.slot), "actor registered");
         Ok(Response::new(RegisterReply {
             version: self.weights.borrow().version,
             scenario_toml: self.config_toml.scenario.clone(),
             training_toml: self.config_toml.training.clone(),
             lineage: self.lineage.clone(),
+            reproducible,
         }))
     }
 
     async fn push_gradients(&self, request: Request<GradientPush>) -> Result<Response<PushReply>, Status> {
-        let host = request.remote_addr().map(|address| address.ip().to_string());
+        let client = client_identity(&request);
         let push = request.into_inner();
         let with_weights = push.reply_with_weights;
         self.checked_id(&push.actor_id)?;
-        if let Some(host) = host
-            && self.host_rate.admit(&host, self.limits.max_host_push_rate).is_err()
+        if let Some(client) = client
+            && self.host_rate.admit(&client, self.limits.max_host_push_rate).is_err()
         {
             self.counters.reject(Reason::HostRate);
             return Err(Status::resource_exhausted(format!(
-                "pushes from {host} above the limit of {} pushes/s for one host",
+                "pushes from {client} above the limit of {} pushes/s for one client",
                 self.limits.max_host_push_rate
             )));
         }
-        match self.rate.admit(&push.actor_id, self.limits.max_push_rate) {
-            Ok(()) => {}
-            Err(RateRefusal::OverRate) => {
-                self.counters.reject(Reason::Rate);
-                return Err(Status::resource_exhausted(format!(
-                    "push rate of actor {:?} above the limit of {} pushes/s",
-                    push.actor_id, self.limits.max_push_rate
-                )));
+        let slot = match &self.slots {
+            // The order itself holds each slot to its turn, and a rate refusal would put the actor out of step.
+            Some(table) => Some(table.slot_of(&push.actor_id).ok_or_else(|| {
+                Status::failed_precondition(format!(
+                    "actor {:?} has no slot in this reproducible run: register first",
+                    push.actor_id
+                ))
+            })?),
+            None => {
+                self.admit_actor(&push.actor_id)?;
+                None
             }
-            Err(RateRefusal::TooManyActors) => {
-                self.counters.reject(Reason::TooManyActors);
-                return Err(Status::resource_exhausted(format!(
-                    "{MAX_TRACKED_ACTORS} other actors pushed within the last second; try again"
-                )));
-            }
-        }
+        };
         let current = self.weights.borrow().version;
-        let accepted = validate(push, &self.fingerprint, &self.limits, &self.bounds, &self.lineage, current)
+        let mut accepted = validate(push, &self.fingerprint, &self.limits, &self.bounds, &self.lineage, current)
             .map_err(|refusal| self.refuse(&refusal))?;
+        accepted.slot = slot;
         let (reply, answer) = oneshot::channel();
         self.apply
             .send(ApplyMessage::Gradient(accepted, reply))
             .await
             .map_err(|_| apply_stopped(&self.apply_failed))?;
-        let outcome = answer.await.map_err(|_| apply_stopped(&self.apply_failed))?;
+        let outcome = answer.await.map_err(|_| apply_stopped(&self.apply_failed))??;
         let mut reply = outcome.reply;
         if with_weights {
             // The learner's codec: the fingerprint check made it the actor's too.

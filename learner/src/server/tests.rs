@@ -22,6 +22,7 @@ fn options(run_dir: &std::path::Path) -> ServeOptions {
         limits: PushLimits::default(),
         token: Some("secret".into()),
         tls: None,
+        reproducible: None,
     }
 }
 

@@ -169,6 +169,8 @@ pub struct Accepted {
     pub stats: RolloutStats,
     /// Its identity, when the actor sent one: what makes applying it at most once possible.
     pub id: Option<super::dedup::PushId>,
+    /// The sender's slot in a reproducible run (set by the service from its registration).
+    pub slot: Option<u32>,
 }
 
 /// Environments one push may report at most: the bound of `envs_per_actor` and of an actor's `--envs`.
@@ -260,7 +262,7 @@ pub fn validate(
         }
         _ => None,
     };
-    Ok(Accepted { actor_id: push.actor_id, gradient, norm, base_version: push.base_version, stats, id })
+    Ok(Accepted { actor_id: push.actor_id, gradient, norm, base_version: push.base_version, stats, id, slot: None })
 }
 
 #[cfg(test)]

@@ -562,7 +562,7 @@ fn a_gradient_from_weights_of_an_earlier_learner_start_is_refused_even_at_a_matc
 }
 
 #[test]
-fn rotating_actor_ids_from_one_host_get_no_more_than_the_hosts_limit() {
+fn rotating_actor_ids_from_one_host_get_no_more_than_the_clients_limit() {
     let dir = tempfile::tempdir().unwrap();
     // One push per 100 s from one address, a burst of one; no per-id limit.
     let learner = LearnerProcess::start(
@@ -580,6 +580,6 @@ fn rotating_actor_ids_from_one_host_get_no_more_than_the_hosts_limit() {
     });
     let over_rate = refusals.iter().filter(|s| s.code() == Code::ResourceExhausted).count();
     assert_eq!(over_rate, 19, "one push got past the host's limit, whatever its id: {refusals:?}");
-    assert!(refusals[1].message().contains("for one host"), "{:?}", refusals[1]);
+    assert!(refusals[1].message().contains("from host 127.0.0.1 above"), "{:?}", refusals[1]);
     assert_eq!(metric(&learner.scrape(), "vsn_learner_rejected_total{reason=\"host_rate\"}"), Some(19.0));
 }

@@ -196,3 +196,43 @@ fn weights_stream_in_bf16_on_request() {
         }
     });
 }
+
+#[test]
+fn a_reproducible_learner_gives_each_actor_id_a_slot_and_applies_nothing_before_every_slot_pushed() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(dir.path(), &["--reproducible", "--actors", "2", "--seed", "3"]);
+    let gradient = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
+    runtime().block_on(async {
+        let mut client = learner.client().await;
+        let register = |id: &str| RegisterRequest { actor_id: id.into(), fingerprint: Some(fingerprint(Codec::F32Le)) };
+        let a = client.register(register("a")).await.unwrap().into_inner().reproducible.expect("a slot");
+        let b = client.register(register("b")).await.unwrap().into_inner().reproducible.expect("a slot");
+        assert_eq!((a.slot, b.slot, a.slots), (0, 1, 2));
+        assert_ne!(a.seed, b.seed, "each slot has its own seed");
+        let again = client.register(register("a")).await.unwrap().into_inner().reproducible.unwrap();
+        assert_eq!(again, a, "an actor that registers again keeps its slot");
+        let taken = client.register(register("c")).await.unwrap_err();
+        assert_eq!(taken.code(), Code::FailedPrecondition, "{taken:?}");
+        assert!(taken.message().contains("2 actor slots and all are taken"), "{taken:?}");
+        let stranger = client.push_gradients(gradient_push("c", 0, gradient.clone())).await.unwrap_err();
+        assert!(stranger.message().contains("has no slot"), "{stranger:?}");
+
+        // Slot 1 pushes first: it waits for slot 0, whose push is applied first, then slot 1's.
+        let mut other = learner.client().await;
+        let second = gradient_push("b", 0, gradient.clone());
+        let waiting = tokio::spawn(async move { other.push_gradients(second).await });
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(!waiting.is_finished(), "slot 1's push waits for slot 0's");
+        let status = client.status(StatusRequest {}).await.unwrap().into_inner();
+        assert_eq!(status.updates_applied, 0, "nothing is applied before every slot pushed");
+        let first = client.push_gradients(gradient_push("a", 0, gradient.clone())).await.unwrap().into_inner();
+        assert!(first.applied && first.version == 1, "{first:?}");
+        let second = waiting.await.unwrap().unwrap().into_inner();
+        assert!(second.applied && second.version == 2, "slot 1's push, from version 0, applied second: {second:?}");
+        // Slot 0's next push must come from the weights after its own (version 1); from version 2 it is out of
+        // step: answered "not applied", in its turn.
+        let out_of_step = client.push_gradients(gradient_push("a", 2, gradient.clone())).await.unwrap().into_inner();
+        assert!(!out_of_step.applied && out_of_step.version == 2, "{out_of_step:?}");
+    });
+    assert!(learner.log_text().contains("no longer reproducible"), "{}", learner.log_text());
+}

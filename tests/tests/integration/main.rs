@@ -5,6 +5,7 @@
 mod eval_cli;
 mod explain_cli;
 mod faults;
+mod fuzz_corpus;
 mod learner_grpc;
 mod netns_cluster;
 mod plot_cli;

@@ -59,6 +59,41 @@ fn a_sweep_trains_ranks_and_keeps_the_best_checkpoint() {
     );
     assert!(eval.status.success(), "the kept checkpoint loads: {}", stderr(&eval));
 
+    // The same sweep dir again, with trials of fewer updates (exactly 3: a reproducible run stops at its count),
+    // so the new checkpoints have lower versions than the old ones: the old ones are moved aside, not pruned in
+    // favour of, and the kept best is one of the new run's.
+    let old_best = std::fs::read(&best).unwrap();
+    let again = run(
+        "learner",
+        &[
+            "sweep",
+            "--trials",
+            "2",
+            "--updates",
+            "3",
+            "--reproducible",
+            "--actors",
+            "1",
+            "--eval-episodes",
+            "2",
+            "--config",
+            &config,
+            "--sweep-dir",
+            sweep_dir.to_str().unwrap(),
+        ],
+    );
+    assert!(again.status.success(), "{}", stderr(&again));
+    for trial in ["trial-0", "trial-1"] {
+        let checkpoints = sweep_dir.join(trial).join("checkpoints");
+        let new = vsn_learner::checkpoint::list(&checkpoints).unwrap();
+        assert_eq!(new.iter().map(|(v, _)| *v).collect::<Vec<_>>(), [3], "{trial}: only the new run's");
+        let old = vsn_learner::checkpoint::list(&checkpoints.join("previous-1")).unwrap();
+        assert!(!old.is_empty() && old.iter().all(|(v, _)| *v >= 10), "{trial}: the first sweep's, set aside: {old:?}");
+    }
+    let kept = vsn_learner::checkpoint::load(&best).unwrap();
+    assert_eq!(kept.version, 3, "best.safetensors is the second sweep's");
+    assert_ne!(std::fs::read(&best).unwrap(), old_best);
+
     let refused = run("learner", &["sweep", "--updates", "1", "--lr-range", "1e-2..1e-4"]);
     assert!(!refused.status.success());
     assert!(stderr(&refused).contains("0 < LOW <= HIGH"), "{}", stderr(&refused));

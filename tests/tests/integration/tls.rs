@@ -3,8 +3,13 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
-use vsn_tests::{LearnerProcess, run, small_run_config, start_actor, stderr, stdout, wait_with_timeout};
+use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, DistinguishedName, DnType, IsCa, KeyPair};
+use tonic::Code;
+use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity};
+use vsn_proto::v1::learner_client::LearnerClient;
+use vsn_tests::{
+    LearnerProcess, gradient_push, run, runtime, small_run_config, start_actor, stderr, stdout, wait_with_timeout,
+};
 
 /// PEM files of a test CA, a learner certificate for 127.0.0.1 and localhost, and a client certificate.
 struct Pki {
@@ -19,6 +24,15 @@ fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     let path = dir.join(name);
     std::fs::write(&path, text).unwrap();
     path
+}
+
+/// A client certificate signed by `ca` whose subject is `CN=<name>`.
+fn client_certificate(ca: &CertifiedIssuer<'_, KeyPair>, name: &str) -> (String, String) {
+    let key = KeyPair::generate().unwrap();
+    let mut params = CertificateParams::new(vec![name.to_owned()]).unwrap();
+    params.distinguished_name = DistinguishedName::new();
+    params.distinguished_name.push(DnType::CommonName, name);
+    (params.signed_by(&key, ca).unwrap().pem(), key.serialize_pem())
 }
 
 fn make_pki(dir: &Path) -> Pki {
@@ -117,4 +131,61 @@ fn a_certificate_without_its_key_is_refused_with_the_reason() {
     );
     assert!(!output.status.success());
     assert!(stderr(&output).contains("cannot read") && stderr(&output).contains("missing.pem"), "{}", stderr(&output));
+}
+
+#[test]
+fn under_mutual_tls_the_push_limit_is_per_certificate_subject_whatever_ids_a_client_rotates() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    let ca = CertifiedIssuer::self_signed(ca_params, KeyPair::generate().unwrap()).unwrap();
+    let server_key = KeyPair::generate().unwrap();
+    let server = CertificateParams::new(vec!["localhost".to_owned()]).unwrap().signed_by(&server_key, &ca).unwrap();
+    let ca_path = write(dir.path(), "ca.pem", &ca.pem());
+    let cert = write(dir.path(), "server.pem", &server.pem());
+    let key = write(dir.path(), "server.key", &server_key.serialize_pem());
+    // One push per 100 s per client, a burst of one; no per-id limit.
+    let learner = LearnerProcess::start(
+        &dir.path().join("run"),
+        &[
+            "--tls-cert",
+            s(&cert),
+            "--tls-key",
+            s(&key),
+            "--tls-client-ca",
+            s(&ca_path),
+            "--max-push-rate",
+            "0",
+            "--max-host-push-rate",
+            "0.01",
+        ],
+    );
+    let port = learner.address.rsplit(':').next().unwrap().to_owned();
+    let pushes_from = |name: &str| {
+        let (cert, key) = client_certificate(&ca, name);
+        let tls = ClientTlsConfig::new()
+            .ca_certificate(Certificate::from_pem(ca.pem()))
+            .identity(Identity::from_pem(cert, key))
+            .domain_name("localhost");
+        let uri = format!("https://localhost:{port}");
+        runtime().block_on(async {
+            let channel = Endpoint::from_shared(uri).unwrap().tls_config(tls).unwrap().connect().await.unwrap();
+            let mut client = LearnerClient::new(channel);
+            let mut refusals = Vec::new();
+            for n in 0..4 {
+                // An empty gradient: refused for its length once past the rate limit.
+                let push = gradient_push(&format!("{name}-{n}"), 0, Vec::new());
+                refusals.push(client.push_gradients(push).await.unwrap_err());
+            }
+            refusals
+        })
+    };
+    // Both clients come from 127.0.0.1: keyed on the address, the second would get nothing through.
+    for name in ["actor-a", "actor-b"] {
+        let refusals = pushes_from(name);
+        let over: Vec<&tonic::Status> = refusals.iter().filter(|s| s.code() == Code::ResourceExhausted).collect();
+        assert_eq!(over.len(), 3, "{name}: one push past its own limit, whatever its ids: {refusals:?}");
+        let named = format!("certificate subject \"CN={name}\"");
+        assert!(over[0].message().contains(&named), "{name}: {:?}", over[0]);
+    }
 }
