@@ -23,7 +23,7 @@ use crate::config::ScenarioConfig;
 use crate::config::{Credit, TrainingConfig};
 use crate::kernel::{self, BackwardScratch, RelationActivations, RelationWeights};
 use crate::model::{RELATION_FEATURES, RELATION_PARAMETER_COUNT, RelationalNet};
-use crate::observe::{ObservationHistory, RelationBatch};
+use crate::observe::{EntityVector, ObservationHistory, RelationBatch};
 use crate::policy::Policy;
 use crate::sim::{Action, Episode};
 
@@ -477,6 +477,32 @@ impl NetworkPolicy {
     }
 }
 
+impl NetworkPolicy {
+    /// The action for sensor `controlled` from entity vectors as an observation holds them (the sensors' first,
+    /// `sensor_count` of them, then the visible objects'), with the action probabilities; drawn from this
+    /// policy's generator unless deterministic.
+    pub fn act_on_entities(
+        &mut self,
+        entities: &[EntityVector],
+        sensor_count: usize,
+        controlled: usize,
+    ) -> (Action, [f32; Action::COUNT]) {
+        assert!(controlled < sensor_count, "controlled sensor {controlled} of {sensor_count}");
+        self.batch.clear();
+        self.batch.push_entities(entities, sensor_count, [controlled]);
+        let probabilities =
+            action_probabilities(&self.model, &self.weights, &self.batch, &mut self.scratch, &self.device).0;
+        let p: [f32; Action::COUNT] = probabilities[..Action::COUNT].try_into().expect("5 probabilities");
+        let action = Action::from_index(choose(&p, self.deterministic, &mut self.rng)).expect("5 actions");
+        (action, p)
+    }
+
+    /// Seeds the generator of stochastic actions.
+    pub fn reseed(&mut self, seed: u64) {
+        self.rng = Pcg64Mcg::seed_from_u64(seed);
+    }
+}
+
 impl Policy for NetworkPolicy {
     fn begin_episode(&mut self, episode: &Episode, seed: u64) {
         self.rng = Pcg64Mcg::seed_from_u64(seed);
@@ -528,6 +554,30 @@ mod tests {
         assert_eq!(result.stats.agent_steps, 18);
         assert!(result.stats.entropy > 1.0 && result.stats.entropy <= (5f64).ln() + 1e-6, "{:?}", result.stats);
         assert!(result.stats.live_g_fraction > 0.0);
+    }
+
+    #[test]
+    fn acting_on_an_observations_entities_is_acting_on_the_episode() {
+        let weights = crate::model::RelationalNet::new(&Device::flex()).to_flat();
+        let mut on_episode = NetworkPolicy::new(&weights, true).unwrap();
+        let mut on_entities = NetworkPolicy::new(&weights, true).unwrap();
+        let mut episode = Episode::new(&small_scenario(), 4);
+        let mut history = ObservationHistory::new(&episode);
+        on_episode.begin_episode(&episode, 0);
+        let mut actions = vec![Action::Stay; episode.sensors().len()];
+        for _ in 0..4 {
+            on_episode.act(&episode, &mut actions);
+            let sensors = episode.sensors().len();
+            let entities: Vec<EntityVector> = (0..sensors)
+                .map(|i| *history.sensor(i))
+                .chain(episode.visible_objects().map(|o| *history.object(o.id)))
+                .collect();
+            for (s, action) in actions.iter().enumerate() {
+                assert_eq!(on_entities.act_on_entities(&entities, sensors, s).0, *action, "sensor {s}");
+            }
+            episode.step(&actions);
+            history.record(&episode);
+        }
     }
 
     #[test]

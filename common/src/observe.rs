@@ -145,6 +145,24 @@ impl RelationBatch {
         self.entities.clear();
         self.entities.extend((0..sensor_count).map(|i| *history.sensor(i)));
         self.entities.extend(episode.visible_objects().map(|o| *history.object(o.id)));
+        self.push_segments(sensor_count, controlled)
+    }
+
+    /// [`RelationBatch::push_environment`] from the entity vectors themselves (the first `sensor_count` of them
+    /// the sensors'), as an observation holds them.
+    pub fn push_entities(
+        &mut self,
+        entities: &[EntityVector],
+        sensor_count: usize,
+        controlled: impl IntoIterator<Item = usize>,
+    ) -> usize {
+        assert!(sensor_count <= entities.len(), "{sensor_count} sensors among {} entities", entities.len());
+        self.entities.clear();
+        self.entities.extend_from_slice(entities);
+        self.push_segments(sensor_count, controlled)
+    }
+
+    fn push_segments(&mut self, sensor_count: usize, controlled: impl IntoIterator<Item = usize>) -> usize {
         let first = self.segment_starts.len();
         for sensor in controlled {
             assert!(sensor < sensor_count, "controlled sensor {sensor} of {sensor_count}");
