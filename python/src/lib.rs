@@ -73,6 +73,9 @@ impl Padding {
     }
 }
 
+/// Padded rows and their mask (1 for a real row).
+type Masked<'py> = (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<i8>>);
+
 /// One episode of a scenario and its observation history.
 struct SceneState {
     config: ScenarioConfig,
@@ -160,7 +163,7 @@ impl Scene {
 
     /// The padded entity vectors `[max_entities × 20]` (sensors first, then visible objects, each its last 4
     /// frames) and their mask `[max_entities]` (1 for a real entity).
-    fn observation<'py>(&self, py: Python<'py>) -> (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<i8>>) {
+    fn observation<'py>(&self, py: Python<'py>) -> Masked<'py> {
         let padding = self.state.padding;
         let mut entities = vec![0.0; padding.entities * ENTITY_DIM];
         let mut mask = vec![0; padding.entities];
@@ -171,11 +174,7 @@ impl Scene {
 
     /// The relation rows of sensor `sensor` exactly as the network takes them, padded: `[max_relations × 60]`
     /// and the mask `[max_relations]`.
-    fn relations<'py>(
-        &mut self,
-        py: Python<'py>,
-        sensor: usize,
-    ) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<i8>>)> {
+    fn relations<'py>(&mut self, py: Python<'py>, sensor: usize) -> PyResult<Masked<'py>> {
         let sensors = self.state.episode.sensors().len();
         if sensor >= sensors {
             return Err(PyValueError::new_err(format!("sensor {sensor} of an episode of {sensors}")));
