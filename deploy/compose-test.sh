@@ -75,7 +75,11 @@ log "restarting the learner container at version $version"
 cluster restart learner >/dev/null 2>&1
 # (The logs go through a variable: `grep -q` closing a pipe early would fail the pipeline under pipefail.)
 learner_log() { cluster logs --no-color learner 2>&1; }
-grep -q "final checkpoint written" <<<"$(learner_log)" || fail "no final checkpoint at the learner's stop"
+# (A stop at a version the interval has just checkpointed says so instead of writing it again.)
+if ! grep -q "final checkpoint written" <<<"$(learner_log)"; then
+    learner_log | tail -n 30 >&2
+    fail "no final checkpoint at the learner's stop"
+fi
 resumed="$(wait_metric vsn_learner_updates_applied_total 10 180)"
 grep -q "resumed from checkpoint" <<<"$(learner_log)" || fail "the restarted learner did not resume"
 now="$(metric vsn_learner_weight_version)"

@@ -406,31 +406,59 @@ type VectorStep<'py> = (
     Bound<'py, PyArray2<u32>>,
 );
 
-impl VectorScenes {
-    /// The arrays of every scene now (entities, mask, sensor mask) with a step's results.
-    fn arrays<'py>(&self, py: Python<'py>, results: &[StepResult], rewards: Vec<f32>) -> VectorStep<'py> {
-        let n = self.scenes.len();
-        let padding = self.scenes[0].padding;
-        let mut entities = vec![0.0; n * padding.entities * ENTITY_DIM];
-        let mut mask = vec![0i8; n * padding.entities];
-        let mut sensors = vec![0i8; n * padding.sensors];
-        entities
+/// One vector step's buffers, filled scene by scene in one parallel pass.
+struct StepBuffers {
+    entities: Vec<f32>,
+    mask: Vec<i8>,
+    sensors: Vec<i8>,
+    rewards: Vec<f32>,
+    results: Vec<StepResult>,
+}
+
+impl StepBuffers {
+    fn new(n: usize, padding: Padding) -> Self {
+        Self {
+            entities: vec![0.0; n * padding.entities * ENTITY_DIM],
+            mask: vec![0; n * padding.entities],
+            sensors: vec![0; n * padding.sensors],
+            rewards: vec![0.0; n * padding.sensors],
+            results: vec![StepResult::default(); n],
+        }
+    }
+
+    /// Steps every scene with its actions (when given) and writes what it observes now, in one parallel pass.
+    fn fill(&mut self, scenes: &mut [SceneState], actions: Option<&[Action]>, seed: u64) {
+        let n = scenes.len();
+        let padding = scenes[0].padding;
+        self.entities
             .par_chunks_mut(padding.entities * ENTITY_DIM)
-            .zip(mask.par_chunks_mut(padding.entities))
-            .zip(sensors.par_chunks_mut(padding.sensors))
-            .zip(&self.scenes)
-            .for_each(|(((entities, mask), sensors), scene)| {
+            .zip(self.mask.par_chunks_mut(padding.entities))
+            .zip(self.sensors.par_chunks_mut(padding.sensors))
+            .zip(self.rewards.par_chunks_mut(padding.sensors))
+            .zip(self.results.par_iter_mut())
+            .zip(scenes.par_iter_mut())
+            .enumerate()
+            .for_each(|(i, (((((entities, mask), sensors), rewards), result), scene))| {
+                if let Some(actions) = actions {
+                    let next_seed = seed + i as u64 + n as u64 * scene.episodes;
+                    let own = &actions[i * padding.sensors..(i + 1) * padding.sensors];
+                    *result = step_scene(scene, own, rewards, next_seed);
+                }
                 scene.write_observation(entities, mask);
                 sensors[..scene.episode.sensors().len()].fill(1);
             });
-        let team: Vec<f32> = results.iter().map(|r| r.team as f32).collect();
-        let done: Vec<bool> = results.iter().map(|r| r.done).collect();
-        let counts: Vec<u32> = results.iter().flat_map(|r| [r.captured, r.appeared]).collect();
+    }
+
+    /// The numpy arrays, taking the buffers without copying them.
+    fn arrays(self, py: Python<'_>, n: usize, padding: Padding) -> VectorStep<'_> {
+        let team: Vec<f32> = self.results.iter().map(|r| r.team as f32).collect();
+        let done: Vec<bool> = self.results.iter().map(|r| r.done).collect();
+        let counts: Vec<u32> = self.results.iter().flat_map(|r| [r.captured, r.appeared]).collect();
         (
-            Array3::from_shape_vec((n, padding.entities, ENTITY_DIM), entities).expect("shape").into_pyarray(py),
-            Array2::from_shape_vec((n, padding.entities), mask).expect("shape").into_pyarray(py),
-            Array2::from_shape_vec((n, padding.sensors), sensors).expect("shape").into_pyarray(py),
-            Array2::from_shape_vec((n, padding.sensors), rewards).expect("shape").into_pyarray(py),
+            Array3::from_shape_vec((n, padding.entities, ENTITY_DIM), self.entities).expect("shape").into_pyarray(py),
+            Array2::from_shape_vec((n, padding.entities), self.mask).expect("shape").into_pyarray(py),
+            Array2::from_shape_vec((n, padding.sensors), self.sensors).expect("shape").into_pyarray(py),
+            Array2::from_shape_vec((n, padding.sensors), self.rewards).expect("shape").into_pyarray(py),
             Array1::from_vec(team).into_pyarray(py),
             Array1::from_vec(done).into_pyarray(py),
             Array2::from_shape_vec((n, 2), counts).expect("shape").into_pyarray(py),
@@ -485,10 +513,15 @@ impl VectorScenes {
     }
 
     /// The observation arrays now, as `step` returns them with no rewards.
-    fn observe<'py>(&self, py: Python<'py>) -> VectorStep<'py> {
-        let n = self.scenes.len();
-        let results = vec![StepResult::default(); n];
-        self.arrays(py, &results, vec![0.0; n * self.scenes[0].padding.sensors])
+    fn observe<'py>(&mut self, py: Python<'py>) -> VectorStep<'py> {
+        let (n, padding, seed) = (self.scenes.len(), self.scenes[0].padding, self.seed);
+        let scenes = &mut self.scenes;
+        let buffers = py.detach(move || {
+            let mut buffers = StepBuffers::new(n, padding);
+            buffers.fill(scenes, None, seed);
+            buffers
+        });
+        buffers.arrays(py, n, padding)
     }
 
     /// One agent step of every scene with `actions` `[n × max_sensors]` (slots beyond a scene's sensors are
@@ -518,21 +551,12 @@ impl VectorScenes {
         }
         let seed = self.seed;
         let scenes = &mut self.scenes;
-        let (results, rewards) = py.detach(move || {
-            let mut rewards = vec![0.0f32; n * padding.sensors];
-            let results: Vec<StepResult> = scenes
-                .par_iter_mut()
-                .zip(rewards.par_chunks_mut(padding.sensors))
-                .zip(parsed.par_chunks(padding.sensors))
-                .enumerate()
-                .map(|(i, ((scene, rewards), actions))| {
-                    let next_seed = seed + i as u64 + n as u64 * scene.episodes;
-                    step_scene(scene, actions, rewards, next_seed)
-                })
-                .collect();
-            (results, rewards)
+        let buffers = py.detach(move || {
+            let mut buffers = StepBuffers::new(n, padding);
+            buffers.fill(scenes, Some(&parsed), seed);
+            buffers
         });
-        Ok(self.arrays(py, &results, rewards))
+        Ok(buffers.arrays(py, n, padding))
     }
 }
 

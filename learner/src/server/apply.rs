@@ -266,6 +266,10 @@ impl Applier {
         if self.state.version != self.last_saved || checkpoint::list(dir)?.is_empty() {
             let path = checkpoint::save(dir, &self.state, self.settings.keep_checkpoints)?;
             tracing::info!(path = %path.display(), version = self.state.version, "final checkpoint written");
+        } else {
+            // The interval's checkpoint was of this very version: said too, so that a stop always says where the
+            // final state is.
+            tracing::info!(version = self.state.version, "final checkpoint written already, at the last interval");
         }
         Ok(self.state)
     }
