@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# The whole test suite, as the README gives it: the Rust tests (unit, integration, the fuzz corpus), then the
+# Python package's tests. For the latter it makes what a fresh machine lacks: a virtual environment under
+# target/py-venv with maturin, PettingZoo, Gymnasium, numpy and pytest from PyPI, and the wheel built from python/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo test --release --workspace
+
+if ! command -v python3 >/dev/null 2>&1; then
+    echo "error: python3 is missing, so the Python package's tests cannot run" >&2
+    exit 1
+fi
+venv=target/py-venv
+if [ ! -x "$venv/bin/pytest" ] || [ ! -x "$venv/bin/maturin" ]; then
+    python3 -m venv "$venv"
+    "$venv/bin/pip" install --quiet "maturin>=1.9,<2" pettingzoo gymnasium numpy pytest
+fi
+rm -rf target/wheels
+"$venv/bin/maturin" build --release --manifest-path python/Cargo.toml --out target/wheels --interpreter "$venv/bin/python"
+"$venv/bin/pip" install --quiet --force-reinstall --no-deps target/wheels/vsn_rl-*.whl
+(cd python && "../$venv/bin/python" -m pytest -q tests)
