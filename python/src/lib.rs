@@ -38,14 +38,19 @@ fn scenario(config: Option<&str>) -> PyResult<ScenarioConfig> {
     }
 }
 
+/// The action of index `value`, or the error naming it and where it was (`of sensor 2`, `at (0, 1)`).
+fn parse_action(value: i64, at: impl std::fmt::Display) -> PyResult<Action> {
+    usize::try_from(value)
+        .ok()
+        .and_then(Action::from_index)
+        .ok_or_else(|| PyValueError::new_err(format!("action {value} {at} is not one of 0..{}", Action::COUNT)))
+}
+
 /// The actions of `values`, one per sensor of `episode`, or the error naming the bad one.
 fn actions_of(values: impl IntoIterator<Item = i64>, episode: &Episode, out: &mut Vec<Action>) -> PyResult<()> {
     out.clear();
     for (sensor, value) in values.into_iter().enumerate() {
-        let action = usize::try_from(value).ok().and_then(Action::from_index).ok_or_else(|| {
-            PyValueError::new_err(format!("action {value} of sensor {sensor} is not one of 0..{}", Action::COUNT))
-        })?;
-        out.push(action);
+        out.push(parse_action(value, format_args!("of sensor {sensor}"))?);
     }
     if out.len() != episode.sensors().len() {
         return Err(PyValueError::new_err(format!(
@@ -541,13 +546,8 @@ impl VectorScenes {
         }
         let mut parsed = Vec::with_capacity(n * padding.sensors);
         for (index, &value) in view.iter().enumerate() {
-            let action = usize::try_from(value).ok().and_then(Action::from_index).ok_or_else(|| {
-                PyValueError::new_err(format!(
-                    "action {value} at {:?} is not one of 0..5",
-                    (index / padding.sensors, index % padding.sensors)
-                ))
-            })?;
-            parsed.push(action);
+            let at = (index / padding.sensors, index % padding.sensors);
+            parsed.push(parse_action(value, format_args!("at {at:?}"))?);
         }
         let seed = self.seed;
         let scenes = &mut self.scenes;
@@ -565,31 +565,21 @@ impl VectorScenes {
 #[pyfunction]
 #[pyo3(signature = (n, steps, config=None, seed=1))]
 fn rust_step_rate(py: Python<'_>, n: usize, steps: u64, config: Option<&str>, seed: u64) -> PyResult<(u64, f64)> {
+    if !(1..=4096).contains(&n) {
+        return Err(PyValueError::new_err(format!("{n} scenes: give 1 to 4096")));
+    }
     let config = scenario(config)?;
     Ok(py.detach(move || {
         use rand::{RngExt, SeedableRng};
         let mut scenes: Vec<SceneState> = (0..n as u64).map(|i| SceneState::new(config.clone(), seed + i)).collect();
         let padding = scenes[0].padding;
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
-        let mut entities = vec![0.0; n * padding.entities * ENTITY_DIM];
-        let mut mask = vec![0i8; n * padding.entities];
-        let mut rewards = vec![0.0f32; n * padding.sensors];
+        let mut buffers = StepBuffers::new(n, padding);
         let started = std::time::Instant::now();
         for _ in 0..steps {
             let actions: Vec<Action> =
                 (0..n * padding.sensors).map(|_| Action::ALL[rng.random_range(0..Action::COUNT)]).collect();
-            scenes
-                .par_iter_mut()
-                .zip(rewards.par_chunks_mut(padding.sensors))
-                .zip(actions.par_chunks(padding.sensors))
-                .zip(entities.par_chunks_mut(padding.entities * ENTITY_DIM))
-                .zip(mask.par_chunks_mut(padding.entities))
-                .enumerate()
-                .for_each(|(i, ((((scene, rewards), actions), entities), mask))| {
-                    let next_seed = seed + i as u64 + n as u64 * scene.episodes;
-                    step_scene(scene, actions, rewards, next_seed);
-                    scene.write_observation(entities, mask);
-                });
+            buffers.fill(&mut scenes, Some(&actions), seed);
         }
         (steps * n as u64, started.elapsed().as_secs_f64())
     }))

@@ -13,6 +13,14 @@ from vsn_rl import _native
 BASELINES = ("random", "random-no-stay", "lawn-mower", "greedy")
 
 
+def _per_agent(env, actions: list):
+    """Actions of every sensor as the env takes them: a dict by agent, or sensor 0's alone for a single-sensor env."""
+    agents = getattr(env, "agents", None)
+    if agents is None:
+        return actions[0]
+    return dict(zip(agents, actions))
+
+
 def _scene_of(env) -> "_native.Scene":
     scene = getattr(env, "scene", None) or getattr(getattr(env, "unwrapped", None), "scene", None)
     if scene is None:
@@ -36,11 +44,7 @@ class Baseline:
         return self._controller.act(scene)
 
     def __call__(self, env):
-        actions = self.act(_scene_of(env))
-        agents = getattr(env, "agents", None)
-        if agents is None:
-            return actions[0]
-        return dict(zip(agents, actions))
+        return _per_agent(env, self.act(_scene_of(env)))
 
     def __repr__(self):
         return f"Baseline({self.name!r})"
@@ -76,30 +80,23 @@ class Policy:
         """``rl-deterministic`` or ``rl-stochastic``, as ``learner eval`` names it."""
         return "rl-deterministic" if self.deterministic else "rl-stochastic"
 
-    def act(self, observation: dict) -> int:
-        """The action of the observing sensor."""
-        action, _ = self._actor.act(
+    def _act(self, observation: dict):
+        return self._actor.act(
             np.ascontiguousarray(observation["entities"], dtype=np.float32),
             np.ascontiguousarray(observation["mask"], dtype=np.int8),
             int(observation["sensor"]),
         )
-        return action
+
+    def act(self, observation: dict) -> int:
+        """The action of the observing sensor."""
+        return self._act(observation)[0]
 
     def probabilities(self, observation: dict) -> np.ndarray:
         """The five action probabilities of the observing sensor."""
-        _, p = self._actor.act(
-            np.ascontiguousarray(observation["entities"], dtype=np.float32),
-            np.ascontiguousarray(observation["mask"], dtype=np.int8),
-            int(observation["sensor"]),
-        )
-        return np.asarray(p, dtype=np.float32)
+        return np.asarray(self._act(observation)[1], dtype=np.float32)
 
     def __call__(self, env):
-        actions = self._controller.act(_scene_of(env))
-        agents = getattr(env, "agents", None)
-        if agents is None:
-            return actions[0]
-        return dict(zip(agents, actions))
+        return _per_agent(env, self._controller.act(_scene_of(env)))
 
     def __repr__(self):
         return f"Policy({self.name})"
