@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The whole test suite, as the README gives it: the Rust tests (unit, integration, the fuzz corpus), then the
-# Python package's tests. For the latter it makes what a fresh machine lacks: a virtual environment under
-# target/py-venv with maturin, PettingZoo, Gymnasium, numpy and pytest from PyPI, and the wheel built from python/.
+# Python package's tests and the TensorBoard reader test. For those it makes what a fresh machine lacks: a virtual
+# environment under target/py-venv with maturin, PettingZoo, Gymnasium, numpy, pytest and TensorBoard (no
+# TensorFlow) from PyPI, and the wheel built from python/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo test --release --workspace
@@ -11,9 +12,9 @@ if ! command -v python3 >/dev/null 2>&1; then
     exit 1
 fi
 venv=target/py-venv
-if [ ! -x "$venv/bin/pytest" ] || [ ! -x "$venv/bin/maturin" ]; then
+if [ ! -x "$venv/bin/maturin" ] || ! "$venv/bin/python" -c 'import pettingzoo, gymnasium, numpy, pytest, tensorboard' 2>/dev/null; then
     python3 -m venv "$venv"
-    "$venv/bin/pip" install --quiet "maturin>=1.9,<2" pettingzoo gymnasium numpy pytest
+    "$venv/bin/pip" install --quiet "maturin>=1.9,<2" pettingzoo gymnasium numpy pytest tensorboard
 fi
 rm -rf target/wheels
 "$venv/bin/maturin" build --release --manifest-path python/Cargo.toml --out target/wheels --interpreter "$venv/bin/python"

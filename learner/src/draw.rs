@@ -11,7 +11,12 @@ use embedded_graphics::pixelcolor::Rgb888;
 use embedded_graphics::prelude::*;
 use embedded_graphics::primitives::{Line, PrimitiveStyle, PrimitiveStyleBuilder, Rectangle};
 use embedded_graphics::text::{Baseline, Text};
-use vsn_common::sim::{Aabb, Episode};
+use vsn_common::ScenarioConfig;
+use vsn_common::eval::policy_seed;
+use vsn_common::policy::Policy;
+use vsn_common::sim::{Aabb, Action, Episode};
+
+use crate::tensorboard::Png;
 
 /// Every colour a picture uses; GIF frames index into it.
 pub const PALETTE: [Rgb888; 8] = [
@@ -165,13 +170,88 @@ impl Canvas {
     pub fn save_png(&self, path: &Path) -> Result<()> {
         let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
         let (width, height) = self.dimensions();
-        let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
-        encoder.set_color(png::ColorType::Rgb);
-        encoder.set_depth(png::BitDepth::Eight);
-        let mut writer = encoder.write_header()?;
-        writer.write_image_data(&self.rgb())?;
-        Ok(())
+        encode_png(std::io::BufWriter::new(file), width, height, &self.rgb())
     }
+}
+
+/// Encodes RGB bytes, `width` × `height`, as a PNG into `out`.
+fn encode_png(out: impl std::io::Write, width: u32, height: u32, rgb: &[u8]) -> Result<()> {
+    let mut encoder = png::Encoder::new(out, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(rgb)?;
+    writer.finish()?;
+    Ok(())
+}
+
+/// Tiles in a row of an [`episode_strip`].
+const STRIP_COLUMNS: usize = 4;
+
+/// One episode of `seed` under `policy`, drawn as `learner render` draws its frames, as a PNG of `tiles` frames
+/// spread evenly over the whole episode (the first and the last among them), each with a scene `side` pixels
+/// square, in rows of 4. The episode's length is unknown until it ends, so frames are kept at a spacing that
+/// doubles whenever twice `tiles` of them are held.
+pub fn episode_strip(
+    config: &ScenarioConfig,
+    policy: &mut dyn Policy,
+    name: &str,
+    seed: u64,
+    tiles: usize,
+    side: u32,
+) -> Result<Png> {
+    let tiles = tiles.max(2);
+    let mut episode = Episode::new(config, seed);
+    policy.begin_episode(&episode, policy_seed(seed));
+    let mut actions = vec![Action::Stay; episode.sensors().len()];
+    let draw = |episode: &Episode| {
+        let mut canvas = Canvas::new(side);
+        canvas.draw_scene(episode);
+        canvas.caption(&format!("{name} step {} {}/{}", episode.agent_step(), episode.captured(), episode.appeared()));
+        canvas
+    };
+    let (mut kept, mut spacing) = (Vec::new(), 1u32);
+    loop {
+        let step = episode.agent_step();
+        if episode.is_done() {
+            kept.push(draw(&episode));
+            break;
+        }
+        if step.is_multiple_of(spacing) {
+            kept.push(draw(&episode));
+            if kept.len() == 2 * tiles {
+                // Every other frame goes: those left are `2 × spacing` apart.
+                kept = kept.into_iter().step_by(2).collect();
+                spacing *= 2;
+            }
+        }
+        policy.act(&episode, &mut actions);
+        episode.step(&actions);
+    }
+    // The last frame, and `tiles - 1` spread evenly over those before it.
+    let last = kept.pop().expect("the last frame is kept");
+    let (before, wanted) = (kept.len(), (tiles - 1).min(kept.len()));
+    let picks: Vec<usize> = (0..wanted).map(|index| index * before / wanted).collect();
+    let mut chosen: Vec<Canvas> =
+        kept.into_iter().enumerate().filter(|(index, _)| picks.contains(index)).map(|(_, canvas)| canvas).collect();
+    chosen.push(last);
+    let (tile_width, tile_height) = chosen[0].dimensions();
+    let columns = STRIP_COLUMNS.min(chosen.len());
+    let rows = chosen.len().div_ceil(columns);
+    let (width, height) = (tile_width as usize * columns, tile_height as usize * rows);
+    let mut rgb = vec![255u8; width * height * 3];
+    for (index, canvas) in chosen.iter().enumerate() {
+        let (left, top) = ((index % columns) * tile_width as usize, (index / columns) * tile_height as usize);
+        let tile = canvas.rgb();
+        let row_bytes = tile_width as usize * 3;
+        for y in 0..tile_height as usize {
+            let at = ((top + y) * width + left) * 3;
+            rgb[at..at + row_bytes].copy_from_slice(&tile[y * row_bytes..(y + 1) * row_bytes]);
+        }
+    }
+    let mut bytes = Vec::new();
+    encode_png(&mut bytes, width as u32, height as u32, &rgb)?;
+    Ok(Png { bytes, width: width as u32, height: height as u32 })
 }
 
 /// An animated GIF being written, one canvas a frame.
@@ -197,5 +277,21 @@ impl GifWriter {
         frame.delay = self.delay_cs;
         self.encoder.write_frame(&frame)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_episode_strip_is_the_tiles_of_one_whole_episode() {
+        let config = ScenarioConfig::default();
+        let mut policy = vsn_common::policy::Baseline::Greedy.build();
+        let png = episode_strip(&config, policy.as_mut(), "greedy", 3, 8, 64).unwrap();
+        let tile = Canvas::new(64).dimensions();
+        assert_eq!((png.width, png.height), (4 * tile.0, 2 * tile.1), "8 tiles in rows of 4");
+        let decoded = png::Decoder::new(std::io::Cursor::new(&png.bytes)).read_info().unwrap();
+        assert_eq!((decoded.info().width, decoded.info().height), (png.width, png.height));
     }
 }

@@ -12,7 +12,7 @@
 use std::sync::Arc;
 
 use numpy::ndarray::{Array1, Array2, Array3};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, ToPyArray};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use rayon::prelude::*;
@@ -388,6 +388,8 @@ impl NetworkActor {
 struct VectorScenes {
     scenes: Vec<SceneState>,
     seed: u64,
+    /// Draws `sample_actions`.
+    rng: rand_pcg::Pcg64Mcg,
 }
 
 /// What one vector step leaves per scene: the team reward, each sensor's share, whether the episode ended, and
@@ -411,28 +413,19 @@ type VectorStep<'py> = (
     Bound<'py, PyArray2<u32>>,
 );
 
-/// One vector step's buffers, filled scene by scene in one parallel pass.
-struct StepBuffers {
-    entities: Vec<f32>,
-    mask: Vec<i8>,
-    sensors: Vec<i8>,
-    rewards: Vec<f32>,
-    results: Vec<StepResult>,
+/// Where one vector step writes, scene by scene: the observation and reward arrays, `n` scenes long.
+struct StepOut<'a> {
+    entities: &'a mut [f32],
+    mask: &'a mut [i8],
+    sensors: &'a mut [i8],
+    rewards: &'a mut [f32],
+    results: &'a mut [StepResult],
 }
 
-impl StepBuffers {
-    fn new(n: usize, padding: Padding) -> Self {
-        Self {
-            entities: vec![0.0; n * padding.entities * ENTITY_DIM],
-            mask: vec![0; n * padding.entities],
-            sensors: vec![0; n * padding.sensors],
-            rewards: vec![0.0; n * padding.sensors],
-            results: vec![StepResult::default(); n],
-        }
-    }
-
-    /// Steps every scene with its actions (when given) and writes what it observes now, in one parallel pass.
-    fn fill(&mut self, scenes: &mut [SceneState], actions: Option<&[Action]>, seed: u64) {
+impl StepOut<'_> {
+    /// Steps every scene with its actions (when given) and writes what it observes now, in one parallel pass;
+    /// every element of the arrays is written, so they may come uninitialised or from an earlier step.
+    fn fill(self, scenes: &mut [SceneState], actions: Option<&[Action]>, seed: u64) {
         let n = scenes.len();
         let padding = scenes[0].padding;
         self.entities
@@ -444,30 +437,67 @@ impl StepBuffers {
             .zip(scenes.par_iter_mut())
             .enumerate()
             .for_each(|(i, (((((entities, mask), sensors), rewards), result), scene))| {
+                *result = StepResult::default();
+                rewards.fill(0.0);
                 if let Some(actions) = actions {
                     let next_seed = seed + i as u64 + n as u64 * scene.episodes;
                     let own = &actions[i * padding.sensors..(i + 1) * padding.sensors];
                     *result = step_scene(scene, own, rewards, next_seed);
                 }
                 scene.write_observation(entities, mask);
-                sensors[..scene.episode.sensors().len()].fill(1);
+                let active = scene.episode.sensors().len();
+                sensors[..active].fill(1);
+                sensors[active..].fill(0);
             });
     }
+}
 
-    /// The numpy arrays, taking the buffers without copying them.
-    fn arrays(self, py: Python<'_>, n: usize, padding: Padding) -> VectorStep<'_> {
-        let team: Vec<f32> = self.results.iter().map(|r| r.team as f32).collect();
-        let done: Vec<bool> = self.results.iter().map(|r| r.done).collect();
-        let counts: Vec<u32> = self.results.iter().flat_map(|r| [r.captured, r.appeared]).collect();
-        (
-            Array3::from_shape_vec((n, padding.entities, ENTITY_DIM), self.entities).expect("shape").into_pyarray(py),
-            Array2::from_shape_vec((n, padding.entities), self.mask).expect("shape").into_pyarray(py),
-            Array2::from_shape_vec((n, padding.sensors), self.sensors).expect("shape").into_pyarray(py),
-            Array2::from_shape_vec((n, padding.sensors), self.rewards).expect("shape").into_pyarray(py),
-            Array1::from_vec(team).into_pyarray(py),
-            Array1::from_vec(done).into_pyarray(py),
-            Array2::from_shape_vec((n, 2), counts).expect("shape").into_pyarray(py),
-        )
+/// A vector step's arrays, made by numpy (its allocator, no capsule per array) and written in place.
+struct StepArrays<'py> {
+    entities: Bound<'py, PyArray3<f32>>,
+    mask: Bound<'py, PyArray2<i8>>,
+    sensors: Bound<'py, PyArray2<i8>>,
+    rewards: Bound<'py, PyArray2<f32>>,
+}
+
+impl<'py> StepArrays<'py> {
+    fn new(py: Python<'py>, n: usize, padding: Padding) -> Self {
+        Self {
+            entities: PyArray3::zeros(py, [n, padding.entities, ENTITY_DIM], false),
+            mask: PyArray2::zeros(py, [n, padding.entities], false),
+            sensors: PyArray2::zeros(py, [n, padding.sensors], false),
+            rewards: PyArray2::zeros(py, [n, padding.sensors], false),
+        }
+    }
+
+    /// Fills the arrays (see [`StepOut::fill`]) without holding the GIL, and returns them with the per-scene
+    /// results.
+    fn fill(
+        self,
+        py: Python<'py>,
+        scenes: &mut [SceneState],
+        actions: Option<&[Action]>,
+        seed: u64,
+    ) -> VectorStep<'py> {
+        let n = scenes.len();
+        let mut results = vec![StepResult::default(); n];
+        {
+            let (mut entities, mut mask) = (self.entities.readwrite(), self.mask.readwrite());
+            let (mut sensors, mut rewards) = (self.sensors.readwrite(), self.rewards.readwrite());
+            let out = StepOut {
+                entities: entities.as_slice_mut().expect("a new array is contiguous"),
+                mask: mask.as_slice_mut().expect("a new array is contiguous"),
+                sensors: sensors.as_slice_mut().expect("a new array is contiguous"),
+                rewards: rewards.as_slice_mut().expect("a new array is contiguous"),
+                results: &mut results,
+            };
+            py.detach(|| out.fill(scenes, actions, seed));
+        }
+        let team = PyArray1::from_iter(py, results.iter().map(|r| r.team as f32));
+        let done = PyArray1::from_iter(py, results.iter().map(|r| r.done));
+        let counts: Vec<u32> = results.iter().flat_map(|r| [r.captured, r.appeared]).collect();
+        let counts = Array2::from_shape_vec((n, 2), counts).expect("shape").to_pyarray(py);
+        (self.entities, self.mask, self.sensors, self.rewards, team, done, counts)
     }
 }
 
@@ -502,7 +532,8 @@ impl VectorScenes {
         }
         let config = scenario(config)?;
         let scenes = (0..n as u64).map(|i| SceneState::new(config.clone(), seed + i)).collect();
-        Ok(Self { scenes, seed })
+        let rng = rand::SeedableRng::seed_from_u64(policy_seed(seed));
+        Ok(Self { scenes, seed, rng })
     }
 
     /// Scenes.
@@ -517,16 +548,25 @@ impl VectorScenes {
         (padding.sensors, padding.entities)
     }
 
+    /// Uniform random actions `[n × max_sensors]`, drawn in Rust from the scenes' own generator (seeded from
+    /// their seed): what `action_space.sample()` is to a Gymnasium env, without numpy's per-call cost.
+    fn sample_actions<'py>(&mut self, py: Python<'py>) -> Bound<'py, PyArray2<i64>> {
+        use rand::RngExt;
+        let (n, sensors) = (self.scenes.len(), self.scenes[0].padding.sensors);
+        let actions = PyArray2::<i64>::zeros(py, [n, sensors], false);
+        {
+            let mut view = actions.readwrite();
+            for action in view.as_slice_mut().expect("a new array is contiguous") {
+                *action = self.rng.random_range(0..Action::COUNT as i64);
+            }
+        }
+        actions
+    }
+
     /// The observation arrays now, as `step` returns them with no rewards.
     fn observe<'py>(&mut self, py: Python<'py>) -> VectorStep<'py> {
-        let (n, padding, seed) = (self.scenes.len(), self.scenes[0].padding, self.seed);
-        let scenes = &mut self.scenes;
-        let buffers = py.detach(move || {
-            let mut buffers = StepBuffers::new(n, padding);
-            buffers.fill(scenes, None, seed);
-            buffers
-        });
-        buffers.arrays(py, n, padding)
+        let (n, padding) = (self.scenes.len(), self.scenes[0].padding);
+        StepArrays::new(py, n, padding).fill(py, &mut self.scenes, None, self.seed)
     }
 
     /// One agent step of every scene with `actions` `[n × max_sensors]` (slots beyond a scene's sensors are
@@ -549,14 +589,7 @@ impl VectorScenes {
             let at = (index / padding.sensors, index % padding.sensors);
             parsed.push(parse_action(value, format_args!("at {at:?}"))?);
         }
-        let seed = self.seed;
-        let scenes = &mut self.scenes;
-        let buffers = py.detach(move || {
-            let mut buffers = StepBuffers::new(n, padding);
-            buffers.fill(scenes, Some(&parsed), seed);
-            buffers
-        });
-        Ok(buffers.arrays(py, n, padding))
+        Ok(StepArrays::new(py, n, padding).fill(py, &mut self.scenes, Some(&parsed), self.seed))
     }
 }
 
@@ -574,12 +607,21 @@ fn rust_step_rate(py: Python<'_>, n: usize, steps: u64, config: Option<&str>, se
         let mut scenes: Vec<SceneState> = (0..n as u64).map(|i| SceneState::new(config.clone(), seed + i)).collect();
         let padding = scenes[0].padding;
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
-        let mut buffers = StepBuffers::new(n, padding);
+        let mut entities = vec![0.0; n * padding.entities * ENTITY_DIM];
+        let (mut mask, mut sensors) = (vec![0; n * padding.entities], vec![0; n * padding.sensors]);
+        let (mut rewards, mut results) = (vec![0.0; n * padding.sensors], vec![StepResult::default(); n]);
         let started = std::time::Instant::now();
         for _ in 0..steps {
             let actions: Vec<Action> =
                 (0..n * padding.sensors).map(|_| Action::ALL[rng.random_range(0..Action::COUNT)]).collect();
-            buffers.fill(&mut scenes, Some(&actions), seed);
+            let out = StepOut {
+                entities: &mut entities,
+                mask: &mut mask,
+                sensors: &mut sensors,
+                rewards: &mut rewards,
+                results: &mut results,
+            };
+            out.fill(&mut scenes, Some(&actions), seed);
         }
         (steps * n as u64, started.elapsed().as_secs_f64())
     }))

@@ -117,6 +117,20 @@ def test_the_vector_env_steps_scenes_as_single_scenes_step():
     assert finished > 4, "scenes reset to their next episodes"
 
 
+def test_the_vector_envs_own_random_actions_are_uniform_and_seeded():
+    vector = vsn_rl.VectorEnv(16, SMALL, seed=3)
+    draws = np.stack([vector.sample_actions() for _ in range(500)])
+    assert draws.shape == (500, 16, vector.max_sensors) and draws.dtype == np.int64
+    counts = np.bincount(draws.ravel(), minlength=vsn_rl.ACTIONS)
+    assert len(counts) == vsn_rl.ACTIONS, "only actions 0..4"
+    # 500 × 16 × slots draws: each action within 5% of a fifth of them.
+    assert np.all(np.abs(counts / draws.size - 1 / vsn_rl.ACTIONS) < 0.05 / vsn_rl.ACTIONS), counts
+    again = vsn_rl.VectorEnv(16, SMALL, seed=3)
+    assert np.array_equal(again.sample_actions(), draws[0]), "the same seed, the same draws"
+    assert not np.array_equal(vsn_rl.VectorEnv(16, SMALL, seed=4).sample_actions(), draws[0])
+    vector.step(vector.sample_actions())
+
+
 def test_bad_input_is_refused_with_the_reason():
     env = vsn_rl.parallel_env()
     env.reset(seed=1)

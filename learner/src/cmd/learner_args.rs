@@ -1,5 +1,5 @@
 //! The learner options `serve`, `train` and `sweep` share: the run config and its command-line overrides,
-//! staleness, checkpoints, codec, seed and the push limits.
+//! staleness, checkpoints, codec, seed, the push limits, TensorBoard and the evaluations while training.
 
 use std::path::{Path, PathBuf};
 
@@ -9,7 +9,7 @@ use vsn_common::ScenarioConfig;
 use vsn_common::config::{Credit, OptimizerKind, RunConfig, TrainingConfig};
 use vsn_proto::cli::{CodecOption, MetricsOption};
 
-use crate::server::{PushLimits, ServeOptions};
+use crate::server::{LiveEval, PushLimits, ServeOptions};
 
 /// The optimizer, on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -158,6 +158,20 @@ pub struct LearnerArgs {
     /// are `train`'s --actors, or `serve`'s.
     #[arg(long)]
     pub reproducible: bool,
+    /// Writes no TensorBoard event files (by default each learner start writes one to RUN_DIR/tensorboard).
+    #[arg(long)]
+    pub no_tensorboard: bool,
+    /// Minutes between evaluations of the current weights while training: rl-deterministic on
+    /// --live-eval-episodes held-out seeds, at the lowest CPU priority, into metrics.jsonl and TensorBoard (0: none).
+    #[arg(long, default_value_t = 2.0, value_parser = minutes)]
+    pub eval_every: f64,
+    /// Episodes of each evaluation while training (the held-out seeds from the final evaluation's first).
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    pub live_eval_episodes: u64,
+    /// Minutes between TensorBoard images of an episode of the current policy, drawn as `learner render` draws
+    /// it (0: none).
+    #[arg(long, default_value_t = 0.0, value_parser = minutes)]
+    pub render_every: f64,
     /// The Prometheus endpoint.
     #[command(flatten)]
     pub metrics: MetricsOption,
@@ -203,6 +217,27 @@ impl LearnerArgs {
             fresh: self.fresh,
             seed: self.seed,
             reproducible: None,
+            tensorboard: !self.no_tensorboard,
+            live_eval: LiveEval {
+                every: interval(self.eval_every),
+                render_every: interval(self.render_every),
+                episodes: self.live_eval_episodes,
+                first_seed: 1,
+            },
         }
     }
+}
+
+/// A number of minutes, 0 or more, for an interval option.
+fn minutes(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(value) if value.is_finite() && value >= 0.0 => Ok(value),
+        Ok(_) => Err(format!("{text} minutes: give 0 (none) or a positive number")),
+        Err(error) => Err(format!("{text:?} is not a number of minutes: {error}")),
+    }
+}
+
+/// The interval of `minutes`; none for 0.
+fn interval(minutes: f64) -> Option<std::time::Duration> {
+    (minutes > 0.0).then(|| std::time::Duration::from_secs_f64(minutes * 60.0))
 }

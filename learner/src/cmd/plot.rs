@@ -1,5 +1,6 @@
 //! `learner plot`: training curves (the paper's Fig. 3) from run dirs: the smoothed capture % of training
-//! episodes against env steps and against wall time, runs overlaid, the baselines' figures as horizontal lines.
+//! episodes against env steps and against wall time, runs overlaid, the evaluations made while training
+//! (`--eval-every`) as marked points beside them, the baselines' figures as horizontal lines.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -30,6 +31,8 @@ struct Curve {
     /// The run dir's name, for the legend.
     name: String,
     points: Vec<CurvePoint>,
+    /// The evaluations on held-out seeds made while training; `capture_pct` unsmoothed.
+    evals: Vec<CurvePoint>,
 }
 
 /// One point of a curve, at a metrics record where episodes had finished since the previous one.
@@ -46,7 +49,7 @@ fn read_curve(dir: &Path, smooth: f64) -> Result<Curve> {
     let alpha = 1.0 / smooth.max(1.0);
     // Captures and appearances at the previous record, for the capture ratio in between.
     let (mut last_captured, mut last_appeared) = (0.0, 0.0);
-    let (mut average, mut points) = (None::<f64>, Vec::new());
+    let (mut average, mut points, mut evals) = (None::<f64>, Vec::new(), Vec::new());
     for (number, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         let record: serde_json::Value =
             serde_json::from_str(line).with_context(|| format!("{} line {}: not JSON", path.display(), number + 1))?;
@@ -54,15 +57,19 @@ fn read_curve(dir: &Path, smooth: f64) -> Result<Curve> {
             record[name].as_f64().with_context(|| format!("{} line {}: no number {name:?}", path.display(), number + 1))
         };
         let (captured, appeared) = (field("captured")?, field("appeared")?);
+        // Across resumes when the record has it.
+        let env_steps = match record["total_agent_steps"].as_f64() {
+            Some(total) => total,
+            None => field("agent_steps")?,
+        };
+        for pct in record["evals"].as_array().into_iter().flatten().filter_map(|e| e["capture_pct"].as_f64()) {
+            evals.push(CurvePoint { env_steps, minutes: field("elapsed_s")? / 60.0, capture_pct: pct });
+        }
         if appeared > last_appeared {
             let recent = 100.0 * (captured - last_captured) / (appeared - last_appeared);
             let smoothed = average.map_or(recent, |a| a + alpha * (recent - a));
             average = Some(smoothed);
-            points.push(CurvePoint {
-                env_steps: field("agent_steps")?,
-                minutes: field("elapsed_s")? / 60.0,
-                capture_pct: smoothed,
-            });
+            points.push(CurvePoint { env_steps, minutes: field("elapsed_s")? / 60.0, capture_pct: smoothed });
         }
         (last_captured, last_appeared) = (captured, appeared);
     }
@@ -70,7 +77,7 @@ fn read_curve(dir: &Path, smooth: f64) -> Result<Curve> {
         bail!("{} holds no finished episode", path.display());
     }
     let name = dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned());
-    Ok(Curve { name, points })
+    Ok(Curve { name, points, evals })
 }
 
 /// The baselines of a run's eval.json: (name, mean capture %).
@@ -121,6 +128,14 @@ fn panel(
     for (curve, colour) in curves.iter().zip(RUN_COLOURS.iter().cycle()) {
         let points: Vec<Point> = curve.points.iter().map(|p| to_px(x(p), p.capture_pct)).collect();
         canvas.polyline(&points, *colour, 2);
+        // Evaluations: a thin line through small squares.
+        let marks: Vec<Point> = curve.evals.iter().map(|p| to_px(x(p), p.capture_pct)).collect();
+        canvas.polyline(&marks, *colour, 1);
+        for mark in &marks {
+            let corners =
+                [(-2, -2), (2, -2), (2, 2), (-2, 2), (-2, -2)].map(|(dx, dy)| Point::new(mark.x + dx, mark.y + dy));
+            canvas.polyline(&corners, *colour, 1);
+        }
     }
     canvas.text(Point::new(x0, y0 + height + 6), &format!("{label} (0 to {})", format_max(x_max)), draw::GREY);
 }
@@ -141,8 +156,8 @@ pub fn run(args: &PlotArgs, out: &mut dyn Write) -> Result<()> {
     let curves: Vec<Curve> = args.run_dirs.iter().map(|dir| read_curve(dir, args.smooth)).collect::<Result<_>>()?;
     let baselines = args.run_dirs.iter().map(|d| read_baselines(d)).find(|b| !b.is_empty()).unwrap_or_default();
     let mut canvas = Canvas::blank(2 * (PANEL.0 + MARGIN.0 + 20) as u32, (PANEL.1 + MARGIN.1 + 40) as u32);
-    canvas.text(Point::new(MARGIN.0, 8), "training capture % (smoothed)", draw::GREY);
-    let mut legend_x = MARGIN.0 + 200;
+    canvas.text(Point::new(MARGIN.0, 8), "capture %: training (smoothed), held-out (boxes)", draw::GREY);
+    let mut legend_x = MARGIN.0 + 310;
     for (curve, colour) in curves.iter().zip(RUN_COLOURS.iter().cycle()) {
         canvas.text(Point::new(legend_x, 8), &curve.name, *colour);
         legend_x += 6 * curve.name.len() as i32 + 18;

@@ -13,13 +13,14 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use tokio::process::{Child, Command};
 use vsn_common::ScenarioConfig;
-use vsn_common::eval::PolicySummary;
+use vsn_common::eval::{PolicySummary, format_table};
 use vsn_proto::cli::shutdown_signal;
 
 use super::learner_args::LearnerArgs;
 use super::support::{PolicyName, evaluate_on_pool, resolve_policies, seed_range, write_summaries};
 use crate::checkpoint::Checkpoint;
 use crate::server::{self, CaptureMark, Counters};
+use crate::tensorboard::EventWriter;
 
 /// Options of `learner train`.
 #[derive(Debug, Args)]
@@ -74,6 +75,7 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
     let actor_bin = actor_binary(args)?;
     let actors = args.actors.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() as u32));
     let mut options = args.learner.serve_options(&args.run_dir, config.clone(), None);
+    options.live_eval.first_seed = args.eval_seed;
     if args.learner.reproducible {
         if args.minutes.is_some() {
             bail!("--reproducible trains for --updates, not --minutes: how far minutes get depends on the machine");
@@ -113,7 +115,11 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
         );
         anyhow::Ok(checkpoint)
     })?;
+    let version = trained.version;
     let summaries = final_evaluation(&config.scenario, trained, args)?;
+    if !args.learner.no_tensorboard {
+        board_final_table(&args.run_dir, version, &summaries);
+    }
     write_summaries(out, &summaries, args.json)?;
     Ok(summaries)
 }
@@ -285,6 +291,21 @@ fn final_evaluation(scenario: &ScenarioConfig, trained: Checkpoint, args: &Train
     let summaries = evaluate_on_pool(scenario, &policies, &seeds, None, None)?;
     write_json(&args.run_dir.join("eval.json"), &summaries)?;
     Ok(summaries)
+}
+
+/// The final evaluation in TensorBoard at the final version: the table as text, each policy's figure as a
+/// scalar (`final/POLICY`). A failure is said and costs nothing else.
+fn board_final_table(run_dir: &Path, version: u64, summaries: &[PolicySummary]) {
+    let written = EventWriter::create(&run_dir.join(server::TENSORBOARD_DIR)).and_then(|mut writer| {
+        let table = format_table(summaries);
+        writer.text("eval/table_1", version, &format!("```\n{table}```"))?;
+        let scalars: Vec<(String, f64)> =
+            summaries.iter().map(|s| (format!("final/{}", s.policy), s.mean_capture_pct)).collect();
+        writer.scalars(version, &scalars)
+    });
+    if let Err(error) = written {
+        tracing::warn!(%error, "cannot write the final evaluation to TensorBoard");
+    }
 }
 
 /// Writes `value` as pretty JSON to `path`.

@@ -228,6 +228,7 @@ impl Applier {
             summed_feature_norm: stats.summed_feature_norm,
             value_loss: stats.value_loss,
             staleness,
+            learning_rate: lr,
         };
         self.counters.applied(state.version, &stats, vitals);
         if let Some(id) = push.id.take() {

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 use vsn_common::a3c::RolloutStats;
 
+use super::board::{Board, EvalReport};
 use super::stopped;
 use super::validate::Reason;
 
@@ -32,6 +33,8 @@ pub struct Counters {
     pub subscribers: AtomicUsize,
     /// Agent steps reported by actors.
     pub agent_steps: AtomicU64,
+    /// Agent steps of the run's earlier starts (a resumed run's), so that `total_agent_steps` goes on.
+    pub agent_steps_before: AtomicU64,
     /// Episodes reported by actors.
     pub episodes: AtomicU64,
     /// Captures reported by actors.
@@ -69,6 +72,9 @@ pub struct Vitals {
     pub value_loss: f64,
     /// Staleness of the gradient, in versions.
     pub staleness: u64,
+    /// The learning rate it was applied with.
+    #[serde(default)]
+    pub learning_rate: f64,
 }
 
 /// The captures and appearances at the previous record, for the capture ratio since then.
@@ -115,6 +121,9 @@ pub struct MetricsRecord {
     pub out_of_step: u64,
     /// Agent steps reported.
     pub agent_steps: u64,
+    /// Agent steps since the run began, across resumes (this start's and those `metrics.jsonl` recorded before).
+    #[serde(default)]
+    pub total_agent_steps: u64,
     /// Episodes reported.
     pub episodes: u64,
     /// Captures reported.
@@ -126,6 +135,24 @@ pub struct MetricsRecord {
     /// The latest vital signs, flattened into the line.
     #[serde(flatten)]
     pub vitals: Vitals,
+    /// The live evaluations that finished since the previous record (mostly none, at most a few).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub evals: Vec<EvalPoint>,
+}
+
+/// One evaluation of the weights during training (`--eval-every`): `rl-deterministic` on held-out seeds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EvalPoint {
+    /// The weight version evaluated.
+    pub version: u64,
+    /// Episodes run.
+    pub episodes: u64,
+    /// Mean capture %, as `learner eval` gives it.
+    pub capture_pct: f64,
+    /// Half-width of its 95% interval, in points.
+    pub ci95_pct: f64,
+    /// Seconds the evaluation took (at low priority, beside training).
+    pub seconds: f64,
 }
 
 impl Counters {
@@ -170,6 +197,7 @@ impl Counters {
         let recent_capture_pct = (appeared > mark.appeared)
             .then(|| 100.0 * (captured - mark.captured) as f64 / (appeared - mark.appeared) as f64);
         *mark = CaptureMark { captured, appeared };
+        let agent_steps = self.agent_steps.load(Ordering::Relaxed);
         MetricsRecord {
             elapsed_s,
             version: self.version.load(Ordering::Relaxed),
@@ -189,12 +217,14 @@ impl Counters {
             checkpoint_failures: self.checkpoint_failures.load(Ordering::Relaxed),
             duplicates: self.duplicates.load(Ordering::Relaxed),
             out_of_step: self.out_of_step.load(Ordering::Relaxed),
-            agent_steps: self.agent_steps.load(Ordering::Relaxed),
+            agent_steps,
+            total_agent_steps: self.agent_steps_before.load(Ordering::Relaxed) + agent_steps,
             episodes: self.episodes.load(Ordering::Relaxed),
             captured,
             appeared,
             recent_capture_pct,
             vitals: *self.vitals.lock().expect("vitals lock"),
+            evals: Vec::new(),
         }
     }
 }
@@ -215,10 +245,22 @@ fn export_update(stats: &RolloutStats, norm: f64, version: u64, captured: u64, a
     metrics::gauge!("vsn_learner_live_g_fraction").set(stats.live_g_fraction);
 }
 
-/// Appends one [`MetricsRecord`] line to `path` every 2 s, and a last one at shutdown.
+/// The agent steps since the run began that the last whole line of `metrics.jsonl` at `path` recorded (a line
+/// torn by a crash is passed over); 0 without one.
+pub(super) fn recorded_agent_steps(path: &std::path::Path) -> u64 {
+    let Ok(text) = std::fs::read_to_string(path) else { return 0 };
+    let last = text.lines().rev().find_map(|line| serde_json::from_str::<serde_json::Value>(line).ok());
+    // Lines from before `total_agent_steps` existed hold only their start's steps.
+    last.and_then(|line| line["total_agent_steps"].as_u64().or_else(|| line["agent_steps"].as_u64())).unwrap_or(0)
+}
+
+/// Appends one [`MetricsRecord`] line to `path` every 2 s, and a last one at shutdown; writes each to `board`
+/// too, with the live evaluations that `evals` brings (which go into the line as well).
 pub(super) async fn write_metrics(
     path: PathBuf,
     counters: std::sync::Arc<Counters>,
+    mut board: Option<Board>,
+    evals: Option<std::sync::mpsc::Receiver<EvalReport>>,
     mut shutdown: watch::Receiver<bool>,
 ) {
     use tokio::io::AsyncWriteExt;
@@ -234,8 +276,18 @@ pub(super) async fn write_metrics(
             _ = ticker.tick() => false,
             _ = stopped(&mut shutdown) => true,
         };
-        let record = counters.record(start.elapsed().as_secs_f64(), &mut mark);
+        let mut record = counters.record(start.elapsed().as_secs_f64(), &mut mark);
+        let reports: Vec<EvalReport> = evals.iter().flat_map(|evals| evals.try_iter()).collect();
+        record.evals = reports.iter().filter_map(|report| report.point).collect();
         let line = serde_json::to_string(&record).expect("a metrics record serialises");
+        if let Some(writer) = &mut board {
+            let written = writer.record(&record).and_then(|()| reports.iter().try_for_each(|r| writer.evaluation(r)));
+            if let Err(error) = written {
+                // Curves are worth less than training: said once, and the run goes on without them.
+                tracing::warn!(%error, path = %writer.path().display(), "cannot write the TensorBoard events; no more are written");
+                board = None;
+            }
+        }
         if file.write_all(format!("{line}\n").as_bytes()).await.is_err() || stop {
             let _ = file.flush().await;
             break;
@@ -246,6 +298,19 @@ pub(super) async fn write_metrics(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_recorded_agent_steps_are_the_last_lines_total_or_its_steps() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.jsonl");
+        assert_eq!(recorded_agent_steps(&path), 0, "no file");
+        std::fs::write(&path, "{\"agent_steps\": 5}\n{\"agent_steps\": 9}\n\n").unwrap();
+        assert_eq!(recorded_agent_steps(&path), 9, "a line from before the total existed");
+        std::fs::write(&path, "{\"agent_steps\": 9, \"total_agent_steps\": 30}\n").unwrap();
+        assert_eq!(recorded_agent_steps(&path), 30);
+        std::fs::write(&path, "{\"agent_steps\": 9}\n{\"agent_ste").unwrap();
+        assert_eq!(recorded_agent_steps(&path), 9, "a torn last line is passed over");
+    }
 
     #[test]
     fn records_carry_the_recent_capture_ratio_and_the_vitals() {

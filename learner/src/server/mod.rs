@@ -12,6 +12,8 @@
 //! - [`order`]: the reproducible mode's slots and round-robin order of pushes.
 //! - `weights`: weight snapshots, encoded once per version, and their delivery to subscribers.
 //! - [`counters`]: the counters, the `metrics.jsonl` record and the Prometheus export, as typed values.
+//! - [`board`]: the TensorBoard event file of a learner start (the records as scalars, the config as text).
+//! - [`live_eval`]: evaluations and episode images of the current weights during training, at low priority.
 //! - `auth`: the token check and the layer that counts refusals tonic makes itself.
 //! - `service`: the RPC handlers.
 //!
@@ -20,8 +22,10 @@
 
 mod apply;
 mod auth;
+pub mod board;
 pub mod counters;
 pub mod dedup;
+pub mod live_eval;
 pub mod order;
 pub mod rate;
 mod service;
@@ -47,7 +51,9 @@ use vsn_proto::v1::Codec;
 use vsn_proto::v1::learner_server::LearnerServer;
 
 use crate::checkpoint::{self, Checkpoint};
-pub use counters::{CaptureMark, Counters, MetricsRecord, Vitals};
+pub use board::TENSORBOARD_DIR;
+pub use counters::{CaptureMark, Counters, EvalPoint, MetricsRecord, Vitals};
+pub use live_eval::LiveEval;
 
 use apply::{ApplyMessage, ApplySettings, apply_loop};
 use auth::{TokenCheck, codec_refusal};
@@ -94,6 +100,10 @@ pub struct ServeOptions {
     /// The reproducible mode: pushes applied in a fixed round-robin order over actor slots; in order of arrival
     /// when `None`.
     pub reproducible: Option<Reproducible>,
+    /// TensorBoard event files in `RUN_DIR/tensorboard` (one a start); none when false.
+    pub tensorboard: bool,
+    /// Evaluations and episode images of the current weights while serving.
+    pub live_eval: LiveEval,
 }
 
 /// A reproducible run (see [`order`]): the same seed, scenario, slot count and binary give the same updates, so
@@ -195,6 +205,10 @@ pub struct Prepared {
     apply_stop: mpsc::Sender<ApplyMessage>,
     shutdown_tx: watch::Sender<bool>,
     metrics_path: PathBuf,
+    board: Option<board::Board>,
+    evals: Option<std::sync::mpsc::Receiver<board::EvalReport>>,
+    /// Dropped when serving ends, which stops the live evaluation thread.
+    live_stop: Option<std::sync::mpsc::Sender<()>>,
     /// The counters, for progress displays.
     pub counters: Arc<Counters>,
 }
@@ -213,10 +227,25 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     let initial = checkpoint::resume(&checkpoint_dir, options.fresh, options.seed, options.config.training.optimizer)?;
     let counters = Arc::new(Counters::default());
     counters.version.store(initial.version, Ordering::Relaxed);
+    let metrics_path = options.run_dir.join("metrics.jsonl");
+    if !options.fresh {
+        counters.agent_steps_before.store(counters::recorded_agent_steps(&metrics_path), Ordering::Relaxed);
+    }
+    let board = options.tensorboard.then(|| open_board(&options, initial.version, &config_text)).flatten();
     // Unique to this start, so that weights, and gradients computed from them, name the start they come from.
     let lineage = bytes::Bytes::from(vsn_common::unique_bytes());
     let initial_snapshot = WeightSnapshot::new(initial.version, &initial.params, lineage.clone());
     let (publish, weights) = watch::channel(Arc::new(initial_snapshot));
+    let (live_stop, evals) = if options.live_eval.is_on() {
+        let (reports, evals) = std::sync::mpsc::channel();
+        let (stop, stopped) = std::sync::mpsc::channel();
+        let scenario = options.config.scenario.clone();
+        live_eval::spawn(options.live_eval, scenario, weights.clone(), reports, stopped)
+            .context("cannot start the live evaluation thread")?;
+        (Some(stop), Some(evals))
+    } else {
+        (None, None)
+    };
     let (apply_tx, apply_rx) = mpsc::channel(APPLY_QUEUE);
     let (shutdown_tx, shutdown) = watch::channel(false);
     let config_toml = ConfigToml {
@@ -280,17 +309,72 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         apply_thread,
         apply_stop: apply_tx,
         shutdown_tx,
-        metrics_path: options.run_dir.join("metrics.jsonl"),
+        metrics_path,
+        board,
+        evals,
+        live_stop,
         counters,
     })
+}
+
+/// The event file of this start, after moving a fresh run's predecessors aside (to `tensorboard/previous-N`,
+/// which TensorBoard shows as a run of its own); none, said once, when it cannot be written.
+fn open_board(options: &ServeOptions, start_version: u64, config_toml: &str) -> Option<board::Board> {
+    let dir = options.run_dir.join(TENSORBOARD_DIR);
+    if options.fresh
+        && let Err(error) = set_aside_events(&dir)
+    {
+        tracing::warn!(%error, dir = %dir.display(), "cannot move the earlier run's TensorBoard events aside");
+    }
+    match board::Board::create(&options.run_dir, start_version, config_toml) {
+        Ok(board) => {
+            tracing::info!(path = %board.path().display(), "TensorBoard events");
+            Some(board)
+        }
+        Err(error) => {
+            tracing::warn!(%error, dir = %dir.display(), "cannot write TensorBoard events; training goes on without");
+            None
+        }
+    }
+}
+
+/// Moves the event files directly in `dir` into `dir/previous-N`.
+fn set_aside_events(dir: &std::path::Path) -> std::io::Result<()> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Ok(()) };
+    let files: Vec<PathBuf> = entries
+        .filter_map(|entry| entry.ok().map(|e| e.path()))
+        .filter(|path| path.is_file() && path.file_name().is_some_and(|n| n.to_string_lossy().contains("tfevents")))
+        .collect();
+    if files.is_empty() {
+        return Ok(());
+    }
+    let aside = checkpoint::first_free(|n| dir.join(format!("previous-{n}")));
+    std::fs::create_dir_all(&aside)?;
+    for file in files {
+        std::fs::rename(&file, aside.join(file.file_name().expect("a file name")))?;
+    }
+    Ok(())
 }
 
 impl Prepared {
     /// Serves on `listener` until `shutdown` completes; then ends the weight streams, drains the apply queue and
     /// writes the final checkpoint, which it returns.
     pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()> + Send) -> Result<Checkpoint> {
-        let Prepared { service, token, tls, apply_thread, apply_stop, shutdown_tx, metrics_path, counters } = self;
-        let metrics = tokio::spawn(counters::write_metrics(metrics_path, counters.clone(), shutdown_tx.subscribe()));
+        let Prepared {
+            service,
+            token,
+            tls,
+            apply_thread,
+            apply_stop,
+            shutdown_tx,
+            metrics_path,
+            board,
+            evals,
+            live_stop,
+            counters,
+        } = self;
+        let metrics = counters::write_metrics(metrics_path, counters.clone(), board, evals, shutdown_tx.subscribe());
+        let metrics = tokio::spawn(metrics);
         let server = LearnerServer::new(service)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -343,6 +427,7 @@ impl Prepared {
         }
         let _ = shutdown_tx.send(true);
         let _ = metrics.await;
+        drop(live_stop);
         let _ = apply_stop.send(ApplyMessage::Stop).await;
         let joined = tokio::task::spawn_blocking(move || apply_thread.join()).await.context("apply thread join")?;
         let state = joined.map_err(|_| anyhow::anyhow!("the apply thread panicked"))?;

@@ -23,6 +23,8 @@ fn options(run_dir: &std::path::Path) -> ServeOptions {
         token: Some("secret".into()),
         tls: None,
         reproducible: None,
+        tensorboard: true,
+        live_eval: LiveEval { every: None, render_every: None, episodes: 1, first_seed: 1 },
     }
 }
 

@@ -33,17 +33,18 @@ impl WeightSnapshot {
         Self { version, lineage, f32_bytes, bf16_bytes: OnceLock::new() }
     }
 
+    /// The parameters, decoded from the snapshot's f32 bytes.
+    pub(super) fn params(&self) -> Vec<f32> {
+        codec::decode(&self.f32_bytes, Codec::F32Le as i32, self.f32_bytes.len() / 4)
+            .expect("the snapshot holds finite f32 values")
+    }
+
     /// The message of this version in `codec`; the bytes are shared, not copied.
     pub(super) fn message(&self, codec: Codec) -> Weights {
         let parameters = match codec {
-            Codec::Bf16Le => self
-                .bf16_bytes
-                .get_or_init(|| {
-                    let params = codec::decode(&self.f32_bytes, Codec::F32Le as i32, self.f32_bytes.len() / 4)
-                        .expect("the snapshot holds finite f32 values");
-                    Bytes::from(codec::encode(&params, Codec::Bf16Le))
-                })
-                .clone(),
+            Codec::Bf16Le => {
+                self.bf16_bytes.get_or_init(|| Bytes::from(codec::encode(&self.params(), Codec::Bf16Le))).clone()
+            }
             _ => self.f32_bytes.clone(),
         };
         Weights { version: self.version, codec: codec as i32, parameters, lineage: self.lineage.clone() }

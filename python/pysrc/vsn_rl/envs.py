@@ -251,5 +251,10 @@ class VectorEnv:
         return dict(zip(self._KEYS, self._scenes.step(actions)))
 
     def random_actions(self, rng: np.random.Generator) -> np.ndarray:
-        """Uniform random actions of the right shape."""
+        """Uniform random actions of the right shape, from ``rng``."""
         return rng.integers(0, _native.ACTIONS, size=(self.num_envs, self.max_sensors), dtype=np.int64)
+
+    def sample_actions(self) -> np.ndarray:
+        """Uniform random actions of the right shape, drawn in Rust from the env's own generator (seeded from the
+        env's ``seed``): the same draw as ``random_actions`` without numpy's per-call cost."""
+        return self._scenes.sample_actions()

@@ -1,0 +1,164 @@
+//! The run's TensorBoard curves: the run config as text when the learner starts, each metrics record as scalars
+//! (tags grouped as CleanRL's are: `charts/`, `losses/`, `vitals/`, `system/`), and the live evaluations as
+//! scalars and episode images, in an event file of this start under `RUN_DIR/tensorboard`.
+//!
+//! The step axis is the weight version: updates applied since the run began, across resumes (`version` in
+//! `metrics.jsonl`). A resumed run writes a new file that goes on from its checkpoint's version.
+
+use std::path::Path;
+
+use super::counters::{EvalPoint, MetricsRecord};
+use crate::tensorboard::{EventWriter, Png};
+
+/// The folder of a run dir that holds its event files.
+pub const TENSORBOARD_DIR: &str = "tensorboard";
+
+/// What the live evaluation found at one weight version: the current policy's figure on the held-out seeds
+/// when an evaluation was due, and one of its episodes drawn as a strip of frames when an image was due.
+#[derive(Debug, Clone)]
+pub struct EvalReport {
+    /// The weight version evaluated.
+    pub version: u64,
+    /// The point `metrics.jsonl` records.
+    pub point: Option<EvalPoint>,
+    /// Frames of one episode.
+    pub frames: Option<Png>,
+}
+
+/// The event file of this learner start.
+#[derive(Debug)]
+pub(super) struct Board {
+    writer: EventWriter,
+    /// The newest step written: a record at it or before is not written again (the first record of a resumed
+    /// start is at the version the previous start wrote last).
+    last_step: u64,
+    /// Elapsed seconds, updates and agent steps of the previous record written, for the rates in between.
+    previous: Option<(f64, u64, u64)>,
+}
+
+impl Board {
+    /// A new event file in `run_dir/tensorboard`, with the run config (TOML) as text at `start_version`.
+    pub(super) fn create(run_dir: &Path, start_version: u64, config_toml: &str) -> std::io::Result<Self> {
+        let mut writer = EventWriter::create(&run_dir.join(TENSORBOARD_DIR))?;
+        writer.text("config/run", start_version, &format!("```toml\n{config_toml}```"))?;
+        Ok(Self { writer, last_step: start_version, previous: None })
+    }
+
+    /// The file being written.
+    pub(super) fn path(&self) -> &Path {
+        self.writer.path()
+    }
+
+    /// Writes `record` as scalars at its version, when the version moved on since the last one written.
+    pub(super) fn record(&mut self, record: &MetricsRecord) -> std::io::Result<()> {
+        let now = (record.elapsed_s, record.updates, record.agent_steps);
+        if record.version <= self.last_step {
+            return Ok(());
+        }
+        let scalars = scalars(record, self.previous);
+        self.writer.scalars(record.version, &scalars)?;
+        self.last_step = record.version;
+        self.previous = Some(now);
+        Ok(())
+    }
+
+    /// Writes a live evaluation at the version it evaluated: `eval/capture_pct` and its interval, and the frames.
+    pub(super) fn evaluation(&mut self, report: &EvalReport) -> std::io::Result<()> {
+        if let Some(point) = &report.point {
+            let scalars = [
+                ("eval/capture_pct".to_owned(), point.capture_pct),
+                ("eval/ci95_pct".to_owned(), point.ci95_pct),
+                ("eval/seconds".to_owned(), point.seconds),
+            ];
+            self.writer.scalars(point.version, &scalars)?;
+        }
+        if let Some(frames) = &report.frames {
+            self.writer.image("episode/rl-deterministic", report.version, frames)?;
+        }
+        Ok(())
+    }
+}
+
+/// The scalars of `record`; rates over the time since `previous` (elapsed seconds, updates, agent steps), or
+/// since the start.
+pub(super) fn scalars(record: &MetricsRecord, previous: Option<(f64, u64, u64)>) -> Vec<(String, f64)> {
+    let (since_s, since_updates, since_steps) = previous.unwrap_or((0.0, 0, 0));
+    let span = (record.elapsed_s - since_s).max(1e-9);
+    let vitals = &record.vitals;
+    let mut scalars = vec![
+        ("charts/env_steps".to_owned(), record.total_agent_steps as f64),
+        ("charts/episodes".to_owned(), record.episodes as f64),
+        ("charts/learning_rate".to_owned(), vitals.learning_rate),
+        ("losses/entropy".to_owned(), vitals.entropy),
+        ("losses/value_loss".to_owned(), vitals.value_loss),
+        ("losses/grad_norm".to_owned(), vitals.grad_norm),
+        ("vitals/live_g_fraction".to_owned(), vitals.live_g_fraction),
+        ("vitals/summed_feature_norm".to_owned(), vitals.summed_feature_norm),
+        ("vitals/staleness".to_owned(), vitals.staleness as f64),
+        ("system/updates_per_s".to_owned(), record.updates.saturating_sub(since_updates) as f64 / span),
+        ("system/env_steps_per_s".to_owned(), record.agent_steps.saturating_sub(since_steps) as f64 / span),
+        ("system/actors_connected".to_owned(), record.actors_connected as f64),
+        ("system/stale_dropped".to_owned(), record.stale_dropped as f64),
+        ("system/rejected".to_owned(), record.rejected as f64),
+        ("system/duplicates".to_owned(), record.duplicates as f64),
+        ("system/checkpoint_failures".to_owned(), record.checkpoint_failures as f64),
+    ];
+    if let Some(pct) = record.recent_capture_pct {
+        scalars.push(("charts/capture_pct".to_owned(), pct));
+    }
+    for (reason, count) in &record.rejected_by_reason {
+        scalars.push((format!("system/rejected/{reason}"), *count as f64));
+    }
+    scalars
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::server::counters::{CaptureMark, Counters, Vitals};
+    use crate::server::validate::Reason;
+    use vsn_common::a3c::RolloutStats;
+
+    #[test]
+    fn a_record_becomes_grouped_scalars_with_rates_over_the_interval() {
+        let counters = Counters::default();
+        counters.agent_steps_before.store(1_000, std::sync::atomic::Ordering::Relaxed);
+        let stats = RolloutStats { agent_steps: 40, captured: 1, appeared: 2, episodes: 1, ..RolloutStats::default() };
+        counters.applied(7, &stats, Vitals { entropy: 1.25, learning_rate: 1e-4, ..Vitals::default() });
+        counters.reject(Reason::Rate);
+        let record = counters.record(4.0, &mut CaptureMark::default());
+        let scalars: std::collections::BTreeMap<String, f64> =
+            scalars(&record, Some((2.0, 0, 20))).into_iter().collect();
+        assert_eq!(scalars["losses/entropy"], 1.25);
+        assert_eq!(scalars["charts/learning_rate"], 1e-4);
+        assert_eq!(scalars["charts/capture_pct"], 50.0);
+        assert_eq!(scalars["charts/env_steps"], 1_040.0, "across resumes");
+        assert_eq!(scalars["system/updates_per_s"], 0.5, "1 update in the 2 s since the previous record");
+        assert_eq!(scalars["system/env_steps_per_s"], 10.0);
+        assert_eq!(scalars["system/rejected/rate"], 1.0);
+        let quiet = counters.record(6.0, &mut CaptureMark { captured: 1, appeared: 2 });
+        assert!(!scalars_of(&quiet).contains_key("charts/capture_pct"), "nothing appeared since: no capture figure");
+    }
+
+    fn scalars_of(record: &MetricsRecord) -> std::collections::BTreeMap<String, f64> {
+        scalars(record, None).into_iter().collect()
+    }
+
+    #[test]
+    fn a_version_is_written_once_and_a_resumed_start_goes_on_after_its_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let counters = Counters::default();
+        let mut board = Board::create(dir.path(), 10, "[training]\n").unwrap();
+        let before = std::fs::metadata(board.path()).unwrap().len();
+        counters.version.store(10, std::sync::atomic::Ordering::Relaxed);
+        board.record(&counters.record(2.0, &mut CaptureMark::default())).unwrap();
+        assert_eq!(std::fs::metadata(board.path()).unwrap().len(), before, "the checkpoint's version: not again");
+        counters.version.store(11, std::sync::atomic::Ordering::Relaxed);
+        let record = counters.record(4.0, &mut CaptureMark::default());
+        board.record(&record).unwrap();
+        let after = std::fs::metadata(board.path()).unwrap().len();
+        assert!(after > before);
+        board.record(&record).unwrap();
+        assert_eq!(std::fs::metadata(board.path()).unwrap().len(), after, "the same version: once");
+    }
+}
