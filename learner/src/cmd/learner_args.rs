@@ -169,8 +169,8 @@ pub struct LearnerArgs {
     #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=10_000))]
     pub live_eval_episodes: u64,
     /// Minutes between TensorBoard images of an episode of the current policy, drawn as `learner render` draws
-    /// it (0: none).
-    #[arg(long, default_value_t = 0.0, value_parser = minutes)]
+    /// it, at the lowest CPU priority (0: none).
+    #[arg(long, default_value_t = 5.0, value_parser = minutes)]
     pub render_every: f64,
     /// The Prometheus endpoint.
     #[command(flatten)]
