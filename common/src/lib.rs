@@ -30,6 +30,7 @@ pub mod kernel;
 pub mod model;
 pub mod observe;
 pub mod optim;
+pub mod oracle;
 pub mod policy;
 pub mod replay;
 pub mod sim;

@@ -4,8 +4,10 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
+use vsn_common::eval::PolicySummary;
+use vsn_common::oracle::reachable;
 
 use super::support::{
     PolicyName, evaluate_on_pool, load_weights, resolve_policies, scenario_or_default, seed_range, write_summaries,
@@ -15,7 +17,7 @@ use super::support::{
 #[derive(Debug, Args)]
 pub struct EvalArgs {
     /// Policies to run, comma-separated: random, random-no-stay, lawn-mower, greedy, rl-deterministic,
-    /// rl-stochastic (the last two need --checkpoint).
+    /// rl-stochastic (these two need --checkpoint), and oracle (a planner that sees the future: not a real policy).
     #[arg(long, value_delimiter = ',', default_value = "random,random-no-stay,lawn-mower,greedy")]
     pub policy: Vec<PolicyName>,
     /// Episodes per policy; episode seeds are SEED, SEED+1, ….
@@ -36,9 +38,25 @@ pub struct EvalArgs {
     /// A checkpoint file, or a run dir (its newest valid checkpoint), for the rl-* policies.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// Adds the bound no policy can pass: per episode, the objects some sensor could hold wholly in view at all
+    /// (from where it starts, while the object is in the scene), over those that appeared.
+    #[arg(long)]
+    pub bound: bool,
     /// Worker threads; all cores by default.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..))]
     pub threads: Option<u16>,
+}
+
+/// The label of the bound's row.
+pub const BOUND_LABEL: &str = "reachable (upper bound)";
+
+/// The bound's row: the episodes' reachable objects (`vsn_common::oracle::reachable`) as if captured.
+fn bound(config: &vsn_common::ScenarioConfig, seeds: &[u64]) -> Result<PolicySummary> {
+    use rayon::prelude::*;
+    let outcomes: Option<Vec<_>> = seeds.par_iter().map(|&seed| reachable(config, seed)).collect();
+    let outcomes = outcomes
+        .context("--bound works out the reach for the whole-box capture rule only (capture.required_fraction = 1)")?;
+    Ok(PolicySummary::from_outcomes(BOUND_LABEL, &outcomes))
 }
 
 /// Runs `learner eval`, writing the table or JSON to `out`.
@@ -50,7 +68,10 @@ pub fn run(args: &EvalArgs, out: &mut dyn Write) -> Result<()> {
     };
     let policies = resolve_policies(&args.policy, weights)?;
     let seeds = seed_range(args.seed, args.episodes, "--seed + --episodes")?;
-    let summaries = evaluate_on_pool(&config, &policies, &seeds, args.threads, args.trace.as_deref())?;
+    let mut summaries = evaluate_on_pool(&config, &policies, &seeds, args.threads, args.trace.as_deref())?;
+    if args.bound {
+        summaries.push(bound(&config, &seeds)?);
+    }
 
     write_summaries(out, &summaries, args.json)
 }

@@ -12,6 +12,7 @@ use anyhow::{Context, Result, bail};
 use vsn_common::ScenarioConfig;
 use vsn_common::a3c::NetworkPolicy;
 use vsn_common::eval::{NamedPolicy, PolicyFactory, PolicySummary, evaluate, format_table};
+use vsn_common::oracle::Oracle;
 use vsn_common::policy::Baseline;
 
 use crate::checkpoint;
@@ -26,6 +27,8 @@ pub enum PolicyName {
     RlDeterministic,
     /// The learned policy, sampled actions.
     RlStochastic,
+    /// The planner that sees the future (`vsn_common::oracle`): a reference, not a policy a camera could run.
+    Oracle,
 }
 
 impl PolicyName {
@@ -45,6 +48,7 @@ impl PolicyName {
             PolicyName::Baseline(baseline) => baseline.name(),
             PolicyName::RlDeterministic => "rl-deterministic",
             PolicyName::RlStochastic => "rl-stochastic",
+            PolicyName::Oracle => "oracle",
         }
     }
 }
@@ -65,7 +69,7 @@ pub struct UnknownPolicy {
 
 /// Every policy name, the baselines first.
 fn known_names() -> String {
-    let learned = [PolicyName::RlDeterministic, PolicyName::RlStochastic].map(PolicyName::as_str);
+    let learned = [PolicyName::RlDeterministic, PolicyName::RlStochastic, PolicyName::Oracle].map(PolicyName::as_str);
     Baseline::ALL.map(Baseline::name).iter().chain(&learned).copied().collect::<Vec<_>>().join(", ")
 }
 
@@ -77,6 +81,7 @@ impl FromStr for PolicyName {
         match name {
             "rl-deterministic" => Ok(PolicyName::RlDeterministic),
             "rl-stochastic" => Ok(PolicyName::RlStochastic),
+            "oracle" => Ok(PolicyName::Oracle),
             _ => Baseline::from_name(name).map(PolicyName::Baseline).ok_or(UnknownPolicy { name: name.to_owned() }),
         }
     }
@@ -89,8 +94,13 @@ pub fn resolve_policies(names: &[PolicyName], weights: Option<Arc<Vec<f32>>>) ->
         if names[..index].contains(&name) {
             bail!("policy {:?} is listed twice", name.as_str());
         }
+        let mut label = name.as_str();
         let factory: PolicyFactory = match name {
             PolicyName::Baseline(baseline) => Box::new(move || baseline.build()),
+            PolicyName::Oracle => {
+                label = Oracle::LABEL;
+                Box::new(|| Box::new(Oracle::default()))
+            }
             PolicyName::RlDeterministic | PolicyName::RlStochastic => {
                 let Some(weights) = weights.clone() else {
                     bail!("policy {:?} needs --checkpoint", name.as_str());
@@ -101,7 +111,7 @@ pub fn resolve_policies(names: &[PolicyName], weights: Option<Arc<Vec<f32>>>) ->
                 Box::new(move || Box::new(NetworkPolicy::new(&weights, deterministic).expect("weights checked")))
             }
         };
-        policies.push(NamedPolicy { name: name.as_str().to_owned(), factory });
+        policies.push(NamedPolicy { name: label.to_owned(), factory });
     }
     if policies.is_empty() {
         bail!("no policy given");

@@ -56,6 +56,23 @@ fn baselines_land_near_the_papers_table_1() {
 }
 
 #[test]
+fn the_oracle_and_the_bound_are_labelled_and_ordered() {
+    let rows = eval_json(&["--policy", "greedy,oracle", "--bound", "--episodes", "30", "--seed", "1"]);
+    let names: Vec<&str> = rows.iter().map(|r| r["policy"].as_str().unwrap()).collect();
+    assert_eq!(names, ["greedy", "oracle (sees the future)", "reachable (upper bound)"], "labelled as no real policy");
+    let (greedy, oracle, bound) = (&rows[0], &rows[1], &rows[2]);
+    assert_eq!(greedy["appeared"], bound["appeared"], "the same objects");
+    let captured = |row: &Value| row["captured"].as_u64().unwrap();
+    // Per episode no policy passes the bound (the unit tests check it episode by episode); summed too.
+    assert!(captured(greedy) <= captured(bound) && captured(oracle) <= captured(bound), "{rows:?}");
+    assert!(captured(oracle) > captured(greedy), "foresight captures more than greedy: {rows:?}");
+    let dir = tempfile::tempdir().unwrap();
+    let partial = dir.path().join("partial.toml");
+    std::fs::write(&partial, "[capture]\nrequired_fraction = 0.5\n").unwrap();
+    assert_refused(&["eval", "--bound", "--config", partial.to_str().unwrap()], "whole-box capture rule");
+}
+
+#[test]
 fn json_is_deterministic_and_threads_do_not_change_it() {
     let one = eval_json(&["--episodes", "12", "--seed", "9", "--threads", "1"]);
     let two = eval_json(&["--episodes", "12", "--seed", "9", "--threads", "2"]);

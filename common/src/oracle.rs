@@ -1,0 +1,324 @@
+//! What knowing the future is worth: a planner that sees every object's true track (`oracle`, not a policy any
+//! camera could run), and the bound no policy can pass (objects some sensor could reach at all).
+//!
+//! An episode's traffic does not depend on the sensors (object motion draws only on the objects' own state), so
+//! a clone of the episode stepped ahead with every sensor staying gives each object's true box at every future
+//! tick, whatever the sensors will do.
+//!
+//! Reaching a box is exact: a view moves one axis per agent step by its speed and is clamped into the scene, so
+//! the centres it can reach along one axis lie on three lattices (straight from where it is, or through either
+//! border, where the clamp restarts the lattice), and a centre pair is reachable in `k` steps when the moves along
+//! x and along y add up to at most `k`. A box is capturable by a sensor at a tick when the view's centre can be
+//! in the interval that holds the whole box (the default capture rule, `required_fraction` 1) by then.
+//!
+//! - [`Oracle`]: every agent step, for every sensor and every uncaptured object, the earliest step at which the
+//!   sensor could hold the object wholly in view; pairs are assigned earliest first (ties: the object that leaves
+//!   sooner), each sensor and object once, and each sensor takes the first move of its way there. A greedy plan
+//!   over the true future, not an optimum: it is a lower bound on what foresight achieves.
+//! - [`reachable`]: the objects of an episode that at least one sensor, from where it starts, could hold wholly
+//!   in view at some tick while the object is in the scene. No policy captures more, so the share of the others
+//!   is the part of the traffic no policy can capture.
+
+use crate::config::ScenarioConfig;
+use crate::eval::EpisodeOutcome;
+use crate::policy::Policy;
+use crate::sim::{Aabb, Action, Episode, SCENE_HALF, Sensor};
+
+/// How far ahead, in agent steps, the oracle looks for a capture.
+pub const HORIZON: usize = 120;
+
+/// Slack on interval ends, so that a centre the simulator's repeated additions put a rounding error away from
+/// an end still counts as inside (the bound errs towards reachable).
+const SLACK: f64 = 1e-9;
+
+/// One object's true boxes: from agent step `first_step` on, the boxes of each tick of each step it is present.
+#[derive(Debug, Clone, Default)]
+struct Track {
+    first_step: usize,
+    /// `steps[j]` holds the boxes of step `first_step + j`, one a tick in which the object is present.
+    steps: Vec<Vec<Aabb>>,
+}
+
+/// The true future of an episode: every object's track, indexed by object id.
+#[derive(Debug, Clone, Default)]
+struct Future {
+    /// The agent step the future was read from.
+    start_step: usize,
+    tracks: Vec<Track>,
+}
+
+impl Future {
+    /// Steps a clone of `episode` to its end with every sensor staying, recording every present object's box.
+    fn read(episode: &Episode) -> Self {
+        let mut ahead = episode.clone();
+        let start_step = episode.agent_step() as usize;
+        let stays = vec![Action::Stay; ahead.sensors().len()];
+        let mut tracks: Vec<Track> = vec![Track::default(); ahead.objects().len()];
+        while !ahead.is_done() {
+            let step = ahead.agent_step() as usize;
+            ahead.step_observed(&stays, |scene, _| {
+                for object in scene.present_objects() {
+                    let track = &mut tracks[object.id as usize];
+                    if track.steps.is_empty() {
+                        track.first_step = step;
+                    }
+                    let index = step - track.first_step;
+                    if track.steps.len() <= index {
+                        track.steps.resize_with(index + 1, Vec::new);
+                    }
+                    track.steps[index].push(object.bbox);
+                }
+            });
+        }
+        Self { start_step, tracks }
+    }
+}
+
+/// The fewest moves along one axis that bring a view centre from `at` into `[lo, hi]`, the centre kept in
+/// `[cmin, cmax]` by the clamp, with the direction of the first move (−1, 0 or +1); `None` when no centre of the
+/// three lattices lies in the interval.
+fn axis_moves(at: f64, (lo, hi): (f64, f64), speed: f64, (cmin, cmax): (f64, f64)) -> Option<(u32, i8)> {
+    let (lo, hi) = (lo.max(cmin) - SLACK, hi.min(cmax) + SLACK);
+    if lo > hi {
+        return None;
+    }
+    if speed <= 0.0 {
+        return (lo <= at && at <= hi).then_some((0, 0));
+    }
+    // The lattice through `from`, going the way `sign` says from there after `base` moves: the fewest moves
+    // `n ≥ 0` with `from + sign·n·speed` in [lo, hi].
+    let along = |from: f64, sign: f64| -> Option<u32> {
+        let (a, b) = ((lo - from) * sign / speed, (hi - from) * sign / speed);
+        let (first, last) = (a.min(b).ceil().max(0.0), a.max(b).floor());
+        (first <= last).then_some(first as u32)
+    };
+    let mut best: Option<(u32, i8)> = None;
+    let mut consider = |moves: Option<u32>, first_move: i8| {
+        if let Some(moves) = moves
+            && best.is_none_or(|(fewest, _)| moves < fewest)
+        {
+            best = Some((moves, if moves == 0 { 0 } else { first_move }));
+        }
+    };
+    // Straight from here, either way (a move that would pass a border is clamped: then the border lattices).
+    consider(along(at, 1.0).filter(|&n| at + f64::from(n) * speed <= cmax + SLACK), 1);
+    consider(along(at, -1.0).filter(|&n| at - f64::from(n) * speed >= cmin - SLACK), -1);
+    // Through a border: the moves to reach it, then back along its lattice.
+    let to_max = ((cmax - at) / speed - SLACK).ceil().max(0.0) as u32;
+    consider(along(cmax, -1.0).map(|n| to_max + n), if to_max > 0 { 1 } else { -1 });
+    let to_min = ((at - cmin) / speed - SLACK).ceil().max(0.0) as u32;
+    consider(along(cmin, 1.0).map(|n| to_min + n), if to_min > 0 { -1 } else { 1 });
+    best
+}
+
+/// How `sensor` can hold `bbox` wholly in view: the moves along x and along y, with the first move of each.
+fn moves_to_hold(sensor: &Sensor, bbox: &Aabb) -> Option<((u32, i8), (u32, i8))> {
+    let (cx, cy) = sensor.view.centre();
+    let (half_w, half_h) = (sensor.view.width() / 2.0, sensor.view.height() / 2.0);
+    // The centres whose view holds the box; the clamp keeps the centre half a view inside the scene.
+    let x =
+        axis_moves(cx, (bbox.x1 - half_w, bbox.x0 + half_w), sensor.speed, (half_w - SCENE_HALF, SCENE_HALF - half_w))?;
+    let y =
+        axis_moves(cy, (bbox.y1 - half_h, bbox.y0 + half_h), sensor.speed, (half_h - SCENE_HALF, SCENE_HALF - half_h))?;
+    Some((x, y))
+}
+
+/// The first step (counted from now, 0 for the coming step) at which `sensor` could hold the object of `track`
+/// wholly in view, looking at most `horizon` steps ahead, with the first action of its way there.
+fn earliest_hold(sensor: &Sensor, track: &Track, now: usize, horizon: usize) -> Option<(usize, Action)> {
+    let from = now.max(track.first_step);
+    let last = (track.first_step + track.steps.len()).min(now + horizon);
+    for step in from..last {
+        // Actions at steps now..=step are taken before that step's ticks: step - now + 1 moves.
+        let budget = (step - now + 1) as u32;
+        for bbox in &track.steps[step - track.first_step] {
+            if let Some(((mx, sx), (my, sy))) = moves_to_hold(sensor, bbox)
+                && mx + my <= budget
+            {
+                // The axis with more moves to make first, as the greedy rule does; none left: stay.
+                let action = match (mx, my) {
+                    (0, 0) => Action::Stay,
+                    _ if mx >= my => {
+                        if sx > 0 {
+                            Action::Right
+                        } else {
+                            Action::Left
+                        }
+                    }
+                    _ => {
+                        if sy > 0 {
+                            Action::Up
+                        } else {
+                            Action::Down
+                        }
+                    }
+                };
+                return Some((step - now, action));
+            }
+        }
+    }
+    None
+}
+
+/// The planner that sees the future (module docs). Labelled `oracle (sees the future)` in every table.
+#[derive(Debug, Clone, Default)]
+pub struct Oracle {
+    future: Future,
+}
+
+impl Oracle {
+    /// The name tables give it, saying it is not a real policy.
+    pub const LABEL: &'static str = "oracle (sees the future)";
+}
+
+impl Policy for Oracle {
+    fn begin_episode(&mut self, episode: &Episode, _seed: u64) {
+        self.future = Future::read(episode);
+    }
+
+    fn act(&mut self, episode: &Episode, actions: &mut [Action]) {
+        let now = episode.agent_step() as usize;
+        if now < self.future.start_step || self.future.tracks.len() != episode.objects().len() {
+            // Asked about another episode than the one it read: read this one.
+            self.future = Future::read(episode);
+        }
+        let sensors = episode.sensors();
+        // Every (sensor, uncaptured object) pair that can meet within the horizon: (steps to the hold, steps the
+        // object has left, sensor, object, first action).
+        let mut pairs = Vec::new();
+        for (id, track) in self.future.tracks.iter().enumerate() {
+            if episode.objects()[id].captured || track.first_step + track.steps.len() <= now {
+                continue;
+            }
+            let leaves = track.first_step + track.steps.len() - now;
+            for (index, sensor) in sensors.iter().enumerate() {
+                if let Some((steps, action)) = earliest_hold(sensor, track, now, HORIZON) {
+                    pairs.push((steps, leaves, index, id, action));
+                }
+            }
+        }
+        pairs.sort_by_key(|&(steps, leaves, sensor, id, _)| (steps, leaves, sensor, id));
+        actions.fill(Action::Stay);
+        let mut sensor_taken = vec![false; sensors.len()];
+        let mut object_taken = vec![false; self.future.tracks.len()];
+        for &(_, _, sensor, id, action) in &pairs {
+            if !sensor_taken[sensor] && !object_taken[id] {
+                sensor_taken[sensor] = true;
+                object_taken[id] = true;
+                actions[sensor] = action;
+            }
+        }
+        // A sensor left over heads for its own earliest hold, taken or not.
+        for &(_, _, sensor, _, action) in &pairs {
+            if !sensor_taken[sensor] {
+                sensor_taken[sensor] = true;
+                actions[sensor] = action;
+            }
+        }
+    }
+}
+
+/// The objects of the episode of `seed` that some sensor, from where it starts, could hold wholly in view at a
+/// tick while the object is in the scene (`captured`), of those that appear (`appeared`): no policy captures
+/// more. `None` for a capture rule other than the whole box, for which the reach is not worked out.
+pub fn reachable(config: &ScenarioConfig, seed: u64) -> Option<EpisodeOutcome> {
+    if config.capture.required_fraction < 1.0 {
+        return None;
+    }
+    let episode = Episode::new(config, seed);
+    let future = Future::read(&episode);
+    let horizon = episode.agent_step_limit() as usize + 1;
+    let appeared = future.tracks.iter().filter(|track| !track.steps.is_empty()).count() as u32;
+    let captured = future
+        .tracks
+        .iter()
+        .filter(|track| episode.sensors().iter().any(|sensor| earliest_hold(sensor, track, 0, horizon).is_some()))
+        .count() as u32;
+    Some(EpisodeOutcome { seed, captured, appeared })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::run_episode;
+    use crate::policy::Baseline;
+
+    #[test]
+    fn axis_moves_follow_the_lattices_and_the_clamp() {
+        let range = (-0.9, 0.9);
+        // Straight: 0.0 → [0.25, 0.3] at 0.1 a move is 3 moves right.
+        assert_eq!(axis_moves(0.0, (0.25, 0.3), 0.1, range), Some((3, 1)));
+        assert_eq!(axis_moves(0.0, (-0.3, -0.25), 0.1, range), Some((3, -1)));
+        assert_eq!(axis_moves(0.0, (-0.05, 0.05), 0.1, range), Some((0, 0)), "already there");
+        // [0.84, 0.86] lies between the lattice points 0.8 and 0.9 of both the straight and the border lattice.
+        assert_eq!(axis_moves(0.0, (0.84, 0.86), 0.1, range), None);
+        // From 0.05 the straight lattice (…, 0.75, 0.85) misses [0.78, 0.82]; through the border (9 moves, the
+        // last clamped to 0.9) and one back (0.8): 10 moves, the first to the right.
+        assert_eq!(axis_moves(0.05, (0.78, 0.82), 0.1, range), Some((10, 1)));
+        assert_eq!(axis_moves(0.05, (0.87, 0.89), 0.1, range), None);
+        assert_eq!(axis_moves(0.0, (0.95, 0.99), 0.1, range), None, "beyond the clamp");
+    }
+
+    /// The fewest moves to a centre in `[lo, hi]` by breadth-first search over the simulator's own moves and
+    /// clamp (`Sensor::apply`), up to `limit` moves.
+    fn searched(at: f64, (lo, hi): (f64, f64), speed: f64, width: f64, limit: u32) -> Option<u32> {
+        let start = Sensor { view: Aabb::centred(at, 0.0, width, width), speed };
+        let key = |sensor: &Sensor| (sensor.view.centre().0 * 1e9).round() as i64;
+        let inside = |sensor: &Sensor| (lo - SLACK..=hi + SLACK).contains(&sensor.view.centre().0);
+        let mut seen = std::collections::HashSet::from([key(&start)]);
+        let mut frontier = vec![start];
+        for moves in 0..=limit {
+            if frontier.iter().any(inside) {
+                return Some(moves);
+            }
+            let mut next = Vec::new();
+            for sensor in &frontier {
+                for action in [Action::Left, Action::Right] {
+                    let mut moved = *sensor;
+                    moved.apply(action);
+                    if seen.insert(key(&moved)) {
+                        next.push(moved);
+                    }
+                }
+            }
+            frontier = next;
+        }
+        None
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn axis_moves_are_the_fewest_the_simulator_needs(
+            at in -0.85f64..0.85,
+            lo in -1.0f64..1.0,
+            length in 0.0f64..0.1,
+            speed in 0.03f64..0.3,
+        ) {
+            let width = 0.2;
+            let range = (width / 2.0 - SCENE_HALF, SCENE_HALF - width / 2.0);
+            let at = at.clamp(range.0, range.1);
+            let target = (lo, lo + length);
+            let limit = 80;
+            let promised = axis_moves(at, target, speed, range).map(|(moves, _)| moves).filter(|&m| m <= limit);
+            proptest::prop_assert_eq!(promised, searched(at, target, speed, width, limit));
+        }
+    }
+
+    #[test]
+    fn the_oracle_beats_greedy_and_nothing_passes_the_bound() {
+        let config = ScenarioConfig::default();
+        let (mut oracle_total, mut greedy_total) = (0.0, 0.0);
+        for seed in 1..=12 {
+            let bound = reachable(&config, seed).unwrap();
+            let oracle = run_episode(&config, seed, &mut Oracle::default(), |_, _| {});
+            let greedy = run_episode(&config, seed, Baseline::Greedy.build().as_mut(), |_, _| {});
+            assert_eq!(bound.appeared, oracle.appeared, "the future read is the episode played");
+            for outcome in [oracle, greedy] {
+                assert!(outcome.captured <= bound.captured, "seed {seed}: {outcome:?} passes the bound {bound:?}");
+            }
+            oracle_total += oracle.ratio().unwrap_or(0.0);
+            greedy_total += greedy.ratio().unwrap_or(0.0);
+        }
+        assert!(oracle_total > greedy_total, "foresight helps: {oracle_total} against greedy's {greedy_total}");
+    }
+}
