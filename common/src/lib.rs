@@ -8,6 +8,7 @@
 //!   that take one of 5 actions per agent step; captures and the team reward.
 //! - [`observe`]: entity vectors stacked over 4 agent steps, and relation rows batched for one matrix product.
 //! - [`policy`]: the paper's baselines (`random`, `random-no-stay`, `lawn-mower`) and `greedy`.
+//! - [`oracle`]: a planner that sees the future and the reach bound: the headroom above every policy.
 //! - [`model`]: the relational network on burn, and its flat parameter vector in a fixed order.
 //! - [`kernel`]: g's layers as fused `gemm` kernels on reusable buffers, with their backward written out: the
 //!   hot path of acting and of A3C updates.

@@ -168,10 +168,11 @@ pub fn run(args: &PlotArgs, out: &mut dyn Write) -> Result<()> {
     let (width, height) = canvas.dimensions();
     writeln!(
         out,
-        "wrote {} ({width}x{height}, {} runs, {} baselines)",
+        "wrote {} ({width}x{height}, {} runs, {} baselines, {} evaluations while training)",
         args.out.display(),
         curves.len(),
-        baselines.len()
+        baselines.len(),
+        curves.iter().map(|curve| curve.evals.len()).sum::<usize>()
     )?;
     Ok(())
 }
