@@ -502,13 +502,12 @@ impl<'py> StepArrays<'py> {
 }
 
 /// Steps `scene` with `actions` (one per padded sensor slot; slots beyond its sensors ignored), writes each
-/// sensor's reward into `rewards`, and resets to `next_seed` when the episode ends.
+/// sensor's reward into `rewards` (zeroed by the caller), and resets to `next_seed` when the episode ends.
 fn step_scene(scene: &mut SceneState, actions: &[Action], rewards: &mut [f32], next_seed: u64) -> StepResult {
     let sensors = scene.episode.sensors().len();
     scene.actions.clear();
     scene.actions.extend_from_slice(&actions[..sensors]);
     let team = scene.step();
-    rewards.fill(0.0);
     for (reward, &own) in rewards.iter_mut().zip(scene.episode.sensor_rewards()) {
         *reward = own as f32;
     }

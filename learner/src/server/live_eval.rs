@@ -72,6 +72,9 @@ pub(super) fn spawn(
                 _ => return,
             }
             let snapshot = weights.borrow().clone();
+            // Decoded once, for the evaluation and the image alike, and only when one of them is due again.
+            let mut params: Option<Arc<Vec<f32>>> = None;
+            let mut decoded = || params.get_or_insert_with(|| Arc::new(snapshot.params())).clone();
             let now = Instant::now();
             let mut report = EvalReport { version: snapshot.version, point: None, frames: None };
             if let (Some(at), Some(every)) = (next_eval, settings.every)
@@ -80,7 +83,8 @@ pub(super) fn spawn(
                 next_eval = Some(now + every);
                 if evaluated != Some(snapshot.version) {
                     evaluated = Some(snapshot.version);
-                    report.point = pool.install(|| evaluate_now(&settings, &scenario, &snapshot));
+                    let params = decoded();
+                    report.point = pool.install(|| evaluate_now(&settings, &scenario, snapshot.version, params));
                 }
             }
             if let (Some(at), Some(every)) = (next_render, settings.render_every)
@@ -89,7 +93,7 @@ pub(super) fn spawn(
                 next_render = Some(now + every);
                 if rendered != Some(snapshot.version) {
                     rendered = Some(snapshot.version);
-                    report.frames = draw_now(&settings, &scenario, &snapshot);
+                    report.frames = draw_now(&settings, &scenario, decoded());
                 }
             }
             if (report.point.is_some() || report.frames.is_some()) && reports.send(report).is_err() {
@@ -99,10 +103,15 @@ pub(super) fn spawn(
     })
 }
 
-/// `rl-deterministic` with `snapshot`'s weights on the held-out seeds.
-fn evaluate_now(settings: &LiveEval, scenario: &ScenarioConfig, snapshot: &WeightSnapshot) -> Option<EvalPoint> {
+/// `rl-deterministic` with the weights `params` of `version` on the held-out seeds.
+fn evaluate_now(
+    settings: &LiveEval,
+    scenario: &ScenarioConfig,
+    version: u64,
+    params: Arc<Vec<f32>>,
+) -> Option<EvalPoint> {
     let started = Instant::now();
-    let policies = match resolve_policies(&[PolicyName::RlDeterministic], Some(Arc::new(snapshot.params()))) {
+    let policies = match resolve_policies(&[PolicyName::RlDeterministic], Some(params)) {
         Ok(policies) => policies,
         Err(error) => {
             tracing::warn!(error = %format!("{error:#}"), "live evaluation skipped");
@@ -112,7 +121,7 @@ fn evaluate_now(settings: &LiveEval, scenario: &ScenarioConfig, snapshot: &Weigh
     let seeds: Vec<u64> = (0..settings.episodes).map(|i| settings.first_seed.saturating_add(i)).collect();
     let summary = evaluate(scenario, &policies, &seeds, None).ok()?.remove(0);
     let point = EvalPoint {
-        version: snapshot.version,
+        version,
         episodes: settings.episodes,
         capture_pct: summary.mean_capture_pct,
         ci95_pct: summary.ci95_pct,
@@ -128,14 +137,10 @@ fn evaluate_now(settings: &LiveEval, scenario: &ScenarioConfig, snapshot: &Weigh
     Some(point)
 }
 
-/// One episode (the first held-out seed) of `rl-deterministic` with `snapshot`'s weights, as a strip of frames.
-fn draw_now(
-    settings: &LiveEval,
-    scenario: &ScenarioConfig,
-    snapshot: &WeightSnapshot,
-) -> Option<crate::tensorboard::Png> {
+/// One episode (the first held-out seed) of `rl-deterministic` with the weights `params`, as a strip of frames.
+fn draw_now(settings: &LiveEval, scenario: &ScenarioConfig, params: Arc<Vec<f32>>) -> Option<crate::tensorboard::Png> {
     let name = PolicyName::RlDeterministic;
-    let drawn = resolve_policies(&[name], Some(Arc::new(snapshot.params()))).and_then(|mut policies| {
+    let drawn = resolve_policies(&[name], Some(params)).and_then(|mut policies| {
         let mut policy = (policies.remove(0).factory)();
         episode_strip(scenario, policy.as_mut(), name.as_str(), settings.first_seed, STRIP_TILES, STRIP_SIDE)
     });
