@@ -545,7 +545,7 @@ async fn push_loop(
             if loaded_version != Some(version) {
                 worker.set_weights(&weights.params).expect("decoded weights have the model's length");
             }
-            let result = worker.rollout();
+            let result = worker.rollout_for(version);
             (worker, result)
         })
         .await

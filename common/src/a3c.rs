@@ -24,7 +24,7 @@ use crate::config::{Credit, TrainingConfig};
 use crate::kernel::{self, BackwardScratch, RelationActivations, RelationWeights};
 use crate::model::{RELATION_FEATURES, RELATION_PARAMETER_COUNT, RelationalNet};
 use crate::observe::{EntityVector, ObservationHistory, RelationBatch};
-use crate::policy::Policy;
+use crate::policy::{Greedy, Policy};
 use crate::sim::{Action, Episode};
 
 /// Training episodes draw seeds with the top bit set, so they never meet evaluation seeds (small numbers).
@@ -111,6 +111,10 @@ struct Rollout {
     dones: Vec<bool>,
     /// `env * max_sensors + sensor`, the trajectory each transition belongs to.
     keys: Vec<usize>,
+    /// While imitating: the greedy rule's action index in each transition's state.
+    labels: Vec<i32>,
+    /// Whether this rollout's loss imitates the greedy rule (see `TrainingConfig::imitation_updates`).
+    imitating: bool,
 }
 
 impl Rollout {
@@ -120,6 +124,7 @@ impl Rollout {
         self.rewards.clear();
         self.dones.clear();
         self.keys.clear();
+        self.labels.clear();
     }
 
     fn len(&self) -> usize {
@@ -190,6 +195,9 @@ pub struct A3cWorker {
     backward_scratch: BackwardScratch,
     rollout: Rollout,
     actions: Vec<Action>,
+    /// The greedy rule and its actions for one environment's step, the labels of imitation.
+    greedy: Greedy,
+    greedy_actions: Vec<Action>,
 }
 
 impl A3cWorker {
@@ -199,7 +207,7 @@ impl A3cWorker {
         let device = Device::flex().autodiff();
         device.seed(seed);
         let inference_device = Device::flex();
-        let model = RelationalNet::new(&device);
+        let model = RelationalNet::new(&device).with_dropout(training.loss_dropout);
         let inference = model.valid();
         let weights = RelationWeights::from_flat(&model.to_flat());
         let mut rng = Pcg64Mcg::seed_from_u64(seed);
@@ -223,6 +231,8 @@ impl A3cWorker {
             backward_scratch: BackwardScratch::default(),
             rollout: Rollout::default(),
             actions: Vec::new(),
+            greedy: Greedy::default(),
+            greedy_actions: Vec::new(),
         }
     }
 
@@ -249,19 +259,27 @@ impl A3cWorker {
     }
 
     /// Runs `t_max` steps in every environment and returns the gradient of the A3C loss on the trained
-    /// transitions.
+    /// transitions, never imitating.
     pub fn rollout(&mut self) -> RolloutGradient {
+        self.rollout_for(u64::MAX)
+    }
+
+    /// [`Self::rollout`] from weights of the learner's `version`: below `training.imitation_updates` the loss
+    /// imitates the greedy rule instead of following the policy gradient.
+    pub fn rollout_for(&mut self, version: u64) -> RolloutGradient {
         let mut stats = RolloutStats::default();
-        self.act(&mut stats);
+        let imitating = version < self.training.imitation_updates;
+        self.act(&mut stats, imitating);
         let returns = self.returns();
         let gradient = self.gradient(&returns, &mut stats);
         RolloutGradient { gradient, stats }
     }
 
     /// The acting part of a rollout: `t_max` steps in every environment, transitions stored.
-    fn act(&mut self, stats: &mut RolloutStats) {
+    fn act(&mut self, stats: &mut RolloutStats, imitating: bool) {
         self.step_pool.append(&mut self.rollout.steps);
         self.rollout.clear();
+        self.rollout.imitating = imitating;
         let all = self.training.train_all_sensors;
         // Per environment: its first trained segment and its first acting-only segment.
         let mut firsts = Vec::with_capacity(self.envs.len());
@@ -314,12 +332,22 @@ impl A3cWorker {
                     let index = choose(p, false, &mut self.rng);
                     self.actions.push(Action::from_index(index).expect("5 actions"));
                 }
+                if imitating {
+                    // The greedy rule keeps nothing between steps but its buffers' sizes.
+                    self.greedy.begin_episode(&env.episode, 0);
+                    self.greedy_actions.clear();
+                    self.greedy_actions.resize(sensors, Action::Stay);
+                    self.greedy.act(&env.episode, &mut self.greedy_actions);
+                }
                 let trained: &mut dyn Iterator<Item = usize> =
                     if all { &mut (0..sensors) } else { &mut std::iter::once(env.main) };
                 let step_start = self.rollout.len();
                 for s in trained {
                     self.rollout.actions.push(self.actions[s].index() as i32);
                     self.rollout.keys.push(e * self.max_sensors + s);
+                    if imitating {
+                        self.rollout.labels.push(self.greedy_actions[s].index() as i32);
+                    }
                 }
                 let team_reward = env.episode.step(&self.actions) as f32;
                 env.history.record(&env.episode);
@@ -378,18 +406,20 @@ impl A3cWorker {
     }
 
     /// The A3C loss of the stored transitions from their action logits and values, `[n, 5]` and `[n]`: the loss,
-    /// the mean entropy and the mean squared value error.
+    /// the mean entropy and the mean squared value error. While imitating, the policy term is the cross-entropy
+    /// to the greedy rule's actions instead.
     fn loss(&self, logits: Tensor<2>, values: Tensor<1>, returns: &[f32]) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
         let n = self.rollout.len();
         let log_probs = log_softmax(logits, 1);
         let probs = log_probs.clone().exp();
-        let actions = Tensor::<1, Int>::from_data(TensorData::new(self.rollout.actions.clone(), [n]), &self.device);
+        let targets = if self.rollout.imitating { &self.rollout.labels } else { &self.rollout.actions };
+        let actions = Tensor::<1, Int>::from_data(TensorData::new(targets.clone(), [n]), &self.device);
         let chosen = log_probs.clone().gather(1, actions.unsqueeze_dim::<2>(1)).squeeze_dim::<1>(1);
         let entropy = (probs * log_probs).sum_dim(1).squeeze_dim::<1>(1).neg();
         let returns = Tensor::<1>::from_data(TensorData::new(returns.to_vec(), [n]), &self.device);
         let advantage = (returns.clone() - values.clone()).detach();
         let value_error = (returns - values).powf_scalar(2.0).mean();
-        let policy_loss = (chosen * advantage).mean().neg();
+        let policy_loss = if self.rollout.imitating { chosen.mean().neg() } else { (chosen * advantage).mean().neg() };
         let entropy_mean = entropy.mean();
         let loss = policy_loss - entropy_mean.clone().mul_scalar(self.training.entropy_beta)
             + value_error.clone().mul_scalar(self.training.value_coef);
@@ -631,12 +661,12 @@ mod update_tests {
         scenario.sensors.count = Span::new(1, 4);
         scenario.objects.count = Span::new(0, 10);
         scenario.episode.agent_steps = Span::new(4, 9);
-        for train_all_sensors in [false, true] {
+        for (train_all_sensors, imitating) in [(false, false), (true, false), (false, true)] {
             let training =
                 TrainingConfig { envs_per_actor: 4, t_max: 6, train_all_sensors, ..TrainingConfig::default() };
             let mut worker = A3cWorker::new(scenario.clone(), training, 17);
             let mut stats = RolloutStats::default();
-            worker.act(&mut stats);
+            worker.act(&mut stats, imitating);
             let returns = worker.returns();
             // Dropout off in both: its generator is shared by every thread of the test binary, so seeding it
             // would not give both the same mask.
@@ -649,9 +679,66 @@ mod update_tests {
             let worst = expected.iter().zip(&got).map(|(e, g)| (e - g).abs()).fold(0.0f32, f32::max);
             assert!(
                 worst <= 1e-5 * scale,
-                "train_all_sensors {train_all_sensors}: largest difference {worst} against largest gradient {scale}"
+                "train_all_sensors {train_all_sensors}, imitating {imitating}: largest difference {worst} against \
+                 largest gradient {scale}"
             );
         }
+    }
+
+    impl A3cWorker {
+        /// The mean negative log-likelihood of the greedy rule's actions under the current weights, on the stored
+        /// rows.
+        fn imitation_nll(&self) -> f32 {
+            let sums = self
+                .rollout
+                .steps
+                .iter()
+                .map(|step| {
+                    let input = RelationInput::new(&step.features, &step.row_segments, step.segments, &self.device);
+                    self.model.relation_sums(&input, None).1
+                })
+                .collect();
+            let (logits, _) = self.model.heads(Tensor::cat(sums, 0));
+            let n = self.rollout.len();
+            let labels = Tensor::<1, Int>::from_data(TensorData::new(self.rollout.labels.clone(), [n]), &self.device);
+            let chosen = log_softmax(logits, 1).gather(1, labels.unsqueeze_dim::<2>(1));
+            chosen.mean().neg().into_scalar::<f32>()
+        }
+    }
+
+    #[test]
+    fn imitation_trains_towards_the_greedy_rule_until_its_last_update() {
+        let mut scenario = ScenarioConfig::default();
+        scenario.episode.agent_steps = Span::new(10, 20);
+        // The policy term alone, so that a small step along the gradient must make the labels likelier.
+        let training = TrainingConfig {
+            envs_per_actor: 4,
+            t_max: 8,
+            imitation_updates: 10,
+            entropy_beta: 0.0,
+            value_coef: 0.0,
+            loss_dropout: 0.0,
+            ..TrainingConfig::default()
+        };
+        let mut worker = A3cWorker::new(scenario, training, 23);
+        let gradient = worker.rollout_for(9).gradient;
+        assert!(worker.rollout.imitating);
+        assert_eq!(worker.rollout.labels.len(), worker.rollout.len());
+        assert!(worker.rollout.labels.iter().all(|l| (0..Action::COUNT as i32).contains(l)));
+        // The policy acts, so its sampled actions are not the labels.
+        assert!(worker.rollout.labels.iter().zip(&worker.rollout.actions).any(|(l, a)| l != a));
+        let before = worker.imitation_nll();
+        let norm = gradient.iter().map(|g| g * g).sum::<f32>().sqrt();
+        assert!(norm > 0.0);
+        let stepped: Vec<f32> = worker.weights().iter().zip(&gradient).map(|(w, g)| w - 0.01 * g / norm).collect();
+        let model = std::mem::replace(&mut worker.model, RelationalNet::new(&worker.device));
+        worker.model = model.with_flat(&stepped).unwrap();
+        let after = worker.imitation_nll();
+        assert!(after < before, "the greedy rule's actions got no likelier: {before} → {after}");
+
+        worker.rollout_for(10);
+        assert!(!worker.rollout.imitating, "version 10 is past the 10 imitation updates");
+        assert!(worker.rollout.labels.is_empty());
     }
 }
 

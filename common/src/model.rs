@@ -197,8 +197,14 @@ impl RelationalNet {
 
     /// This network with dropout off, in training mode too: for comparing gradients computed two ways.
     #[cfg(test)]
-    pub(crate) fn without_dropout(mut self) -> Self {
-        self.dropout = DropoutConfig::new(0.0).init();
+    pub(crate) fn without_dropout(self) -> Self {
+        self.with_dropout(0.0)
+    }
+
+    /// This network with another dropout probability on f's output (it acts only where autodiff is on: a
+    /// [`Module::valid`] copy never drops).
+    pub fn with_dropout(mut self, probability: f64) -> Self {
+        self.dropout = DropoutConfig::new(probability).init();
         self
     }
 

@@ -305,6 +305,20 @@ mod tests {
     }
 
     #[test]
+    fn shipped_randomised_file_widens_only_object_sizes_and_episode_lengths() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/randomised.toml");
+        let randomised = ScenarioConfig::from_file(&path).unwrap();
+        let mut expected = ScenarioConfig::default();
+        expected.objects.width = Span::new(0.02, 0.1);
+        expected.objects.height = Span::new(0.02, 0.1);
+        expected.episode.agent_steps = Span::new(25, 200);
+        assert_eq!(randomised, expected);
+        // Every object still fits the smallest view, so none is uncapturable by its size alone.
+        assert!(randomised.objects.width.max <= randomised.sensors.view_width.min);
+        assert!(randomised.objects.height.max <= randomised.sensors.view_height.min);
+    }
+
+    #[test]
     fn partial_file_keeps_other_defaults() {
         let config = ScenarioConfig::from_toml_str("[sensors]\ncount = [2, 2]\n").unwrap();
         assert_eq!(config.sensors.count, Span::fixed(2));

@@ -68,6 +68,15 @@ pub struct TrainingConfig {
     pub credit: Credit,
     /// Environments simulated by each actor.
     pub envs_per_actor: u32,
+    /// Dropout probability on f's output in the loss's forward pass; acting never drops. The model's
+    /// [`crate::model::DROPOUT`] by default; 0 makes the policy that is differentiated the one that acted.
+    pub loss_dropout: f64,
+    /// Updates at the start of a run (weight versions below this) whose gradients imitate the greedy rule
+    /// instead of following the policy gradient: the policy acts, and its trained transitions are scored by the
+    /// cross-entropy to the greedy rule's action in the same state (DAgger-style behaviour cloning) with the
+    /// value loss as usual; 0 for none. 2,000 by default (beyond the paper): the same policy gradient after it
+    /// learns several times faster and was not worse at 30 minutes (BENCHMARKS.md).
+    pub imitation_updates: u64,
 }
 
 /// The most environments one actor may simulate (`envs_per_actor`, `actor --envs`); the learner refuses rollout
@@ -94,6 +103,8 @@ impl Default for TrainingConfig {
             train_all_sensors: false,
             credit: Credit::Sensor,
             envs_per_actor: 8,
+            loss_dropout: crate::model::DROPOUT,
+            imitation_updates: 2_000,
         }
     }
 }
@@ -141,6 +152,9 @@ impl TrainingConfig {
             if !allowed {
                 return Err(err(field, value, "between 0 and 1"));
             }
+        }
+        if !(0.0..1.0).contains(&self.loss_dropout) {
+            return Err(err("loss_dropout", self.loss_dropout, "at least 0 and below 1"));
         }
         if self.t_max == 0 {
             return Err(err("t_max", 0.0, "at least 1"));

@@ -68,6 +68,12 @@ pub struct TrainingOverrides {
     /// Reward credit: team (the paper's) or sensor (each sensor its own captures).
     #[arg(long, value_enum)]
     pub credit: Option<CreditArg>,
+    /// Dropout on f's output in the loss (acting never drops; 0: the trained policy is the acting one).
+    #[arg(long)]
+    pub loss_dropout: Option<f64>,
+    /// Updates at the start that imitate the greedy rule (behaviour cloning on the policy's own states).
+    #[arg(long)]
+    pub imitation_updates: Option<u64>,
 }
 
 /// The reward credit, on the command line.
@@ -96,7 +102,7 @@ impl TrainingOverrides {
             ($($field:ident),*) => { $(if let Some(value) = self.$field { training.$field = value; })* };
         }
         set!(lr, lr_final, lr_anneal_updates, entropy_beta, gamma, t_max, value_coef, max_grad_norm);
-        set!(envs_per_actor, train_all_sensors);
+        set!(envs_per_actor, train_all_sensors, loss_dropout, imitation_updates);
         if let Some(credit) = self.credit {
             training.credit = credit.into();
         }

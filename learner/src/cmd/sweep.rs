@@ -1,5 +1,7 @@
 //! `learner sweep`: the paper's hyperparameter search (section 5): trials with a random learning rate, entropy
-//! β and γ, each trained and evaluated on held-out seeds, ranked, the best checkpoint kept.
+//! β and γ, each trained, ranked on one set of held-out seeds (`--select-seed`), and reported on another
+//! (`--eval-seed`), so that the best trial's reported figure is not the maximum of noisy draws on the seeds that
+//! chose it; the best checkpoint is kept.
 //!
 //! Trials run one after another on this machine (each uses every core). On a cluster, run each trial as its own
 //! `learner serve` with its own actors and run dir, then `learner eval --checkpoint` each; see the README.
@@ -7,15 +9,17 @@
 use std::io::Write;
 use std::ops::RangeInclusive;
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::Serialize;
+use vsn_common::eval::PolicySummary;
 
 use super::learner_args::LearnerArgs;
-use super::support::PolicyName;
+use super::support::{PolicyName, evaluate_on_pool, resolve_policies, seed_range};
 use super::train::{self, TrainArgs};
 use crate::checkpoint;
 
@@ -49,10 +53,14 @@ pub struct SweepArgs {
     /// Actor processes per trial; one per core by default.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub actors: Option<u32>,
-    /// Episodes of each trial's evaluation.
+    /// Episodes of each trial's evaluation, on each of the two seed sets.
     #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
     pub eval_episodes: u64,
-    /// First evaluation seed.
+    /// First seed of the set the trials are ranked on (the best is chosen here).
+    #[arg(long, default_value_t = 100_001)]
+    pub select_seed: u64,
+    /// First seed of the set the trials are reported on (the README's held-out seeds by default); it must not
+    /// overlap the selection set.
     #[arg(long, default_value_t = 1)]
     pub eval_seed: u64,
     /// The learner settings every trial shares (the drawn values override lr, β and γ).
@@ -87,9 +95,11 @@ pub struct Trial {
     pub entropy_beta: f64,
     /// Discount γ.
     pub gamma: f64,
-    /// Deterministic policy, % captured on the held-out seeds.
+    /// Deterministic policy, % captured on the selection seeds (what the ranking uses).
+    pub select_rl_deterministic_pct: f64,
+    /// Deterministic policy, % captured on the report seeds.
     pub rl_deterministic_pct: f64,
-    /// Stochastic policy, % captured.
+    /// Stochastic policy, % captured on the report seeds.
     pub rl_stochastic_pct: f64,
     /// The trial's run dir.
     pub run_dir: PathBuf,
@@ -100,6 +110,19 @@ pub fn run(args: &SweepArgs, out: &mut dyn Write) -> Result<Vec<Trial>> {
     if args.minutes.is_none() && args.updates.is_none() {
         bail!("give --minutes or --updates (per trial)");
     }
+    let select = seed_range(args.select_seed, args.eval_episodes, "--select-seed + --eval-episodes")?;
+    let report = seed_range(args.eval_seed, args.eval_episodes, "--eval-seed + --eval-episodes")?;
+    if select.first() <= report.last() && report.first() <= select.last() {
+        bail!(
+            "the selection seeds ({}..={}) and the report seeds ({}..={}) overlap: choose --select-seed and \
+             --eval-seed further apart than --eval-episodes",
+            select[0],
+            select[select.len() - 1],
+            report[0],
+            report[report.len() - 1]
+        );
+    }
+    let scenario = args.learner.run_config(&args.sweep_dir)?.scenario;
     std::fs::create_dir_all(&args.sweep_dir)
         .with_context(|| format!("cannot create sweep dir {}", args.sweep_dir.display()))?;
     let mut rng = Pcg64Mcg::seed_from_u64(args.sweep_seed);
@@ -128,13 +151,18 @@ pub fn run(args: &SweepArgs, out: &mut dyn Write) -> Result<Vec<Trial>> {
             actors: args.actors,
             learner,
             eval_episodes: args.eval_episodes,
-            eval_seed: args.eval_seed,
+            eval_seed: args.select_seed,
             actor_bin: None,
             json: false,
         };
-        let summaries = train::run(&train, &mut std::io::sink())
+        let selection = train::run(&train, &mut std::io::sink())
             .with_context(|| format!("trial {trial} failed (its logs are in {})", run_dir.display()))?;
-        let pct = |name: PolicyName| {
+        let newest = checkpoint::list(&run_dir.join("checkpoints"))?;
+        let (_, trained) = newest.first().with_context(|| format!("trial {trial} left no checkpoint"))?;
+        let params = Arc::new(checkpoint::load(trained)?.params);
+        let policies = resolve_policies(&[PolicyName::RlDeterministic, PolicyName::RlStochastic], Some(params))?;
+        let reported = evaluate_on_pool(&scenario, &policies, &report, None, None)?;
+        let pct = |summaries: &[PolicySummary], name: PolicyName| {
             summaries.iter().find(|s| s.policy == name.as_str()).map_or(f64::NAN, |s| s.mean_capture_pct)
         };
         let result = Trial {
@@ -142,18 +170,20 @@ pub fn run(args: &SweepArgs, out: &mut dyn Write) -> Result<Vec<Trial>> {
             lr,
             entropy_beta,
             gamma,
-            rl_deterministic_pct: pct(PolicyName::RlDeterministic),
-            rl_stochastic_pct: pct(PolicyName::RlStochastic),
+            select_rl_deterministic_pct: pct(&selection, PolicyName::RlDeterministic),
+            rl_deterministic_pct: pct(&reported, PolicyName::RlDeterministic),
+            rl_stochastic_pct: pct(&reported, PolicyName::RlStochastic),
             run_dir,
         };
         writeln!(
             out,
-            "trial {trial}: rl-deterministic {:.2}%, rl-stochastic {:.2}%",
-            result.rl_deterministic_pct, result.rl_stochastic_pct
+            "trial {trial}: rl-deterministic {:.2}% on the selection seeds; on the report seeds rl-deterministic \
+             {:.2}%, rl-stochastic {:.2}%",
+            result.select_rl_deterministic_pct, result.rl_deterministic_pct, result.rl_stochastic_pct
         )?;
         trials.push(result);
     }
-    trials.sort_by(|a, b| b.rl_deterministic_pct.total_cmp(&a.rl_deterministic_pct));
+    trials.sort_by(|a, b| b.select_rl_deterministic_pct.total_cmp(&a.select_rl_deterministic_pct));
 
     let best = &trials[0];
     let newest = checkpoint::list(&best.run_dir.join("checkpoints"))?;
@@ -164,16 +194,25 @@ pub fn run(args: &SweepArgs, out: &mut dyn Write) -> Result<Vec<Trial>> {
     std::fs::write(&summary, serde_json::to_string_pretty(&trials)?)
         .with_context(|| format!("cannot write {}", summary.display()))?;
 
-    writeln!(out, "rank  trial  lr          entropy β   γ       rl-deterministic  rl-stochastic")?;
+    writeln!(
+        out,
+        "trials ranked on seeds {}..={}, reported on seeds {}..={}",
+        select[0],
+        select[select.len() - 1],
+        report[0],
+        report[report.len() - 1]
+    )?;
+    writeln!(out, "rank  trial  lr          entropy β   γ       selection det.  rl-deterministic  rl-stochastic")?;
     for (rank, t) in trials.iter().enumerate() {
         writeln!(
             out,
-            "{:>4}  {:>5}  {:<10.3e}  {:<10.3e}  {:<6.4}  {:>15.2}%  {:>12.2}%",
+            "{:>4}  {:>5}  {:<10.3e}  {:<10.3e}  {:<6.4}  {:>13.2}%  {:>15.2}%  {:>12.2}%",
             rank + 1,
             t.trial,
             t.lr,
             t.entropy_beta,
             t.gamma,
+            t.select_rl_deterministic_pct,
             t.rl_deterministic_pct,
             t.rl_stochastic_pct
         )?;

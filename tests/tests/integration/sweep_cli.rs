@@ -1,4 +1,5 @@
-//! `learner sweep` through the built binary: two tiny trials, ranked, the best checkpoint kept.
+//! `learner sweep` through the built binary: two tiny trials, ranked on one seed set and reported on another,
+//! the best checkpoint kept.
 
 use vsn_tests::{run, small_run_config, stderr, stdout};
 
@@ -37,13 +38,49 @@ fn a_sweep_trains_ranks_and_keeps_the_best_checkpoint() {
         text.lines().skip_while(|l| !l.starts_with("rank")).skip(1).take_while(|l| !l.starts_with("best")).collect();
     assert_eq!(ranked.len(), 2, "{text}");
     assert!(text.contains("best: trial"), "{text}");
+    assert!(text.contains("trials ranked on seeds 100001..=100003, reported on seeds 1..=3"), "{text}");
 
     let trials: Vec<serde_json::Value> =
         serde_json::from_str(&std::fs::read_to_string(sweep_dir.join("sweep.json")).unwrap()).unwrap();
     assert_eq!(trials.len(), 2);
-    let scores: Vec<f64> = trials.iter().map(|t| t["rl_deterministic_pct"].as_f64().unwrap()).collect();
-    assert!(scores[0] >= scores[1], "ranked best first: {scores:?}");
+    let scores: Vec<f64> = trials.iter().map(|t| t["select_rl_deterministic_pct"].as_f64().unwrap()).collect();
+    assert!(scores[0] >= scores[1], "ranked best first on the selection seeds: {scores:?}");
+    // The run config's scenario, as `learner eval --config` takes it.
+    let scenario = dir.path().join("scenario.toml");
+    std::fs::write(
+        &scenario,
+        "[sensors]\ncount = [1, 2]\n[objects]\ncount = [1, 6]\n[episode]\nagent_steps = [10, 20]\n",
+    )
+    .unwrap();
     for t in &trials {
+        // The trial's own evaluation (eval.json) is the selection's; the reported figure is `learner eval` of
+        // its checkpoint on the report seeds.
+        let run_dir = std::path::Path::new(t["run_dir"].as_str().unwrap());
+        let own: Vec<serde_json::Value> =
+            serde_json::from_str(&std::fs::read_to_string(run_dir.join("eval.json")).unwrap()).unwrap();
+        let own_det = own.iter().find(|s| s["policy"] == "rl-deterministic").unwrap()["mean_capture_pct"].as_f64();
+        assert_eq!(own_det, t["select_rl_deterministic_pct"].as_f64(), "{t}");
+        let (_, newest) = vsn_learner::checkpoint::list(&run_dir.join("checkpoints")).unwrap().remove(0);
+        let eval = run(
+            "learner",
+            &[
+                "eval",
+                "--config",
+                scenario.to_str().unwrap(),
+                "--checkpoint",
+                newest.to_str().unwrap(),
+                "--policy",
+                "rl-deterministic",
+                "--episodes",
+                "3",
+                "--seed",
+                "1",
+                "--json",
+            ],
+        );
+        assert!(eval.status.success(), "{}", stderr(&eval));
+        let table: Vec<serde_json::Value> = serde_json::from_str(&stdout(&eval)).unwrap();
+        assert_eq!(table[0]["mean_capture_pct"].as_f64(), t["rl_deterministic_pct"].as_f64(), "{t}");
         let lr = t["lr"].as_f64().unwrap();
         let gamma = t["gamma"].as_f64().unwrap();
         assert!((1e-4..=1e-3).contains(&lr) && (0.9..=0.95).contains(&gamma), "{t}");
@@ -97,4 +134,22 @@ fn a_sweep_trains_ranks_and_keeps_the_best_checkpoint() {
     let refused = run("learner", &["sweep", "--updates", "1", "--lr-range", "1e-2..1e-4"]);
     assert!(!refused.status.success());
     assert!(stderr(&refused).contains("0 < LOW <= HIGH"), "{}", stderr(&refused));
+    let overlapping = sweep_dir.join("overlapping");
+    let refused = run(
+        "learner",
+        &[
+            "sweep",
+            "--updates",
+            "1",
+            "--eval-episodes",
+            "10",
+            "--select-seed",
+            "5",
+            "--sweep-dir",
+            overlapping.to_str().unwrap(),
+        ],
+    );
+    assert!(!refused.status.success());
+    assert!(stderr(&refused).contains("seeds (5..=14) and the report seeds (1..=10) overlap"), "{}", stderr(&refused));
+    assert!(!overlapping.exists(), "a refused sweep makes nothing");
 }
