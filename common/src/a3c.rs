@@ -638,8 +638,8 @@ mod update_tests {
     use crate::model::RelationInput;
 
     impl A3cWorker {
-        /// The update as it was before activations were kept: g run again on the stored rows under autodiff.
-        fn gradient_by_rerun(&mut self, returns: &[f32]) -> Vec<f32> {
+        /// g run again on the stored rows under autodiff: the segment sums of every stored transition.
+        fn rerun_sums(&self) -> Tensor<2> {
             let sums = self
                 .rollout
                 .steps
@@ -649,9 +649,24 @@ mod update_tests {
                     self.model.relation_sums(&input, None).1
                 })
                 .collect();
-            let (logits, values) = self.model.heads(Tensor::cat(sums, 0));
+            Tensor::cat(sums, 0)
+        }
+
+        /// The update as it was before activations were kept: g run again on the stored rows under autodiff.
+        fn gradient_by_rerun(&mut self, returns: &[f32]) -> Vec<f32> {
+            let (logits, values) = self.model.heads(self.rerun_sums());
             let (loss, _, _) = self.loss(logits, values, returns);
             self.model.flat_gradients(&loss.backward())
+        }
+
+        /// The mean negative log-likelihood of the greedy rule's actions under the current weights, on the stored
+        /// rows.
+        fn imitation_nll(&self) -> f32 {
+            let (logits, _) = self.model.heads(self.rerun_sums());
+            let n = self.rollout.len();
+            let labels = Tensor::<1, Int>::from_data(TensorData::new(self.rollout.labels.clone(), [n]), &self.device);
+            let chosen = log_softmax(logits, 1).gather(1, labels.unsqueeze_dim::<2>(1));
+            chosen.mean().neg().into_scalar::<f32>()
         }
     }
 
@@ -682,27 +697,6 @@ mod update_tests {
                 "train_all_sensors {train_all_sensors}, imitating {imitating}: largest difference {worst} against \
                  largest gradient {scale}"
             );
-        }
-    }
-
-    impl A3cWorker {
-        /// The mean negative log-likelihood of the greedy rule's actions under the current weights, on the stored
-        /// rows.
-        fn imitation_nll(&self) -> f32 {
-            let sums = self
-                .rollout
-                .steps
-                .iter()
-                .map(|step| {
-                    let input = RelationInput::new(&step.features, &step.row_segments, step.segments, &self.device);
-                    self.model.relation_sums(&input, None).1
-                })
-                .collect();
-            let (logits, _) = self.model.heads(Tensor::cat(sums, 0));
-            let n = self.rollout.len();
-            let labels = Tensor::<1, Int>::from_data(TensorData::new(self.rollout.labels.clone(), [n]), &self.device);
-            let chosen = log_softmax(logits, 1).gather(1, labels.unsqueeze_dim::<2>(1));
-            chosen.mean().neg().into_scalar::<f32>()
         }
     }
 
