@@ -11,7 +11,10 @@
 //! materialises all of a rollout's rows at once. g itself runs as [`crate::kernel`]'s fused layers.
 //!
 //! The main agent, drawn per episode and fixed for it, is credited with the team reward (all captures). With
-//! `train_all_sensors` every sensor's transitions are trained on instead, an option beyond the paper.
+//! `train_all_sensors` every sensor's transitions are trained on instead, an option beyond the paper. From weights
+//! of a version below `imitation_updates` ([`A3cWorker::rollout_for`]) the policy term is the cross-entropy to the
+//! greedy rule's action in each trained state instead, while the policy still acts (a warm start beyond the
+//! paper).
 
 use burn::module::Module;
 use burn::tensor::activation::{log_softmax, softmax};
