@@ -311,9 +311,9 @@ pub struct CutProxy {
     /// The value of `forwarded` at which the link is cut by itself ([`CutProxy::cut_mid_message`]); `u64::MAX`
     /// when not armed.
     cut_at: std::sync::Arc<std::sync::atomic::AtomicU64>,
-    /// The value of `forwarded` after which the next bytes from the server are not forwarded but cut the link
-    /// ([`CutProxy::cut_before_reply`]); `u64::MAX` when not armed.
-    reply_cut_at: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// Whether the next response the server starts (an HTTP/2 HEADERS frame) is not forwarded but cuts the
+    /// link ([`CutProxy::cut_before_reply`]).
+    reply_armed: std::sync::Arc<std::sync::atomic::AtomicBool>,
     _runtime: tokio::runtime::Runtime,
 }
 
@@ -334,9 +334,9 @@ impl CutProxy {
         let accepted = Arc::new(AtomicU64::new(0));
         let forwarded = Arc::new(AtomicU64::new(0));
         let cut_at = Arc::new(AtomicU64::new(u64::MAX));
-        let reply_cut_at = Arc::new(AtomicU64::new(u64::MAX));
+        let reply_armed = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let (target, state, count) = (target.to_owned(), open.clone(), accepted.clone());
-        let (total, threshold, reply_threshold) = (forwarded.clone(), cut_at.clone(), reply_cut_at.clone());
+        let (total, threshold, armed) = (forwarded.clone(), cut_at.clone(), reply_armed.clone());
         runtime.spawn(async move {
             while let Ok((mut inbound, _)) = listener.accept().await {
                 if !*state.borrow() {
@@ -346,7 +346,7 @@ impl CutProxy {
                 let mut cut = state.subscribe();
                 let target = target.clone();
                 let (total, threshold, state) = (total.clone(), threshold.clone(), state.clone());
-                let reply_threshold = reply_threshold.clone();
+                let reply_armed = armed.clone();
                 tokio::spawn(async move {
                     use tokio::io::{AsyncReadExt, AsyncWriteExt};
                     let Ok(mut outbound) = tokio::net::TcpStream::connect(&target).await else { return };
@@ -374,20 +374,35 @@ impl CutProxy {
                             sent += n as u64;
                         }
                     };
+                    // Server-to-client bytes go through whole HTTP/2 frames (the server's side of a plaintext
+                    // connection is frames from its first byte), so an armed reply cut can tell a response's
+                    // HEADERS (sent once the handler has answered) from flow control and settings.
                     let downstream = async {
-                        let mut buffer = vec![0u8; 64 * 1024];
+                        let (mut frames, mut buffer) = (Vec::<u8>::new(), vec![0u8; 64 * 1024]);
                         loop {
                             let n = from_server.read(&mut buffer).await?;
                             if n == 0 {
                                 return Ok::<_, std::io::Error>(());
                             }
-                            // Armed for a reply: the client's request is all through, the server's answer is not.
-                            if total.load(Ordering::SeqCst) >= reply_threshold.load(Ordering::SeqCst) {
-                                reply_threshold.store(u64::MAX, Ordering::SeqCst);
-                                state.send_replace(false);
-                                return Ok(());
+                            frames.extend_from_slice(&buffer[..n]);
+                            let mut whole = 0;
+                            while frames.len() - whole >= 9 {
+                                let header = &frames[whole..whole + 9];
+                                let length = u32::from_be_bytes([0, header[0], header[1], header[2]]) as usize;
+                                const HEADERS: u8 = 0x1;
+                                if header[3] == HEADERS && reply_armed.swap(false, Ordering::SeqCst) {
+                                    // The server has the whole request and has answered it: the answer is lost.
+                                    to_client.write_all(&frames[..whole]).await?;
+                                    state.send_replace(false);
+                                    return Ok(());
+                                }
+                                if frames.len() - whole < 9 + length {
+                                    break;
+                                }
+                                whole += 9 + length;
                             }
-                            to_client.write_all(&buffer[..n]).await?;
+                            to_client.write_all(&frames[..whole]).await?;
+                            frames.drain(..whole);
                         }
                     };
                     // Whichever ends first (a close, the byte limit, a cut) drops both connections.
@@ -399,7 +414,7 @@ impl CutProxy {
                 });
             }
         });
-        Self { address, open, accepted, forwarded, cut_at, reply_cut_at, _runtime: runtime }
+        Self { address, open, accepted, forwarded, cut_at, reply_armed, _runtime: runtime }
     }
 
     /// `http://` and the proxy's address.
@@ -421,13 +436,12 @@ impl CutProxy {
         self.cut_at.store(now + bytes, std::sync::atomic::Ordering::SeqCst);
     }
 
-    /// Arms a cut between a request and its reply: once `bytes` more bytes went from clients to the server, the
-    /// next bytes the server sends are not forwarded, and every connection is cut, as [`CutProxy::cut`] does.
-    /// On a fresh connection the server sends nothing while a large request comes in, so with `bytes` just under
-    /// a push's size the server has the whole push and the client never sees its reply.
-    pub fn cut_before_reply(&self, bytes: u64) {
-        let now = self.forwarded.load(std::sync::atomic::Ordering::SeqCst);
-        self.reply_cut_at.store(now + bytes, std::sync::atomic::Ordering::SeqCst);
+    /// Arms a cut between a request and its reply: the next response the server starts (its HEADERS frame,
+    /// which a gRPC server sends only once the handler has answered, so after it had the whole request) is not
+    /// forwarded, and every connection is cut, as [`CutProxy::cut`] does. The client never sees the answer.
+    /// Settings, pings and window updates still go through, so a large request is not held up.
+    pub fn cut_before_reply(&self) {
+        self.reply_armed.store(true, std::sync::atomic::Ordering::SeqCst);
     }
 
     /// Whether the link is cut now.

@@ -501,7 +501,7 @@ fn a_push_whose_reply_was_cut_off_is_applied_once_when_sent_again() {
         // Through the proxy on a fresh connection: the learner gets the whole push, the reply never arrives.
         let channel = tonic::transport::Endpoint::from_shared(proxy.uri()).unwrap().connect().await.unwrap();
         let mut through_proxy = LearnerClient::new(channel).max_encoding_message_size(vsn_proto::MAX_MESSAGE_BYTES);
-        proxy.cut_before_reply(600_000); // of a 0.7 MB push
+        proxy.cut_before_reply();
         let lost = through_proxy.push_gradients(push.clone()).await;
         assert!(lost.is_err(), "the reply was cut off: {lost:?}");
         assert!(proxy.is_cut());
