@@ -2,12 +2,15 @@
 //!
 //! The metric of an episode is objects captured divided by objects that appeared. A policy's figure is the mean
 //! of that ratio over episodes, with a 95% interval from the normal approximation (1.96 standard errors), beside
-//! the pooled ratio (all captures over all appearances).
+//! the pooled ratio (all captures over all appearances). Two policies run on the same seeds can also be compared
+//! pair by pair ([`PairedDifference`]): the mean of their per-episode differences, whose interval leaves out the
+//! spread between episodes that both policies share.
 
 use std::io::Write;
 
 use rayon::prelude::*;
 use serde::Serialize;
+use thiserror::Error;
 
 use crate::config::ScenarioConfig;
 use crate::policy::Policy;
@@ -59,20 +62,83 @@ pub struct PolicySummary {
     pub appeared: u64,
     /// All captures over all appearances, in percent.
     pub pooled_capture_pct: f64,
+    /// This policy against a reference run on the same episodes, when one was asked for ([`pair_with`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub versus: Option<PairedDifference>,
+    /// Every episode's outcome, in the order run (not serialised: the trace has them).
+    #[serde(skip)]
+    pub outcomes: Vec<EpisodeOutcome>,
+}
+
+/// A policy's lead over a reference policy on the same episodes: the mean, over episodes where something
+/// appeared, of the difference of the two capture ratios, with the 95% interval of that mean. Where both
+/// policies find the same episodes easy or hard, this interval is much narrower than the two policies' own.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PairedDifference {
+    /// The reference policy's name.
+    pub reference: String,
+    /// Episodes paired (those where something appeared).
+    pub episodes: usize,
+    /// Mean of (this policy's ratio − the reference's), in percentage points.
+    pub mean_pct: f64,
+    /// Half-width of its 95% interval, in percentage points.
+    pub ci95_pct: f64,
+}
+
+/// Why two summaries cannot be paired.
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum PairingError {
+    /// The reference is not among the policies run.
+    #[error("the reference policy {reference:?} is not among those run ({})", .run.join(", "))]
+    UnknownReference {
+        /// The name asked for.
+        reference: String,
+        /// The policies run.
+        run: Vec<String>,
+    },
+    /// The two were run on other episodes (seeds, or objects that appeared, differ).
+    #[error("{policy} and {reference} were not run on the same episodes (episode {index} differs)")]
+    OtherEpisodes {
+        /// The policy compared.
+        policy: String,
+        /// The reference.
+        reference: String,
+        /// The first episode, by position, that differs.
+        index: usize,
+    },
+}
+
+/// The mean of `values` and the half-width of its 95% interval (normal approximation; 0 for fewer than two).
+fn mean_and_half_width(values: &[f64]) -> (f64, f64) {
+    let n = values.len() as f64;
+    let mean = if values.is_empty() { 0.0 } else { values.iter().sum::<f64>() / n };
+    let half_width = if values.len() > 1 {
+        let variance = values.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0);
+        1.96 * (variance / n).sqrt()
+    } else {
+        0.0
+    };
+    (mean, half_width)
+}
+
+/// Sets [`PolicySummary::versus`] of every summary but `reference`'s to its paired difference from it.
+pub fn pair_with(summaries: &mut [PolicySummary], reference: &str) -> Result<(), PairingError> {
+    let reference =
+        summaries.iter().find(|s| s.policy == reference).cloned().ok_or_else(|| PairingError::UnknownReference {
+            reference: reference.to_owned(),
+            run: summaries.iter().map(|s| s.policy.clone()).collect(),
+        })?;
+    for summary in summaries.iter_mut().filter(|s| s.policy != reference.policy) {
+        summary.versus = Some(summary.paired_with(&reference)?);
+    }
+    Ok(())
 }
 
 impl PolicySummary {
     /// Summarises a policy's episodes.
     pub fn from_outcomes(policy: &str, outcomes: &[EpisodeOutcome]) -> Self {
         let ratios: Vec<f64> = outcomes.iter().filter_map(EpisodeOutcome::ratio).collect();
-        let n = ratios.len() as f64;
-        let mean = if ratios.is_empty() { 0.0 } else { ratios.iter().sum::<f64>() / n };
-        let half_width = if ratios.len() > 1 {
-            let variance = ratios.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0);
-            1.96 * (variance / n).sqrt()
-        } else {
-            0.0
-        };
+        let (mean, half_width) = mean_and_half_width(&ratios);
         let captured: u64 = outcomes.iter().map(|o| u64::from(o.captured)).sum();
         let appeared: u64 = outcomes.iter().map(|o| u64::from(o.appeared)).sum();
         Self {
@@ -83,7 +149,38 @@ impl PolicySummary {
             captured,
             appeared,
             pooled_capture_pct: if appeared == 0 { 0.0 } else { 100.0 * captured as f64 / appeared as f64 },
+            versus: None,
+            outcomes: outcomes.to_vec(),
         }
+    }
+
+    /// This policy's paired difference from `reference`, episode by episode; both must have run the same
+    /// episodes (the same seeds, in the same order, with the same objects appearing).
+    pub fn paired_with(&self, reference: &PolicySummary) -> Result<PairedDifference, PairingError> {
+        let other = |index| PairingError::OtherEpisodes {
+            policy: self.policy.clone(),
+            reference: reference.policy.clone(),
+            index,
+        };
+        if self.outcomes.len() != reference.outcomes.len() {
+            return Err(other(self.outcomes.len().min(reference.outcomes.len())));
+        }
+        let mut differences = Vec::with_capacity(self.outcomes.len());
+        for (index, (mine, theirs)) in self.outcomes.iter().zip(&reference.outcomes).enumerate() {
+            if (mine.seed, mine.appeared) != (theirs.seed, theirs.appeared) {
+                return Err(other(index));
+            }
+            if let (Some(a), Some(b)) = (mine.ratio(), theirs.ratio()) {
+                differences.push(a - b);
+            }
+        }
+        let (mean, half_width) = mean_and_half_width(&differences);
+        Ok(PairedDifference {
+            reference: reference.policy.clone(),
+            episodes: differences.len(),
+            mean_pct: 100.0 * mean,
+            ci95_pct: 100.0 * half_width,
+        })
     }
 }
 
@@ -205,15 +302,27 @@ pub fn evaluate(
     Ok(summaries)
 }
 
-/// The summaries in the layout of the paper's Table 1.
+/// The summaries in the layout of the paper's Table 1, with a column of paired differences when any summary has
+/// one (the reference's own cell is `—`).
 pub fn format_table(summaries: &[PolicySummary]) -> String {
     let width = summaries.iter().map(|s| s.policy.len()).max().unwrap_or(0).max("policy".len());
+    let paired = summaries.iter().find_map(|s| s.versus.as_ref()).map(|v| format!("vs {}", v.reference));
     let mut table =
-        format!("{:<width$}  {:>16}  {:>17}  {:>8}\n", "policy", "% captured", "captured/appeared", "episodes");
+        format!("{:<width$}  {:>16}  {:>17}  {:>8}", "policy", "% captured", "captured/appeared", "episodes");
+    if let Some(header) = &paired {
+        table.push_str(&format!("  {header:>16}"));
+    }
+    table.push('\n');
     for s in summaries {
         let pct = format!("{:.2} ± {:.2}", s.mean_capture_pct, s.ci95_pct);
         let ratio = format!("{}/{}", s.captured, s.appeared);
-        table.push_str(&format!("{:<width$}  {:>16}  {:>17}  {:>8}\n", s.policy, pct, ratio, s.episodes));
+        table.push_str(&format!("{:<width$}  {:>16}  {:>17}  {:>8}", s.policy, pct, ratio, s.episodes));
+        if paired.is_some() {
+            let cell =
+                s.versus.as_ref().map_or("—".to_owned(), |v| format!("{:+.2} ± {:.2}", v.mean_pct, v.ci95_pct));
+            table.push_str(&format!("  {cell:>16}"));
+        }
+        table.push('\n');
     }
     table
 }
@@ -235,5 +344,61 @@ mod tests {
         // Sample sd of {0.5, 0.75} is 0.1768; 1.96 · 0.1768 / √2 = 0.245.
         assert!((summary.ci95_pct - 24.5).abs() < 0.01, "{}", summary.ci95_pct);
         assert!((summary.pooled_capture_pct - 66.666).abs() < 0.01);
+    }
+
+    fn outcome(seed: u64, captured: u32, appeared: u32) -> EpisodeOutcome {
+        EpisodeOutcome { seed, captured, appeared }
+    }
+
+    #[test]
+    fn paired_difference_of_known_episodes() {
+        let reference = PolicySummary::from_outcomes("b", &[outcome(0, 1, 2), outcome(1, 2, 4), outcome(2, 0, 0)]);
+        let policy = PolicySummary::from_outcomes("a", &[outcome(0, 2, 2), outcome(1, 3, 4), outcome(2, 0, 0)]);
+        let paired = policy.paired_with(&reference).unwrap();
+        // Differences 0.5 and 0.25: mean 37.5 points, sd 0.1768, 1.96 · 0.1768 / √2 = 24.5 points.
+        assert_eq!((paired.reference.as_str(), paired.episodes), ("b", 2));
+        assert!((paired.mean_pct - 37.5).abs() < 1e-9, "{paired:?}");
+        assert!((paired.ci95_pct - 24.5).abs() < 0.01, "{paired:?}");
+        let mut summaries = vec![policy, reference];
+        pair_with(&mut summaries, "b").unwrap();
+        assert!(summaries[0].versus.is_some() && summaries[1].versus.is_none());
+        let table = format_table(&summaries);
+        assert!(table.lines().next().unwrap().ends_with("vs b"), "{table}");
+        assert!(table.contains("+37.50 ± 24.50") && table.lines().nth(2).unwrap().ends_with('—'), "{table}");
+    }
+
+    #[test]
+    fn other_episodes_and_unknown_references_are_refused() {
+        let reference = PolicySummary::from_outcomes("b", &[outcome(0, 1, 2), outcome(1, 2, 4)]);
+        let shifted = PolicySummary::from_outcomes("a", &[outcome(0, 1, 2), outcome(2, 2, 4)]);
+        let shorter = PolicySummary::from_outcomes("a", &[outcome(0, 1, 2)]);
+        let other = |index| PairingError::OtherEpisodes { policy: "a".into(), reference: "b".into(), index };
+        assert_eq!(shifted.paired_with(&reference), Err(other(1)));
+        assert_eq!(shorter.paired_with(&reference), Err(other(1)));
+        let message = pair_with(&mut [reference], "greedy").unwrap_err().to_string();
+        assert!(message.contains("\"greedy\" is not among those run (b)"), "{message}");
+    }
+
+    proptest::proptest! {
+        /// On the same episodes the mean paired difference is the difference of the means, a policy against
+        /// itself is 0 ± 0, and swapping the two negates the mean and keeps the interval.
+        #[test]
+        fn paired_differences_agree_with_the_two_means(
+            episodes in proptest::collection::vec((0u32..20, 0u32..20, 0u32..20), 1..40),
+        ) {
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            for (seed, &(x, y, extra)) in episodes.iter().enumerate() {
+                let appeared = x.max(y) + extra % 3;
+                a.push(outcome(seed as u64, x.min(appeared), appeared));
+                b.push(outcome(seed as u64, y.min(appeared), appeared));
+            }
+            let (a, b) = (PolicySummary::from_outcomes("a", &a), PolicySummary::from_outcomes("b", &b));
+            let ab = a.paired_with(&b).unwrap();
+            let ba = b.paired_with(&a).unwrap();
+            proptest::prop_assert!((ab.mean_pct - (a.mean_capture_pct - b.mean_capture_pct)).abs() < 1e-9);
+            proptest::prop_assert!((ab.mean_pct + ba.mean_pct).abs() < 1e-9 && (ab.ci95_pct - ba.ci95_pct).abs() < 1e-9);
+            let same = a.paired_with(&a).unwrap();
+            proptest::prop_assert_eq!((same.mean_pct, same.ci95_pct), (0.0, 0.0));
+        }
     }
 }

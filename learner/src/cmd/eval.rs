@@ -10,7 +10,8 @@ use vsn_common::eval::PolicySummary;
 use vsn_common::oracle::reachable;
 
 use super::support::{
-    PolicyName, evaluate_on_pool, load_weights, resolve_policies, scenario_or_default, seed_range, write_summaries,
+    PolicyName, add_versus, check_versus, evaluate_on_pool, load_weights, resolve_policies, scenario_or_default,
+    seed_range, write_summaries,
 };
 
 /// Options of `learner eval`.
@@ -42,6 +43,10 @@ pub struct EvalArgs {
     /// (from where it starts, while the object is in the scene), over those that appeared.
     #[arg(long)]
     pub bound: bool,
+    /// Adds a column with every other policy's paired difference from this one over the same episodes (the mean
+    /// of the per-episode differences, with its 95% interval); it must be among --policy.
+    #[arg(long)]
+    pub versus: Option<PolicyName>,
     /// Worker threads; all cores by default.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..))]
     pub threads: Option<u16>,
@@ -61,6 +66,7 @@ fn bound(config: &vsn_common::ScenarioConfig, seeds: &[u64]) -> Result<PolicySum
 
 /// Runs `learner eval`, writing the table or JSON to `out`.
 pub fn run(args: &EvalArgs, out: &mut dyn Write) -> Result<()> {
+    check_versus(args.versus, &args.policy)?;
     let config = scenario_or_default(args.config.as_deref())?;
     let weights = match &args.checkpoint {
         Some(path) => Some(Arc::new(load_weights(path)?)),
@@ -72,6 +78,7 @@ pub fn run(args: &EvalArgs, out: &mut dyn Write) -> Result<()> {
     if args.bound {
         summaries.push(bound(&config, &seeds)?);
     }
+    add_versus(&mut summaries, args.versus, &args.policy)?;
 
     write_summaries(out, &summaries, args.json)
 }

@@ -11,7 +11,10 @@ use vsn_common::eval::{EpisodeOutcome, PolicySummary, policy_seed};
 use vsn_common::replay::{ReplaySettings, build_tracks, parse_mot};
 use vsn_common::sim::Action;
 
-use super::support::{PolicyName, load_weights, resolve_policies, scenario_or_default, seed_range, write_summaries};
+use super::support::{
+    PolicyName, add_versus, check_versus, load_weights, resolve_policies, scenario_or_default, seed_range,
+    write_summaries,
+};
 use crate::draw::{Canvas, GifWriter};
 
 /// Tracker file formats.
@@ -58,6 +61,10 @@ pub struct ReplayArgs {
     /// Scenario config for the sensors (count, view sizes, speeds); the calibrated defaults otherwise.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Adds a column with every other policy's paired difference from this one over the same sensor draws (the mean
+    /// of the per-episode differences, with its 95% interval); it must be among --policy.
+    #[arg(long)]
+    pub versus: Option<PolicyName>,
     /// Prints the figures as JSON instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -78,6 +85,7 @@ fn parse_frame_size(text: &str) -> Result<(f64, f64), String> {
 
 /// Runs `learner replay`; returns one summary a policy.
 pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>> {
+    check_versus(args.versus, &args.policy)?;
     let scenario = scenario_or_default(args.config.as_deref())?;
     let text = std::fs::read_to_string(&args.tracks)
         .with_context(|| format!("cannot read tracker output {}", args.tracks.display()))?;
@@ -139,6 +147,7 @@ pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>>
     if summaries.iter().all(|s| s.appeared == 0) {
         bail!("no object appeared in the replay");
     }
+    add_versus(&mut summaries, args.versus, &args.policy)?;
     write_summaries(out, &summaries, args.json)?;
     Ok(summaries)
 }

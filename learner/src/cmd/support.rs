@@ -11,7 +11,7 @@ use std::sync::Arc;
 use anyhow::{Context, Result, bail};
 use vsn_common::ScenarioConfig;
 use vsn_common::a3c::NetworkPolicy;
-use vsn_common::eval::{NamedPolicy, PolicyFactory, PolicySummary, evaluate, format_table};
+use vsn_common::eval::{NamedPolicy, PolicyFactory, PolicySummary, evaluate, format_table, pair_with};
 use vsn_common::oracle::Oracle;
 use vsn_common::policy::Baseline;
 
@@ -156,6 +156,31 @@ pub fn evaluate_on_pool(
         trace.flush().context("cannot write the trace")?;
     }
     Ok(summaries)
+}
+
+/// Refuses a `--versus` policy that is not among `policies`, before anything runs.
+pub fn check_versus(versus: Option<PolicyName>, policies: &[PolicyName]) -> Result<()> {
+    if let Some(reference) = versus {
+        let listed: Vec<&str> = policies.iter().map(|p| p.as_str()).collect();
+        anyhow::ensure!(
+            policies.contains(&reference),
+            "--versus {reference} is not among --policy ({}): a paired difference needs both run",
+            listed.join(",")
+        );
+    }
+    Ok(())
+}
+
+/// With `--versus`, sets every other summary's paired difference from the reference's; `summaries` start with one
+/// per policy of `policies`, in that order (the reference's label may differ from its flag name, as the oracle's
+/// does).
+pub fn add_versus(summaries: &mut [PolicySummary], versus: Option<PolicyName>, policies: &[PolicyName]) -> Result<()> {
+    if let Some(reference) = versus {
+        let index = policies.iter().position(|&p| p == reference).context("--versus is not among --policy")?;
+        let label = summaries[index].policy.clone();
+        pair_with(summaries, &label).context("--versus")?;
+    }
+    Ok(())
 }
 
 /// The episode seeds `first`, `first + 1`, … of `episodes` episodes; `flags` names the options in the error.

@@ -135,6 +135,30 @@ fn config_file_changes_the_scenario() {
     assert_eq!(rows[0]["appeared"], 10);
 }
 
+#[test]
+fn versus_adds_each_policys_paired_difference_from_the_reference() {
+    let rows = eval_json(&["--policy", "random,greedy", "--episodes", "30", "--versus", "greedy"]);
+    let (random, greedy) = (&rows[0], &rows[1]);
+    assert!(greedy.get("versus").is_none(), "{greedy}");
+    let versus = &random["versus"];
+    assert_eq!((versus["reference"].as_str(), versus["episodes"].as_u64()), (Some("greedy"), Some(30)), "{random}");
+    // Same episodes, same appearances: the mean difference is the difference of the means.
+    let means = random["mean_capture_pct"].as_f64().unwrap() - greedy["mean_capture_pct"].as_f64().unwrap();
+    assert!((versus["mean_pct"].as_f64().unwrap() - means).abs() < 1e-9, "{random} {greedy}");
+    assert!(versus["ci95_pct"].as_f64().unwrap() > 0.0, "{random}");
+
+    let output = run("learner", &["eval", "--policy", "random,greedy", "--episodes", "30", "--versus", "greedy"]);
+    let table = stdout(&output);
+    let lines: Vec<&str> = table.lines().collect();
+    assert!(lines[0].ends_with("vs greedy") && lines[2].ends_with('—'), "{table}");
+    let cell = format!("{:+.2} ± {:.2}", versus["mean_pct"].as_f64().unwrap(), versus["ci95_pct"].as_f64().unwrap());
+    assert!(lines[1].ends_with(&cell), "{cell:?} in {table}");
+
+    // The reference is found by its flag, whatever its row is labelled.
+    let rows = eval_json(&["--policy", "greedy,oracle", "--episodes", "5", "--versus", "oracle"]);
+    assert_eq!(rows[0]["versus"]["reference"], "oracle (sees the future)", "{rows:?}");
+}
+
 fn assert_refused(args: &[&str], expected: &str) {
     let output = run("learner", args);
     assert!(!output.status.success(), "{args:?} should fail");
@@ -146,6 +170,10 @@ fn assert_refused(args: &[&str], expected: &str) {
 fn bad_input_is_refused_with_a_message_naming_it() {
     assert_refused(&["eval", "--policy", "random,wizard"], "unknown policy \"wizard\"");
     assert_refused(&["eval", "--episodes", "0"], "--episodes");
+    assert_refused(
+        &["eval", "--policy", "random,greedy", "--versus", "lawn-mower"],
+        "--versus lawn-mower is not among --policy (random,greedy)",
+    );
     assert_refused(&["eval", "--config", "/nonexistent/scenario.toml"], "/nonexistent/scenario.toml");
 
     let dir = tempfile::tempdir().unwrap();

@@ -56,9 +56,17 @@ fn replay_scores_every_policy_on_tracker_output_with_its_quirks() {
         run_dir.to_str().unwrap(),
         "--policy",
         "rl-deterministic,greedy",
+        "--versus",
+        "greedy",
     ]);
     assert_eq!(with_rl.len(), 2);
     assert_eq!(with_rl[0]["policy"], "rl-deterministic");
+    // Paired over the same two draws: the mean difference is the difference of the means.
+    let means = with_rl[0]["mean_capture_pct"].as_f64().unwrap() - with_rl[1]["mean_capture_pct"].as_f64().unwrap();
+    let versus = &with_rl[0]["versus"];
+    assert_eq!((versus["reference"].as_str(), versus["episodes"].as_u64()), (Some("greedy"), Some(2)), "{versus}");
+    assert!((versus["mean_pct"].as_f64().unwrap() - means).abs() < 1e-9, "{with_rl:?}");
+    assert!(with_rl[1].get("versus").is_none());
 
     // The overlay: one frame an agent step of the first episode (61 frames, 1 a tick: the initial one and 60 steps).
     let overlay = dir.path().join("overlay.gif");
