@@ -10,8 +10,8 @@ use vsn_common::eval::PolicySummary;
 use vsn_common::oracle::reachable;
 
 use super::support::{
-    PolicyName, add_versus, check_versus, evaluate_on_pool, load_weights, resolve_policies, scenario_or_default,
-    seed_range, write_summaries,
+    PolicyName, add_versus, evaluate_on_pool, load_weights, resolve_policies, scenario_or_default, seed_range,
+    versus_index, write_summaries,
 };
 
 /// Options of `learner eval`.
@@ -66,7 +66,7 @@ fn bound(config: &vsn_common::ScenarioConfig, seeds: &[u64]) -> Result<PolicySum
 
 /// Runs `learner eval`, writing the table or JSON to `out`.
 pub fn run(args: &EvalArgs, out: &mut dyn Write) -> Result<()> {
-    check_versus(args.versus, &args.policy)?;
+    let versus = versus_index(args.versus, &args.policy)?;
     let config = scenario_or_default(args.config.as_deref())?;
     let weights = match &args.checkpoint {
         Some(path) => Some(Arc::new(load_weights(path)?)),
@@ -78,7 +78,7 @@ pub fn run(args: &EvalArgs, out: &mut dyn Write) -> Result<()> {
     if args.bound {
         summaries.push(bound(&config, &seeds)?);
     }
-    add_versus(&mut summaries, args.versus, &args.policy)?;
+    add_versus(&mut summaries, versus)?;
 
     write_summaries(out, &summaries, args.json)
 }

@@ -12,7 +12,7 @@ use vsn_common::replay::{ReplaySettings, build_tracks, parse_mot};
 use vsn_common::sim::Action;
 
 use super::support::{
-    PolicyName, add_versus, check_versus, load_weights, resolve_policies, scenario_or_default, seed_range,
+    PolicyName, add_versus, load_weights, resolve_policies, scenario_or_default, seed_range, versus_index,
     write_summaries,
 };
 use crate::draw::{Canvas, GifWriter};
@@ -85,7 +85,7 @@ fn parse_frame_size(text: &str) -> Result<(f64, f64), String> {
 
 /// Runs `learner replay`; returns one summary a policy.
 pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>> {
-    check_versus(args.versus, &args.policy)?;
+    let versus = versus_index(args.versus, &args.policy)?;
     let scenario = scenario_or_default(args.config.as_deref())?;
     let text = std::fs::read_to_string(&args.tracks)
         .with_context(|| format!("cannot read tracker output {}", args.tracks.display()))?;
@@ -147,7 +147,7 @@ pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>>
     if summaries.iter().all(|s| s.appeared == 0) {
         bail!("no object appeared in the replay");
     }
-    add_versus(&mut summaries, args.versus, &args.policy)?;
+    add_versus(&mut summaries, versus)?;
     write_summaries(out, &summaries, args.json)?;
     Ok(summaries)
 }

@@ -158,25 +158,26 @@ pub fn evaluate_on_pool(
     Ok(summaries)
 }
 
-/// Refuses a `--versus` policy that is not among `policies`, before anything runs.
-pub fn check_versus(versus: Option<PolicyName>, policies: &[PolicyName]) -> Result<()> {
-    if let Some(reference) = versus {
-        let listed: Vec<&str> = policies.iter().map(|p| p.as_str()).collect();
-        anyhow::ensure!(
-            policies.contains(&reference),
-            "--versus {reference} is not among --policy ({}): a paired difference needs both run",
-            listed.join(",")
-        );
+/// The position of the `--versus` policy among `policies`; refused before anything runs when it is not there.
+pub fn versus_index(versus: Option<PolicyName>, policies: &[PolicyName]) -> Result<Option<usize>> {
+    let Some(reference) = versus else { return Ok(None) };
+    match policies.iter().position(|&p| p == reference) {
+        Some(index) => Ok(Some(index)),
+        None => {
+            let listed: Vec<&str> = policies.iter().map(|p| p.as_str()).collect();
+            bail!(
+                "--versus {reference} is not among --policy ({}): a paired difference needs both run",
+                listed.join(",")
+            )
+        }
     }
-    Ok(())
 }
 
-/// With `--versus`, sets every other summary's paired difference from the reference's; `summaries` start with one
-/// per policy of `policies`, in that order (the reference's label may differ from its flag name, as the oracle's
-/// does).
-pub fn add_versus(summaries: &mut [PolicySummary], versus: Option<PolicyName>, policies: &[PolicyName]) -> Result<()> {
-    if let Some(reference) = versus {
-        let index = policies.iter().position(|&p| p == reference).context("--versus is not among --policy")?;
+/// With a `--versus` position ([`versus_index`]), sets every other summary's paired difference from the one
+/// there; `summaries` start with one per policy in `--policy` order (a row's label may differ from its flag name,
+/// as the oracle's does).
+pub fn add_versus(summaries: &mut [PolicySummary], reference: Option<usize>) -> Result<()> {
+    if let Some(index) = reference {
         let label = summaries[index].policy.clone();
         pair_with(summaries, &label).context("--versus")?;
     }
