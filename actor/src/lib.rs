@@ -106,6 +106,9 @@ fn is_transient(status: &tonic::Status) -> bool {
 struct VersionedWeights {
     /// The learner's version of them: the base version of the gradient computed from them.
     version: u64,
+    /// Gradients the learner had used when it made them: what the imitation phase counts (a learner of an
+    /// earlier build, which applied one push a version, does not say it, and then it is the version).
+    gradients_used: u64,
     /// Flat, in the model's parameter order.
     params: Vec<f32>,
     /// The learner start that made them: a gradient computed from them names it.
@@ -116,7 +119,12 @@ struct VersionedWeights {
 fn decode_weights(weights: &Weights) -> Result<Arc<VersionedWeights>> {
     let params = codec::decode(&weights.parameters, weights.codec, PARAMETER_COUNT)
         .with_context(|| format!("the learner sent weights of version {} that do not decode", weights.version))?;
-    Ok(Arc::new(VersionedWeights { version: weights.version, params, lineage: weights.lineage.clone() }))
+    Ok(Arc::new(VersionedWeights {
+        version: weights.version,
+        gradients_used: weights.gradients_used.unwrap_or(weights.version),
+        params,
+        lineage: weights.lineage.clone(),
+    }))
 }
 
 async fn connect(endpoint: &Endpoint, auth: &AuthToken, stop: &AtomicBool) -> Option<Client> {
@@ -537,7 +545,7 @@ async fn push_loop(
         }
         let weights = connection.weights.clone();
         let mut worker = worker_slot.take().expect("the worker exists");
-        let version = weights.version;
+        let (version, gradients_used) = (weights.version, weights.gradients_used);
         let weights_lineage = weights.lineage.clone();
         let started = std::time::Instant::now();
         // The rollout is CPU work: run it off the async threads, while the pushes in flight travel.
@@ -545,7 +553,7 @@ async fn push_loop(
             if loaded_version != Some(version) {
                 worker.set_weights(&weights.params).expect("decoded weights have the model's length");
             }
-            let result = worker.rollout_for(version);
+            let result = worker.rollout_for(gradients_used);
             (worker, result)
         })
         .await

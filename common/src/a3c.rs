@@ -12,7 +12,7 @@
 //!
 //! The main agent, drawn per episode and fixed for it, is credited with the team reward (all captures). With
 //! `train_all_sensors` every sensor's transitions are trained on instead, an option beyond the paper. From weights
-//! of a version below `imitation_updates` ([`A3cWorker::rollout_for`]) the policy term is the cross-entropy to the
+//! the learner made before using `imitation_updates` gradients ([`A3cWorker::rollout_for`]) the policy term is the cross-entropy to the
 //! greedy rule's action in each trained state instead, while the policy still acts (a warm start beyond the
 //! paper).
 
@@ -267,11 +267,11 @@ impl A3cWorker {
         self.rollout_for(u64::MAX)
     }
 
-    /// [`Self::rollout`] from weights of the learner's `version`: below `training.imitation_updates` the loss
-    /// imitates the greedy rule instead of following the policy gradient.
-    pub fn rollout_for(&mut self, version: u64) -> RolloutGradient {
+    /// [`Self::rollout`] from weights the learner made after using `gradients` gradients: below
+    /// `training.imitation_updates` the loss imitates the greedy rule instead of following the policy gradient.
+    pub fn rollout_for(&mut self, gradients: u64) -> RolloutGradient {
         let mut stats = RolloutStats::default();
-        let imitating = version < self.training.imitation_updates;
+        let imitating = gradients < self.training.imitation_updates;
         self.act(&mut stats, imitating);
         let returns = self.returns();
         let gradient = self.gradient(&returns, &mut stats);

@@ -4,3 +4,5 @@ kind: Kustomization
 resources:
   - learner.yaml
   - actors.yaml
+  # The learner's Prometheus alerting rules, the ConfigMap vsn-learner-alerts (deploy/prometheus/alerts.yml).
+  - ../prometheus

@@ -23,9 +23,13 @@ spec:
   template:
     metadata:
       labels: {app: vsn-learner}
+      # The conventional scrape annotations (metrics on port 9100, path /metrics); deploy/prometheus/alerts.yml
+      # expects the job that scrapes them to be named vsn-learner. The Service carries none, so that a Prometheus
+      # that also scrapes annotated Services does not count the learner twice.
       annotations:
         prometheus.io/scrape: "true"
         prometheus.io/port: "9100"
+        prometheus.io/path: /metrics
     spec:
       terminationGracePeriodSeconds: 30   # SIGTERM: weight streams end, the final checkpoint is written
       containers:

@@ -2,12 +2,14 @@
 //! actors, and what it sends per applied push, with the actors in this separate process so that their decoding
 //! does not count against the learner (both processes still share the machine's cores).
 //!
-//! Each simulated actor does what a real one does between rollouts: it pushes a precomputed 0.7 MB f32 gradient
-//! computed from the newest weights it has and takes the learner's new weights from the push reply (`reply`,
-//! holding a presence-only stream as a real actor does); `stream` rows instead hold a full weight stream per
-//! actor and push without asking for weights (what actors did before weights came with push replies), for
-//! comparison. Learner-side figures come from the learner's own Prometheus counters, read before and after each
-//! window: applied pushes, weight messages and weight bytes sent.
+//! Each simulated actor does what a real one does between rollouts: it pushes a real A3C gradient (one of eight
+//! computed at the start by rollouts of the default scenario, 0.7 MB in f32, with their rollout statistics) as
+//! computed from the newest weights it has, and takes the learner's new weights from the push reply (`reply`,
+//! holding a presence-only stream as a real actor does, so the learner aggregates as it would for so many
+//! actors); `stream` rows instead hold a full weight stream per actor and push without asking for weights (what
+//! actors did before weights came with push replies), for comparison. The learner runs with its default
+//! staleness bound. Learner-side figures come from the learner's own Prometheus counters, read before and after
+//! each window: pushes received, gradients used and dropped, updates, weight messages and weight bytes sent.
 //!
 //! `cargo build --release && cargo run --release -p vsn-tests --example push_capacity -- [SECONDS] [ACTORS,…]`
 
@@ -15,12 +17,13 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use vsn_common::a3c::A3cWorker;
 use vsn_common::model::PARAMETER_COUNT;
 use vsn_proto::MAX_MESSAGE_BYTES;
 use vsn_proto::codec;
 use vsn_proto::convert::fingerprint;
 use vsn_proto::v1::learner_client::LearnerClient;
-use vsn_proto::v1::{Codec, GradientPush, SubscribeRequest};
+use vsn_proto::v1::{Codec, GradientPush, RolloutStats, SubscribeRequest};
 use vsn_tests::{LearnerProcess, metric};
 
 async fn client(uri: &str) -> LearnerClient<tonic::transport::Channel> {
@@ -43,7 +46,9 @@ enum Delivery {
 /// The learner's counters that the benchmark reads.
 #[derive(Debug, Clone, Copy)]
 struct LearnerCounters {
-    applied: f64,
+    received: f64,
+    used: f64,
+    updates: f64,
     messages: f64,
     bytes: f64,
 }
@@ -52,20 +57,37 @@ fn read_counters(learner: &LearnerProcess) -> LearnerCounters {
     let text = learner.scrape();
     let read = |series: &str| metric(&text, series).unwrap_or(0.0);
     LearnerCounters {
-        applied: read("vsn_learner_updates_applied_total"),
+        received: read("vsn_learner_pushes_received_total"),
+        used: read("vsn_learner_gradients_used_total"),
+        updates: read("vsn_learner_updates_applied_total"),
         messages: read("vsn_learner_weight_messages_sent_total"),
         bytes: read("vsn_learner_weight_bytes_sent_total"),
     }
 }
 
-/// One row: applied pushes per second, weight messages and weight MB the learner sent per applied push.
+/// One row: pushes received and gradients used per second, their share, pushes an update, weight messages and
+/// weight MB the learner sent per push.
 struct Row {
     pushes_per_s: f64,
+    used_per_s: f64,
+    used_share: f64,
+    per_update: f64,
     messages_per_push: f64,
     mb_per_push: f64,
 }
 
-async fn measure(seconds: f64, actors: usize, delivery: Delivery) -> Row {
+/// Eight real gradients of the default scenario and their rollout statistics, from fresh weights.
+fn real_gradients() -> Vec<(bytes::Bytes, RolloutStats)> {
+    let mut worker = A3cWorker::new(Default::default(), Default::default(), 1);
+    (0..8)
+        .map(|_| {
+            let rollout = worker.rollout();
+            (codec::encode(&rollout.gradient, Codec::F32Le).into(), (&rollout.stats).into())
+        })
+        .collect()
+}
+
+async fn measure(seconds: f64, actors: usize, delivery: Delivery, gradients: &[(bytes::Bytes, RolloutStats)]) -> Row {
     let dir = tempfile::tempdir().unwrap();
     let learner = LearnerProcess::start(
         dir.path(),
@@ -76,8 +98,6 @@ async fn measure(seconds: f64, actors: usize, delivery: Delivery) -> Row {
             "0",
             "--max-host-push-rate",
             "0",
-            "--max-staleness",
-            "1000000000",
             "--checkpoint-every",
             "0",
             "--fresh",
@@ -107,21 +127,23 @@ async fn measure(seconds: f64, actors: usize, delivery: Delivery) -> Row {
             }
         }));
     }
-    let gradient: bytes::Bytes = codec::encode(&vec![1e-6; PARAMETER_COUNT], Codec::F32Le).into();
     let start_gate = Arc::new(tokio::sync::Barrier::new(actors + 1));
     for index in 0..actors {
         let mut pusher = client(&uri).await;
-        let (stop, gradient, gate) = (stop.clone(), gradient.clone(), start_gate.clone());
+        let (stop, gradients, gate) = (stop.clone(), gradients.to_vec(), start_gate.clone());
         tasks.push(tokio::spawn(async move {
             gate.wait().await;
             let mut version = 0;
+            let mut next = index;
             while !stop.load(Ordering::Relaxed) {
+                let (gradient, stats) = &gradients[next % gradients.len()];
+                next += 1;
                 let push = GradientPush {
                     actor_id: format!("bench-{index}"),
                     fingerprint: Some(fingerprint(Codec::F32Le)),
                     base_version: version,
                     gradient: gradient.clone(),
-                    stats: None,
+                    stats: Some(*stats),
                     reply_with_weights: delivery == Delivery::Reply,
                     id: None,
                     lineage: Default::default(),
@@ -149,11 +171,15 @@ async fn measure(seconds: f64, actors: usize, delivery: Delivery) -> Row {
         task.abort();
     }
     drop(learner);
-    let applied = (after.applied - before.applied).max(1.0);
+    let received = (after.received - before.received).max(1.0);
+    let used = after.used - before.used;
     Row {
-        pushes_per_s: applied / elapsed,
-        messages_per_push: (after.messages - before.messages) / applied,
-        mb_per_push: (after.bytes - before.bytes) / applied / 1e6,
+        pushes_per_s: received / elapsed,
+        used_per_s: used / elapsed,
+        used_share: used / received,
+        per_update: used / (after.updates - before.updates).max(1.0),
+        messages_per_push: (after.messages - before.messages) / received,
+        mb_per_push: (after.bytes - before.bytes) / received / 1e6,
     }
 }
 
@@ -165,18 +191,24 @@ async fn main() {
         || vec![1, 16, 64, 256],
         |list| list.split(',').map(|n| n.parse().expect("ACTORS is a comma-separated list of counts")).collect(),
     );
-    println!("| actors | delivery | pushes/s | weight messages sent per push | weight MB sent per push |");
-    println!("| --- | --- | --- | --- | --- |");
+    let gradients = real_gradients();
+    println!(
+        "| actors | delivery | pushes/s | gradients used/s | used | pushes an update | weight messages sent per push | weight MB sent per push |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
     for &actors in &counts {
         for delivery in [Delivery::Stream, Delivery::Reply] {
             if delivery == Delivery::Stream && actors > 64 {
                 continue;
             }
-            let row = measure(seconds, actors, delivery).await;
+            let row = measure(seconds, actors, delivery, &gradients).await;
             println!(
-                "| {actors} | {} | {:.0} | {:.2} | {:.2} |",
+                "| {actors} | {} | {:.0} | {:.0} | {:.1}% | {:.1} | {:.2} | {:.2} |",
                 format!("{delivery:?}").to_lowercase(),
                 row.pushes_per_s,
+                row.used_per_s,
+                100.0 * row.used_share,
+                row.per_update,
                 row.messages_per_push,
                 row.mb_per_push
             );

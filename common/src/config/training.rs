@@ -15,6 +15,32 @@ pub enum OptimizerKind {
     Adam,
 }
 
+/// How the learning rate grows with the number of gradients one update averages (the learner aggregates the
+/// pushes that arrive for one update into their mean; see ARCHITECTURE.md, "How gradients become updates").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BatchLrScaling {
+    /// The rate times √n: the square-root rule for adaptive optimizers (RMSProp, Adam), whose step is already
+    /// normalised by the gradient's running scale.
+    Sqrt,
+    /// The rate times n: the linear scaling rule of Goyal et al. (2017), made for SGD.
+    Linear,
+    /// The same rate whatever n.
+    None,
+}
+
+impl BatchLrScaling {
+    /// The factor for a batch of `n` gradients.
+    pub fn factor(self, n: usize) -> f64 {
+        let n = n.max(1) as f64;
+        match self {
+            BatchLrScaling::Sqrt => n.sqrt(),
+            BatchLrScaling::Linear => n,
+            BatchLrScaling::None => 1.0,
+        }
+    }
+}
+
 /// Who is credited with a capture in the trained transitions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -31,12 +57,20 @@ pub enum Credit {
 pub struct TrainingConfig {
     /// Learning rate at the start.
     pub lr: f64,
-    /// Learning rate reached at `lr_anneal_updates`, linearly, and kept after; equal to `lr` for no annealing.
+    /// Learning rate reached after `lr_anneal_updates` gradients, linearly, and kept after; equal to `lr` for no
+    /// annealing.
     /// By default a tenth of `lr`: a constant rate diverged late in a long run where the annealed one did not
     /// (BENCHMARKS.md has the runs).
     pub lr_final: f64,
-    /// Updates over which the learning rate anneals; 0 for none.
+    /// Gradients used (pushes applied, whatever the batches they were applied in) over which the learning rate
+    /// anneals; 0 for none. Counted in gradients, not optimizer steps, so that it means the same experience
+    /// whatever the batch size.
     pub lr_anneal_updates: u64,
+    /// How the rate of one update grows with the gradients it averages.
+    pub batch_lr_scaling: BatchLrScaling,
+    /// Gradients used over which that growth is reached, linearly from no growth (a warm-up after Goyal et al.);
+    /// 0 for none.
+    pub batch_lr_warmup: u64,
     /// Entropy regularisation weight β.
     pub entropy_beta: f64,
     /// Reward discount γ; 0.95 by default (with sensor credit), the paper tuned it per run.
@@ -71,7 +105,8 @@ pub struct TrainingConfig {
     /// Dropout probability on f's output in the loss's forward pass; acting never drops. The model's
     /// [`crate::model::DROPOUT`] by default; 0 makes the policy that is differentiated the one that acted.
     pub loss_dropout: f64,
-    /// Updates at the start of a run (weight versions below this) whose gradients imitate the greedy rule
+    /// Gradients at the start of a run (while the learner has used fewer than this many; counted in gradients,
+    /// not optimizer steps, like `lr_anneal_updates`) that imitate the greedy rule
     /// instead of following the policy gradient: the policy acts, and its trained transitions are scored by the
     /// cross-entropy to the greedy rule's action in the same state (DAgger-style behaviour cloning) with the
     /// value loss as usual; 0 for none. 2,000 by default (beyond the paper): the same policy gradient after it
@@ -89,6 +124,8 @@ impl Default for TrainingConfig {
             lr: 7e-4,
             lr_final: 7e-5,
             lr_anneal_updates: 30_000,
+            batch_lr_scaling: BatchLrScaling::Sqrt,
+            batch_lr_warmup: 1_000,
             entropy_beta: 0.01,
             gamma: 0.95,
             t_max: 20,
@@ -165,7 +202,16 @@ impl TrainingConfig {
         Ok(())
     }
 
-    /// The learning rate for the update that follows `updates` applied ones.
+    /// The learning rate of an update that averages `batch` gradients after `gradients` used ones: the annealed
+    /// rate times the batch's factor, reached over the warm-up.
+    pub fn lr_for_batch(&self, gradients: u64, batch: usize) -> f64 {
+        let full = self.batch_lr_scaling.factor(batch);
+        let reached =
+            if self.batch_lr_warmup == 0 { 1.0 } else { (gradients as f64 / self.batch_lr_warmup as f64).min(1.0) };
+        self.lr_at(gradients) * (1.0 + (full - 1.0) * reached)
+    }
+
+    /// The learning rate for one gradient after `updates` used ones (the anneal alone).
     pub fn lr_at(&self, updates: u64) -> f64 {
         if self.lr_anneal_updates == 0 {
             return self.lr;
@@ -185,6 +231,25 @@ mod tests {
         assert_eq!(config.lr_at(0), 1.0);
         assert!((config.lr_at(5) - 0.5).abs() < 1e-12);
         assert_eq!(config.lr_at(20), 0.0);
+    }
+
+    #[test]
+    fn the_batch_rate_grows_with_the_batch_over_the_warm_up() {
+        let config = TrainingConfig {
+            lr: 1.0,
+            lr_final: 1.0,
+            batch_lr_scaling: BatchLrScaling::Sqrt,
+            batch_lr_warmup: 100,
+            ..TrainingConfig::default()
+        };
+        assert_eq!(config.lr_for_batch(0, 16), 1.0, "no growth at the start of the warm-up");
+        assert!((config.lr_for_batch(50, 16) - 2.5).abs() < 1e-12, "half way: 1 + (4 - 1) / 2");
+        assert_eq!(config.lr_for_batch(500, 16), 4.0);
+        assert_eq!(config.lr_for_batch(500, 1), 1.0, "one gradient is one gradient");
+        let linear = TrainingConfig { batch_lr_scaling: BatchLrScaling::Linear, batch_lr_warmup: 0, ..config.clone() };
+        assert_eq!(linear.lr_for_batch(0, 16), 16.0);
+        let none = TrainingConfig { batch_lr_scaling: BatchLrScaling::None, ..config };
+        assert_eq!(none.lr_for_batch(500, 16), 1.0);
     }
 
     #[test]

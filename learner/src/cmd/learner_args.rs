@@ -6,10 +6,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use vsn_common::ScenarioConfig;
-use vsn_common::config::{Credit, OptimizerKind, RunConfig, TrainingConfig};
+use vsn_common::config::{BatchLrScaling, Credit, OptimizerKind, RunConfig, TrainingConfig};
 use vsn_proto::cli::{CodecOption, MetricsOption};
 
-use crate::server::{LiveEval, PushLimits, ServeOptions};
+use crate::server::{AggregationRule, LiveEval, PushLimits, ServeOptions};
 
 /// The optimizer, on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -38,9 +38,15 @@ pub struct TrainingOverrides {
     /// Learning rate at the end of annealing.
     #[arg(long)]
     pub lr_final: Option<f64>,
-    /// Updates over which the learning rate anneals linearly to --lr-final.
+    /// Gradients used (pushes applied) over which the learning rate anneals linearly to --lr-final.
     #[arg(long)]
     pub lr_anneal_updates: Option<u64>,
+    /// How an update's learning rate grows with the pushes it averages: sqrt (√n), linear (n) or none.
+    #[arg(long, value_enum)]
+    pub batch_lr_scaling: Option<BatchLrScalingArg>,
+    /// Gradients used over which that growth is reached, linearly (0: at once).
+    #[arg(long)]
+    pub batch_lr_warmup: Option<u64>,
     /// Entropy regularisation β.
     #[arg(long)]
     pub entropy_beta: Option<f64>,
@@ -71,9 +77,30 @@ pub struct TrainingOverrides {
     /// Dropout on f's output in the loss (acting never drops; 0: the trained policy is the acting one).
     #[arg(long)]
     pub loss_dropout: Option<f64>,
-    /// Updates at the start that imitate the greedy rule (behaviour cloning on the policy's own states).
+    /// Gradients used at the start that imitate the greedy rule (behaviour cloning on the policy's own states).
     #[arg(long)]
     pub imitation_updates: Option<u64>,
+}
+
+/// The batch learning-rate rule, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum BatchLrScalingArg {
+    /// The rate times √n.
+    Sqrt,
+    /// The rate times n.
+    Linear,
+    /// The same rate whatever n.
+    None,
+}
+
+impl From<BatchLrScalingArg> for BatchLrScaling {
+    fn from(value: BatchLrScalingArg) -> Self {
+        match value {
+            BatchLrScalingArg::Sqrt => BatchLrScaling::Sqrt,
+            BatchLrScalingArg::Linear => BatchLrScaling::Linear,
+            BatchLrScalingArg::None => BatchLrScaling::None,
+        }
+    }
 }
 
 /// The reward credit, on the command line.
@@ -102,7 +129,10 @@ impl TrainingOverrides {
             ($($field:ident),*) => { $(if let Some(value) = self.$field { training.$field = value; })* };
         }
         set!(lr, lr_final, lr_anneal_updates, entropy_beta, gamma, t_max, value_coef, max_grad_norm);
-        set!(envs_per_actor, train_all_sensors, loss_dropout, imitation_updates);
+        set!(envs_per_actor, train_all_sensors, loss_dropout, imitation_updates, batch_lr_warmup);
+        if let Some(scaling) = self.batch_lr_scaling {
+            training.batch_lr_scaling = scaling.into();
+        }
         if let Some(credit) = self.credit {
             training.credit = credit.into();
         }
@@ -130,10 +160,18 @@ pub struct LearnerArgs {
     /// Scenario config (TOML) replacing the run config's scenario.
     #[arg(long)]
     pub scenario: Option<PathBuf>,
-    /// Gradients older than this many versions are dropped.
-    #[arg(long, default_value_t = 16)]
+    /// The staleness, in versions, that updates aim at: each update averages ⌈2N / (this + 1)⌉ pushes for N
+    /// connected actors (one push at 2 actors).
+    #[arg(long, default_value_t = AggregationRule::default().target_staleness)]
+    pub target_staleness: u64,
+    /// Gradients up to this many versions old count fully in their update; older ones are weighted by this
+    /// number over their staleness.
+    #[arg(long, default_value_t = AggregationRule::default().staleness_tolerance)]
+    pub staleness_tolerance: u64,
+    /// Gradients older than this many versions are dropped (a bound that training rarely meets).
+    #[arg(long, default_value_t = AggregationRule::default().max_staleness)]
     pub max_staleness: u64,
-    /// Updates between checkpoints.
+    /// Versions (optimizer steps) between checkpoints.
     #[arg(long, default_value_t = 500)]
     pub checkpoint_every: u64,
     /// Checkpoints kept in the run dir.
@@ -216,7 +254,12 @@ impl LearnerArgs {
             token,
             run_dir: run_dir.to_owned(),
             config,
-            max_staleness: self.max_staleness,
+            aggregation: AggregationRule {
+                target_staleness: self.target_staleness,
+                staleness_tolerance: self.staleness_tolerance,
+                max_staleness: self.max_staleness,
+                quorum_wait: None,
+            },
             checkpoint_every: self.checkpoint_every,
             keep_checkpoints: self.keep_checkpoints,
             codec: self.codec.codec.into(),

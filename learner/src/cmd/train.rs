@@ -32,7 +32,7 @@ pub struct TrainArgs {
     /// Train for this many minutes.
     #[arg(long, conflicts_with = "updates")]
     pub minutes: Option<f64>,
-    /// Train for this many applied updates.
+    /// Train until this many gradients are used (pushes applied, in however many updates they were averaged).
     #[arg(long)]
     pub updates: Option<u64>,
     /// Actor processes; one per core by default.
@@ -93,8 +93,8 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
         let server = tokio::spawn(prepared.serve(listener, async move {
             let _ = server_stopped.await;
         }));
-        // Counted from before the actors start: --updates are this run's updates, a resumed run's included.
-        let start_updates = counters.updates_applied.load(Ordering::Relaxed);
+        // Counted from before the actors start: --updates are this start's gradients used (pushes applied).
+        let start_updates = counters.pushes_applied.load(Ordering::Relaxed);
         tracing::info!(%address, actors, "learner up; starting actors");
         let mut fleet = Fleet { binary: actor_bin, address, args, children: Vec::new() };
         for index in 0..actors {
@@ -107,10 +107,12 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
         let _ = stop_server.send(());
         let checkpoint = server.await.context("learner task")??;
         eprintln!(
-            "trained {} updates in {:.0} s ({} agent steps); final version {}",
-            checkpoint.updates,
+            "trained {} gradients in {} updates, {:.0} s ({} agent steps learned from, {} computed); final version {}",
+            counters.pushes_applied.load(Ordering::Relaxed),
+            counters.updates_applied.load(Ordering::Relaxed),
             start.elapsed().as_secs_f64(),
             counters.agent_steps.load(Ordering::Relaxed),
+            counters.agent_steps_computed.load(Ordering::Relaxed),
             checkpoint.version
         );
         anyhow::Ok(checkpoint)
@@ -211,7 +213,7 @@ async fn supervise(fleet: &mut Fleet<'_>, counters: &Counters, start_updates: u6
             _ = &mut interrupted => break,
         }
         let elapsed = start.elapsed();
-        let done_updates = counters.updates_applied.load(Ordering::Relaxed) - start_updates;
+        let done_updates = counters.pushes_applied.load(Ordering::Relaxed) - start_updates;
         fleet.restart_exited()?;
         progress.show(counters, elapsed, if deadline.is_some() { elapsed.as_secs() } else { done_updates });
         if deadline.is_some_and(|d| elapsed >= d) || args.updates.is_some_and(|u| done_updates >= u) {
@@ -271,11 +273,16 @@ fn progress_line(counters: &Counters, elapsed_s: f64, mark: &mut CaptureMark) ->
     let record = counters.record(elapsed_s, mark);
     let recent = record.recent_capture_pct.map_or_else(|| "-".to_owned(), |p| format!("{p:.1}%"));
     let vitals = record.vitals;
+    let per_s = |count: u64| count as f64 / elapsed_s.max(1e-9);
+    let wasted: u64 = record.dropped_by_reason.values().sum();
     format!(
-        "updates {} ({:.1}/s) | env steps/s {:.0} | staleness {} | capture {recent} | entropy {:.3} | |g| {:.2} | live g {:.2} | Σ {:.1}",
+        "pushes used {} ({:.1}/s) in {} updates (batch {}) | wasted {wasted} | env steps/s {:.0} computed, {:.0} learned | staleness {:.1} | capture {recent} | entropy {:.3} | |g| {:.2} | live g {:.2} | Σ {:.1}",
+        record.pushes_applied,
+        per_s(record.pushes_applied),
         record.updates,
-        record.updates as f64 / elapsed_s.max(1e-9),
-        record.agent_steps as f64 / elapsed_s.max(1e-9),
+        vitals.batch_size,
+        per_s(record.agent_steps_computed),
+        per_s(record.agent_steps),
         vitals.staleness,
         vitals.entropy,
         vitals.grad_norm,

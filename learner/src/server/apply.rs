@@ -1,20 +1,25 @@
 //! The apply thread: the one owner of the global parameters and the optimizer. It takes accepted gradients in
 //! order of arrival (or, in the reproducible mode, in the round-robin order of `order`), answers a push sent
-//! again with its first outcome, drops those more than `max_staleness` versions old, clips, applies, bumps the
-//! version, publishes the new weights and checkpoints every `checkpoint_every` updates and once more at the end.
+//! again with its first outcome, gathers the others into batches by the rule of `aggregate` (dropping those more
+//! than `max_staleness` versions old), and applies each batch's weighted mean as one optimizer step: it bumps the
+//! version, publishes the new weights, answers every push of the batch, and checkpoints every `checkpoint_every`
+//! versions and once more at the end. In the reproducible mode a batch is a round of one push per slot.
 
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
+use std::time::Instant;
 
 use tokio::sync::{mpsc, oneshot, watch};
 use tonic::Status;
+use vsn_common::a3c::RolloutStats;
 use vsn_common::config::TrainingConfig;
 use vsn_common::optim::clip_to_norm;
 use vsn_proto::v1::PushReply;
 
 use super::Reproducible;
-use super::counters::{Counters, Vitals};
+use super::aggregate::{AggregationRule, Batch, BatchClock, Deferred, Member};
+use super::counters::{Counters, Dropped, Vitals};
 use super::dedup::{Settled, SettledPushes};
 use super::order::TurnOrder;
 use super::validate::Accepted;
@@ -49,32 +54,44 @@ pub(super) struct Outcome {
 pub(super) struct ApplySettings {
     /// The A3C settings: the clip and the learning-rate schedule.
     pub(super) training: TrainingConfig,
-    /// Gradients more than this many versions old are dropped.
-    pub(super) max_staleness: u64,
+    /// How pushes are gathered into updates, weighted and dropped.
+    pub(super) aggregation: AggregationRule,
     /// Where checkpoints go.
     pub(super) checkpoint_dir: PathBuf,
-    /// Updates between checkpoints (0: only the final one).
+    /// Versions between checkpoints (0: only the final one).
     pub(super) checkpoint_every: u64,
     /// Checkpoints kept.
     pub(super) keep_checkpoints: usize,
     /// This learner start's lineage, carried by every snapshot.
     pub(super) lineage: bytes::Bytes,
-    /// The reproducible mode's slots and update budget; pushes in order of arrival when `None`.
+    /// The reproducible mode's slots and gradient budget; pushes in order of arrival when `None`.
     pub(super) reproducible: Option<Reproducible>,
 }
 
-/// Applies gradients one at a time until `Stop`; then writes the final checkpoint and returns the state.
+/// A push in the open batch: what its update needs besides the gradient (already in the batch's sum).
+struct Joined {
+    stats: RolloutStats,
+    /// Its global norm before the clip.
+    norm: f64,
+    id: Option<super::dedup::PushId>,
+    reply: ReplyTo,
+}
+
+/// Gathers and applies gradients until `Stop`; then applies what is gathered, writes the final checkpoint and
+/// returns the state. `timer` is a current-thread runtime with a clock, for a batch's quorum wait.
 pub(super) fn apply_loop(
     state: Checkpoint,
     settings: ApplySettings,
     requests: &mut mpsc::Receiver<ApplyMessage>,
     publish: watch::Sender<Arc<WeightSnapshot>>,
     counters: Arc<Counters>,
+    timer: &tokio::runtime::Runtime,
 ) -> Result<Checkpoint, CheckpointError> {
     let mut order = settings.reproducible.map(|run| InOrder {
         turns: TurnOrder::new(run.slots, state.version),
         end: run.updates.map(|updates| state.updates + updates),
         out_of_step: false,
+        unapplied: Vec::new(),
     });
     let mut applier = Applier {
         last_saved: state.version,
@@ -84,32 +101,66 @@ pub(super) fn apply_loop(
         settled: SettledPushes::default(),
         publish,
         counters,
+        batch: Batch::default(),
+        deferred: Deferred::default(),
     };
+    let mut clock = BatchClock::default();
     // Connection tasks may outlive the server and keep senders alive, so the loop ends on `Stop`, not on the
     // channel closing.
-    while let Some(message) = requests.blocking_recv() {
-        let (push, reply) = match message {
-            ApplyMessage::Gradient(push, reply) => (push, reply),
-            ApplyMessage::Stop => break,
-            #[cfg(test)]
-            ApplyMessage::Panic => panic!("the apply thread was told to panic"),
+    loop {
+        let target = match order {
+            Some(_) => usize::MAX,
+            None => applier.settings.aggregation.batch_size(applier.counters.subscribers.load(Ordering::Relaxed)),
         };
-        let Some(reply) = applier.answered_before(&push, reply) else { continue };
-        match &mut order {
-            Some(order) => order.arrive(&mut applier, push, reply),
-            None => {
-                let staleness = applier.staleness(&push);
-                if staleness > applier.settings.max_staleness {
-                    applier.counters.stale_dropped.fetch_add(1, Ordering::Relaxed);
-                    metrics::counter!("vsn_learner_stale_dropped_total").increment(1);
-                    let (base, max) = (push.base_version, applier.settings.max_staleness);
-                    tracing::info!(actor = %push.actor_id, staleness, base, max, "stale gradient dropped");
-                    applier.not_applied(push, reply);
-                } else {
-                    applier.apply(push, reply, staleness);
+        if applier.batch.len() >= target {
+            applier.apply_batch();
+            continue;
+        }
+        let message = match (applier.batch.opened(), &order) {
+            // A batch waits for its quorum no longer than the deadline, so stragglers never hold an update.
+            (Some(opened), None) => {
+                let deadline = applier.settings.aggregation.deadline(&clock, opened, target);
+                let deadline = tokio::time::Instant::from_std(deadline);
+                // The timer is made inside the runtime, which owns the clock.
+                match timer.block_on(async { tokio::time::timeout_at(deadline, requests.recv()).await }) {
+                    Ok(message) => message,
+                    Err(_elapsed) => {
+                        applier.apply_batch();
+                        continue;
+                    }
                 }
             }
+            _ => requests.blocking_recv(),
+        };
+        let (push, reply) = match message {
+            Some(ApplyMessage::Gradient(push, reply)) => (push, reply),
+            Some(ApplyMessage::Stop) | None => break,
+            #[cfg(test)]
+            Some(ApplyMessage::Panic) => panic!("the apply thread was told to panic"),
+        };
+        clock.arrived(Instant::now());
+        applier.counters.received(&push.stats);
+        let Some(reply) = applier.reply_unless_settled(&push, reply) else { continue };
+        match &mut order {
+            Some(order) => order.arrive(&mut applier, push, reply),
+            None => applier.offer(push, reply),
         }
+    }
+    // A reproducible run's round cut short by the stop is not applied: which slots had their turn depends on
+    // timing, and the final checkpoint must not.
+    if order.is_some() {
+        applier.abandon_batch();
+    }
+    // What is gathered, and every push still waiting for a later batch, is applied before the final checkpoint.
+    while !applier.batch.is_empty() || !applier.deferred.is_empty() {
+        if applier.batch.is_empty() {
+            let waiting = applier.deferred.take_all();
+            for (_, (push, reply)) in waiting {
+                let Some(reply) = applier.reply_unless_settled(&push, reply) else { continue };
+                applier.offer(push, reply);
+            }
+        }
+        applier.apply_batch();
     }
     applier.finish()
 }
@@ -117,14 +168,18 @@ pub(super) fn apply_loop(
 /// The reproducible mode's state in the apply thread.
 struct InOrder {
     turns: TurnOrder<(Accepted, ReplyTo)>,
-    /// The update count at which the run is complete: pushes after it are answered "not applied".
+    /// The gradient count at which the run is complete: pushes after it are answered "not applied".
     end: Option<u64>,
     /// Whether a push out of step was seen (said once).
     out_of_step: bool,
+    /// Pushes of this round that are out of step: answered "not applied" once the round is, with its weights, so
+    /// that their next push is in step.
+    unapplied: Vec<(Accepted, ReplyTo)>,
 }
 
 impl InOrder {
-    /// Queues `push` for its slot's turn and settles every push whose turn has come.
+    /// Queues `push` for its slot's turn, settles every push whose turn has come, and applies each round (one push
+    /// per slot, in slot order) as one update.
     fn arrive(&mut self, applier: &mut Applier, push: Accepted, reply: ReplyTo) {
         let slot = push.slot.expect("the service gives every push of a reproducible run its slot");
         if let Err(((_, reply), full)) = self.turns.wait(slot, (push, reply)) {
@@ -134,12 +189,11 @@ impl InOrder {
         while let Some(turn) = self.turns.take_turn() {
             let (push, reply) = turn.item;
             // A push sent again while its first copy waited: the first copy's outcome, without taking a turn.
-            let Some(reply) = applier.answered_before(&push, reply) else { continue };
+            let Some(reply) = applier.reply_unless_settled(&push, reply) else { continue };
             if self.end.is_some_and(|end| applier.state.updates >= end) {
-                applier.not_applied(push, reply);
+                applier.not_applied(push, reply, Dropped::AfterEnd);
             } else if push.base_version != turn.expected_base {
-                applier.counters.out_of_step.fetch_add(1, Ordering::Relaxed);
-                metrics::counter!("vsn_learner_out_of_step_total").increment(1);
+                applier.counters.dropped(Dropped::OutOfStep);
                 if !self.out_of_step {
                     self.out_of_step = true;
                     tracing::warn!(
@@ -152,12 +206,18 @@ impl InOrder {
                          reproducible"
                     );
                 }
-                applier.not_applied(push, reply);
+                self.unapplied.push((push, reply));
             } else {
                 let staleness = applier.staleness(&push);
-                applier.apply(push, reply, staleness);
+                applier.join(push, reply, staleness);
             }
-            self.turns.done(turn.slot, applier.state.version);
+            if self.turns.done() {
+                applier.apply_batch();
+                for (push, reply) in self.unapplied.drain(..) {
+                    applier.settle_unapplied(push, reply);
+                }
+                self.turns.round_applied(applier.state.version);
+            }
         }
     }
 }
@@ -174,19 +234,21 @@ struct Applier {
     last_saved: u64,
     /// The version at which a checkpoint was last tried.
     last_tried: u64,
+    /// The pushes gathered for the next update.
+    batch: Batch<Joined>,
+    /// Pushes whose actor has one in the open batch, waiting for a later one.
+    deferred: Deferred<(Accepted, ReplyTo)>,
 }
 
 impl Applier {
     /// Versions between `push`'s base and the current weights.
     fn staleness(&self, push: &Accepted) -> u64 {
-        let staleness = self.state.version - push.base_version.min(self.state.version);
-        metrics::histogram!("vsn_learner_staleness").record(staleness as f64);
-        staleness
+        self.state.version - push.base_version.min(self.state.version)
     }
 
-    /// Answers `push` with its first outcome when it was settled before (sent again after its reply was lost);
-    /// gives `reply` back when it was not.
-    fn answered_before(&mut self, push: &Accepted, reply: ReplyTo) -> Option<ReplyTo> {
+    /// Answers `push` with its first outcome when it was settled before (sent again after its reply was lost) and
+    /// gives `None`; gives `reply` back, still to be answered, when it was not.
+    fn reply_unless_settled(&mut self, push: &Accepted, reply: ReplyTo) -> Option<ReplyTo> {
         let Some(first) = push.id.as_ref().and_then(|id| self.settled.find(id)) else { return Some(reply) };
         self.counters.duplicates.fetch_add(1, Ordering::Relaxed);
         metrics::counter!("vsn_learner_duplicate_pushes_total").increment(1);
@@ -197,9 +259,47 @@ impl Applier {
         None
     }
 
-    /// Settles `push` without applying it (stale, out of step, or after the run's last update): remembered by
-    /// identity, answered with the current version and weights.
-    fn not_applied(&mut self, mut push: Accepted, reply: ReplyTo) {
+    /// Takes a push in order of arrival: dropped when too stale, kept for a later batch when its actor has one in
+    /// the open batch, else joined to it.
+    fn offer(&mut self, push: Accepted, reply: ReplyTo) {
+        let staleness = self.staleness(&push);
+        let rule = self.settings.aggregation;
+        if staleness > rule.max_staleness {
+            let (base, max) = (push.base_version, rule.max_staleness);
+            tracing::info!(actor = %push.actor_id, staleness, base, max, "stale gradient dropped");
+            self.not_applied(push, reply, Dropped::Stale);
+        } else if self.batch.has(&push.actor_id) {
+            if let Err((push, reply)) = self.deferred.defer(push.actor_id.clone(), (push, reply)) {
+                tracing::info!(actor = %push.actor_id, "push not used: its actor already has pushes waiting for the next updates");
+                self.not_applied(push, reply, Dropped::OverShare);
+            }
+        } else {
+            self.join(push, reply, staleness);
+        }
+    }
+
+    /// Clips `push` and adds it to the open batch with its staleness weight.
+    fn join(&mut self, mut push: Accepted, reply: ReplyTo, staleness: u64) {
+        clip_to_norm(&mut push.gradient, push.norm, self.settings.training.max_grad_norm);
+        let weight = self.settings.aggregation.weight(staleness);
+        if weight < 1.0 {
+            self.counters.downweighted();
+        }
+        metrics::histogram!("vsn_learner_staleness").record(staleness as f64);
+        let joined = Joined { stats: push.stats, norm: push.norm, id: push.id.take(), reply };
+        self.batch.add(Member { actor_id: push.actor_id, staleness, weight, item: joined }, &push.gradient);
+    }
+
+    /// Settles `push` without applying it (for `why`): counted, remembered by identity, answered with the current
+    /// version and weights.
+    fn not_applied(&mut self, push: Accepted, reply: ReplyTo, why: Dropped) {
+        self.counters.dropped(why);
+        self.settle_unapplied(push, reply);
+    }
+
+    /// Remembers `push` as not applied and answers it with the current version and weights (its count is the
+    /// caller's).
+    fn settle_unapplied(&mut self, mut push: Accepted, reply: ReplyTo) {
         let version = self.state.version;
         if let Some(id) = push.id.take() {
             self.settled.record(id, Settled { applied: false, version });
@@ -208,38 +308,69 @@ impl Applier {
         let _ = reply.send(Ok(Outcome { reply: answer, snapshot: self.publish.borrow().clone() }));
     }
 
-    /// Clips and applies `push`, publishes the new version, answers, and checkpoints when one is due.
-    fn apply(&mut self, mut push: Accepted, reply: ReplyTo, staleness: u64) {
-        let training = &self.settings.training;
-        let state = &mut self.state;
-        clip_to_norm(&mut push.gradient, push.norm, training.max_grad_norm);
-        let lr = training.lr_at(state.updates);
-        state.optimizer.apply(training, lr, &mut state.params, &push.gradient);
-        state.version += 1;
-        state.updates += 1;
-        let snapshot = Arc::new(WeightSnapshot::new(state.version, &state.params, self.settings.lineage.clone()));
-        self.publish.send_replace(snapshot.clone());
-
-        let stats = push.stats;
-        let vitals = Vitals {
-            entropy: stats.entropy,
-            grad_norm: push.norm,
-            live_g_fraction: stats.live_g_fraction,
-            summed_feature_norm: stats.summed_feature_norm,
-            value_loss: stats.value_loss,
-            staleness,
-            learning_rate: lr,
-        };
-        self.counters.applied(state.version, &stats, vitals);
-        if let Some(id) = push.id.take() {
-            self.settled.record(id, Settled { applied: true, version: state.version });
+    /// Answers every push of the open batch "not applied" and empties it.
+    fn abandon_batch(&mut self) {
+        let version = self.state.version;
+        for member in self.batch.take().1 {
+            self.counters.dropped(Dropped::AfterEnd);
+            if let Some(id) = member.item.id {
+                self.settled.record(id, Settled { applied: false, version });
+            }
+            let answer = PushReply { applied: false, version, ..PushReply::default() };
+            let _ = member.item.reply.send(Ok(Outcome { reply: answer, snapshot: self.publish.borrow().clone() }));
         }
-        let answer = PushReply { applied: true, version: state.version, ..PushReply::default() };
-        let _ = reply.send(Ok(Outcome { reply: answer, snapshot }));
-        self.checkpoint_if_due();
     }
 
-    /// Writes a checkpoint every `checkpoint_every` updates. A full disk or an I/O error must not stop training:
+    /// Applies the open batch's mean as one optimizer step (nothing when it is empty), publishes the new version,
+    /// answers its pushes, checkpoints when one is due, and opens the next batch with the pushes that waited.
+    fn apply_batch(&mut self) {
+        if self.batch.is_empty() {
+            return;
+        }
+        let (gradient, members) = self.batch.take();
+        let n = members.len();
+        let training = &self.settings.training;
+        let state = &mut self.state;
+        let lr = training.lr_for_batch(state.updates, n);
+        state.optimizer.apply(training, lr, &mut state.params, &gradient);
+        state.version += 1;
+        state.updates += n as u64;
+        let snapshot =
+            Arc::new(WeightSnapshot::new(state.version, state.updates, &state.params, self.settings.lineage.clone()));
+        self.publish.send_replace(snapshot.clone());
+
+        let mut stats = RolloutStats::default();
+        let mut vitals = Vitals { batch_size: n as u64, learning_rate: lr, ..Vitals::default() };
+        let mean = 1.0 / n as f64;
+        for member in &members {
+            let s = &member.item.stats;
+            (stats.agent_steps, stats.episodes) = (stats.agent_steps + s.agent_steps, stats.episodes + s.episodes);
+            (stats.captured, stats.appeared) = (stats.captured + s.captured, stats.appeared + s.appeared);
+            vitals.entropy += s.entropy * mean;
+            vitals.live_g_fraction += s.live_g_fraction * mean;
+            vitals.summed_feature_norm += s.summed_feature_norm * mean;
+            vitals.value_loss += s.value_loss * mean;
+            vitals.grad_norm += member.item.norm * mean;
+            vitals.staleness += member.staleness as f64 * mean;
+        }
+        self.counters.updated(state.version, n as u64, &stats, vitals);
+        let version = state.version;
+        for member in members {
+            let Joined { id, reply, .. } = member.item;
+            if let Some(id) = id {
+                self.settled.record(id, Settled { applied: true, version });
+            }
+            let answer = PushReply { applied: true, version, ..PushReply::default() };
+            let _ = reply.send(Ok(Outcome { reply: answer, snapshot: snapshot.clone() }));
+        }
+        self.checkpoint_if_due();
+        for (_, (push, reply)) in self.deferred.take_one_each() {
+            let Some(reply) = self.reply_unless_settled(&push, reply) else { continue };
+            self.offer(push, reply);
+        }
+    }
+
+    /// Writes a checkpoint every `checkpoint_every` versions. A full disk or an I/O error must not stop training:
     /// it is said now, counted, and tried again at the next interval.
     fn checkpoint_if_due(&mut self) {
         let (every, version) = (self.settings.checkpoint_every, self.state.version);

@@ -94,11 +94,16 @@ pub(super) fn scalars(record: &MetricsRecord, previous: Option<(f64, u64, u64)>)
         ("losses/grad_norm".to_owned(), vitals.grad_norm),
         ("vitals/live_g_fraction".to_owned(), vitals.live_g_fraction),
         ("vitals/summed_feature_norm".to_owned(), vitals.summed_feature_norm),
-        ("vitals/staleness".to_owned(), vitals.staleness as f64),
+        ("vitals/staleness".to_owned(), vitals.staleness),
+        ("vitals/batch_size".to_owned(), vitals.batch_size as f64),
         ("system/updates_per_s".to_owned(), record.updates.saturating_sub(since_updates) as f64 / span),
         ("system/env_steps_per_s".to_owned(), record.agent_steps.saturating_sub(since_steps) as f64 / span),
         ("system/actors_connected".to_owned(), record.actors_connected as f64),
         ("system/stale_dropped".to_owned(), record.stale_dropped as f64),
+        ("system/pushes_received".to_owned(), record.pushes_received as f64),
+        ("system/pushes_applied".to_owned(), record.pushes_applied as f64),
+        ("system/downweighted".to_owned(), record.downweighted as f64),
+        ("system/env_steps_computed".to_owned(), record.agent_steps_computed as f64),
         ("system/rejected".to_owned(), record.rejected as f64),
         ("system/duplicates".to_owned(), record.duplicates as f64),
         ("system/checkpoint_failures".to_owned(), record.checkpoint_failures as f64),
@@ -108,6 +113,9 @@ pub(super) fn scalars(record: &MetricsRecord, previous: Option<(f64, u64, u64)>)
     }
     for (reason, count) in &record.rejected_by_reason {
         scalars.push((format!("system/rejected/{reason}"), *count as f64));
+    }
+    for (reason, count) in &record.dropped_by_reason {
+        scalars.push((format!("system/dropped/{reason}"), *count as f64));
     }
     scalars
 }
@@ -124,7 +132,7 @@ mod tests {
         let counters = Counters::default();
         counters.agent_steps_before.store(1_000, std::sync::atomic::Ordering::Relaxed);
         let stats = RolloutStats { agent_steps: 40, captured: 1, appeared: 2, episodes: 1, ..RolloutStats::default() };
-        counters.applied(7, &stats, Vitals { entropy: 1.25, learning_rate: 1e-4, ..Vitals::default() });
+        counters.updated(7, 1, &stats, Vitals { entropy: 1.25, learning_rate: 1e-4, ..Vitals::default() });
         counters.reject(Reason::Rate);
         let record = counters.record(4.0, &mut CaptureMark::default());
         let scalars: std::collections::BTreeMap<String, f64> =

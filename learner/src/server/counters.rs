@@ -23,15 +23,27 @@ const METRICS_EVERY: Duration = Duration::from_secs(2);
 pub struct Counters {
     /// Current weight version.
     pub version: AtomicU64,
-    /// Gradients applied.
+    /// Updates (optimizer steps) taken; each averaged one or more pushes.
     pub updates_applied: AtomicU64,
+    /// Gradients used: pushes whose gradient went into an update.
+    pub pushes_applied: AtomicU64,
+    /// Pushes that reached the apply thread (they passed validation), used or not.
+    pub pushes_received: AtomicU64,
+    /// Agent steps the actors computed for those pushes, used or not.
+    pub agent_steps_computed: AtomicU64,
+    /// Gradients used with less than full weight because they were older than the staleness tolerance.
+    pub downweighted: AtomicU64,
     /// Gradients dropped for staleness.
     pub stale_dropped: AtomicU64,
+    /// Gradients not used because the run's gradient budget was reached (the reproducible mode's `--updates`).
+    pub after_end: AtomicU64,
+    /// Gradients not used because their actor already had as many waiting for later updates as it may.
+    pub over_share: AtomicU64,
     /// Messages refused, all reasons.
     pub rejected: AtomicU64,
     /// Open weight streams.
     pub subscribers: AtomicUsize,
-    /// Agent steps reported by actors.
+    /// Agent steps of the gradients used (learned from).
     pub agent_steps: AtomicU64,
     /// Agent steps of the run's earlier starts (a resumed run's), so that `total_agent_steps` goes on.
     pub agent_steps_before: AtomicU64,
@@ -57,12 +69,37 @@ pub struct Counters {
     pub vitals: Mutex<Vitals>,
 }
 
-/// Vital signs of the latest applied gradient.
+/// Why a gradient that passed validation was not used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Dropped {
+    /// More than `max_staleness` versions old.
+    Stale,
+    /// A reproducible run's push computed from other weights than its order implies.
+    OutOfStep,
+    /// After the run's gradient budget (or in a reproducible round cut short by the stop).
+    AfterEnd,
+    /// Its actor already had the most pushes waiting for later updates that one actor may have.
+    OverShare,
+}
+
+impl Dropped {
+    /// The label in metrics.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Dropped::Stale => "stale",
+            Dropped::OutOfStep => "out_of_step",
+            Dropped::AfterEnd => "after_end",
+            Dropped::OverShare => "over_share",
+        }
+    }
+}
+
+/// Vital signs of the latest update: its pushes' means, its size and rate.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Vitals {
     /// Mean policy entropy.
     pub entropy: f64,
-    /// Pre-clip gradient norm.
+    /// Pre-clip gradient norm, the mean over the update's pushes.
     pub grad_norm: f64,
     /// Fraction of live g units.
     pub live_g_fraction: f64,
@@ -70,11 +107,14 @@ pub struct Vitals {
     pub summed_feature_norm: f64,
     /// Value loss.
     pub value_loss: f64,
-    /// Staleness of the gradient, in versions.
-    pub staleness: u64,
+    /// Staleness of the update's gradients, in versions, their mean.
+    pub staleness: f64,
     /// The learning rate it was applied with.
     #[serde(default)]
     pub learning_rate: f64,
+    /// Pushes the update averaged.
+    #[serde(default)]
+    pub batch_size: u64,
 }
 
 /// The captures and appearances at the previous record, for the capture ratio since then.
@@ -93,10 +133,26 @@ pub struct MetricsRecord {
     pub elapsed_s: f64,
     /// Weight version.
     pub version: u64,
-    /// Gradients applied.
+    /// Updates (optimizer steps) taken in this start.
     pub updates: u64,
+    /// Gradients used in this start: pushes whose gradient went into an update.
+    #[serde(default)]
+    pub pushes_applied: u64,
+    /// Pushes that reached the apply thread in this start, used or not.
+    #[serde(default)]
+    pub pushes_received: u64,
+    /// Gradients used with less than full weight for their staleness.
+    #[serde(default)]
+    pub downweighted: u64,
     /// Gradients dropped for staleness.
     pub stale_dropped: u64,
+    /// Gradients not used, by reason label (`stale`, `out_of_step`, `after_end`, `over_share`); reasons never met
+    /// are left out.
+    #[serde(default)]
+    pub dropped_by_reason: BTreeMap<String, u64>,
+    /// Agent steps the actors computed for the pushes received, used or not.
+    #[serde(default)]
+    pub agent_steps_computed: u64,
     /// Messages refused.
     pub rejected: u64,
     /// Messages refused, by reason label (`rate`, `not_finite`, …); reasons never met are left out.
@@ -119,7 +175,7 @@ pub struct MetricsRecord {
     /// Pushes of a reproducible run out of step with its order, not applied.
     #[serde(default)]
     pub out_of_step: u64,
-    /// Agent steps reported.
+    /// Agent steps of the gradients used (learned from).
     pub agent_steps: u64,
     /// Agent steps since the run began, across resumes (this start's and those `metrics.jsonl` recorded before).
     #[serde(default)]
@@ -177,16 +233,50 @@ impl Counters {
         metrics::counter!("vsn_learner_weight_bytes_sent_total").increment(bytes as u64);
     }
 
-    /// Counts one applied update at `version` with the rollout's statistics and vital signs.
-    pub fn applied(&self, version: u64, stats: &RolloutStats, vitals: Vitals) {
+    /// Counts one push that reached the apply thread, with the agent steps its actor computed.
+    pub fn received(&self, stats: &RolloutStats) {
+        self.pushes_received.fetch_add(1, Ordering::Relaxed);
+        self.agent_steps_computed.fetch_add(stats.agent_steps, Ordering::Relaxed);
+        metrics::counter!("vsn_learner_pushes_received_total").increment(1);
+        metrics::counter!("vsn_learner_env_steps_computed_total").increment(stats.agent_steps);
+    }
+
+    /// Counts one gradient not used, for `why`.
+    pub fn dropped(&self, why: Dropped) {
+        let counter = match why {
+            Dropped::Stale => &self.stale_dropped,
+            Dropped::OutOfStep => &self.out_of_step,
+            Dropped::AfterEnd => &self.after_end,
+            Dropped::OverShare => &self.over_share,
+        };
+        counter.fetch_add(1, Ordering::Relaxed);
+        metrics::counter!("vsn_learner_gradients_dropped_total", "reason" => why.as_str()).increment(1);
+        if why == Dropped::Stale {
+            metrics::counter!("vsn_learner_stale_dropped_total").increment(1);
+        }
+        if why == Dropped::OutOfStep {
+            metrics::counter!("vsn_learner_out_of_step_total").increment(1);
+        }
+    }
+
+    /// Counts one gradient used with less than full weight.
+    pub fn downweighted(&self) {
+        self.downweighted.fetch_add(1, Ordering::Relaxed);
+        metrics::counter!("vsn_learner_gradients_downweighted_total").increment(1);
+    }
+
+    /// Counts one update at `version` that averaged `pushes` gradients, with their statistics summed and the
+    /// update's vital signs.
+    pub fn updated(&self, version: u64, pushes: u64, stats: &RolloutStats, vitals: Vitals) {
         self.version.store(version, Ordering::Relaxed);
         self.updates_applied.fetch_add(1, Ordering::Relaxed);
+        self.pushes_applied.fetch_add(pushes, Ordering::Relaxed);
         self.agent_steps.fetch_add(stats.agent_steps, Ordering::Relaxed);
         self.episodes.fetch_add(stats.episodes, Ordering::Relaxed);
         let captured = self.captured.fetch_add(stats.captured, Ordering::Relaxed) + stats.captured;
         let appeared = self.appeared.fetch_add(stats.appeared, Ordering::Relaxed) + stats.appeared;
         *self.vitals.lock().expect("vitals lock") = vitals;
-        export_update(stats, vitals.grad_norm, version, captured, appeared);
+        export_update(stats, &vitals, pushes, version, captured, appeared);
     }
 
     /// The record of now, `elapsed_s` after the start; `mark` holds the counts of the previous record and is
@@ -202,7 +292,12 @@ impl Counters {
             elapsed_s,
             version: self.version.load(Ordering::Relaxed),
             updates: self.updates_applied.load(Ordering::Relaxed),
+            pushes_applied: self.pushes_applied.load(Ordering::Relaxed),
+            pushes_received: self.pushes_received.load(Ordering::Relaxed),
+            downweighted: self.downweighted.load(Ordering::Relaxed),
             stale_dropped: self.stale_dropped.load(Ordering::Relaxed),
+            dropped_by_reason: self.dropped_by_reason(),
+            agent_steps_computed: self.agent_steps_computed.load(Ordering::Relaxed),
             rejected: self.rejected.load(Ordering::Relaxed),
             rejected_by_reason: self
                 .rejected_by_reason
@@ -229,9 +324,32 @@ impl Counters {
     }
 }
 
-/// Exports one applied update to Prometheus.
-fn export_update(stats: &RolloutStats, norm: f64, version: u64, captured: u64, appeared: u64) {
+impl Counters {
+    /// Gradients not used so far, by reason label; reasons never met are left out.
+    pub fn dropped_by_reason(&self) -> BTreeMap<String, u64> {
+        [
+            (Dropped::Stale, &self.stale_dropped),
+            (Dropped::OutOfStep, &self.out_of_step),
+            (Dropped::AfterEnd, &self.after_end),
+            (Dropped::OverShare, &self.over_share),
+        ]
+        .into_iter()
+        .map(|(why, counter)| (why.as_str().to_owned(), counter.load(Ordering::Relaxed)))
+        .filter(|&(_, count)| count > 0)
+        .collect()
+    }
+
+    /// Gradients not used so far, all reasons.
+    pub fn gradients_dropped(&self) -> u64 {
+        self.dropped_by_reason().values().sum()
+    }
+}
+
+/// Exports one update to Prometheus.
+fn export_update(stats: &RolloutStats, vitals: &Vitals, pushes: u64, version: u64, captured: u64, appeared: u64) {
     metrics::counter!("vsn_learner_updates_applied_total").increment(1);
+    metrics::counter!("vsn_learner_gradients_used_total").increment(pushes);
+    metrics::histogram!("vsn_learner_batch_size").record(pushes as f64);
     metrics::gauge!("vsn_learner_weight_version").set(version as f64);
     metrics::counter!("vsn_learner_env_steps_total").increment(stats.agent_steps);
     metrics::counter!("vsn_learner_episodes_total").increment(stats.episodes);
@@ -240,7 +358,7 @@ fn export_update(stats: &RolloutStats, norm: f64, version: u64, captured: u64, a
     if appeared > 0 {
         metrics::gauge!("vsn_learner_capture_ratio").set(captured as f64 / appeared as f64);
     }
-    metrics::histogram!("vsn_learner_grad_norm").record(norm);
+    metrics::histogram!("vsn_learner_grad_norm").record(vitals.grad_norm);
     metrics::gauge!("vsn_learner_policy_entropy").set(stats.entropy);
     metrics::gauge!("vsn_learner_live_g_fraction").set(stats.live_g_fraction);
 }
@@ -318,12 +436,12 @@ mod tests {
         let mut mark = CaptureMark::default();
         assert_eq!(counters.record(0.0, &mut mark).recent_capture_pct, None, "nothing appeared yet");
         let stats = RolloutStats { agent_steps: 20, captured: 1, appeared: 4, ..RolloutStats::default() };
-        let vitals = Vitals { entropy: 1.5, staleness: 2, ..Vitals::default() };
-        counters.applied(1, &stats, vitals);
+        let vitals = Vitals { entropy: 1.5, staleness: 2.0, ..Vitals::default() };
+        counters.updated(1, 1, &stats, vitals);
         let record = counters.record(2.0, &mut mark);
         assert_eq!((record.version, record.updates, record.agent_steps), (1, 1, 20));
         assert_eq!((record.recent_capture_pct, record.vitals), (Some(25.0), vitals));
-        counters.applied(2, &RolloutStats { captured: 3, appeared: 4, ..RolloutStats::default() }, vitals);
+        counters.updated(2, 1, &RolloutStats { captured: 3, appeared: 4, ..RolloutStats::default() }, vitals);
         assert_eq!(counters.record(4.0, &mut mark).recent_capture_pct, Some(75.0), "since the last record only");
         counters.reject(Reason::Rate);
         counters.reject(Reason::Rate);
@@ -332,7 +450,31 @@ mod tests {
         assert_eq!(by_reason, BTreeMap::from([("norm".to_owned(), 1), ("rate".to_owned(), 2)]));
         // The line's keys are flat, as metrics.jsonl has always had them.
         let line = serde_json::to_value(counters.record(6.0, &mut mark)).unwrap();
-        assert_eq!((line["entropy"].as_f64(), line["staleness"].as_u64()), (Some(1.5), Some(2)));
+        assert_eq!((line["entropy"].as_f64(), line["staleness"].as_f64()), (Some(1.5), Some(2.0)));
         assert!(line["recent_capture_pct"].is_null());
+    }
+
+    #[test]
+    fn records_count_every_push_received_used_and_dropped_apart_from_updates() {
+        let counters = Counters::default();
+        let mut mark = CaptureMark::default();
+        let rollout = RolloutStats { agent_steps: 160, ..RolloutStats::default() };
+        for _ in 0..5 {
+            counters.received(&rollout);
+        }
+        counters.dropped(Dropped::Stale);
+        counters.dropped(Dropped::OverShare);
+        counters.downweighted();
+        let used = RolloutStats { agent_steps: 3 * 160, ..RolloutStats::default() };
+        counters.updated(1, 3, &used, Vitals { batch_size: 3, ..Vitals::default() });
+        let record = counters.record(1.0, &mut mark);
+        assert_eq!((record.updates, record.pushes_applied, record.pushes_received), (1, 3, 5));
+        assert_eq!((record.agent_steps_computed, record.agent_steps), (800, 480), "dropped pushes' steps count too");
+        assert_eq!((record.stale_dropped, record.downweighted, record.vitals.batch_size), (1, 1, 3));
+        let reasons = BTreeMap::from([("over_share".to_owned(), 1), ("stale".to_owned(), 1)]);
+        assert_eq!(record.dropped_by_reason, reasons);
+        assert_eq!(counters.gradients_dropped(), 2);
+        // Every push received is used, dropped, or still waiting: here none waits.
+        assert_eq!(record.pushes_received, record.pushes_applied + counters.gradients_dropped());
     }
 }

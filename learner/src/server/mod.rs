@@ -7,7 +7,8 @@
 //!
 //! - [`validate`]: the checks of one push, from a `GradientPush` to an accepted gradient or a refusal.
 //! - [`rate`]: the per-actor push rate limit.
-//! - `apply`: the apply thread (duplicates, staleness, clip, optimizer, version, checkpoints).
+//! - [`aggregate`]: how gradients become updates (batch size from the actors, staleness weights, fairness).
+//! - `apply`: the apply thread (duplicates, batches, clip, optimizer, version, checkpoints).
 //! - [`dedup`]: the outcomes of recent pushes by identity, so that a push sent again is applied at most once.
 //! - [`order`]: the reproducible mode's slots and round-robin order of pushes.
 //! - `weights`: weight snapshots, encoded once per version, and their delivery to subscribers.
@@ -20,6 +21,7 @@
 //! This file holds the set-up and the listener: [`prepare`] the state, then [`Prepared::serve`] on a listener
 //! until a shutdown future completes, or both at once with [`run`].
 
+pub mod aggregate;
 mod apply;
 mod auth;
 pub mod board;
@@ -51,6 +53,7 @@ use vsn_proto::v1::Codec;
 use vsn_proto::v1::learner_server::LearnerServer;
 
 use crate::checkpoint::{self, Checkpoint};
+pub use aggregate::AggregationRule;
 pub use board::TENSORBOARD_DIR;
 pub use counters::{CaptureMark, Counters, EvalPoint, MetricsRecord, Vitals};
 pub use live_eval::LiveEval;
@@ -79,9 +82,10 @@ pub struct ServeOptions {
     pub run_dir: PathBuf,
     /// The scenario and A3C settings handed to actors.
     pub config: RunConfig,
-    /// Gradients computed from weights more than this many versions old are dropped.
-    pub max_staleness: u64,
-    /// Updates between checkpoints.
+    /// How pushes are gathered into updates: the batch size's target staleness, the down-weighting of stale
+    /// gradients and the bound beyond which they are dropped.
+    pub aggregation: AggregationRule,
+    /// Versions (optimizer steps) between checkpoints.
     pub checkpoint_every: u64,
     /// Checkpoints kept.
     pub keep_checkpoints: usize,
@@ -234,7 +238,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     let board = options.tensorboard.then(|| open_board(&options, initial.version, &config_text)).flatten();
     // Unique to this start, so that weights, and gradients computed from them, name the start they come from.
     let lineage = bytes::Bytes::from(vsn_common::unique_bytes());
-    let initial_snapshot = WeightSnapshot::new(initial.version, &initial.params, lineage.clone());
+    let initial_snapshot = WeightSnapshot::new(initial.version, initial.updates, &initial.params, lineage.clone());
     let (publish, weights) = watch::channel(Arc::new(initial_snapshot));
     let (live_stop, evals) = if options.live_eval.is_on() {
         let (reports, evals) = std::sync::mpsc::channel();
@@ -254,7 +258,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     };
     let settings = ApplySettings {
         training: options.config.training.clone(),
-        max_staleness: options.max_staleness,
+        aggregation: options.aggregation,
         checkpoint_dir,
         checkpoint_every: options.checkpoint_every,
         keep_checkpoints: options.keep_checkpoints,
@@ -262,6 +266,11 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         reproducible: options.reproducible,
     };
     let thread_counters = counters.clone();
+    // The clock a batch's quorum wait needs, on the apply thread itself.
+    let timer = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
+        .build()
+        .context("cannot make the apply thread's timer")?;
     let apply_failed = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let thread_failed = apply_failed.clone();
     let apply_thread = std::thread::Builder::new()
@@ -270,7 +279,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
             // The queue outlives the loop, so that a push refused because the loop ended sees the flag set.
             let mut queue = apply_rx;
             let ended = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                apply_loop(initial, settings, &mut queue, publish, thread_counters)
+                apply_loop(initial, settings, &mut queue, publish, thread_counters, &timer)
             }));
             match ended {
                 Ok(Ok(state)) => Ok(state),
@@ -381,6 +390,8 @@ impl Prepared {
         let server = InterceptedService::new(server, TokenCheck::new(token.as_deref(), counters.clone()));
         let (health, health_service) = tonic_health::server::health_reporter();
         health.set_service_status(LEARNER_SERVICE, ServingStatus::Serving).await;
+        // Health for Prometheus (the shipped alert rules): 1 while SERVING, 0 once NOT_SERVING.
+        metrics::gauge!("vsn_learner_serving").set(1.0);
         let stop_streams = shutdown_tx.clone();
         let mut fired = shutdown_tx.subscribe();
         let apply_gone = apply_stop.clone();
@@ -394,6 +405,7 @@ impl Prepared {
             if apply_died {
                 tracing::error!("the apply thread stopped: health is NOT_SERVING and the learner exits");
             }
+            metrics::gauge!("vsn_learner_serving").set(0.0);
             health.set_service_status("", ServingStatus::NotServing).await;
             health.set_service_status(LEARNER_SERVICE, ServingStatus::NotServing).await;
             if apply_died {

@@ -1,13 +1,14 @@
-//! The reproducible mode's order (`--reproducible`): pushes are applied round-robin over a fixed set of actor
-//! slots, slot 0's first push, slot 1's first, …, then slot 0's second, whatever order they arrive in.
+//! The reproducible mode's order (`--reproducible`): pushes are taken round-robin over a fixed set of actor
+//! slots, slot 0's first push, slot 1's first, …, then slot 0's second, whatever order they arrive in, and each
+//! round (one push per slot) is applied as one update, the mean of its gradients summed in slot order.
 //!
 //! Each slot's actor computes its next gradient from the weights in the answer to its last push (the version
-//! right after that push was applied), and nothing is applied until every slot's first push (computed from the
-//! starting weights) is in. So every push's base version is implied by the order: the same seed, scenario,
-//! slot count and binary give the same sequence of updates, run after run, however the machine schedules the
-//! processes. A push whose base is not the one the order implies (an actor that restarted, or was refused for a
-//! reason of its own and fetched newer weights) is answered "not applied" in its turn with the weights of that
-//! moment, so its next push is in step again; the run goes on but is no longer reproducible, which the log says.
+//! right after that push's round was applied), and nothing is applied until every slot's first push (computed
+//! from the starting weights) is in. So every push's base version is implied by the order, and every in-step push
+//! is 0 versions stale: the same seed, scenario, slot count and binary give the same sequence of updates, run
+//! after run, however the machine schedules the processes. A push whose base is not the one the order implies (an actor that restarted, or was refused for a
+//! reason of its own and fetched newer weights) is answered "not applied" once its round is applied, with the
+//! weights of that round, so its next push is in step again; the run goes on but is no longer reproducible, which the log says.
 //!
 //! [`SlotTable`] gives actor ids their slots at registration; [`TurnOrder`] holds pushes until their turn.
 
@@ -85,8 +86,8 @@ pub struct Turn<T> {
 #[derive(Debug)]
 pub struct TurnOrder<T> {
     waiting: Vec<VecDeque<T>>,
-    /// Per slot: the version its next push must be computed from.
-    expected_base: Vec<u64>,
+    /// The version every push of this round must be computed from: the one the last round's update made.
+    expected_base: u64,
     /// Turns taken; slot `turn % slots` is next.
     turn: u64,
     /// Whether every slot's first push has come (nothing is applied before).
@@ -105,12 +106,7 @@ impl<T> TurnOrder<T> {
     /// An order of `slots` slots over weights starting at `version`.
     pub fn new(slots: u32, version: u64) -> Self {
         let slots = slots.max(1) as usize;
-        Self {
-            waiting: (0..slots).map(|_| VecDeque::new()).collect(),
-            expected_base: vec![version; slots],
-            turn: 0,
-            started: false,
-        }
+        Self { waiting: (0..slots).map(|_| VecDeque::new()).collect(), expected_base: version, turn: 0, started: false }
     }
 
     /// Queues `item` for `slot`'s next turn; gives it back when the slot is out of range or full.
@@ -134,13 +130,19 @@ impl<T> TurnOrder<T> {
         }
         let slot = (self.turn % self.waiting.len() as u64) as usize;
         let item = self.waiting[slot].pop_front()?;
-        Some(Turn { item, slot: slot as u32, expected_base: self.expected_base[slot] })
+        Some(Turn { item, slot: slot as u32, expected_base: self.expected_base })
     }
 
-    /// Ends the turn of `slot`, whose push left the weights at `version`: its next push must be computed from them.
-    pub fn done(&mut self, slot: u32, version: u64) {
-        self.expected_base[slot as usize] = version;
+    /// Ends the turn taken last; true when that ends a round (every slot has had its turn), whose update is then
+    /// due.
+    pub fn done(&mut self) -> bool {
         self.turn += 1;
+        self.turn.is_multiple_of(self.waiting.len() as u64)
+    }
+
+    /// The round's update left the weights at `version`: every slot's next push must be computed from them.
+    pub fn round_applied(&mut self, version: u64) {
+        self.expected_base = version;
     }
 
     /// Turns taken.
@@ -155,20 +157,23 @@ mod tests {
 
     use super::*;
 
-    /// Runs `arrivals` (slot, base version) through an order of `slots` slots the way the apply thread does;
-    /// returns the applied (slot, base) in order.
+    /// Runs `arrivals` (slot, base version) through an order of `slots` slots the way the apply thread does
+    /// (a round with any in-step push is one update); returns the applied (slot, base) in order.
     fn applied(slots: u32, arrivals: &[(u32, u64)]) -> Vec<(u32, u64)> {
         let mut order = TurnOrder::new(slots, 0);
-        let mut version = 0;
+        let (mut version, mut in_round) = (0, false);
         let mut out = Vec::new();
         for &(slot, base) in arrivals {
             order.wait(slot, base).unwrap();
             while let Some(turn) = order.take_turn() {
                 if turn.item == turn.expected_base {
-                    version += 1;
+                    in_round = true;
                     out.push((turn.slot, turn.item));
                 }
-                order.done(turn.slot, version);
+                if order.done() {
+                    version += u64::from(std::mem::take(&mut in_round));
+                    order.round_applied(version);
+                }
             }
         }
         out
@@ -183,15 +188,17 @@ mod tests {
         order.wait(2, "c1").unwrap();
         let first = order.take_turn().unwrap();
         assert_eq!((first.item, first.slot, first.expected_base), ("a1", 0, 7));
-        order.done(0, 8);
-        assert_eq!(order.take_turn().map(|t| t.item), Some("b1"));
-        order.done(1, 9);
+        assert!(!order.done(), "the round goes on");
+        let second = order.take_turn().unwrap();
+        assert_eq!((second.item, second.expected_base), ("b1", 7), "every push of a round comes from one version");
+        assert!(!order.done());
         order.wait(0, "a2").unwrap();
         assert_eq!(order.take_turn().map(|t| t.item), Some("c1"));
-        order.done(2, 10);
-        let second = order.take_turn().unwrap();
-        assert_eq!((second.item, second.expected_base), ("a2", 8), "a2 comes from the weights after a1");
-        order.done(0, 11);
+        assert!(order.done(), "slot 2 ends the round");
+        order.round_applied(8);
+        let next = order.take_turn().unwrap();
+        assert_eq!((next.item, next.expected_base), ("a2", 8), "a2 comes from the weights after the first round");
+        assert!(!order.done());
         assert!(order.take_turn().is_none(), "slot 1's second push has not come");
         assert_eq!(order.turns(), 4);
     }
@@ -224,9 +231,9 @@ mod tests {
         /// with the same bases, whatever order their pushes arrive in.
         #[test]
         fn the_applied_sequence_does_not_depend_on_arrival_order(slots in 1u32..5, rounds in 1usize..=MAX_WAITING_PER_SLOT, seed: u64) {
-            // Reference: in-step pushes in turn order. Slot s's round r push is based on the version after its
-            // round r-1 push: r*slots - slots + s + 1 (0 in round 0).
-            let base = |slot: u32, round: usize| if round == 0 { 0 } else { (round as u64 - 1) * u64::from(slots) + u64::from(slot) + 1 };
+            // Reference: in-step pushes in turn order. Round r's pushes are based on the version after round r − 1:
+            // r.
+            let base = |_slot: u32, round: usize| round as u64;
             let mut arrivals: Vec<(u32, u64)> = (0..rounds).flat_map(|r| (0..slots).map(move |s| (s, r))).map(|(s, r)| (s, base(s, r))).collect();
             let expected = applied(slots, &arrivals);
             prop_assert_eq!(expected.len(), rounds * slots as usize, "every in-step push is applied");

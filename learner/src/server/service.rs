@@ -241,6 +241,9 @@ impl Learner for Service {
             episodes: counters.episodes.load(Ordering::Relaxed),
             captured: counters.captured.load(Ordering::Relaxed),
             appeared: counters.appeared.load(Ordering::Relaxed),
+            pushes_applied: counters.pushes_applied.load(Ordering::Relaxed),
+            pushes_received: counters.pushes_received.load(Ordering::Relaxed),
+            gradients_dropped: counters.gradients_dropped(),
         }))
     }
 }

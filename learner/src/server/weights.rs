@@ -19,6 +19,8 @@ use super::stopped;
 pub(super) struct WeightSnapshot {
     /// The weight version.
     pub(super) version: u64,
+    /// Gradients used when these weights were made (what the schedules count).
+    pub(super) gradients_used: u64,
     /// The learner start's lineage.
     lineage: Bytes,
     f32_bytes: Bytes,
@@ -28,9 +30,9 @@ pub(super) struct WeightSnapshot {
 
 impl WeightSnapshot {
     /// Encodes straight from the parameters: the apply thread's hot path copies them once, into the bytes.
-    pub(super) fn new(version: u64, params: &[f32], lineage: Bytes) -> Self {
+    pub(super) fn new(version: u64, gradients_used: u64, params: &[f32], lineage: Bytes) -> Self {
         let f32_bytes = Bytes::from(codec::encode(params, Codec::F32Le));
-        Self { version, lineage, f32_bytes, bf16_bytes: OnceLock::new() }
+        Self { version, gradients_used, lineage, f32_bytes, bf16_bytes: OnceLock::new() }
     }
 
     /// The parameters, decoded from the snapshot's f32 bytes.
@@ -47,7 +49,13 @@ impl WeightSnapshot {
             }
             _ => self.f32_bytes.clone(),
         };
-        Weights { version: self.version, codec: codec as i32, parameters, lineage: self.lineage.clone() }
+        Weights {
+            version: self.version,
+            codec: codec as i32,
+            parameters,
+            lineage: self.lineage.clone(),
+            gradients_used: Some(self.gradients_used),
+        }
     }
 }
 

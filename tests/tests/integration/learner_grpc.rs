@@ -30,9 +30,10 @@ fn actors_train_over_grpc_and_the_learner_checkpoints_at_shutdown() {
         let mut client = learner.client().await;
         client.status(StatusRequest {}).await.unwrap().into_inner()
     });
-    assert_eq!(status.updates_applied + status.stale_dropped, 12, "{status:?}");
-    assert!(status.updates_applied >= 6, "{status:?}");
-    assert_eq!(status.version, status.updates_applied);
+    assert_eq!(status.pushes_received, 12, "{status:?}");
+    assert_eq!(status.pushes_applied + status.gradients_dropped, 12, "{status:?}");
+    assert!(status.pushes_applied >= 6, "{status:?}");
+    assert_eq!(status.version, status.updates_applied, "one version an update");
     assert!(status.agent_steps >= 12 * 5 * 2, "{status:?}");
     assert!(learner.terminate(), "learner exits cleanly on SIGTERM: {}", learner.log_text());
     let checkpoints: Vec<String> = std::fs::read_dir(run_dir.join("checkpoints"))
@@ -46,7 +47,7 @@ fn actors_train_over_grpc_and_the_learner_checkpoints_at_shutdown() {
     assert_eq!(last["updates"], status.updates_applied);
     // Weights travel with the push replies: one message per push, and one per actor when it connected, whatever
     // the number of versions; none on the actors' presence streams.
-    let pushes = status.updates_applied + status.stale_dropped;
+    let pushes = status.pushes_received;
     assert_eq!(last["weight_messages_sent"], pushes + 2, "{last}");
     assert_eq!(last["weight_bytes_sent"], (pushes + 2) * 4 * PARAMETER_COUNT as u64, "{last}");
 }
@@ -128,6 +129,7 @@ fn stale_gradients_are_dropped_and_counted() {
         let status = client.status(StatusRequest {}).await.unwrap().into_inner();
         // Versions 0, 1, 2 accept a gradient from version 0; at version 3 it is 3 versions old.
         assert_eq!((status.updates_applied, status.stale_dropped), (3, 1), "{status:?}");
+        assert_eq!((status.pushes_received, status.gradients_dropped), (4, 1), "{status:?}");
     });
 }
 
@@ -217,7 +219,7 @@ fn a_reproducible_learner_gives_each_actor_id_a_slot_and_applies_nothing_before_
         let stranger = client.push_gradients(gradient_push("c", 0, gradient.clone())).await.unwrap_err();
         assert!(stranger.message().contains("has no slot"), "{stranger:?}");
 
-        // Slot 1 pushes first: it waits for slot 0, whose push is applied first, then slot 1's.
+        // Slot 1 pushes first: it waits for slot 0; then the round, both pushes, is applied as one update.
         let mut other = learner.client().await;
         let second = gradient_push("b", 0, gradient.clone());
         let waiting = tokio::spawn(async move { other.push_gradients(second).await });
@@ -228,10 +230,17 @@ fn a_reproducible_learner_gives_each_actor_id_a_slot_and_applies_nothing_before_
         let first = client.push_gradients(gradient_push("a", 0, gradient.clone())).await.unwrap().into_inner();
         assert!(first.applied && first.version == 1, "{first:?}");
         let second = waiting.await.unwrap().unwrap().into_inner();
-        assert!(second.applied && second.version == 2, "slot 1's push, from version 0, applied second: {second:?}");
-        // Slot 0's next push must come from the weights after its own (version 1); from version 2 it is out of
-        // step: answered "not applied", in its turn.
-        let out_of_step = client.push_gradients(gradient_push("a", 2, gradient.clone())).await.unwrap().into_inner();
+        assert!(second.applied && second.version == 1, "one round, one update: {second:?}");
+        let status = client.status(StatusRequest {}).await.unwrap().into_inner();
+        assert_eq!((status.updates_applied, status.pushes_applied), (1, 2), "{status:?}");
+        // Every push of round 2 must come from the weights of round 1 (version 1); slot 0's from version 0 is out
+        // of step: answered "not applied" once its round is, with that round's weights, so its next is in step.
+        let mut other = learner.client().await;
+        let stale = gradient_push("a", 0, gradient.clone());
+        let out_of_step = tokio::spawn(async move { other.push_gradients(stale).await });
+        let in_step = client.push_gradients(gradient_push("b", 1, gradient.clone())).await.unwrap().into_inner();
+        assert!(in_step.applied && in_step.version == 2, "{in_step:?}");
+        let out_of_step = out_of_step.await.unwrap().unwrap().into_inner();
         assert!(!out_of_step.applied && out_of_step.version == 2, "{out_of_step:?}");
     });
     assert!(learner.log_text().contains("no longer reproducible"), "{}", learner.log_text());

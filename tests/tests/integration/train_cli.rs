@@ -1,6 +1,7 @@
-//! `learner train` end to end: a learner and two real actor processes on loopback, a bounded number of updates
-//! on an easy scenario (one sensor, a few objects) with the paper's reward rule, then the evaluation. The learned
-//! policy must beat random by 10 points; this test fails when learning breaks.
+//! `learner train` end to end: a learner and two real actor processes on loopback, a bounded number of gradients
+//! on an easy scenario (one sensor, a few objects) with the paper's reward rule and the policy gradient alone (no
+//! imitation warm start), then the evaluation. The learned policy must beat random by 10 points; this test fails
+//! when learning breaks. Then sixteen actors on the machine's cores: their gradients are aggregated, not wasted.
 
 use serde_json::Value;
 use vsn_tests::{run, stderr, stdout};
@@ -41,6 +42,9 @@ fn short_training_on_an_easy_scenario_beats_random() {
             "2000",
             "--actors",
             "2",
+            // The policy gradient itself: with the default warm start these 2,000 gradients would all imitate.
+            "--imitation-updates",
+            "0",
             "--json",
         ],
     );
@@ -59,10 +63,56 @@ fn short_training_on_an_easy_scenario_beats_random() {
     }
     let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
     let last: Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
-    assert!(last["updates"].as_u64().unwrap() >= 2000, "{last}");
+    assert!(last["pushes_applied"].as_u64().unwrap() >= 2000, "{last}");
     for key in ["entropy", "grad_norm", "live_g_fraction", "summed_feature_norm"] {
         assert!(last[key].as_f64().is_some(), "metrics lack {key}: {last}");
     }
+}
+
+#[test]
+fn sixteen_actors_waste_few_gradients_and_updates_average_several_pushes() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(
+        &config,
+        "[scenario.sensors]\ncount = [1, 2]\n[scenario.objects]\ncount = [1, 6]\n[scenario.episode]\n\
+         agent_steps = [10, 20]\n[training]\nt_max = 5\nenvs_per_actor = 1\n",
+    )
+    .unwrap();
+    let run_dir = dir.path().join("run");
+    let output = run(
+        "learner",
+        &[
+            "train",
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+            "--updates",
+            "800",
+            "--actors",
+            "16",
+            "--eval-episodes",
+            "5",
+            "--no-tensorboard",
+            "--json",
+        ],
+    );
+    assert!(output.status.success(), "learner train failed: {}", stderr(&output));
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    let last: Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    let count = |key: &str| last[key].as_u64().unwrap_or_else(|| panic!("metrics lack {key}: {last}"));
+    let (received, used, updates) = (count("pushes_received"), count("pushes_applied"), count("updates"));
+    assert!(used >= 800, "{last}");
+    // The default bound (64 versions) kept: at most 2% of the gradients the actors computed go unused.
+    let dropped: u64 = last["dropped_by_reason"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert!(dropped * 50 <= received, "{dropped} of {received} gradients wasted: {last}");
+    assert_eq!(count("stale_dropped"), last["dropped_by_reason"]["stale"].as_u64().unwrap_or(0));
+    // Sixteen connected actors ask for ⌈2·16 / 4⌉ = 8 pushes an update; updates that met their deadline first
+    // hold fewer, but most gather several.
+    assert!(used >= 2 * updates, "{used} gradients in {updates} updates: {last}");
+    assert_eq!(last["version"].as_u64(), Some(updates), "one version an update");
+    assert!(count("agent_steps_computed") >= count("agent_steps"), "{last}");
 }
 
 #[test]
@@ -112,7 +162,7 @@ fn reproducible_training_gives_bit_identical_checkpoints_and_another_seed_does_n
             "--seed",
             seed,
             "--checkpoint-every",
-            "20",
+            "5",
             "--eval-episodes",
             "4",
             "--json",
@@ -124,8 +174,9 @@ fn reproducible_training_gives_bit_identical_checkpoints_and_another_seed_does_n
     // Three actor processes on two cores: their pushes arrive in whatever order the machine schedules them.
     let ((first, first_eval), metrics) = train("first", "7");
     let names: Vec<&str> = first.iter().map(|(name, _)| name.as_str()).collect();
-    assert_eq!(names.len(), 3, "checkpoints at versions 20, 40 and 60 (exactly 60 updates): {names:?}");
-    assert!(names[2].contains("60"), "{names:?}");
+    // 60 gradients are 20 rounds of one push per slot, each one update: versions 5 to 20, the newest 3 kept.
+    assert_eq!(names.len(), 3, "checkpoints at versions 10, 15 and 20 (exactly 20 updates): {names:?}");
+    assert!(names[2].contains("20"), "{names:?}");
     let ((second, second_eval), _) = train("second", "7");
     assert_eq!(first, second, "the same seed gives bit-identical checkpoints");
     assert_eq!(first_eval, second_eval, "and the same evaluation");
@@ -133,7 +184,8 @@ fn reproducible_training_gives_bit_identical_checkpoints_and_another_seed_does_n
     assert_ne!(first.last().unwrap().1, other.last().unwrap().1, "another seed gives other weights");
     let last: Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
     assert_eq!(last["out_of_step"].as_u64(), Some(0), "no push was out of step: {last}");
-    assert_eq!(last["updates"].as_u64(), Some(60), "{last}");
+    assert_eq!((last["updates"].as_u64(), last["pushes_applied"].as_u64()), (Some(20), Some(60)), "{last}");
+    assert_eq!(last["staleness"].as_f64(), Some(0.0), "every push of a round is from the round's weights: {last}");
 }
 
 #[test]

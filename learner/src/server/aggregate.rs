@@ -1,0 +1,370 @@
+//! How gradients become updates: the rule that gathers the pushes arriving for one update into a batch whose
+//! staleness-weighted mean is one optimizer step.
+//!
+//! - **Batch size from the actors.** With one push in flight an actor's gradient comes from the weights answered
+//!   to its push before last, so with N actors pushing at one rate a gradient is about 2N/B − 1 versions old
+//!   when updates average B pushes. [`AggregationRule::batch_size`] picks B = ⌈2N / (s + 1)⌉ for the target
+//!   staleness s (3 by default), so staleness stays near s whatever N is; at 2 actors B is 1, the learner of
+//!   earlier builds.
+//! - **A quorum, not a barrier.** A batch is applied once it holds B pushes, or once its first push has waited
+//!   [`BatchClock::deadline`] (twice the time B pushes take to arrive at the recent rate), so an update never
+//!   waits for stragglers or for actors that went away without closing their presence stream.
+//! - **Fairness.** A batch takes at most one push per actor id; a second push of an id already in the batch waits
+//!   for the next one (at most [`MAX_DEFERRED_PER_ACTOR`] wait per id; beyond, a push is not used), so no actor,
+//!   however fast, can fill an update with its own pushes.
+//! - **Staleness.** A gradient up to `staleness_tolerance` versions old counts fully; an older one is weighted by
+//!   tolerance / staleness (Zhang et al. 2016's learning rate divided by staleness, past the staleness the
+//!   pipeline itself makes); beyond `max_staleness` it is dropped. The step is Σ wᵢ·gᵢ / n over the n pushes of the
+//!   batch, so stale pushes shrink it.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+/// Pushes of one actor id that may wait for a later batch because one of its pushes is in the open one.
+pub const MAX_DEFERRED_PER_ACTOR: usize = 4;
+
+/// The aggregation settings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AggregationRule {
+    /// The staleness, in versions, that the batch size aims at.
+    pub target_staleness: u64,
+    /// Gradients up to this many versions old count fully; older ones are down-weighted.
+    pub staleness_tolerance: u64,
+    /// Gradients more than this many versions old are dropped.
+    pub max_staleness: u64,
+    /// How long a batch waits for its quorum; from the push rate ([`BatchClock::deadline`]) when `None`.
+    pub quorum_wait: Option<Duration>,
+}
+
+impl Default for AggregationRule {
+    fn default() -> Self {
+        Self { target_staleness: 3, staleness_tolerance: 8, max_staleness: 64, quorum_wait: None }
+    }
+}
+
+impl AggregationRule {
+    /// Pushes one update averages when `actors` are connected: ⌈2·actors / (target + 1)⌉, at least 1.
+    pub fn batch_size(&self, actors: usize) -> usize {
+        let per = self.target_staleness as usize + 1;
+        (2 * actors).div_ceil(per).max(1)
+    }
+
+    /// When a batch opened at `opened` and aiming at `batch` pushes is applied however many it holds.
+    pub fn deadline(&self, clock: &BatchClock, opened: Instant, batch: usize) -> Instant {
+        match self.quorum_wait {
+            Some(wait) => opened + wait,
+            None => clock.deadline(opened, batch),
+        }
+    }
+
+    /// The weight of a gradient `staleness` versions old: 1 up to the tolerance, tolerance / staleness beyond.
+    pub fn weight(&self, staleness: u64) -> f32 {
+        if staleness <= self.staleness_tolerance {
+            1.0
+        } else {
+            self.staleness_tolerance.max(1) as f32 / staleness as f32
+        }
+    }
+}
+
+/// One push in a batch, with what travels with it (its reply and statistics, as the apply thread needs them).
+#[derive(Debug)]
+pub struct Member<T> {
+    /// The actor id it came from.
+    pub actor_id: String,
+    /// Its staleness when it joined, in versions.
+    pub staleness: u64,
+    /// Its weight in the sum.
+    pub weight: f32,
+    /// The rest.
+    pub item: T,
+}
+
+/// The pushes gathered for the next update and the weighted sum of their gradients.
+#[derive(Debug)]
+pub struct Batch<T> {
+    sum: Vec<f32>,
+    members: Vec<Member<T>>,
+    opened: Option<Instant>,
+}
+
+impl<T> Default for Batch<T> {
+    fn default() -> Self {
+        Self { sum: Vec::new(), members: Vec::new(), opened: None }
+    }
+}
+
+impl<T> Batch<T> {
+    /// Pushes gathered.
+    pub fn len(&self) -> usize {
+        self.members.len()
+    }
+
+    /// Whether no push is gathered.
+    pub fn is_empty(&self) -> bool {
+        self.members.is_empty()
+    }
+
+    /// When the first push joined; `None` while empty.
+    pub fn opened(&self) -> Option<Instant> {
+        self.opened
+    }
+
+    /// Whether a push of `actor_id` is in the batch.
+    pub fn has(&self, actor_id: &str) -> bool {
+        self.members.iter().any(|member| member.actor_id == actor_id)
+    }
+
+    /// Adds `gradient` with `weight` (the sum is accumulated in the order of joining, so the same joins give the
+    /// same bits).
+    pub fn add(&mut self, member: Member<T>, gradient: &[f32]) {
+        let weight = member.weight;
+        if self.members.is_empty() {
+            self.sum.clear();
+            self.sum.extend(gradient.iter().map(|&g| weight * g));
+            self.opened = Some(Instant::now());
+        } else {
+            assert_eq!(self.sum.len(), gradient.len(), "gradient length");
+            self.sum.iter_mut().zip(gradient).for_each(|(s, &g)| *s += weight * g);
+        }
+        self.members.push(member);
+    }
+
+    /// Ends the batch: the mean Σ wᵢ·gᵢ / n (in place of the sum, whose buffer it hands over) and the members.
+    pub fn take(&mut self) -> (Vec<f32>, Vec<Member<T>>) {
+        let n = self.members.len().max(1) as f32;
+        let mut mean = std::mem::take(&mut self.sum);
+        if n > 1.0 {
+            mean.iter_mut().for_each(|s| *s /= n);
+        }
+        self.opened = None;
+        (mean, std::mem::take(&mut self.members))
+    }
+}
+
+/// Pushes that wait for a later batch because their actor already has one in the open batch, oldest first.
+#[derive(Debug)]
+pub struct Deferred<T> {
+    waiting: Vec<(String, T)>,
+}
+
+impl<T> Default for Deferred<T> {
+    fn default() -> Self {
+        Self { waiting: Vec::new() }
+    }
+}
+
+impl<T> Deferred<T> {
+    /// Keeps `item` of `actor_id` for a later batch; gives it back when that id has
+    /// [`MAX_DEFERRED_PER_ACTOR`] waiting already.
+    pub fn defer(&mut self, actor_id: String, item: T) -> Result<(), T> {
+        if self.waiting.iter().filter(|(id, _)| *id == actor_id).count() >= MAX_DEFERRED_PER_ACTOR {
+            return Err(item);
+        }
+        self.waiting.push((actor_id, item));
+        Ok(())
+    }
+
+    /// Takes the oldest waiting push of every actor id, in order of arrival, for a new batch.
+    pub fn take_one_each(&mut self) -> Vec<(String, T)> {
+        let mut seen = std::collections::HashSet::new();
+        let (taken, kept): (Vec<_>, Vec<_>) =
+            std::mem::take(&mut self.waiting).into_iter().partition(|(id, _)| seen.insert(id.clone()));
+        self.waiting = kept;
+        taken
+    }
+
+    /// Takes every waiting push, in order of arrival.
+    pub fn take_all(&mut self) -> Vec<(String, T)> {
+        std::mem::take(&mut self.waiting)
+    }
+
+    /// Pushes waiting.
+    pub fn len(&self) -> usize {
+        self.waiting.len()
+    }
+
+    /// Whether none wait.
+    pub fn is_empty(&self) -> bool {
+        self.waiting.is_empty()
+    }
+}
+
+/// The recent rate of pushes, and from it how long a batch may wait for its quorum.
+#[derive(Debug, Clone)]
+pub struct BatchClock {
+    last: Option<Instant>,
+    /// Running mean of the seconds between pushes.
+    interval_s: f64,
+}
+
+impl Default for BatchClock {
+    fn default() -> Self {
+        Self { last: None, interval_s: 0.01 }
+    }
+}
+
+/// The shortest wait for a quorum: below it an update would rarely gather a second push.
+const MIN_WAIT: Duration = Duration::from_millis(5);
+
+/// The longest wait: an actor whose push is in a batch waits as long for its reply.
+const MAX_WAIT: Duration = Duration::from_secs(10);
+
+impl BatchClock {
+    /// Notes a push arriving at `now`.
+    pub fn arrived(&mut self, now: Instant) {
+        if let Some(last) = self.last {
+            let gap = now.saturating_duration_since(last).as_secs_f64();
+            self.interval_s += 0.05 * (gap - self.interval_s);
+        }
+        self.last = Some(now);
+    }
+
+    /// When a batch opened at `opened` and aiming at `batch` pushes is applied however many it holds: twice the
+    /// time `batch` pushes take to arrive at the recent rate, within [5 ms, 10 s].
+    pub fn deadline(&self, opened: Instant, batch: usize) -> Instant {
+        let wait = Duration::from_secs_f64((2.0 * batch as f64 * self.interval_s).min(MAX_WAIT.as_secs_f64()));
+        opened + wait.clamp(MIN_WAIT, MAX_WAIT)
+    }
+}
+
+/// Counts of the pushes in an update, by staleness, for its histogram.
+pub fn staleness_counts(members: &[Member<impl Sized>]) -> HashMap<u64, usize> {
+    let mut counts = HashMap::new();
+    for member in members {
+        *counts.entry(member.staleness).or_default() += 1;
+    }
+    counts
+}
+
+#[cfg(test)]
+mod tests {
+    use proptest::prelude::*;
+
+    use super::*;
+
+    fn member(actor: &str, staleness: u64, weight: f32) -> Member<()> {
+        Member { actor_id: actor.into(), staleness, weight, item: () }
+    }
+
+    #[test]
+    fn the_batch_follows_the_actors_so_staleness_stays_near_the_target() {
+        let rule = AggregationRule::default();
+        let sizes: Vec<usize> = [0, 1, 2, 3, 8, 32, 64, 256].iter().map(|&n| rule.batch_size(n)).collect();
+        assert_eq!(sizes, [1, 1, 1, 2, 4, 16, 32, 128], "⌈2N/4⌉: at 2 actors one push an update, as before");
+        for actors in [2usize, 8, 32, 64, 256] {
+            // With one push in flight a gradient is about 2N/B − 1 versions old.
+            let staleness = 2.0 * actors as f64 / rule.batch_size(actors) as f64 - 1.0;
+            assert!(staleness <= 3.0 + 1e-9, "{actors} actors: {staleness}");
+        }
+        let tight = AggregationRule { target_staleness: 0, ..rule };
+        assert_eq!(tight.batch_size(8), 16, "staleness 0 asks for every push twice over");
+    }
+
+    #[test]
+    fn gradients_count_fully_up_to_the_tolerance_then_by_tolerance_over_staleness() {
+        let rule = AggregationRule { staleness_tolerance: 8, ..AggregationRule::default() };
+        assert_eq!([rule.weight(0), rule.weight(8)], [1.0, 1.0]);
+        assert_eq!([rule.weight(16), rule.weight(32)], [0.5, 0.25]);
+        let none = AggregationRule { staleness_tolerance: 0, ..rule };
+        assert_eq!([none.weight(0), none.weight(1), none.weight(4)], [1.0, 1.0, 0.25], "Zhang et al.: lr / τ");
+    }
+
+    #[test]
+    fn the_update_is_the_weighted_sum_over_the_count() {
+        let mut batch = Batch::default();
+        assert!(batch.opened().is_none());
+        batch.add(member("a", 0, 1.0), &[2.0, 4.0]);
+        assert!(batch.opened().is_some() && batch.has("a") && !batch.has("b"));
+        batch.add(member("b", 16, 0.5), &[4.0, 0.0]);
+        let (mean, members) = batch.take();
+        assert_eq!(mean, [2.0, 2.0], "(2 + 0.5·4) / 2, (4 + 0) / 2");
+        assert_eq!(members.iter().map(|m| m.actor_id.as_str()).collect::<Vec<_>>(), ["a", "b"]);
+        assert!(batch.is_empty() && batch.opened().is_none());
+        batch.add(member("c", 0, 1.0), &[1.0, 1.0]);
+        assert_eq!(batch.take().0, [1.0, 1.0], "one push is its own gradient, exactly");
+    }
+
+    #[test]
+    fn an_actor_has_one_push_a_batch_and_a_bounded_number_waiting() {
+        let mut deferred = Deferred::default();
+        for n in 0..MAX_DEFERRED_PER_ACTOR {
+            deferred.defer("fast".into(), n).unwrap();
+        }
+        assert_eq!(deferred.defer("fast".into(), 99), Err(99), "a fifth push of one id waits no more");
+        deferred.defer("slow".into(), 7).unwrap();
+        let first: Vec<_> = deferred.take_one_each();
+        assert_eq!(first, [("fast".to_owned(), 0), ("slow".to_owned(), 7)], "the oldest of each id");
+        assert_eq!(deferred.len(), MAX_DEFERRED_PER_ACTOR - 1);
+        assert_eq!(deferred.take_one_each(), [("fast".to_owned(), 1)]);
+        assert_eq!(deferred.take_all().len(), 2);
+        assert!(deferred.is_empty());
+    }
+
+    #[test]
+    fn the_quorum_wait_follows_the_push_rate() {
+        let mut clock = BatchClock::default();
+        let start = Instant::now();
+        for n in 0..200 {
+            clock.arrived(start + Duration::from_millis(20 * n));
+        }
+        let wait = clock.deadline(start, 10) - start;
+        assert!((wait.as_secs_f64() - 0.4).abs() < 0.02, "2 × 10 pushes × 20 ms: {wait:?}");
+        assert_eq!(clock.deadline(start, 1_000_000) - start, MAX_WAIT);
+        let mut fast = BatchClock::default();
+        for n in 0..200 {
+            fast.arrived(start + Duration::from_micros(10 * n));
+        }
+        assert_eq!(fast.deadline(start, 1) - start, MIN_WAIT);
+    }
+
+    #[test]
+    fn an_updates_staleness_histogram_counts_its_pushes() {
+        let members = [member("a", 1, 1.0), member("b", 3, 1.0), member("c", 1, 1.0)];
+        let counts = staleness_counts(&members);
+        assert_eq!((counts[&1], counts[&3], counts.len()), (2, 1, 2));
+    }
+
+    proptest! {
+        /// The mean of equally weighted gradients is their arithmetic mean, whatever the order they join in.
+        #[test]
+        fn the_mean_of_full_weight_gradients_is_their_mean(grads in prop::collection::vec(prop::collection::vec(-100.0f32..100.0, 3), 1..20)) {
+            let mut batch = Batch::default();
+            for (n, g) in grads.iter().enumerate() {
+                batch.add(member(&n.to_string(), 0, 1.0), g);
+            }
+            let (mean, members) = batch.take();
+            prop_assert_eq!(members.len(), grads.len());
+            for (i, &m) in mean.iter().enumerate() {
+                let expected = grads.iter().map(|g| f64::from(g[i])).sum::<f64>() / grads.len() as f64;
+                prop_assert!((f64::from(m) - expected).abs() < 1e-3, "{} vs {}", m, expected);
+            }
+        }
+
+        /// A down-weighted gradient never moves the update more than a fresh one would, and the weight falls with
+        /// staleness.
+        #[test]
+        fn weights_fall_with_staleness(tolerance in 0u64..32, a in 0u64..10_000, b in 0u64..10_000) {
+            let rule = AggregationRule { staleness_tolerance: tolerance, ..AggregationRule::default() };
+            let (young, old) = (a.min(b), a.max(b));
+            prop_assert!(rule.weight(old) <= rule.weight(young));
+            prop_assert!(rule.weight(old) > 0.0 && rule.weight(young) <= 1.0);
+        }
+
+        /// Each actor has at most one push in any batch its deferred pushes fill.
+        #[test]
+        fn a_batch_from_deferred_pushes_has_one_push_an_actor(ids in prop::collection::vec(0u8..5, 0..40)) {
+            let mut deferred = Deferred::default();
+            for (n, id) in ids.iter().enumerate() {
+                let _ = deferred.defer(id.to_string(), n);
+            }
+            while !deferred.is_empty() {
+                let taken = deferred.take_one_each();
+                let distinct: std::collections::HashSet<_> = taken.iter().map(|(id, _)| id.clone()).collect();
+                prop_assert_eq!(distinct.len(), taken.len());
+                // Each id's pushes come out in the order they went in.
+                prop_assert!(taken.windows(2).all(|w| w[0].1 < w[1].1));
+            }
+        }
+    }
+}
