@@ -1,6 +1,11 @@
 //! Single-process A3C loop for quick experiments: one worker, the optimizer applied in place, no network.
 //! `cargo run --release -p vsn-common --example local_a3c -- SECONDS [KEY=VALUE ...]` with training keys
-//! (lr, entropy_beta, t_max, envs_per_actor, train_all_sensors, optimizer, max_grad_norm, value_coef, gamma).
+//! (lr, entropy_beta, t_max, envs_per_actor, train_all_sensors, optimizer, max_grad_norm, value_coef, gamma,
+//! imitation_updates, batch_lr_scaling, …). `BATCH=n` in the environment averages n rollouts (each clipped, all from
+//! the same weights) into one step as the learner aggregates pushes (`lr_for_batch`, `apply_mean`): the batch
+//! rule without processes. `STALENESS=s` computes every rollout from the weights of s updates before (as N actors
+//! with one push in flight and batches of B see about 2N/B − 1). `GRADIENTS=n` stops after n rollouts instead of
+//! SECONDS.
 
 use std::time::Instant;
 
@@ -32,15 +37,41 @@ fn main() {
     let mut worker = A3cWorker::new(scenario.clone(), training.clone(), 7);
     let mut params = worker.weights();
     let mut optimizer = OptimizerState::new(training.optimizer, PARAMETER_COUNT);
+    let batch: usize = std::env::var("BATCH").map_or(1, |b| b.parse().expect("BATCH is a count"));
+    let budget: u64 = std::env::var("GRADIENTS").map_or(u64::MAX, |g| g.parse().expect("GRADIENTS is a count"));
+    let lag: usize = std::env::var("STALENESS").map_or(0, |s| s.parse().expect("STALENESS is a count"));
+    let mut history = std::collections::VecDeque::from([params.clone()]);
     let start = Instant::now();
     let (mut updates, mut steps, mut episodes, mut captured, mut appeared) = (0u64, 0u64, 0u64, 0u64, 0u64);
     let mut last_print = 0.0;
-    while start.elapsed().as_secs_f64() < seconds {
-        let mut result = worker.rollout();
-        let norm = clip_global_norm(&mut result.gradient, training.max_grad_norm);
-        optimizer.apply(&training, training.lr_at(updates), &mut params, &result.gradient);
-        worker.set_weights(&params).unwrap();
-        updates += 1;
+    let mut mean = vec![0.0f32; PARAMETER_COUNT];
+    let mut squares = vec![0.0f32; PARAMETER_COUNT];
+    while start.elapsed().as_secs_f64() < seconds && updates < budget {
+        let mut result = worker.rollout_for(updates);
+        let mut norm = clip_global_norm(&mut result.gradient, training.max_grad_norm);
+        mean.copy_from_slice(&result.gradient);
+        squares.iter_mut().zip(&result.gradient).for_each(|(q, g)| *q = g * g);
+        for _ in 1..batch {
+            let mut more = worker.rollout_for(updates);
+            norm = clip_global_norm(&mut more.gradient, training.max_grad_norm);
+            mean.iter_mut().zip(&more.gradient).for_each(|(m, g)| *m += g);
+            squares.iter_mut().zip(&more.gradient).for_each(|(q, g)| *q += g * g);
+            result.stats.agent_steps += more.stats.agent_steps;
+            result.stats.episodes += more.stats.episodes;
+            result.stats.captured += more.stats.captured;
+            result.stats.appeared += more.stats.appeared;
+        }
+        mean.iter_mut().for_each(|m| *m /= batch as f32);
+        squares.iter_mut().for_each(|q| *q /= batch as f32);
+        let lr = training.lr_for_batch(updates, batch);
+        let single = training.batch_lr_scaling.single_gradient_statistics().then_some(squares.as_slice());
+        optimizer.apply_mean(&training, lr, &mut params, &mean, single, batch as u64);
+        history.push_back(params.clone());
+        if history.len() > lag + 1 {
+            history.pop_front();
+        }
+        worker.set_weights(&history[0]).unwrap();
+        updates += batch as u64;
         steps += result.stats.agent_steps;
         episodes += result.stats.episodes;
         captured += result.stats.captured;

@@ -45,26 +45,51 @@ impl OptimizerState {
 
     /// Applies one gradient in place.
     pub fn apply(&mut self, config: &TrainingConfig, lr: f64, params: &mut [f32], gradient: &[f32]) {
+        self.apply_mean(config, lr, params, gradient, None, 1);
+    }
+
+    /// Applies the mean of `gradients` gradients in place as one step. The running means decay once per gradient
+    /// averaged (RMSProp's α and Adam's β₁, β₂ to the power `gradients`, Adam's step count by `gradients`), so
+    /// that their horizon is the same number of gradients whatever the batch. The squared statistics take
+    /// `mean_square` (the gradients' mean square, element by element: the scale of single gradients) when given,
+    /// else the square of the mean. The learning rate is the caller's (`TrainingConfig::lr_for_batch`). One
+    /// gradient is `apply`.
+    pub fn apply_mean(
+        &mut self,
+        config: &TrainingConfig,
+        lr: f64,
+        params: &mut [f32],
+        gradient: &[f32],
+        mean_square: Option<&[f32]>,
+        gradients: u64,
+    ) {
         assert_eq!(params.len(), gradient.len(), "gradient length");
+        if let Some(squares) = mean_square {
+            assert_eq!(squares.len(), gradient.len(), "mean square length");
+        }
+        let square = |i: usize, d: f32| mean_square.map_or(d * d, |squares| squares[i]);
         let lr = lr as f32;
+        let power = i32::try_from(gradients.max(1)).unwrap_or(i32::MAX);
         match self {
             OptimizerState::Rmsprop { square_avg } => {
-                let alpha = config.rmsprop_alpha as f32;
+                let alpha = (config.rmsprop_alpha as f32).powi(power);
                 let eps = config.rmsprop_eps as f32;
-                for ((p, &d), g) in params.iter_mut().zip(gradient).zip(square_avg.iter_mut()) {
-                    *g = alpha * *g + (1.0 - alpha) * d * d;
+                for (i, ((p, &d), g)) in params.iter_mut().zip(gradient).zip(square_avg.iter_mut()).enumerate() {
+                    *g = alpha * *g + (1.0 - alpha) * square(i, d);
                     *p -= lr * d / (*g + eps).sqrt();
                 }
             }
             OptimizerState::Adam { m, v, steps } => {
-                *steps += 1;
-                let (b1, b2) = (config.adam_beta1 as f32, config.adam_beta2 as f32);
+                *steps += gradients.max(1);
+                let (b1, b2) = ((config.adam_beta1 as f32).powi(power), (config.adam_beta2 as f32).powi(power));
                 let eps = config.adam_eps as f32;
-                let c1 = 1.0 - b1.powi(i32::try_from(*steps).unwrap_or(i32::MAX));
-                let c2 = 1.0 - b2.powi(i32::try_from(*steps).unwrap_or(i32::MAX));
-                for (((p, &d), m), v) in params.iter_mut().zip(gradient).zip(m.iter_mut()).zip(v.iter_mut()) {
+                let total = i32::try_from(*steps).unwrap_or(i32::MAX);
+                let c1 = 1.0 - (config.adam_beta1 as f32).powi(total);
+                let c2 = 1.0 - (config.adam_beta2 as f32).powi(total);
+                let moments = m.iter_mut().zip(v.iter_mut());
+                for (i, ((p, &d), (m, v))) in params.iter_mut().zip(gradient).zip(moments).enumerate() {
                     *m = b1 * *m + (1.0 - b1) * d;
-                    *v = b2 * *v + (1.0 - b2) * d * d;
+                    *v = b2 * *v + (1.0 - b2) * square(i, d);
                     *p -= lr * (*m / c1) / ((*v / c2).sqrt() + eps);
                 }
             }
@@ -126,6 +151,45 @@ mod tests {
         let mut params = vec![0.0f32];
         state.apply(&config, 0.01, &mut params, &[5.0]);
         assert!((params[0] + 0.01).abs() < 1e-6, "{params:?}");
+    }
+
+    #[test]
+    fn the_running_means_decay_once_per_gradient_a_step_averages() {
+        let config = TrainingConfig { rmsprop_alpha: 0.5, rmsprop_eps: 1e-12, ..TrainingConfig::default() };
+        let mut batched = OptimizerState::new(OptimizerKind::Rmsprop, 1);
+        let mut params = vec![0.0f32];
+        batched.apply_mean(&config, 0.1, &mut params, &[2.0], None, 4);
+        // g = (1 − 0.5⁴) · 4 = 3.75, as after four steps of the same gradient.
+        let OptimizerState::Rmsprop { square_avg } = &batched else { unreachable!() };
+        assert!((square_avg[0] - 3.75).abs() < 1e-6, "{square_avg:?}");
+        let mut single = OptimizerState::new(OptimizerKind::Rmsprop, 1);
+        let mut other = vec![0.0f32];
+        for _ in 0..4 {
+            single.apply(&config, 0.1, &mut other, &[2.0]);
+        }
+        assert_eq!(single, batched, "the same statistics as four steps of one gradient each");
+        let adam = TrainingConfig { optimizer: OptimizerKind::Adam, ..TrainingConfig::default() };
+        let mut state = OptimizerState::new(OptimizerKind::Adam, 1);
+        state.apply_mean(&adam, 0.01, &mut params, &[1.0], None, 16);
+        assert!(matches!(state, OptimizerState::Adam { steps: 16, .. }), "{state:?}");
+    }
+
+    #[test]
+    fn a_batch_of_noise_and_one_of_agreement_step_as_their_single_gradients_would() {
+        // Two gradients that cancel: their mean is 0, their mean square that of one; the statistics see single
+        // gradients' scale and the step is 0.
+        let config = TrainingConfig { rmsprop_alpha: 0.5, rmsprop_eps: 1e-12, ..TrainingConfig::default() };
+        let mut state = OptimizerState::new(OptimizerKind::Rmsprop, 1);
+        let mut params = vec![1.0f32];
+        state.apply_mean(&config, 0.1, &mut params, &[0.0], Some(&[4.0]), 2);
+        let OptimizerState::Rmsprop { square_avg } = &state else { unreachable!() };
+        assert_eq!((params[0], square_avg[0]), (1.0, 3.0), "(1 − 0.5²) · 4");
+        // Two that agree, at the rate times 2 (`BatchLrScaling::Sum`): the step of one, normalised the same.
+        let mut fresh = OptimizerState::new(OptimizerKind::Rmsprop, 1);
+        let mut moved = vec![0.0f32];
+        fresh.apply_mean(&config, 0.2, &mut moved, &[2.0], Some(&[4.0]), 2);
+        let expected = 0.2 * 2.0 / 3.0f32.sqrt();
+        assert!((moved[0] + expected).abs() < 1e-6, "{moved:?} vs −{expected}");
     }
 
     #[test]

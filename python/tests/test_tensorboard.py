@@ -34,8 +34,13 @@ SCALARS = {
     "vitals/live_g_fraction": "live_g_fraction",
     "vitals/summed_feature_norm": "summed_feature_norm",
     "vitals/staleness": "staleness",
+    "vitals/batch_size": "batch_size",
     "system/actors_connected": "actors_connected",
     "system/stale_dropped": "stale_dropped",
+    "system/pushes_received": "pushes_received",
+    "system/pushes_applied": "pushes_applied",
+    "system/downweighted": "downweighted",
+    "system/env_steps_computed": "agent_steps_computed",
     "system/rejected": "rejected",
 }
 RATES = ["system/updates_per_s", "system/env_steps_per_s"]

@@ -1,34 +1,51 @@
 //! Real training across hosts with their own addresses: `learner serve` in one network namespace, one `actor`
-//! in each of two others (`vsn_tests::netns`, so it needs root and iproute2), on the default scenario and
-//! training settings, with the links direct or through a proxy on each actor's host that delays every byte by
-//! DELAY ms each way, and host 1's link limited to RATE Mbit/s each way (`tc tbf`; 0: no limit). Reports env
-//! steps/s and updates/s over a window after a warm-up, the mean staleness of applied gradients and the stale
-//! drops, for each delay and each `--pushes-in-flight`, rounds alternating.
+//! in each of HOSTS others (2 by default; `vsn_tests::netns`, so it needs root and iproute2), on the default
+//! scenario and training settings, with the links direct or through a proxy on each actor's host that delays
+//! every byte by DELAY ms each way, and host 1's link limited to RATE Mbit/s each way (`tc tbf`; 0: no limit).
+//! Reports env steps/s, gradients used a second and updates/s over a window after a warm-up, the mean staleness
+//! of used gradients, the mean pushes an update and the gradients wasted, for each delay and each
+//! `--pushes-in-flight`, rounds alternating. With EVAL_EPISODES above 0 the learner is stopped after the window
+//! and its final checkpoint evaluated (`rl-deterministic` on held-out seeds 1…EVAL_EPISODES): what it learned.
 //!
 //! `cargo build --release && cargo run --release -p vsn-tests --example netns_training -- [SECONDS] [ROUNDS]
-//! [DELAYS_MS,…] [IN_FLIGHT,…] [RATE_MBIT]`
+//! [DELAYS_MS,…] [IN_FLIGHT,…] [RATE_MBIT] [HOSTS] [EVAL_EPISODES]`
 
 use std::time::{Duration, Instant};
 
 use vsn_tests::netns::{NetnsCluster, unavailable};
-use vsn_tests::{DelayProxy, LearnerProcess, metric, start_actor_in};
+use vsn_tests::{DelayProxy, LearnerProcess, metric, run, start_actor_in, stdout};
 
 /// What one window measured.
 struct Row {
     steps_per_s: f64,
+    used_per_s: f64,
     updates_per_s: f64,
     mean_staleness: f64,
-    stale_dropped: u64,
+    pushes_per_update: f64,
+    wasted: u64,
+    /// rl-deterministic on the held-out seeds after the window, when asked for.
+    capture_pct: Option<f64>,
 }
 
-fn measure(seconds: f64, delay_ms: u64, in_flight: u32, rate_mbit: u32) -> Row {
-    let cluster = NetnsCluster::create(2);
+/// The settings of one window.
+struct Setup {
+    seconds: f64,
+    delay_ms: u64,
+    in_flight: u32,
+    rate_mbit: u32,
+    hosts: usize,
+    eval_episodes: u64,
+}
+
+fn measure(setup: &Setup) -> Row {
+    let Setup { seconds, delay_ms, in_flight, rate_mbit, hosts, eval_episodes } = *setup;
+    let cluster = NetnsCluster::create(hosts);
     if rate_mbit > 0 {
         cluster.limit_rate(1, rate_mbit);
     }
     let dir = tempfile::tempdir().unwrap();
-    let learner =
-        LearnerProcess::start_in(&cluster.hub, &dir.path().join("run"), &["--fresh", "--metrics", "127.0.0.1:0"]);
+    let run_dir = dir.path().join("run");
+    let mut learner = LearnerProcess::start_in(&cluster.hub, &run_dir, &["--fresh", "--metrics", "127.0.0.1:0"]);
     let port = learner.port();
     let mut proxies = Vec::new();
     let mut actors = Vec::new();
@@ -48,8 +65,8 @@ fn measure(seconds: f64, delay_ms: u64, in_flight: u32, rate_mbit: u32) -> Row {
         let args = ["--seed", seed.as_str(), "--pushes-in-flight", in_flight.as_str()];
         actors.push(start_actor_in(&host.netns, &uri, &log, &args));
     }
-    learner.wait_for("both actors training", Duration::from_secs(120), |s| {
-        s.actors_connected == 2 && s.updates_applied >= 20
+    learner.wait_for("every actor training", Duration::from_secs(120), |s| {
+        s.actors_connected as usize == hosts && s.pushes_applied >= 20
     });
     std::thread::sleep(Duration::from_secs(5));
     let staleness = |text: &str| {
@@ -67,11 +84,25 @@ fn measure(seconds: f64, delay_ms: u64, in_flight: u32, rate_mbit: u32) -> Row {
         let _ = actor.kill();
         let _ = actor.wait();
     }
+    let capture_pct = (eval_episodes > 0).then(|| {
+        assert!(learner.terminate(), "the learner stops cleanly: {}", learner.log_text());
+        let episodes = eval_episodes.to_string();
+        let args = ["eval", "--checkpoint", run_dir.to_str().unwrap(), "--policy", "rl-deterministic"];
+        let output = run("learner", &[&args[..], &["--episodes", episodes.as_str(), "--json"]].concat());
+        assert!(output.status.success(), "learner eval failed");
+        let rows: serde_json::Value = serde_json::from_str(&stdout(&output)).unwrap();
+        rows[0]["mean_capture_pct"].as_f64().unwrap()
+    });
+    let updates = (after.updates_applied - before.updates_applied) as f64;
+    let used = (after.pushes_applied - before.pushes_applied) as f64;
     Row {
         steps_per_s: (after.agent_steps - before.agent_steps) as f64 / elapsed,
-        updates_per_s: (after.updates_applied - before.updates_applied) as f64 / elapsed,
+        used_per_s: used / elapsed,
+        updates_per_s: updates / elapsed,
         mean_staleness: (sum1 - sum0) / (n1 - n0).max(1.0),
-        stale_dropped: after.stale_dropped - before.stale_dropped,
+        pushes_per_update: used / updates.max(1.0),
+        wasted: after.gradients_dropped - before.gradients_dropped,
+        capture_pct,
     }
 }
 
@@ -93,18 +124,27 @@ fn main() {
     let delays: Vec<u64> = list(args.next(), &[0, 50]);
     let in_flight: Vec<u32> = list(args.next(), &[0, 1]);
     let rate_mbit: u32 = args.next().map_or(0, |s| s.parse().expect("RATE_MBIT is a number"));
+    let hosts: usize = args.next().map_or(2, |s| s.parse().expect("HOSTS is a number"));
+    let eval_episodes: u64 = args.next().map_or(0, |s| s.parse().expect("EVAL_EPISODES is a number"));
     let rate = if rate_mbit > 0 { format!("{rate_mbit} Mbit/s") } else { "none".into() };
     println!(
-        "| round | one-way delay | host 1's rate limit | pushes in flight | env steps/s | updates/s | mean staleness | stale drops |"
+        "| round | hosts | one-way delay | host 1's rate limit | pushes in flight | env steps/s | gradients used/s | updates/s | pushes an update | mean staleness | wasted | rl-deterministic |"
     );
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for round in 1..=rounds {
-        for &delay in &delays {
+        for &delay_ms in &delays {
             for &depth in &in_flight {
-                let row = measure(seconds, delay, depth, rate_mbit);
+                let setup = Setup { seconds, delay_ms, in_flight: depth, rate_mbit, hosts, eval_episodes };
+                let row = measure(&setup);
+                let capture = row.capture_pct.map_or_else(|| "-".to_owned(), |pct| format!("{pct:.2}"));
                 println!(
-                    "| {round} | {delay} ms | {rate} | {depth} | {:.0} | {:.1} | {:.2} | {} |",
-                    row.steps_per_s, row.updates_per_s, row.mean_staleness, row.stale_dropped
+                    "| {round} | {hosts} | {delay_ms} ms | {rate} | {depth} | {:.0} | {:.1} | {:.1} | {:.1} | {:.2} | {} | {capture} |",
+                    row.steps_per_s,
+                    row.used_per_s,
+                    row.updates_per_s,
+                    row.pushes_per_update,
+                    row.mean_staleness,
+                    row.wasted
                 );
             }
         }

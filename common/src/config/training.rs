@@ -20,10 +20,16 @@ pub enum OptimizerKind {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum BatchLrScaling {
-    /// The rate times √n: the square-root rule for adaptive optimizers (RMSProp, Adam), whose step is already
-    /// normalised by the gradient's running scale.
+    /// As n steps at once: the step is the sum of the n gradients' steps, each normalised by the running scale of
+    /// single gradients (the optimizer's statistics take the batch's mean square, not the square of its mean), so
+    /// an update of n pushes moves as far as n sequential updates from the same weights would, whether the
+    /// gradients agree (n times one step) or are noise (√n times one step).
+    Sum,
+    /// The mean's step times √n, with the statistics of the mean: the square-root rule for adaptive optimizers
+    /// (Malladi et al. 2022).
     Sqrt,
-    /// The rate times n: the linear scaling rule of Goyal et al. (2017), made for SGD.
+    /// The mean's step times n, with the statistics of the mean: the linear scaling rule of Goyal et al.
+    /// (2017), made for SGD.
     Linear,
     /// The same rate whatever n.
     None,
@@ -35,9 +41,15 @@ impl BatchLrScaling {
         let n = n.max(1) as f64;
         match self {
             BatchLrScaling::Sqrt => n.sqrt(),
-            BatchLrScaling::Linear => n,
+            BatchLrScaling::Sum | BatchLrScaling::Linear => n,
             BatchLrScaling::None => 1.0,
         }
+    }
+
+    /// Whether the optimizer's statistics take the batch's mean square (the scale of single gradients) rather
+    /// than the square of its mean.
+    pub fn single_gradient_statistics(self) -> bool {
+        self == BatchLrScaling::Sum
     }
 }
 
@@ -250,6 +262,10 @@ mod tests {
         assert_eq!(linear.lr_for_batch(0, 16), 16.0);
         let none = TrainingConfig { batch_lr_scaling: BatchLrScaling::None, ..config };
         assert_eq!(none.lr_for_batch(500, 16), 1.0);
+        let sum = TrainingConfig { batch_lr_scaling: BatchLrScaling::Sum, batch_lr_warmup: 0, ..Default::default() };
+        assert_eq!(sum.lr_for_batch(0, 16), 16.0 * sum.lr, "as 16 steps at once");
+        assert!(sum.batch_lr_scaling.single_gradient_statistics());
+        assert!(!TrainingConfig::default().batch_lr_scaling.single_gradient_statistics(), "the default: sqrt");
     }
 
     #[test]

@@ -41,7 +41,8 @@ pub struct TrainingOverrides {
     /// Gradients used (pushes applied) over which the learning rate anneals linearly to --lr-final.
     #[arg(long)]
     pub lr_anneal_updates: Option<u64>,
-    /// How an update's learning rate grows with the pushes it averages: sqrt (√n), linear (n) or none.
+    /// How an update's step grows with the pushes it averages: sum (as n steps at once), sqrt (√n), linear (n)
+    /// or none.
     #[arg(long, value_enum)]
     pub batch_lr_scaling: Option<BatchLrScalingArg>,
     /// Gradients used over which that growth is reached, linearly (0: at once).
@@ -85,6 +86,8 @@ pub struct TrainingOverrides {
 /// The batch learning-rate rule, on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum BatchLrScalingArg {
+    /// As n steps at once: n times the rate, the statistics of single gradients.
+    Sum,
     /// The rate times √n.
     Sqrt,
     /// The rate times n.
@@ -96,6 +99,7 @@ pub enum BatchLrScalingArg {
 impl From<BatchLrScalingArg> for BatchLrScaling {
     fn from(value: BatchLrScalingArg) -> Self {
         match value {
+            BatchLrScalingArg::Sum => BatchLrScaling::Sum,
             BatchLrScalingArg::Sqrt => BatchLrScaling::Sqrt,
             BatchLrScalingArg::Linear => BatchLrScaling::Linear,
             BatchLrScalingArg::None => BatchLrScaling::None,

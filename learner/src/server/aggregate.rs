@@ -80,17 +80,29 @@ pub struct Member<T> {
     pub item: T,
 }
 
-/// The pushes gathered for the next update and the weighted sum of their gradients.
+/// The pushes gathered for the next update, the weighted sum of their gradients and the sum of their squares.
 #[derive(Debug)]
 pub struct Batch<T> {
     sum: Vec<f32>,
+    squares: Vec<f32>,
     members: Vec<Member<T>>,
     opened: Option<Instant>,
 }
 
+/// What a batch comes to: the mean Σ wᵢ·gᵢ / n, the mean square Σ (wᵢ·gᵢ)² / n element by element, and the pushes.
+#[derive(Debug)]
+pub struct Taken<T> {
+    /// The update's gradient.
+    pub mean: Vec<f32>,
+    /// The scale of its single gradients, for the optimizer's statistics.
+    pub mean_square: Vec<f32>,
+    /// The pushes, in the order they joined.
+    pub members: Vec<Member<T>>,
+}
+
 impl<T> Default for Batch<T> {
     fn default() -> Self {
-        Self { sum: Vec::new(), members: Vec::new(), opened: None }
+        Self { sum: Vec::new(), squares: Vec::new(), members: Vec::new(), opened: None }
     }
 }
 
@@ -121,24 +133,31 @@ impl<T> Batch<T> {
         let weight = member.weight;
         if self.members.is_empty() {
             self.sum.clear();
+            self.squares.clear();
             self.sum.extend(gradient.iter().map(|&g| weight * g));
+            self.squares.extend(self.sum.iter().map(|&s| s * s));
             self.opened = Some(Instant::now());
         } else {
             assert_eq!(self.sum.len(), gradient.len(), "gradient length");
-            self.sum.iter_mut().zip(gradient).for_each(|(s, &g)| *s += weight * g);
+            for ((s, q), &g) in self.sum.iter_mut().zip(self.squares.iter_mut()).zip(gradient) {
+                let weighted = weight * g;
+                *s += weighted;
+                *q += weighted * weighted;
+            }
         }
         self.members.push(member);
     }
 
-    /// Ends the batch: the mean Σ wᵢ·gᵢ / n (in place of the sum, whose buffer it hands over) and the members.
-    pub fn take(&mut self) -> (Vec<f32>, Vec<Member<T>>) {
+    /// Ends the batch: its mean and mean square (in place of the sums, whose buffers it hands over) and its pushes.
+    pub fn take(&mut self) -> Taken<T> {
         let n = self.members.len().max(1) as f32;
-        let mut mean = std::mem::take(&mut self.sum);
+        let (mut mean, mut mean_square) = (std::mem::take(&mut self.sum), std::mem::take(&mut self.squares));
         if n > 1.0 {
             mean.iter_mut().for_each(|s| *s /= n);
+            mean_square.iter_mut().for_each(|q| *q /= n);
         }
         self.opened = None;
-        (mean, std::mem::take(&mut self.members))
+        Taken { mean, mean_square, members: std::mem::take(&mut self.members) }
     }
 }
 
@@ -277,12 +296,14 @@ mod tests {
         batch.add(member("a", 0, 1.0), &[2.0, 4.0]);
         assert!(batch.opened().is_some() && batch.has("a") && !batch.has("b"));
         batch.add(member("b", 16, 0.5), &[4.0, 0.0]);
-        let (mean, members) = batch.take();
+        let Taken { mean, mean_square, members } = batch.take();
         assert_eq!(mean, [2.0, 2.0], "(2 + 0.5·4) / 2, (4 + 0) / 2");
+        assert_eq!(mean_square, [4.0, 8.0], "(2² + 2²) / 2, (4² + 0²) / 2");
         assert_eq!(members.iter().map(|m| m.actor_id.as_str()).collect::<Vec<_>>(), ["a", "b"]);
         assert!(batch.is_empty() && batch.opened().is_none());
-        batch.add(member("c", 0, 1.0), &[1.0, 1.0]);
-        assert_eq!(batch.take().0, [1.0, 1.0], "one push is its own gradient, exactly");
+        batch.add(member("c", 0, 1.0), &[1.0, -3.0]);
+        let one = batch.take();
+        assert_eq!((one.mean, one.mean_square), (vec![1.0, -3.0], vec![1.0, 9.0]), "one push is its own, exactly");
     }
 
     #[test]
@@ -333,7 +354,7 @@ mod tests {
             for (n, g) in grads.iter().enumerate() {
                 batch.add(member(&n.to_string(), 0, 1.0), g);
             }
-            let (mean, members) = batch.take();
+            let Taken { mean, members, .. } = batch.take();
             prop_assert_eq!(members.len(), grads.len());
             for (i, &m) in mean.iter().enumerate() {
                 let expected = grads.iter().map(|g| f64::from(g[i])).sum::<f64>() / grads.len() as f64;

@@ -18,7 +18,7 @@ use vsn_common::optim::clip_to_norm;
 use vsn_proto::v1::PushReply;
 
 use super::Reproducible;
-use super::aggregate::{AggregationRule, Batch, BatchClock, Deferred, Member};
+use super::aggregate::{AggregationRule, Batch, BatchClock, Deferred, Member, Taken};
 use super::counters::{Counters, Dropped, Vitals};
 use super::dedup::{Settled, SettledPushes};
 use super::order::TurnOrder;
@@ -311,7 +311,7 @@ impl Applier {
     /// Answers every push of the open batch "not applied" and empties it.
     fn abandon_batch(&mut self) {
         let version = self.state.version;
-        for member in self.batch.take().1 {
+        for member in self.batch.take().members {
             self.counters.dropped(Dropped::AfterEnd);
             if let Some(id) = member.item.id {
                 self.settled.record(id, Settled { applied: false, version });
@@ -327,12 +327,13 @@ impl Applier {
         if self.batch.is_empty() {
             return;
         }
-        let (gradient, members) = self.batch.take();
+        let Taken { mean, mean_square, members } = self.batch.take();
         let n = members.len();
         let training = &self.settings.training;
         let state = &mut self.state;
         let lr = training.lr_for_batch(state.updates, n);
-        state.optimizer.apply(training, lr, &mut state.params, &gradient);
+        let squares = training.batch_lr_scaling.single_gradient_statistics().then_some(mean_square.as_slice());
+        state.optimizer.apply_mean(training, lr, &mut state.params, &mean, squares, n as u64);
         state.version += 1;
         state.updates += n as u64;
         let snapshot =

@@ -366,13 +366,15 @@ async fn pushes_for_one_update_are_averaged_with_one_push_per_actor_and_stale_on
     let numbers: Vec<u64> = versions.iter().map(|(v, _)| *v).collect();
     assert_eq!(numbers, [1, 2, 1, 1, 1, 2, 2, 2], "actor-0's second push is in the second update");
     // The first update is one RMSProp step from zero state with the mean gradient g = (1 + 2 + 3 + 4) / 4 · 0.01
-    // in every parameter: Δθ = lr · g / √((1 − α) g² + ε), the same for every parameter.
+    // in every parameter, the running mean decayed once per push: Δθ = lr_for_batch · g / √((1 − α⁴) g² + ε)
+    // (the default rule, `sqrt`, is at √1 at the start of its warm-up).
     let after = versions[0].1.as_ref().unwrap();
     let after = codec::decode(&after.parameters, after.codec, PARAMETER_COUNT).unwrap();
     let training = vsn_common::config::TrainingConfig::default();
     let mean = 0.025f64;
     let lr = training.lr_for_batch(0, 4);
-    let step = lr * mean / ((1.0 - training.rmsprop_alpha) * mean * mean + training.rmsprop_eps).sqrt();
+    let decay = 1.0 - training.rmsprop_alpha.powi(4);
+    let step = lr * mean / (decay * mean * mean + training.rmsprop_eps).sqrt();
     let moved = f64::from(initial[7] - after[7]);
     assert!((moved - step).abs() < 1e-3 * step, "moved {moved}, one step of the mean is {step}");
     let record = counters.record(1.0, &mut CaptureMark::default());
