@@ -43,6 +43,7 @@ pub fn init_logging(format: LogFormat) {
 /// Bucket bounds per histogram name suffix: staleness in versions, norms, and durations in seconds.
 pub const HISTOGRAM_BUCKETS: &[(&str, &[f64])] = &[
     ("staleness", &[0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0]),
+    ("batch_size", &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0]),
     ("grad_norm", &[0.01, 0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 40.0, 100.0, 1e3, 1e4, 1e5, 1e6]),
     ("seconds", &[0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0]),
 ];

@@ -11,7 +11,9 @@
 //! staleness bound. Learner-side figures come from the learner's own Prometheus counters, read before and after
 //! each window: pushes received, gradients used and dropped, updates, weight messages and weight bytes sent.
 //!
-//! `cargo build --release && cargo run --release -p vsn-tests --example push_capacity -- [SECONDS] [ACTORS,…]`
+//! `cargo build --release && cargo run --release -p vsn-tests --example push_capacity -- [SECONDS] [ACTORS,…]
+//! [real|constant]`: `constant` pushes a constant 1e-6 gradient without statistics instead, as the benchmark
+//! did before real gradients, for comparison on one machine.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -76,18 +78,28 @@ struct Row {
     mb_per_push: f64,
 }
 
+/// A constant gradient without statistics (the benchmark's earlier load).
+fn constant_gradient() -> Vec<(bytes::Bytes, Option<RolloutStats>)> {
+    vec![(codec::encode(&vec![1e-6; PARAMETER_COUNT], Codec::F32Le).into(), None)]
+}
+
 /// Eight real gradients of the default scenario and their rollout statistics, from fresh weights.
-fn real_gradients() -> Vec<(bytes::Bytes, RolloutStats)> {
+fn real_gradients() -> Vec<(bytes::Bytes, Option<RolloutStats>)> {
     let mut worker = A3cWorker::new(Default::default(), Default::default(), 1);
     (0..8)
         .map(|_| {
             let rollout = worker.rollout();
-            (codec::encode(&rollout.gradient, Codec::F32Le).into(), (&rollout.stats).into())
+            (codec::encode(&rollout.gradient, Codec::F32Le).into(), Some((&rollout.stats).into()))
         })
         .collect()
 }
 
-async fn measure(seconds: f64, actors: usize, delivery: Delivery, gradients: &[(bytes::Bytes, RolloutStats)]) -> Row {
+async fn measure(
+    seconds: f64,
+    actors: usize,
+    delivery: Delivery,
+    gradients: &[(bytes::Bytes, Option<RolloutStats>)],
+) -> Row {
     let dir = tempfile::tempdir().unwrap();
     let learner = LearnerProcess::start(
         dir.path(),
@@ -143,7 +155,7 @@ async fn measure(seconds: f64, actors: usize, delivery: Delivery, gradients: &[(
                     fingerprint: Some(fingerprint(Codec::F32Le)),
                     base_version: version,
                     gradient: gradient.clone(),
-                    stats: Some(*stats),
+                    stats: *stats,
                     reply_with_weights: delivery == Delivery::Reply,
                     id: None,
                     lineage: Default::default(),
@@ -191,7 +203,11 @@ async fn main() {
         || vec![1, 16, 64, 256],
         |list| list.split(',').map(|n| n.parse().expect("ACTORS is a comma-separated list of counts")).collect(),
     );
-    let gradients = real_gradients();
+    let gradients = match args.next().as_deref() {
+        None | Some("real") => real_gradients(),
+        Some("constant") => constant_gradient(),
+        Some(other) => panic!("the load is real or constant, not {other:?}"),
+    };
     println!(
         "| actors | delivery | pushes/s | gradients used/s | used | pushes an update | weight messages sent per push | weight MB sent per push |"
     );

@@ -382,7 +382,10 @@ impl Prepared {
             live_stop,
             counters,
         } = self;
-        let metrics = counters::write_metrics(metrics_path, counters.clone(), board, evals, shutdown_tx.subscribe());
+        // The metrics writer has its own stop, given once the apply thread has applied what was gathered, so that
+        // the last line counts every push.
+        let (metrics_stop, metrics_stopped) = watch::channel(false);
+        let metrics = counters::write_metrics(metrics_path, counters.clone(), board, evals, metrics_stopped);
         let metrics = tokio::spawn(metrics);
         let server = LearnerServer::new(service)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -438,11 +441,12 @@ impl Prepared {
             }
         }
         let _ = shutdown_tx.send(true);
-        let _ = metrics.await;
         drop(live_stop);
         let _ = apply_stop.send(ApplyMessage::Stop).await;
-        let joined = tokio::task::spawn_blocking(move || apply_thread.join()).await.context("apply thread join")?;
-        let state = joined.map_err(|_| anyhow::anyhow!("the apply thread panicked"))?;
+        let joined = tokio::task::spawn_blocking(move || apply_thread.join()).await.context("apply thread join");
+        let _ = metrics_stop.send(true);
+        let _ = metrics.await;
+        let state = joined?.map_err(|_| anyhow::anyhow!("the apply thread panicked"))?;
         Ok(state?)
     }
 }

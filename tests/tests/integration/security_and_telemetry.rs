@@ -129,6 +129,11 @@ fn learner_and_actor_export_prometheus_metrics_with_real_histogram_buckets() {
         "vsn_learner_staleness_bucket{le=\"1\"}",
         "vsn_learner_grad_norm_bucket{le=\"40\"}",
         "vsn_learner_staleness_count",
+        "vsn_learner_batch_size_bucket{le=\"1\"}",
+        "vsn_learner_pushes_received_total",
+        "vsn_learner_gradients_used_total",
+        "vsn_learner_env_steps_computed_total",
+        "vsn_learner_serving",
     ] {
         assert!(metric(&text, series).is_some(), "no {series} in:\n{text}");
     }
