@@ -17,7 +17,6 @@
 //!   pipeline itself makes); beyond `max_staleness` it is dropped. The step is Σ wᵢ·gᵢ / n over the n pushes of the
 //!   batch, so stale pushes shrink it.
 
-use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 /// Pushes of one actor id that may wait for a later batch because one of its pushes is in the open one.
@@ -80,33 +79,35 @@ pub struct Member<T> {
     pub item: T,
 }
 
-/// The pushes gathered for the next update, the weighted sum of their gradients and the sum of their squares.
+/// The pushes gathered for the next update, the weighted sum of their gradients and, when the optimizer's rule
+/// uses it, the sum of their squares.
 #[derive(Debug)]
 pub struct Batch<T> {
     sum: Vec<f32>,
-    squares: Vec<f32>,
+    /// `None` when the rule takes the square of the mean, so no push pays for the squares.
+    squares: Option<Vec<f32>>,
     members: Vec<Member<T>>,
     opened: Option<Instant>,
 }
 
-/// What a batch comes to: the mean Σ wᵢ·gᵢ / n, the mean square Σ (wᵢ·gᵢ)² / n element by element, and the pushes.
+/// What a batch comes to: the mean Σ wᵢ·gᵢ / n, the mean square Σ (wᵢ·gᵢ)² / n element by element (when kept),
+/// and the pushes.
 #[derive(Debug)]
 pub struct Taken<T> {
     /// The update's gradient.
     pub mean: Vec<f32>,
-    /// The scale of its single gradients, for the optimizer's statistics.
-    pub mean_square: Vec<f32>,
+    /// The scale of its single gradients, for the optimizer's statistics; `None` unless the batch keeps squares.
+    pub mean_square: Option<Vec<f32>>,
     /// The pushes, in the order they joined.
     pub members: Vec<Member<T>>,
 }
 
-impl<T> Default for Batch<T> {
-    fn default() -> Self {
-        Self { sum: Vec::new(), squares: Vec::new(), members: Vec::new(), opened: None }
-    }
-}
-
 impl<T> Batch<T> {
+    /// An empty batch that keeps the sum of squares too when `squares`.
+    pub fn new(squares: bool) -> Self {
+        Self { sum: Vec::new(), squares: squares.then(Vec::new), members: Vec::new(), opened: None }
+    }
+
     /// Pushes gathered.
     pub fn len(&self) -> usize {
         self.members.len()
@@ -133,16 +134,23 @@ impl<T> Batch<T> {
         let weight = member.weight;
         if self.members.is_empty() {
             self.sum.clear();
-            self.squares.clear();
             self.sum.extend(gradient.iter().map(|&g| weight * g));
-            self.squares.extend(self.sum.iter().map(|&s| s * s));
+            if let Some(squares) = &mut self.squares {
+                squares.clear();
+                squares.extend(self.sum.iter().map(|&s| s * s));
+            }
             self.opened = Some(Instant::now());
         } else {
             assert_eq!(self.sum.len(), gradient.len(), "gradient length");
-            for ((s, q), &g) in self.sum.iter_mut().zip(self.squares.iter_mut()).zip(gradient) {
-                let weighted = weight * g;
-                *s += weighted;
-                *q += weighted * weighted;
+            match &mut self.squares {
+                Some(squares) => {
+                    for ((s, q), &g) in self.sum.iter_mut().zip(squares.iter_mut()).zip(gradient) {
+                        let weighted = weight * g;
+                        *s += weighted;
+                        *q += weighted * weighted;
+                    }
+                }
+                None => self.sum.iter_mut().zip(gradient).for_each(|(s, &g)| *s += weight * g),
             }
         }
         self.members.push(member);
@@ -151,10 +159,11 @@ impl<T> Batch<T> {
     /// Ends the batch: its mean and mean square (in place of the sums, whose buffers it hands over) and its pushes.
     pub fn take(&mut self) -> Taken<T> {
         let n = self.members.len().max(1) as f32;
-        let (mut mean, mut mean_square) = (std::mem::take(&mut self.sum), std::mem::take(&mut self.squares));
+        let mut mean = std::mem::take(&mut self.sum);
+        let mut mean_square = self.squares.as_mut().map(std::mem::take);
         if n > 1.0 {
             mean.iter_mut().for_each(|s| *s /= n);
-            mean_square.iter_mut().for_each(|q| *q /= n);
+            mean_square.iter_mut().flatten().for_each(|q| *q /= n);
         }
         self.opened = None;
         Taken { mean, mean_square, members: std::mem::take(&mut self.members) }
@@ -247,15 +256,6 @@ impl BatchClock {
     }
 }
 
-/// Counts of the pushes in an update, by staleness, for its histogram.
-pub fn staleness_counts(members: &[Member<impl Sized>]) -> HashMap<u64, usize> {
-    let mut counts = HashMap::new();
-    for member in members {
-        *counts.entry(member.staleness).or_default() += 1;
-    }
-    counts
-}
-
 #[cfg(test)]
 mod tests {
     use proptest::prelude::*;
@@ -291,19 +291,28 @@ mod tests {
 
     #[test]
     fn the_update_is_the_weighted_sum_over_the_count() {
-        let mut batch = Batch::default();
+        let mut batch = Batch::new(true);
         assert!(batch.opened().is_none());
         batch.add(member("a", 0, 1.0), &[2.0, 4.0]);
         assert!(batch.opened().is_some() && batch.has("a") && !batch.has("b"));
         batch.add(member("b", 16, 0.5), &[4.0, 0.0]);
         let Taken { mean, mean_square, members } = batch.take();
         assert_eq!(mean, [2.0, 2.0], "(2 + 0.5·4) / 2, (4 + 0) / 2");
-        assert_eq!(mean_square, [4.0, 8.0], "(2² + 2²) / 2, (4² + 0²) / 2");
+        assert_eq!(mean_square, Some(vec![4.0, 8.0]), "(2² + 2²) / 2, (4² + 0²) / 2");
         assert_eq!(members.iter().map(|m| m.actor_id.as_str()).collect::<Vec<_>>(), ["a", "b"]);
         assert!(batch.is_empty() && batch.opened().is_none());
         batch.add(member("c", 0, 1.0), &[1.0, -3.0]);
         let one = batch.take();
-        assert_eq!((one.mean, one.mean_square), (vec![1.0, -3.0], vec![1.0, 9.0]), "one push is its own, exactly");
+        assert_eq!(
+            (one.mean, one.mean_square),
+            (vec![1.0, -3.0], Some(vec![1.0, 9.0])),
+            "one push is its own, exactly"
+        );
+        let mut plain = Batch::new(false);
+        plain.add(member("d", 0, 1.0), &[2.0]);
+        plain.add(member("e", 0, 1.0), &[4.0]);
+        let taken = plain.take();
+        assert_eq!((taken.mean, taken.mean_square), (vec![3.0], None), "no squares unless kept");
     }
 
     #[test]
@@ -339,18 +348,11 @@ mod tests {
         assert_eq!(fast.deadline(start, 1) - start, MIN_WAIT);
     }
 
-    #[test]
-    fn an_updates_staleness_histogram_counts_its_pushes() {
-        let members = [member("a", 1, 1.0), member("b", 3, 1.0), member("c", 1, 1.0)];
-        let counts = staleness_counts(&members);
-        assert_eq!((counts[&1], counts[&3], counts.len()), (2, 1, 2));
-    }
-
     proptest! {
         /// The mean of equally weighted gradients is their arithmetic mean, whatever the order they join in.
         #[test]
         fn the_mean_of_full_weight_gradients_is_their_mean(grads in prop::collection::vec(prop::collection::vec(-100.0f32..100.0, 3), 1..20)) {
-            let mut batch = Batch::default();
+            let mut batch = Batch::new(false);
             for (n, g) in grads.iter().enumerate() {
                 batch.add(member(&n.to_string(), 0, 1.0), g);
             }

@@ -93,6 +93,8 @@ pub(super) fn apply_loop(
         out_of_step: false,
         unapplied: Vec::new(),
     });
+    // Squares of each push only when the rule's statistics take them.
+    let keep_squares = settings.training.batch_lr_scaling.single_gradient_statistics();
     let mut applier = Applier {
         last_saved: state.version,
         last_tried: state.version,
@@ -101,7 +103,7 @@ pub(super) fn apply_loop(
         settled: SettledPushes::default(),
         publish,
         counters,
-        batch: Batch::default(),
+        batch: Batch::new(keep_squares),
         deferred: Deferred::default(),
     };
     let mut clock = BatchClock::default();
@@ -300,8 +302,13 @@ impl Applier {
     /// Remembers `push` as not applied and answers it with the current version and weights (its count is the
     /// caller's).
     fn settle_unapplied(&mut self, mut push: Accepted, reply: ReplyTo) {
+        self.answer_unapplied(push.id.take(), reply);
+    }
+
+    /// Records the push of identity `id` as not applied and answers `reply` with the current version and weights.
+    fn answer_unapplied(&mut self, id: Option<super::dedup::PushId>, reply: ReplyTo) {
         let version = self.state.version;
-        if let Some(id) = push.id.take() {
+        if let Some(id) = id {
             self.settled.record(id, Settled { applied: false, version });
         }
         let answer = PushReply { applied: false, version, ..PushReply::default() };
@@ -310,14 +317,9 @@ impl Applier {
 
     /// Answers every push of the open batch "not applied" and empties it.
     fn abandon_batch(&mut self) {
-        let version = self.state.version;
         for member in self.batch.take().members {
             self.counters.dropped(Dropped::AfterEnd);
-            if let Some(id) = member.item.id {
-                self.settled.record(id, Settled { applied: false, version });
-            }
-            let answer = PushReply { applied: false, version, ..PushReply::default() };
-            let _ = member.item.reply.send(Ok(Outcome { reply: answer, snapshot: self.publish.borrow().clone() }));
+            self.answer_unapplied(member.item.id, member.item.reply);
         }
     }
 
@@ -332,8 +334,7 @@ impl Applier {
         let training = &self.settings.training;
         let state = &mut self.state;
         let lr = training.lr_for_batch(state.updates, n);
-        let squares = training.batch_lr_scaling.single_gradient_statistics().then_some(mean_square.as_slice());
-        state.optimizer.apply_mean(training, lr, &mut state.params, &mean, squares, n as u64);
+        state.optimizer.apply_mean(training, lr, &mut state.params, &mean, mean_square.as_deref(), n as u64);
         state.version += 1;
         state.updates += n as u64;
         let snapshot =

@@ -24,30 +24,20 @@ credit = "team"
 gamma = 0.99
 "#;
 
+/// `learner train --run-dir RUN_DIR --config CONFIG EXTRA… --json`.
+fn train(run_dir: &std::path::Path, config: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    let paths = ["--run-dir", run_dir.to_str().unwrap(), "--config", config.to_str().unwrap()];
+    run("learner", &[&["train"][..], &paths, extra, &["--json"]].concat())
+}
+
 #[test]
 fn short_training_on_an_easy_scenario_beats_random() {
     let dir = tempfile::tempdir().unwrap();
     let config = dir.path().join("easy.toml");
     std::fs::write(&config, EASY_RUN).unwrap();
     let run_dir = dir.path().join("run");
-    let output = run(
-        "learner",
-        &[
-            "train",
-            "--run-dir",
-            run_dir.to_str().unwrap(),
-            "--config",
-            config.to_str().unwrap(),
-            "--updates",
-            "2000",
-            "--actors",
-            "2",
-            // The policy gradient itself: with the default warm start these 2,000 gradients would all imitate.
-            "--imitation-updates",
-            "0",
-            "--json",
-        ],
-    );
+    // The policy gradient itself: with the default warm start these 2,000 gradients would all imitate.
+    let output = train(&run_dir, &config, &["--updates", "2000", "--actors", "2", "--imitation-updates", "0"]);
     assert!(output.status.success(), "learner train failed: {}", stderr(&output));
     let rows: Vec<Value> = serde_json::from_str(&stdout(&output)).unwrap();
     let pct = |name: &str| {
@@ -80,24 +70,8 @@ fn sixteen_actors_waste_few_gradients_and_updates_average_several_pushes() {
     )
     .unwrap();
     let run_dir = dir.path().join("run");
-    let output = run(
-        "learner",
-        &[
-            "train",
-            "--run-dir",
-            run_dir.to_str().unwrap(),
-            "--config",
-            config.to_str().unwrap(),
-            "--updates",
-            "800",
-            "--actors",
-            "16",
-            "--eval-episodes",
-            "5",
-            "--no-tensorboard",
-            "--json",
-        ],
-    );
+    let output =
+        train(&run_dir, &config, &["--updates", "800", "--actors", "16", "--eval-episodes", "5", "--no-tensorboard"]);
     assert!(output.status.success(), "learner train failed: {}", stderr(&output));
     let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
     let last: Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
