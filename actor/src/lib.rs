@@ -186,12 +186,21 @@ async fn fetch_weights(
         codec: codec as i32,
         known_version: held.map(|weights| weights.version),
     };
-    let reply = match client.get_weights(request).await {
-        Ok(reply) => reply.into_inner(),
-        Err(status) if status.code() == Code::Unimplemented => {
-            bail!("the learner is older than this actor: it has no GetWeights ({})", status.message())
+    let mut delay = Duration::from_millis(100);
+    let reply = loop {
+        match client.get_weights(request.clone()).await {
+            Ok(reply) => break reply.into_inner(),
+            Err(status) if status.code() == Code::Unimplemented => {
+                bail!("the learner is older than this actor: it has no GetWeights ({})", status.message())
+            }
+            // Over the learner's weights rate for this host (many actors starting at once): wait and ask again.
+            Err(status) if status.code() == Code::ResourceExhausted => {
+                tracing::info!(status = %status.message(), retry_in_ms = delay.as_millis() as u64, "weights request refused for rate");
+                tokio::time::sleep(delay).await;
+                delay = (delay * 2).min(Duration::from_secs(5));
+            }
+            Err(status) => return Ok(Err(status)),
         }
-        Err(status) => return Ok(Err(status)),
     };
     match (reply.weights, held) {
         (Some(weights), _) => Ok(Ok(decode_weights(&weights)?)),

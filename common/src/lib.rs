@@ -37,15 +37,20 @@ pub mod replay;
 pub mod sim;
 pub mod telemetry;
 
-/// Bytes no other call makes, in this process or another (the clock in nanoseconds, the process id and a count
-/// of the calls in this process): an identity for a learner start or an actor's pushes, not a secret.
+/// Sixteen random bytes from the operating system (with the clock, the process id and a count of the calls in
+/// this process mixed in, should it have none to give): an identity for a learner start or an actor's pushes
+/// that no other process guesses or repeats, even where every container's process id is 1. Not a secret.
 pub fn unique_bytes() -> Vec<u8> {
+    use rand::TryRng;
     static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
-    let mut bytes = nanos.to_le_bytes().to_vec();
-    bytes.extend_from_slice(&std::process::id().to_le_bytes());
-    bytes.extend_from_slice(&CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed).to_le_bytes());
-    bytes
+    let mut bytes = [0u8; 16];
+    if rand::rngs::SysRng.try_fill_bytes(&mut bytes).is_err() {
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+        let calls = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let fallback = nanos ^ (u128::from(std::process::id()) << 96) ^ (u128::from(calls) << 64);
+        bytes = fallback.to_le_bytes();
+    }
+    bytes.to_vec()
 }
 
 pub use config::{ConfigError, ScenarioConfig};

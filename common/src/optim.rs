@@ -43,6 +43,15 @@ impl OptimizerState {
         }
     }
 
+    /// Whether every running statistic is a finite number (a step with a gradient too large for `f32` squares
+    /// turns them infinite, after which every later step of those parameters is 0).
+    pub fn is_finite(&self) -> bool {
+        match self {
+            OptimizerState::Rmsprop { square_avg } => square_avg.iter().all(|g| g.is_finite()),
+            OptimizerState::Adam { m, v, .. } => m.iter().chain(v).all(|x| x.is_finite()),
+        }
+    }
+
     /// Applies one gradient in place.
     pub fn apply(&mut self, config: &TrainingConfig, lr: f64, params: &mut [f32], gradient: &[f32]) {
         self.apply_mean(config, lr, params, gradient, None, 1);

@@ -103,11 +103,34 @@ struct NamedTensor {
     bytes: Vec<u8>,
 }
 
-/// The named tensors of a checkpoint, in a fixed order.
-fn tensors(checkpoint: &Checkpoint) -> Vec<NamedTensor> {
+/// What a checkpoint file holds: the architecture line its metadata names and the parameter tensors, by name and
+/// shape, in the flat order of `Checkpoint::params`. The model's is [`Layout::model`]; a smaller one lets the
+/// fuzz target reach past the checks with inputs of a few kilobytes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Layout {
+    /// The `architecture` metadata a file of this layout carries.
+    pub architecture: String,
+    /// The parameter tensors, by name and shape.
+    pub tensors: Vec<(String, Vec<usize>)>,
+}
+
+impl Layout {
+    /// The model's: `model::ARCHITECTURE` and `model::parameter_layout`.
+    pub fn model() -> Self {
+        Self { architecture: ARCHITECTURE.to_owned(), tensors: parameter_layout() }
+    }
+
+    /// Parameters in all.
+    pub fn count(&self) -> usize {
+        self.tensors.iter().map(|(_, shape)| shape.iter().product::<usize>()).sum()
+    }
+}
+
+/// The named tensors of a checkpoint of `layout`, in a fixed order.
+fn tensors(checkpoint: &Checkpoint, layout: &Layout) -> Vec<NamedTensor> {
     let mut out = Vec::new();
     let mut offset = 0;
-    for (name, shape) in parameter_layout() {
+    for (name, shape) in layout.tensors.iter().cloned() {
         let n: usize = shape.iter().product();
         out.push(NamedTensor { name, shape, bytes: f32_bytes(&checkpoint.params[offset..offset + n]) });
         offset += n;
@@ -138,8 +161,13 @@ fn checksum<'a>(chunks: impl IntoIterator<Item = &'a [u8]>) -> String {
 
 /// The checkpoint as safetensors bytes.
 pub fn encode(checkpoint: &Checkpoint) -> Vec<u8> {
-    assert_eq!(checkpoint.params.len(), PARAMETER_COUNT, "checkpoint of the wrong model");
-    let tensors = tensors(checkpoint);
+    encode_with(checkpoint, &Layout::model())
+}
+
+/// The checkpoint as safetensors bytes of `layout`.
+pub fn encode_with(checkpoint: &Checkpoint, layout: &Layout) -> Vec<u8> {
+    assert_eq!(checkpoint.params.len(), layout.count(), "checkpoint of another layout");
+    let tensors = tensors(checkpoint, layout);
     let (optimizer, adam_steps) = match &checkpoint.optimizer {
         OptimizerState::Rmsprop { .. } => ("rmsprop", 0),
         OptimizerState::Adam { steps, .. } => ("adam", *steps),
@@ -149,7 +177,7 @@ pub fn encode(checkpoint: &Checkpoint) -> Vec<u8> {
     sorted.sort_by(|a, b| a.name.cmp(&b.name));
     let metadata = HashMap::from([
         ("format".to_owned(), FORMAT.to_owned()),
-        ("architecture".to_owned(), ARCHITECTURE.to_owned()),
+        ("architecture".to_owned(), layout.architecture.clone()),
         ("version".to_owned(), checkpoint.version.to_string()),
         ("updates".to_owned(), checkpoint.updates.to_string()),
         ("optimizer".to_owned(), optimizer.to_owned()),
@@ -183,6 +211,12 @@ fn canonical_header(mut bytes: Vec<u8>) -> Vec<u8> {
 
 /// Reads a checkpoint from safetensors bytes, checking the format, the architecture, every shape and the CRC.
 pub fn decode(bytes: &[u8], path: &Path) -> Result<Checkpoint, CheckpointError> {
+    decode_with(bytes, path, &Layout::model())
+}
+
+/// [`decode`] for a file of `layout`.
+pub fn decode_with(bytes: &[u8], path: &Path, layout: &Layout) -> Result<Checkpoint, CheckpointError> {
+    let count = layout.count();
     let format_err = |message: String| CheckpointError::Format { path: path.to_owned(), message };
     let content_err = |message: String| CheckpointError::Content { path: path.to_owned(), message };
     let (_, metadata) = SafeTensors::read_metadata(bytes).map_err(|e| format_err(e.to_string()))?;
@@ -195,10 +229,11 @@ pub fn decode(bytes: &[u8], path: &Path) -> Result<Checkpoint, CheckpointError> 
     if field("format")? != FORMAT {
         return Err(content_err(format!("format {:?}, expected {FORMAT:?}", field("format")?)));
     }
-    if field("architecture")? != ARCHITECTURE {
+    if field("architecture")? != layout.architecture {
         return Err(content_err(format!(
-            "architecture {:?} differs from this build's {ARCHITECTURE:?}",
-            field("architecture")?
+            "architecture {:?} differs from this build's {:?}",
+            field("architecture")?,
+            layout.architecture
         )));
     }
     let mut names: Vec<String> = file.names().into_iter().map(ToString::to_string).collect();
@@ -222,15 +257,15 @@ pub fn decode(bytes: &[u8], path: &Path) -> Result<Checkpoint, CheckpointError> 
         }
         Ok(f32_values(tensor.data()))
     };
-    let mut params = Vec::with_capacity(PARAMETER_COUNT);
-    for (name, shape) in parameter_layout() {
-        params.extend(read(&name, &shape)?);
+    let mut params = Vec::with_capacity(count);
+    for (name, shape) in &layout.tensors {
+        params.extend(read(name, shape)?);
     }
     let optimizer = match field("optimizer")?.as_str() {
-        "rmsprop" => OptimizerState::Rmsprop { square_avg: read("optimizer.square_avg", &[PARAMETER_COUNT])? },
+        "rmsprop" => OptimizerState::Rmsprop { square_avg: read("optimizer.square_avg", &[count])? },
         "adam" => OptimizerState::Adam {
-            m: read("optimizer.adam_m", &[PARAMETER_COUNT])?,
-            v: read("optimizer.adam_v", &[PARAMETER_COUNT])?,
+            m: read("optimizer.adam_m", &[count])?,
+            v: read("optimizer.adam_v", &[count])?,
             steps: number("adam_steps")?,
         },
         other => return Err(content_err(format!("unknown optimizer {other:?}"))),

@@ -15,6 +15,19 @@ def mean_capture_pct(outcomes):
     return 100.0 * sum(ratios) / len(ratios)
 
 
+def play_on_observations(policy, env):
+    """The episodes as a user plays them: each sensor's action from its own observation, step by step."""
+    outcomes = []
+    for seed in SEEDS:
+        observations, infos = env.reset(seed=seed)
+        while env.agents:
+            actions = {agent: policy.act(observations[agent]) for agent in env.agents}
+            observations, _, _, _, infos = env.step(actions)
+        info = next(iter(infos.values()))
+        outcomes.append((info["captured"], info["appeared"]))
+    return mean_capture_pct(outcomes)
+
+
 def play(policy, env):
     outcomes = []
     for seed in SEEDS:
@@ -43,6 +56,9 @@ def test_a_checkpoint_through_the_env_gives_learner_evals_figure(learner_bin, ch
     policy = vsn_rl.Policy.load(checkpoint_dir)
     played = play(policy, vsn_rl.parallel_env())
     assert f"{played:.2f}" == f"{expected['mean_capture_pct']:.2f}"
+    # Through the observations the env hands out, not the scene behind them: what a user's loop sees.
+    on_observations = play_on_observations(policy, vsn_rl.parallel_env())
+    assert f"{on_observations:.2f}" == f"{expected['mean_capture_pct']:.2f}"
     assert vsn_rl.evaluate(policy, episodes=100) == expected
 
 

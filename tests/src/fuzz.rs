@@ -61,7 +61,7 @@ pub fn push(data: &[u8]) -> bool {
     }
     let expected = Codec::try_from(codec).ok().filter(|c| *c != Codec::Unspecified).unwrap_or(Codec::Bf16Le);
     let limits = PushLimits::default();
-    let bounds = StatsBounds::for_t_max(TrainingConfig::default().t_max);
+    let bounds = StatsBounds::for_run(&RunConfig::default());
     let current = 5;
     let Ok(accepted) = validate(push, &fingerprint(expected), &limits, &bounds, b"lineage", current) else {
         return false;
@@ -118,14 +118,30 @@ pub fn mot(data: &[u8]) -> bool {
     true
 }
 
-/// A checkpoint file from arbitrary bytes (safetensors header, metadata, CRC, shapes, values): what loads is
-/// the model's size and finite, and written again it loads to the same checkpoint.
+/// The checkpoint layout the fuzz target reads: the model's tensor names with every dimension at most 2, so a
+/// whole valid file is a few kilobytes (the model's is 1.4 MB, beyond what a fuzzer mutates) and the same
+/// decoder ([`checkpoint::decode_with`]) is driven past every check.
+pub fn small_layout() -> checkpoint::Layout {
+    let model = checkpoint::Layout::model();
+    let tensors = model.tensors.into_iter().map(|(name, shape)| (name, shape.iter().map(|d| *d.min(&2)).collect()));
+    checkpoint::Layout {
+        architecture: "fuzz: the model's tensors, each dimension at most 2".into(),
+        tensors: tensors.collect(),
+    }
+}
+
+/// A checkpoint file from arbitrary bytes (safetensors header, metadata, CRC, shapes, values) of the
+/// [`small_layout`]: what loads has the layout's size and finite parameters, and written again it loads to the
+/// same checkpoint. The model's layout refuses it (another architecture).
 pub fn checkpoint_bytes(data: &[u8]) -> bool {
-    let Ok(loaded) = checkpoint::decode(data, Path::new("fuzz-input")) else { return false };
-    assert_eq!(loaded.params.len(), PARAMETER_COUNT);
+    let layout = small_layout();
+    let Ok(loaded) = checkpoint::decode_with(data, Path::new("fuzz-input"), &layout) else { return false };
+    assert_eq!(loaded.params.len(), layout.count());
     assert!(loaded.params.iter().all(|v| v.is_finite()));
-    let again = checkpoint::decode(&checkpoint::encode(&loaded), Path::new("re-encoded")).expect("re-encoded loads");
+    let written = checkpoint::encode_with(&loaded, &layout);
+    let again = checkpoint::decode_with(&written, Path::new("re-encoded"), &layout).expect("re-encoded loads");
     assert_eq!(again, loaded);
+    assert!(checkpoint::decode(data, Path::new("fuzz-input")).is_err(), "the model's layout refuses another's");
     true
 }
 
@@ -168,11 +184,13 @@ pub fn seeds() -> Vec<(&'static str, Vec<u8>)> {
     let mut mot = vec![48, 64, 0];
     mot.extend_from_slice(b"# frame,id,x,y,w,h\n3,7,-20,10,50,90\n\n1,7,0,12,50,90,0.8\n9,7,600,5,30,80\n");
     seeds.push(("mot", mot));
-    let mut sample = checkpoint::encode(&checkpoint::Checkpoint::fresh(0, vsn_common::config::OptimizerKind::Rmsprop));
-    // The header and the first values: every header path, without megabytes of tensors.
-    sample.truncate(4096);
-    seeds.push(("checkpoint", sample.clone()));
-    sample.truncate(700);
-    seeds.push(("checkpoint", sample));
+    // Whole checkpoints of the small layout, one of each optimizer.
+    let layout = small_layout();
+    let params: Vec<f32> = (0..layout.count()).map(|i| (i as f32 * 0.37).sin()).collect();
+    for kind in [vsn_common::config::OptimizerKind::Rmsprop, vsn_common::config::OptimizerKind::Adam] {
+        let optimizer = vsn_common::optim::OptimizerState::new(kind, layout.count());
+        let state = checkpoint::Checkpoint { version: 12, updates: 40, params: params.clone(), optimizer };
+        seeds.push(("checkpoint", checkpoint::encode_with(&state, &layout)));
+    }
     seeds
 }

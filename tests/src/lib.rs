@@ -247,6 +247,37 @@ pub fn wait_with_timeout(child: &mut Child, timeout: Duration) -> Option<std::pr
     None
 }
 
+/// A child process that gets SIGTERM, and is waited for (10 s at most, then killed), when this is dropped: for
+/// a process a test starts itself, so that a failing test leaves nothing running.
+pub struct Terminated(pub Child);
+
+impl Drop for Terminated {
+    fn drop(&mut self) {
+        if self.0.try_wait().ok().flatten().is_none() {
+            signal(&self.0, nix::sys::signal::Signal::SIGTERM);
+            if wait_with_timeout(&mut self.0, Duration::from_secs(10)).is_none() {
+                let _ = self.0.kill();
+                let _ = self.0.wait();
+            }
+        }
+    }
+}
+
+/// The environment variable under which a test whose prerequisite is missing fails instead of skipping: CI sets
+/// it (`.ci/run`), since its machine kind has every prerequisite (root, iproute2, tmpfs, the fetched data).
+pub const REQUIRE_PREREQUISITES: &str = "VSN_REQUIRE_PREREQUISITES";
+
+/// A test's prerequisite is missing: says so on the real stderr (shown in CI output, not captured by the test
+/// harness) and gives `false`, so the test returns; panics instead under [`REQUIRE_PREREQUISITES`].
+pub fn skip(test: &str, why: &str) -> bool {
+    use std::io::Write;
+    if std::env::var(REQUIRE_PREREQUISITES).is_ok_and(|value| !value.is_empty() && value != "0") {
+        panic!("{test}: a prerequisite is missing where {REQUIRE_PREREQUISITES} requires every one: {why}");
+    }
+    let _ = writeln!(std::io::stderr(), "SKIPPED (not passed): {test}: {why}");
+    false
+}
+
 /// Polls `done` until it holds, at most `timeout`.
 ///
 /// # Panics

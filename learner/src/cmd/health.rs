@@ -2,6 +2,8 @@
 //!
 //! Docker's `HEALTHCHECK` runs a command inside the container; a `FROM scratch` image has no `grpc_health_probe`
 //! and no shell, so the learner binary asks its own health service. Kubernetes uses its native gRPC probe instead.
+//! It then asks the learner's `Status` (with `--token-file` where the learner wants one) for what health alone
+//! cannot say: a reproducible run waiting for slots whose actors have not pushed.
 
 use std::io::Write;
 use std::time::Duration;
@@ -12,6 +14,8 @@ use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use vsn_proto::cli::ClientTlsArgs;
+use vsn_proto::v1::StatusRequest;
+use vsn_proto::v1::learner_client::LearnerClient;
 
 /// Options of `learner health`.
 #[derive(Debug, Args)]
@@ -28,6 +32,9 @@ pub struct HealthArgs {
     /// TLS to the learner.
     #[command(flatten)]
     pub tls: ClientTlsArgs,
+    /// File holding the learner's shared secret, for its `Status` (the health service itself needs none).
+    #[arg(long)]
+    pub token_file: Option<std::path::PathBuf>,
 }
 
 /// Checks once; prints the status and fails unless it is SERVING.
@@ -46,13 +53,31 @@ pub fn run(args: &HealthArgs, out: &mut impl Write) -> Result<()> {
         };
         let channel =
             endpoint.connect().await.with_context(|| format!("cannot connect to the learner at {}", args.address))?;
-        let reply = HealthClient::new(channel)
+        let reply = HealthClient::new(channel.clone())
             .check(HealthCheckRequest { service: args.service.clone() })
             .await
             .with_context(|| format!("health check of {:?} failed", args.service))?;
-        anyhow::Ok(reply.into_inner().status())
+        let token = args.token_file.as_deref().map(vsn_proto::transport::read_token).transpose()?;
+        let mut learner = LearnerClient::with_interceptor(channel, move |mut request: tonic::Request<()>| {
+            if let Some(token) = &token {
+                let value = format!("Bearer {token}").parse().map_err(|_| tonic::Status::internal("token"))?;
+                request.metadata_mut().insert("authorization", value);
+            }
+            Ok(request)
+        });
+        // What health cannot say; a learner that refuses `Status` (a token needed) or predates it says nothing.
+        let status = learner.status(StatusRequest {}).await.ok().map(tonic::Response::into_inner);
+        anyhow::Ok((reply.into_inner().status(), status))
     })?;
+    let (status, details) = status;
     writeln!(out, "{}", status.as_str_name())?;
+    if let Some(details) = details.filter(|d| !d.missing_slots.is_empty()) {
+        writeln!(
+            out,
+            "reproducible run waiting {:.0} s for the pushes of slots {:?}: each round needs every slot's push",
+            details.missing_slots_s, details.missing_slots
+        )?;
+    }
     if status != ServingStatus::Serving {
         bail!("the learner at {} is {}", args.address, status.as_str_name());
     }

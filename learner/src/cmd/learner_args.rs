@@ -181,6 +181,14 @@ pub struct LearnerArgs {
     /// Checkpoints kept in the run dir.
     #[arg(long, default_value_t = 3)]
     pub keep_checkpoints: usize,
+    /// Checkpoint writes that may fail in a row (each said and counted while training goes on) before the learner
+    /// stops with an error, its newest checkpoint on disk (0: never stop for it).
+    #[arg(long, default_value_t = 10)]
+    pub max_checkpoint_failures: u32,
+    /// Seconds the apply thread may take no push while pushes wait for it before health turns NOT_SERVING
+    /// (SERVING again once it takes one).
+    #[arg(long, default_value_t = 30.0, value_parser = seconds)]
+    pub apply_stall_limit: f64,
     /// The codec actors must match.
     #[command(flatten)]
     pub codec: CodecOption,
@@ -200,6 +208,10 @@ pub struct LearnerArgs {
     /// certificate's subject under mutual TLS, else its address.
     #[arg(long, default_value_t = PushLimits::default().max_host_push_rate)]
     pub max_host_push_rate: f64,
+    /// `GetWeights` replies with parameters per second to one client, with a burst of 15 seconds' worth (0: no
+    /// limit); more are refused with RESOURCE_EXHAUSTED, and actors wait and ask again.
+    #[arg(long, default_value_t = PushLimits::default().max_host_weights_rate)]
+    pub max_host_weights_rate: f64,
     /// Reproducible: apply pushes round-robin over a fixed set of actor slots, each computed from the weights that
     /// order implies, so that the same seed, scenario, actor count and binary give bit-identical checkpoints.
     /// Slower than applying pushes as they come; per-actor rate limits and --max-staleness do not apply. The slots
@@ -213,9 +225,13 @@ pub struct LearnerArgs {
     /// --live-eval-episodes held-out seeds, at the lowest CPU priority, into metrics.jsonl and TensorBoard (0: none).
     #[arg(long, default_value_t = 2.0, value_parser = minutes)]
     pub eval_every: f64,
-    /// Episodes of each evaluation while training (the held-out seeds from the final evaluation's first).
+    /// Episodes of each evaluation while training, on the seeds from --live-eval-seed.
     #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=10_000))]
     pub live_eval_episodes: u64,
+    /// First seed of the evaluations while training: a range of its own, so that choosing a checkpoint from the
+    /// live curve says nothing about the final evaluation's seeds (`train` refuses ranges that overlap).
+    #[arg(long, default_value_t = LIVE_EVAL_SEED)]
+    pub live_eval_seed: u64,
     /// Minutes between TensorBoard images of an episode of the current policy, drawn as `learner render` draws
     /// it, at the lowest CPU priority (0: none).
     #[arg(long, default_value_t = 5.0, value_parser = minutes)]
@@ -254,6 +270,7 @@ impl LearnerArgs {
                 max_push_rate: self.max_push_rate,
                 max_gradient_norm: self.max_gradient_norm,
                 max_host_push_rate: self.max_host_push_rate,
+                max_host_weights_rate: self.max_host_weights_rate,
             },
             token,
             run_dir: run_dir.to_owned(),
@@ -266,6 +283,8 @@ impl LearnerArgs {
             },
             checkpoint_every: self.checkpoint_every,
             keep_checkpoints: self.keep_checkpoints,
+            max_checkpoint_failures: self.max_checkpoint_failures,
+            apply_stall_limit: std::time::Duration::from_secs_f64(self.apply_stall_limit),
             codec: self.codec.codec.into(),
             fresh: self.fresh,
             seed: self.seed,
@@ -275,9 +294,22 @@ impl LearnerArgs {
                 every: interval(self.eval_every),
                 render_every: interval(self.render_every),
                 episodes: self.live_eval_episodes,
-                first_seed: 1,
+                first_seed: self.live_eval_seed,
             },
         }
+    }
+}
+
+/// The first seed of the live evaluations by default: far from the final evaluation's (from 1), so that the two
+/// never share a seed.
+pub const LIVE_EVAL_SEED: u64 = 1_000_001;
+
+/// A positive number of seconds.
+fn seconds(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(value) if value.is_finite() && value > 0.0 && value < 1e9 => Ok(value),
+        Ok(_) => Err(format!("{text} seconds: give a positive number")),
+        Err(error) => Err(format!("{text:?} is not a number of seconds: {error}")),
     }
 }
 

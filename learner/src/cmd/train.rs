@@ -74,8 +74,23 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
     let config = args.learner.run_config(&args.run_dir)?;
     let actor_bin = actor_binary(args)?;
     let actors = args.actors.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() as u32));
-    let mut options = args.learner.serve_options(&args.run_dir, config.clone(), None);
-    options.live_eval.first_seed = args.eval_seed;
+    let options = args.learner.serve_options(&args.run_dir, config.clone(), None);
+    if options.live_eval.is_on() {
+        let live = (options.live_eval.first_seed, options.live_eval.episodes);
+        let last = |(first, count): (u64, u64)| first.saturating_add(count - 1);
+        if live.0 <= last((args.eval_seed, args.eval_episodes)) && args.eval_seed <= last(live) {
+            bail!(
+                "the live evaluation's seeds ({}..={}, --live-eval-seed and --live-eval-episodes) overlap the final \
+                 evaluation's ({}..={}, --eval-seed and --eval-episodes): choosing a checkpoint from the live curve \
+                 would bias the final figure; give ranges apart",
+                live.0,
+                last(live),
+                args.eval_seed,
+                last((args.eval_seed, args.eval_episodes))
+            );
+        }
+    }
+    let mut options = options;
     if args.learner.reproducible {
         if args.minutes.is_some() {
             bail!("--reproducible trains for --updates, not --minutes: how far minutes get depends on the machine");
@@ -90,7 +105,7 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
         let prepared = server::prepare(options)?;
         let counters = prepared.counters.clone();
         let (stop_server, server_stopped) = tokio::sync::oneshot::channel::<()>();
-        let server = tokio::spawn(prepared.serve(listener, async move {
+        let mut server = tokio::spawn(prepared.serve(listener, async move {
             let _ = server_stopped.await;
         }));
         // Counted from before the actors start: --updates are this start's gradients used (pushes applied).
@@ -102,10 +117,25 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
             fleet.children.push(child);
         }
         let start = Instant::now();
-        supervise(&mut fleet, &counters, start_updates, args).await?;
+        let supervised = supervise(&mut fleet, &counters, start_updates, args, &mut server).await;
         fleet.stop().await;
-        let _ = stop_server.send(());
-        let checkpoint = server.await.context("learner task")??;
+        let checkpoint = match supervised {
+            Ok(Supervised::Done) => {
+                let _ = stop_server.send(());
+                server.await.context("learner task")??
+            }
+            Ok(Supervised::LearnerEnded(ended)) => {
+                let error = match ended.context("learner task") {
+                    Ok(Ok(_)) => anyhow::anyhow!("the learner stopped on its own"),
+                    Ok(Err(error)) | Err(error) => error,
+                };
+                return Err(error.context("the learner stopped before training ended"));
+            }
+            Err(error) => {
+                server.abort();
+                return Err(error);
+            }
+        };
         eprintln!(
             "trained {} gradients in {} updates, {:.0} s ({} agent steps learned from, {} computed); final version {}",
             counters.pushes_applied.load(Ordering::Relaxed),
@@ -201,8 +231,26 @@ impl Fleet<'_> {
     }
 }
 
-/// Keeps the actors running and shows progress until `--minutes` or `--updates` is reached, or SIGINT/SIGTERM.
-async fn supervise(fleet: &mut Fleet<'_>, counters: &Counters, start_updates: u64, args: &TrainArgs) -> Result<()> {
+/// The learner task of `train`: its final state, or why it failed.
+type LearnerTask = tokio::task::JoinHandle<Result<Checkpoint>>;
+
+/// How supervision ended.
+enum Supervised {
+    /// `--minutes` or `--updates` reached, or SIGINT/SIGTERM: the learner is to be stopped.
+    Done,
+    /// The learner ended by itself (its apply thread failed): how it ended.
+    LearnerEnded(Result<Result<Checkpoint>, tokio::task::JoinError>),
+}
+
+/// Keeps the actors running and shows progress until `--minutes` or `--updates` is reached, or SIGINT/SIGTERM,
+/// or the learner ends by itself (its apply thread failed), which no count of updates would show.
+async fn supervise(
+    fleet: &mut Fleet<'_>,
+    counters: &Counters,
+    start_updates: u64,
+    args: &TrainArgs,
+    learner: &mut LearnerTask,
+) -> Result<Supervised> {
     let deadline = args.minutes.map(|m| Duration::from_secs_f64(m * 60.0));
     let mut progress = Progress::new(deadline.map(|d| d.as_secs()).or(args.updates));
     let start = Instant::now();
@@ -211,6 +259,10 @@ async fn supervise(fleet: &mut Fleet<'_>, counters: &Counters, start_updates: u6
         tokio::select! {
             _ = tokio::time::sleep(TICK) => {}
             _ = &mut interrupted => break,
+            ended = &mut *learner => {
+                progress.finish();
+                return Ok(Supervised::LearnerEnded(ended));
+            }
         }
         let elapsed = start.elapsed();
         let done_updates = counters.pushes_applied.load(Ordering::Relaxed) - start_updates;
@@ -221,7 +273,7 @@ async fn supervise(fleet: &mut Fleet<'_>, counters: &Counters, start_updates: u6
         }
     }
     progress.finish();
-    Ok(())
+    Ok(Supervised::Done)
 }
 
 /// Progress on stderr: a bar with the latest counters on a terminal, a line every 10 s otherwise.

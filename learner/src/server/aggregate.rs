@@ -173,7 +173,21 @@ impl<T> Batch<T> {
 /// Pushes that wait for a later batch because their actor already has one in the open batch, oldest first.
 #[derive(Debug)]
 pub struct Deferred<T> {
-    waiting: Vec<(String, T)>,
+    /// (actor id, client, when it was first deferred, the push), oldest first.
+    waiting: Vec<Waiting<T>>,
+}
+
+/// One push waiting for a later batch.
+#[derive(Debug)]
+pub struct Waiting<T> {
+    /// Its actor id.
+    pub actor_id: String,
+    /// Its client (`Accepted::client`).
+    pub client: String,
+    /// When it first waited.
+    pub since: Instant,
+    /// The push.
+    pub item: T,
 }
 
 impl<T> Default for Deferred<T> {
@@ -183,28 +197,35 @@ impl<T> Default for Deferred<T> {
 }
 
 impl<T> Deferred<T> {
-    /// Keeps `item` of `actor_id` for a later batch; gives it back when that id has
-    /// [`MAX_DEFERRED_PER_ACTOR`] waiting already.
-    pub fn defer(&mut self, actor_id: String, item: T) -> Result<(), T> {
-        if self.waiting.iter().filter(|(id, _)| *id == actor_id).count() >= MAX_DEFERRED_PER_ACTOR {
-            return Err(item);
+    /// Keeps `item` for a later batch; gives it back when its actor id has [`MAX_DEFERRED_PER_ACTOR`] waiting
+    /// already, or its client `client_bound`.
+    pub fn defer(&mut self, waiting: Waiting<T>, client_bound: usize) -> Result<(), T> {
+        let same_actor = self.waiting.iter().filter(|w| w.actor_id == waiting.actor_id).count();
+        let same_client = self.waiting.iter().filter(|w| w.client == waiting.client).count();
+        if same_actor >= MAX_DEFERRED_PER_ACTOR || same_client >= client_bound {
+            return Err(waiting.item);
         }
-        self.waiting.push((actor_id, item));
+        self.waiting.push(waiting);
         Ok(())
     }
 
     /// Takes the oldest waiting push of every actor id, in order of arrival, for a new batch.
-    pub fn take_one_each(&mut self) -> Vec<(String, T)> {
+    pub fn take_one_each(&mut self) -> Vec<Waiting<T>> {
         let mut seen = std::collections::HashSet::new();
         let (taken, kept): (Vec<_>, Vec<_>) =
-            std::mem::take(&mut self.waiting).into_iter().partition(|(id, _)| seen.insert(id.clone()));
+            std::mem::take(&mut self.waiting).into_iter().partition(|w| seen.insert(w.actor_id.clone()));
         self.waiting = kept;
         taken
     }
 
     /// Takes every waiting push, in order of arrival.
-    pub fn take_all(&mut self) -> Vec<(String, T)> {
+    pub fn take_all(&mut self) -> Vec<Waiting<T>> {
         std::mem::take(&mut self.waiting)
+    }
+
+    /// When the push that has waited longest began to wait.
+    pub fn oldest(&self) -> Option<Instant> {
+        self.waiting.iter().map(|w| w.since).min()
     }
 
     /// Pushes waiting.
@@ -261,6 +282,14 @@ mod tests {
     use proptest::prelude::*;
 
     use super::*;
+
+    fn waiting(actor: &str, client: &str, item: usize) -> Waiting<usize> {
+        Waiting { actor_id: actor.into(), client: client.into(), since: Instant::now(), item }
+    }
+
+    fn items(taken: Vec<Waiting<usize>>) -> Vec<(String, usize)> {
+        taken.into_iter().map(|w| (w.actor_id, w.item)).collect()
+    }
 
     fn member(actor: &str, staleness: u64, weight: f32) -> Member<()> {
         Member { actor_id: actor.into(), staleness, weight, item: () }
@@ -319,16 +348,21 @@ mod tests {
     fn an_actor_has_one_push_a_batch_and_a_bounded_number_waiting() {
         let mut deferred = Deferred::default();
         for n in 0..MAX_DEFERRED_PER_ACTOR {
-            deferred.defer("fast".into(), n).unwrap();
+            deferred.defer(waiting("fast", "host", n), 100).unwrap();
         }
-        assert_eq!(deferred.defer("fast".into(), 99), Err(99), "a fifth push of one id waits no more");
-        deferred.defer("slow".into(), 7).unwrap();
-        let first: Vec<_> = deferred.take_one_each();
+        assert_eq!(deferred.defer(waiting("fast", "host", 99), 100), Err(99), "a fifth push of one id waits no more");
+        deferred.defer(waiting("slow", "host", 7), 100).unwrap();
+        let first: Vec<_> = items(deferred.take_one_each());
         assert_eq!(first, [("fast".to_owned(), 0), ("slow".to_owned(), 7)], "the oldest of each id");
         assert_eq!(deferred.len(), MAX_DEFERRED_PER_ACTOR - 1);
-        assert_eq!(deferred.take_one_each(), [("fast".to_owned(), 1)]);
+        assert_eq!(items(deferred.take_one_each()), [("fast".to_owned(), 1)]);
         assert_eq!(deferred.take_all().len(), 2);
         assert!(deferred.is_empty());
+        // A client's bound holds whatever ids it rotates.
+        for n in 0..3 {
+            deferred.defer(waiting(&format!("id-{n}"), "flood", n), 2).map_err(|_| n).ok();
+        }
+        assert_eq!(deferred.len(), 2, "two of the flood's three wait");
     }
 
     #[test]
@@ -379,10 +413,10 @@ mod tests {
         fn a_batch_from_deferred_pushes_has_one_push_an_actor(ids in prop::collection::vec(0u8..5, 0..40)) {
             let mut deferred = Deferred::default();
             for (n, id) in ids.iter().enumerate() {
-                let _ = deferred.defer(id.to_string(), n);
+                let _ = deferred.defer(waiting(&id.to_string(), "host", n), usize::MAX);
             }
             while !deferred.is_empty() {
-                let taken = deferred.take_one_each();
+                let taken = items(deferred.take_one_each());
                 let distinct: std::collections::HashSet<_> = taken.iter().map(|(id, _)| id.clone()).collect();
                 prop_assert_eq!(distinct.len(), taken.len());
                 // Each id's pushes come out in the order they went in.

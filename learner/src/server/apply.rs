@@ -3,12 +3,18 @@
 //! again with its first outcome, gathers the others into batches by the rule of `aggregate` (dropping those more
 //! than `max_staleness` versions old), and applies each batch's weighted mean as one optimizer step: it bumps the
 //! version, publishes the new weights, answers every push of the batch, and checkpoints every `checkpoint_every`
-//! versions and once more at the end. In the reproducible mode a batch is a round of one push per slot.
+//! versions (by the writer thread of `writer`) and once more at the end. In the reproducible mode a batch is a
+//! round of one push per slot.
+//!
+//! The thread fails, and with it the learner, only for what training cannot go on from: an update that turns the
+//! parameters or the optimizer state non-finite (it is never published or saved), `max_checkpoint_failures`
+//! checkpoint writes failing in a row (the writer's report), or a final checkpoint that cannot be written.
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Instant;
+
+use thiserror::Error;
 
 use tokio::sync::{mpsc, oneshot, watch};
 use tonic::Status;
@@ -18,13 +24,53 @@ use vsn_common::optim::clip_to_norm;
 use vsn_proto::v1::PushReply;
 
 use super::Reproducible;
-use super::aggregate::{AggregationRule, Batch, BatchClock, Deferred, Member, Taken};
+use super::aggregate::{AggregationRule, Batch, BatchClock, Deferred, MAX_DEFERRED_PER_ACTOR, Member, Taken, Waiting};
 use super::counters::{Counters, Dropped, Vitals};
 use super::dedup::{Settled, SettledPushes};
 use super::order::TurnOrder;
+use super::rate::StreamSlots;
+use super::share::{ClientShares, MAX_SHARE_WAIT};
 use super::validate::Accepted;
 use super::weights::WeightSnapshot;
-use crate::checkpoint::{self, Checkpoint, CheckpointError};
+use super::writer::{CheckpointWriter, Offer};
+use crate::checkpoint::{Checkpoint, CheckpointError};
+
+/// Why the apply thread stopped before it was told to: what training cannot go on from.
+#[derive(Debug, Error)]
+pub enum ApplyError {
+    /// An update made the parameters or the optimizer's statistics infinite or NaN. It was not published or
+    /// saved: the newest checkpoint holds the last finite state.
+    #[error(
+        "the update to version {version} ({gradients} gradients) made {what} non-finite, so it was neither \
+         published nor saved; with the gradient clip (training.max_grad_norm) or the norm limit \
+         (--max-gradient-norm) off, one huge gradient overflows f32"
+    )]
+    NonFinite {
+        /// The version the update would have made.
+        version: u64,
+        /// Gradients the update averaged.
+        gradients: usize,
+        /// "the parameters" or "the optimizer state".
+        what: &'static str,
+    },
+    /// Checkpoint writes failed this many times in a row: the learner stops rather than train on with nothing
+    /// saved (its newest checkpoint is on disk), so that an orchestrator restarts it and an operator sees it.
+    #[error(
+        "{failures} checkpoint writes in a row failed (the last, of version {version}: {last}); the learner stops \
+         rather than train on with nothing saved (--max-checkpoint-failures)"
+    )]
+    CheckpointsFailing {
+        /// Failures in a row.
+        failures: u32,
+        /// The version of the last write tried.
+        version: u64,
+        /// The last failure.
+        last: CheckpointError,
+    },
+    /// The final checkpoint could not be written.
+    #[error("the final checkpoint: {0}")]
+    FinalCheckpoint(#[from] CheckpointError),
+}
 
 /// Where the outcome of one push goes: the outcome, or a refusal the apply thread makes (a reproducible run's slot
 /// with too many pushes waiting).
@@ -36,9 +82,9 @@ pub(super) enum ApplyMessage {
     Gradient(Accepted, ReplyTo),
     /// Everything queued before this is applied; then the final checkpoint.
     Stop,
-    /// Panics the apply thread: how tests make it die.
-    #[cfg(test)]
-    Panic,
+    /// What training cannot go on from, found beside the apply thread (by the checkpoint writer): the thread
+    /// fails with it.
+    Failed(ApplyError),
 }
 
 /// What became of one gradient: the reply (applied or dropped, and the version after it) and the weights of that
@@ -56,16 +102,32 @@ pub(super) struct ApplySettings {
     pub(super) training: TrainingConfig,
     /// How pushes are gathered into updates, weighted and dropped.
     pub(super) aggregation: AggregationRule,
-    /// Where checkpoints go.
-    pub(super) checkpoint_dir: PathBuf,
+    /// The thread that writes checkpoints.
+    pub(super) writer: CheckpointWriter,
     /// Versions between checkpoints (0: only the final one).
     pub(super) checkpoint_every: u64,
-    /// Checkpoints kept.
-    pub(super) keep_checkpoints: usize,
     /// This learner start's lineage, carried by every snapshot.
     pub(super) lineage: bytes::Bytes,
     /// The reproducible mode's slots and gradient budget; pushes in order of arrival when `None`.
     pub(super) reproducible: Option<Reproducible>,
+    /// The weight streams each client holds open: its weight in the clients' shares.
+    pub(super) streams: Arc<StreamSlots>,
+    /// How long a reproducible round may wait for a slot's push before the slots it waits for are said.
+    pub(super) stall_limit: std::time::Duration,
+}
+
+/// How often a reproducible run looks at the slots its round waits for.
+const SLOT_CHECK: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// Why the apply thread woke without a message.
+#[derive(Clone, Copy)]
+enum Wake {
+    /// The open batch's deadline.
+    Batch,
+    /// A push waiting over its client's share has waited its longest.
+    Deferred,
+    /// Time to look at a reproducible round's slots.
+    Slots,
 }
 
 /// A push in the open batch: what its update needs besides the gradient (already in the batch's sum).
@@ -86,17 +148,18 @@ pub(super) fn apply_loop(
     publish: watch::Sender<Arc<WeightSnapshot>>,
     counters: Arc<Counters>,
     timer: &tokio::runtime::Runtime,
-) -> Result<Checkpoint, CheckpointError> {
+) -> Result<Checkpoint, ApplyError> {
     let mut order = settings.reproducible.map(|run| InOrder {
         turns: TurnOrder::new(run.slots, state.version),
         end: run.updates.map(|updates| state.updates + updates),
         out_of_step: false,
         unapplied: Vec::new(),
+        progress: (0, Instant::now()),
+        said_missing: false,
     });
     // Squares of each push only when the rule's statistics take them.
     let keep_squares = settings.training.batch_lr_scaling.single_gradient_statistics();
     let mut applier = Applier {
-        last_saved: state.version,
         last_tried: state.version,
         state,
         settings,
@@ -105,6 +168,7 @@ pub(super) fn apply_loop(
         counters,
         batch: Batch::new(keep_squares),
         deferred: Deferred::default(),
+        shares: ClientShares::default(),
     };
     let mut clock = BatchClock::default();
     // Connection tasks may outlive the server and keep senders alive, so the loop ends on `Stop`, not on the
@@ -115,37 +179,57 @@ pub(super) fn apply_loop(
             None => applier.settings.aggregation.batch_size(applier.counters.subscribers.load(Ordering::Relaxed)),
         };
         if applier.batch.len() >= target {
-            applier.apply_batch();
+            applier.apply_batch()?;
             continue;
         }
-        let message = match (applier.batch.opened(), &order) {
-            // A batch waits for its quorum no longer than the deadline, so stragglers never hold an update.
-            (Some(opened), None) => {
-                let deadline = applier.settings.aggregation.deadline(&clock, opened, target);
-                let deadline = tokio::time::Instant::from_std(deadline);
+        // A batch waits for its quorum no longer than the deadline, so stragglers never hold an update; with no
+        // batch open, a push waiting over its client's share waits no longer than `MAX_SHARE_WAIT`.
+        // A reproducible round is looked at every second, so that the slots it waits for are said.
+        let wake = match (applier.batch.opened(), &order) {
+            (Some(opened), None) => Some((applier.settings.aggregation.deadline(&clock, opened, target), Wake::Batch)),
+            (None, None) => applier.deferred.oldest().map(|since| (since + MAX_SHARE_WAIT, Wake::Deferred)),
+            (_, Some(_)) => Some((Instant::now() + SLOT_CHECK, Wake::Slots)),
+        };
+        let message = match wake {
+            Some((at, why)) => {
+                let at = tokio::time::Instant::from_std(at);
                 // The timer is made inside the runtime, which owns the clock.
-                match timer.block_on(async { tokio::time::timeout_at(deadline, requests.recv()).await }) {
-                    Ok(message) => message,
-                    Err(_elapsed) => {
-                        applier.apply_batch();
+                match (timer.block_on(async { tokio::time::timeout_at(at, requests.recv()).await }), why) {
+                    (Ok(message), _) => message,
+                    (Err(_elapsed), Wake::Batch) => {
+                        applier.apply_batch()?;
+                        continue;
+                    }
+                    (Err(_elapsed), Wake::Deferred) => {
+                        applier.retry_deferred();
+                        continue;
+                    }
+                    (Err(_elapsed), Wake::Slots) => {
+                        if let Some(order) = &mut order {
+                            order.watch_slots(&applier.counters, applier.settings.stall_limit);
+                        }
                         continue;
                     }
                 }
             }
-            _ => requests.blocking_recv(),
+            None => requests.blocking_recv(),
         };
         let (push, reply) = match message {
             Some(ApplyMessage::Gradient(push, reply)) => (push, reply),
             Some(ApplyMessage::Stop) | None => break,
-            #[cfg(test)]
-            Some(ApplyMessage::Panic) => panic!("the apply thread was told to panic"),
+            Some(ApplyMessage::Failed(error)) => return Err(error),
         };
-        clock.arrived(Instant::now());
+        let now = Instant::now();
+        clock.arrived(now);
         applier.counters.received(&push.stats);
+        applier.shares.arrived(&push.client, now);
         let Some(reply) = applier.reply_unless_settled(&push, reply) else { continue };
         match &mut order {
-            Some(order) => order.arrive(&mut applier, push, reply),
-            None => applier.offer(push, reply),
+            Some(order) => {
+                order.arrive(&mut applier, push, reply)?;
+                order.watch_slots(&applier.counters, applier.settings.stall_limit);
+            }
+            None => applier.offer(push, reply, now),
         }
     }
     // A reproducible run's round cut short by the stop is not applied: which slots had their turn depends on
@@ -156,13 +240,15 @@ pub(super) fn apply_loop(
     // What is gathered, and every push still waiting for a later batch, is applied before the final checkpoint.
     while !applier.batch.is_empty() || !applier.deferred.is_empty() {
         if applier.batch.is_empty() {
-            let waiting = applier.deferred.take_all();
-            for (_, (push, reply)) in waiting {
+            // Nothing waits for its share any longer: the run is ending.
+            let waited = Instant::now().checked_sub(MAX_SHARE_WAIT).unwrap_or_else(Instant::now);
+            for waiting in applier.deferred.take_all() {
+                let (push, reply) = waiting.item;
                 let Some(reply) = applier.reply_unless_settled(&push, reply) else { continue };
-                applier.offer(push, reply);
+                applier.offer(push, reply, waited);
             }
         }
-        applier.apply_batch();
+        applier.apply_batch()?;
     }
     applier.finish()
 }
@@ -177,16 +263,51 @@ struct InOrder {
     /// Pushes of this round that are out of step: answered "not applied" once the round is, with its weights, so
     /// that their next push is in step.
     unapplied: Vec<(Accepted, ReplyTo)>,
+    /// The turns taken when last looked at, and since when they stand.
+    progress: (u64, Instant),
+    /// Whether the slots the round waits for were said.
+    said_missing: bool,
 }
 
 impl InOrder {
+    /// Says (once), exports and, once the round moves again, clears which slots the round has waited for longer
+    /// than `limit`: a slot whose actor never pushes holds the whole run.
+    fn watch_slots(&mut self, counters: &Counters, limit: std::time::Duration) {
+        let (now, turns) = (Instant::now(), self.turns.turns());
+        if turns != self.progress.0 {
+            self.progress = (turns, now);
+            if std::mem::take(&mut self.said_missing) {
+                *counters.missing_slots.lock().expect("counters lock") = (Vec::new(), 0.0);
+                metrics::gauge!("vsn_learner_reproducible_slots_missing").set(0.0);
+                tracing::info!("the reproducible round moves again: every slot it waited for has pushed");
+            }
+            return;
+        }
+        let waited = now.saturating_duration_since(self.progress.1);
+        let missing = self.turns.waiting_for();
+        if waited < limit || missing.is_empty() {
+            return;
+        }
+        metrics::gauge!("vsn_learner_reproducible_slots_missing").set(missing.len() as f64);
+        if !self.said_missing {
+            self.said_missing = true;
+            tracing::warn!(
+                slots = ?missing,
+                waited_s = waited.as_secs(),
+                "the reproducible run waits for slots whose actors have not pushed: each round needs a push of every \
+                 slot, so nothing is applied until they do (start or restart those actors)"
+            );
+        }
+        *counters.missing_slots.lock().expect("counters lock") = (missing, waited.as_secs_f64());
+    }
+
     /// Queues `push` for its slot's turn, settles every push whose turn has come, and applies each round (one push
     /// per slot, in slot order) as one update.
-    fn arrive(&mut self, applier: &mut Applier, push: Accepted, reply: ReplyTo) {
+    fn arrive(&mut self, applier: &mut Applier, push: Accepted, reply: ReplyTo) -> Result<(), ApplyError> {
         let slot = push.slot.expect("the service gives every push of a reproducible run its slot");
         if let Err(((_, reply), full)) = self.turns.wait(slot, (push, reply)) {
             let _ = reply.send(Err(Status::resource_exhausted(full.to_string())));
-            return;
+            return Ok(());
         }
         while let Some(turn) = self.turns.take_turn() {
             let (push, reply) = turn.item;
@@ -214,13 +335,14 @@ impl InOrder {
                 applier.join(push, reply, staleness);
             }
             if self.turns.done() {
-                applier.apply_batch();
+                applier.apply_batch()?;
                 for (push, reply) in self.unapplied.drain(..) {
                     applier.settle_unapplied(push, reply);
                 }
                 self.turns.round_applied(applier.state.version);
             }
         }
+        Ok(())
     }
 }
 
@@ -232,14 +354,14 @@ struct Applier {
     settled: SettledPushes,
     publish: watch::Sender<Arc<WeightSnapshot>>,
     counters: Arc<Counters>,
-    /// The version of the newest checkpoint written.
-    last_saved: u64,
-    /// The version at which a checkpoint was last tried.
+    /// The version at which a checkpoint was last handed to the writer (or found it busy).
     last_tried: u64,
     /// The pushes gathered for the next update.
     batch: Batch<Joined>,
     /// Pushes whose actor has one in the open batch, waiting for a later one.
     deferred: Deferred<(Accepted, ReplyTo)>,
+    /// Each client's share of the recent gradients used.
+    shares: ClientShares,
 }
 
 impl Applier {
@@ -261,22 +383,42 @@ impl Applier {
         None
     }
 
-    /// Takes a push in order of arrival: dropped when too stale, kept for a later batch when its actor has one in
-    /// the open batch, else joined to it.
-    fn offer(&mut self, push: Accepted, reply: ReplyTo) {
+    /// Takes a push in order of arrival (it first arrived at `since`): dropped when too stale, kept for a later
+    /// batch when its actor has one in the open batch or its client is over its share (the latter at most
+    /// `MAX_SHARE_WAIT` since it arrived), else joined to the open batch.
+    fn offer(&mut self, push: Accepted, reply: ReplyTo, since: Instant) {
         let staleness = self.staleness(&push);
         let rule = self.settings.aggregation;
         if staleness > rule.max_staleness {
             let (base, max) = (push.base_version, rule.max_staleness);
             tracing::info!(actor = %push.actor_id, staleness, base, max, "stale gradient dropped");
             self.not_applied(push, reply, Dropped::Stale);
-        } else if self.batch.has(&push.actor_id) {
-            if let Err((push, reply)) = self.deferred.defer(push.actor_id.clone(), (push, reply)) {
-                tracing::info!(actor = %push.actor_id, "push not used: its actor already has pushes waiting for the next updates");
-                self.not_applied(push, reply, Dropped::OverShare);
-            }
-        } else {
+            return;
+        }
+        let now = Instant::now();
+        let connected = self.settings.streams.connected();
+        let over_share = now.saturating_duration_since(since) < MAX_SHARE_WAIT
+            && self.shares.over_share(&push.client, &connected, now);
+        if !over_share && !self.batch.has(&push.actor_id) {
             self.join(push, reply, staleness);
+            return;
+        }
+        // A client may keep a few pushes waiting for each actor it has connected.
+        let actors = connected.iter().find(|(client, _)| *client == push.client).map_or(1, |(_, n)| (*n).max(1));
+        let waiting =
+            Waiting { actor_id: push.actor_id.clone(), client: push.client.clone(), since, item: (push, reply) };
+        if let Err((push, reply)) = self.deferred.defer(waiting, MAX_DEFERRED_PER_ACTOR * actors) {
+            tracing::debug!(actor = %push.actor_id, client = %push.client, "push not used: its actor or client has as many waiting as it may");
+            self.not_applied(push, reply, Dropped::OverShare);
+        }
+    }
+
+    /// Offers again every push waiting for a later batch.
+    fn retry_deferred(&mut self) {
+        for waiting in self.deferred.take_all() {
+            let (push, reply) = waiting.item;
+            let Some(reply) = self.reply_unless_settled(&push, reply) else { continue };
+            self.offer(push, reply, waiting.since);
         }
     }
 
@@ -288,6 +430,8 @@ impl Applier {
             self.counters.downweighted();
         }
         metrics::histogram!("vsn_learner_staleness").record(staleness as f64);
+        // Counted in its client's share as it joins, so that pushes joining one batch together see each other.
+        self.shares.used(&push.client);
         let joined = Joined { stats: push.stats, norm: push.norm, id: push.id.take(), reply };
         self.batch.add(Member { actor_id: push.actor_id, staleness, weight, item: joined }, &push.gradient);
     }
@@ -325,9 +469,9 @@ impl Applier {
 
     /// Applies the open batch's mean as one optimizer step (nothing when it is empty), publishes the new version,
     /// answers its pushes, checkpoints when one is due, and opens the next batch with the pushes that waited.
-    fn apply_batch(&mut self) {
+    fn apply_batch(&mut self) -> Result<(), ApplyError> {
         if self.batch.is_empty() {
-            return;
+            return Ok(());
         }
         let Taken { mean, mean_square, members } = self.batch.take();
         let n = members.len();
@@ -335,6 +479,20 @@ impl Applier {
         let state = &mut self.state;
         let lr = training.lr_for_batch(state.updates, n);
         state.optimizer.apply_mean(training, lr, &mut state.params, &mean, mean_square.as_deref(), n as u64);
+        // Never published or saved: the batch's pushes are told why, and the newest checkpoint stays finite.
+        let non_finite = if !state.params.iter().all(|p| p.is_finite()) {
+            Some("the parameters")
+        } else {
+            (!state.optimizer.is_finite()).then_some("the optimizer state")
+        };
+        if let Some(what) = non_finite {
+            let error = ApplyError::NonFinite { version: state.version + 1, gradients: n, what };
+            for member in members {
+                let status = format!("the learner can no longer apply updates: {error}");
+                let _ = member.item.reply.send(Err(Status::unavailable(status)));
+            }
+            return Err(error);
+        }
         state.version += 1;
         state.updates += n as u64;
         let snapshot =
@@ -366,44 +524,43 @@ impl Applier {
             let _ = reply.send(Ok(Outcome { reply: answer, snapshot: snapshot.clone() }));
         }
         self.checkpoint_if_due();
-        for (_, (push, reply)) in self.deferred.take_one_each() {
+        for waiting in self.deferred.take_one_each() {
+            let (push, reply) = waiting.item;
             let Some(reply) = self.reply_unless_settled(&push, reply) else { continue };
-            self.offer(push, reply);
+            self.offer(push, reply, waiting.since);
         }
+        Ok(())
     }
 
-    /// Writes a checkpoint every `checkpoint_every` versions. A full disk or an I/O error must not stop training:
-    /// it is said now, counted, and tried again at the next interval.
+    /// Hands a checkpoint to the writer every `checkpoint_every` versions. A writer still busy with the last one
+    /// (a slow or hung disk) costs this interval's checkpoint, said and counted, never an update.
     fn checkpoint_if_due(&mut self) {
         let (every, version) = (self.settings.checkpoint_every, self.state.version);
         if every == 0 || version - self.last_tried < every {
             return;
         }
         self.last_tried = version;
-        match checkpoint::save(&self.settings.checkpoint_dir, &self.state, self.settings.keep_checkpoints) {
-            Ok(_) => self.last_saved = version,
-            Err(error) => {
-                self.counters.checkpoint_failed();
-                tracing::error!(
-                    %error,
-                    version,
-                    last_saved = self.last_saved,
-                    "checkpoint write failed; training goes on and the next interval tries again"
-                );
-            }
+        if let Offer::Busy { version: writing, busy } = self.settings.writer.offer(&self.state) {
+            self.counters.checkpoint_skipped();
+            tracing::warn!(
+                version,
+                writing,
+                busy_s = busy.as_secs_f64(),
+                last_saved = self.settings.writer.last_saved(),
+                dir = %self.settings.writer.dir().display(),
+                "checkpoint skipped: the writer is still writing an earlier one (a slow or hung disk); training goes on"
+            );
         }
     }
 
-    /// The final checkpoint (not optional: its failure is the thread's), and the state.
-    fn finish(self) -> Result<Checkpoint, CheckpointError> {
-        let dir = &self.settings.checkpoint_dir;
-        if self.state.version != self.last_saved || checkpoint::list(dir)?.is_empty() {
-            let path = checkpoint::save(dir, &self.state, self.settings.keep_checkpoints)?;
-            tracing::info!(path = %path.display(), version = self.state.version, "final checkpoint written");
-        } else {
+    /// The final checkpoint (not optional: its failure is the thread's), after the write in flight, and the state.
+    fn finish(self) -> Result<Checkpoint, ApplyError> {
+        let version = self.state.version;
+        match self.settings.writer.write_final(&self.state)? {
+            Some(path) => tracing::info!(path = %path.display(), version, "final checkpoint written"),
             // The interval's checkpoint was of this very version: said too, so that a stop always says where the
             // final state is.
-            tracing::info!(version = self.state.version, "final checkpoint written already, at the last interval");
+            None => tracing::info!(version, "final checkpoint written already, at the last interval"),
         }
         Ok(self.state)
     }

@@ -61,12 +61,21 @@ pub struct Counters {
     pub weight_bytes_sent: AtomicU64,
     /// Checkpoint writes that failed (training went on; the next interval tried again).
     pub checkpoint_failures: AtomicU64,
+    /// Checkpoints not written because the writer was still busy with an earlier one (a slow or hung disk).
+    pub checkpoints_skipped: AtomicU64,
+    /// Lines that could not be written to `metrics.jsonl` (training went on; later lines are tried again).
+    pub metrics_write_failures: AtomicU64,
+    /// Pushes the handlers handed to the apply thread; those beyond `pushes_received` wait in its queue.
+    pub pushes_queued: AtomicU64,
     /// Pushes sent again after their first outcome, answered with it and not applied.
     pub duplicates: AtomicU64,
     /// Pushes of a reproducible run computed from other weights than the order implies, not applied.
     pub out_of_step: AtomicU64,
     /// The latest vital signs.
     pub vitals: Mutex<Vitals>,
+    /// A reproducible run's slots its current round has waited for past the stall limit, and for how many
+    /// seconds; empty while the round moves.
+    pub missing_slots: Mutex<(Vec<u32>, f64)>,
 }
 
 /// Why a gradient that passed validation was not used.
@@ -169,6 +178,12 @@ pub struct MetricsRecord {
     /// Checkpoint writes that failed so far.
     #[serde(default)]
     pub checkpoint_failures: u64,
+    /// Checkpoints skipped so far because the writer was still busy with an earlier one.
+    #[serde(default)]
+    pub checkpoints_skipped: u64,
+    /// Lines of this file that could not be written so far (counted in the next line that could).
+    #[serde(default)]
+    pub metrics_write_failures: u64,
     /// Duplicate pushes answered without applying them.
     #[serde(default)]
     pub duplicates: u64,
@@ -223,6 +238,24 @@ impl Counters {
     pub fn checkpoint_failed(&self) {
         self.checkpoint_failures.fetch_add(1, Ordering::Relaxed);
         metrics::counter!("vsn_learner_checkpoint_failures_total").increment(1);
+    }
+
+    /// Counts one checkpoint skipped because the writer was busy.
+    pub fn checkpoint_skipped(&self) {
+        self.checkpoints_skipped.fetch_add(1, Ordering::Relaxed);
+        metrics::counter!("vsn_learner_checkpoints_skipped_total").increment(1);
+    }
+
+    /// Counts one line that could not be written to `metrics.jsonl`.
+    pub fn metrics_write_failed(&self) {
+        self.metrics_write_failures.fetch_add(1, Ordering::Relaxed);
+        metrics::counter!("vsn_learner_metrics_write_failures_total").increment(1);
+    }
+
+    /// Pushes handed to the apply thread that it has not taken yet.
+    pub fn pushes_waiting(&self) -> u64 {
+        let queued = self.pushes_queued.load(Ordering::SeqCst);
+        queued.saturating_sub(self.pushes_received.load(Ordering::SeqCst))
     }
 
     /// Counts one weight message of `bytes` parameter bytes sent to an actor.
@@ -310,6 +343,8 @@ impl Counters {
             weight_messages_sent: self.weight_messages_sent.load(Ordering::Relaxed),
             weight_bytes_sent: self.weight_bytes_sent.load(Ordering::Relaxed),
             checkpoint_failures: self.checkpoint_failures.load(Ordering::Relaxed),
+            checkpoints_skipped: self.checkpoints_skipped.load(Ordering::Relaxed),
+            metrics_write_failures: self.metrics_write_failures.load(Ordering::Relaxed),
             duplicates: self.duplicates.load(Ordering::Relaxed),
             out_of_step: self.out_of_step.load(Ordering::Relaxed),
             agent_steps,
@@ -374,6 +409,10 @@ pub(super) fn recorded_agent_steps(path: &std::path::Path) -> u64 {
 
 /// Appends one [`MetricsRecord`] line to `path` every 2 s, and a last one at shutdown; writes each to `board`
 /// too, with the live evaluations that `evals` brings (which go into the line as well).
+///
+/// A line that cannot be written (a full disk, a folder gone) is said at once, counted
+/// (`metrics_write_failures`, in the next line that is written) and cut back out, so the file never holds a torn
+/// line; the next line tries again, reopening the file. TensorBoard and the live evaluations go on meanwhile.
 pub(super) async fn write_metrics(
     path: PathBuf,
     counters: std::sync::Arc<Counters>,
@@ -381,14 +420,10 @@ pub(super) async fn write_metrics(
     evals: Option<std::sync::mpsc::Receiver<EvalReport>>,
     mut shutdown: watch::Receiver<bool>,
 ) {
-    use tokio::io::AsyncWriteExt;
-    let Ok(mut file) = tokio::fs::OpenOptions::new().create(true).append(true).open(&path).await else {
-        tracing::warn!(path = %path.display(), "cannot open the metrics file");
-        return;
-    };
     let start = Instant::now();
     let mut ticker = tokio::time::interval(METRICS_EVERY);
     let mut mark = CaptureMark::default();
+    let mut file = MetricsFile { path, file: None, failing_since: None, last_said: None };
     loop {
         let stop = tokio::select! {
             _ = ticker.tick() => false,
@@ -406,9 +441,70 @@ pub(super) async fn write_metrics(
                 board = None;
             }
         }
-        if file.write_all(format!("{line}\n").as_bytes()).await.is_err() || stop {
-            let _ = file.flush().await;
+        if let Err(error) = file.append(&line).await {
+            counters.metrics_write_failed();
+            file.failed(&error);
+        }
+        if stop {
             break;
+        }
+    }
+}
+
+/// `metrics.jsonl`, opened on first use and again after a failure.
+struct MetricsFile {
+    path: PathBuf,
+    file: Option<tokio::fs::File>,
+    /// When the writes began to fail; `None` while they succeed.
+    failing_since: Option<Instant>,
+    /// When a failure was last said.
+    last_said: Option<Instant>,
+}
+
+impl MetricsFile {
+    /// How often a failure that goes on is said again.
+    const SAY_AGAIN: Duration = Duration::from_secs(60);
+
+    /// Appends `line`; on failure the file is cut back to its length before, so no part of the line stays.
+    async fn append(&mut self, line: &str) -> std::io::Result<()> {
+        use tokio::io::AsyncWriteExt;
+        let file = match &mut self.file {
+            Some(file) => file,
+            None => self.file.insert(tokio::fs::OpenOptions::new().create(true).append(true).open(&self.path).await?),
+        };
+        let before = file.metadata().await?.len();
+        let written = async {
+            file.write_all(format!("{line}\n").as_bytes()).await?;
+            file.flush().await
+        };
+        if let Err(error) = written.await {
+            let _ = file.set_len(before).await;
+            self.file = None;
+            return Err(error);
+        }
+        if let Some(since) = self.failing_since.take() {
+            tracing::info!(
+                path = %self.path.display(),
+                failing_s = since.elapsed().as_secs(),
+                "metrics lines are written again"
+            );
+        }
+        Ok(())
+    }
+
+    /// Says a failure: at once, then once a minute while it goes on.
+    fn failed(&mut self, error: &std::io::Error) {
+        self.file = None;
+        let now = Instant::now();
+        let since = *self.failing_since.get_or_insert(now);
+        if self.last_said.is_none_or(|said| now - said >= Self::SAY_AGAIN || since == now) {
+            self.last_said = Some(now);
+            tracing::error!(
+                %error,
+                path = %self.path.display(),
+                failing_s = (now - since).as_secs(),
+                "cannot write a metrics line; training goes on and the next line tries again"
+            );
         }
     }
 }

@@ -2,9 +2,12 @@
 //! thread, so that a push sent again after a broken connection (the learner applied it, the reply was lost) is
 //! answered with its first outcome instead of being applied twice.
 //!
-//! Memory is bounded: the newest [`OUTCOMES_PER_SESSION`] outcomes of each session (an actor has at most a few
-//! pushes unanswered, and resends them in order), and at most [`MAX_SESSIONS`] sessions, the least recently used
-//! forgotten first.
+//! Memory and work are bounded: the newest [`OUTCOMES_PER_SESSION`] outcomes of each session (an actor has at
+//! most a few pushes unanswered, and resends them in order), at most [`MAX_SESSIONS`] sessions, the least recently
+//! used forgotten first, and at most [`MAX_SESSIONS_PER_CLIENT`] of them from one client, whose own least recently
+//! used go first: a client rotating session ids pushes out its own, never the table. Sessions are keyed by client
+//! and session id, so that no client can answer for another's pushes. Finding the session to forget takes
+//! constant work on average (a queue in order of use, compacted now and then), not a scan of the table.
 
 use std::collections::{HashMap, VecDeque};
 
@@ -14,12 +17,17 @@ pub const OUTCOMES_PER_SESSION: usize = 32;
 /// Sessions remembered.
 pub const MAX_SESSIONS: usize = 4096;
 
+/// Sessions remembered of one client (see `Accepted::client`): a quarter of the table.
+pub const MAX_SESSIONS_PER_CLIENT: usize = MAX_SESSIONS / 4;
+
 /// The longest session id taken, in bytes.
 pub const MAX_SESSION_BYTES: usize = 64;
 
 /// A push's identity.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PushId {
+    /// Who sent it (`Accepted::client`): sessions of one client are apart from another's. Empty when unknown.
+    pub client: String,
     /// Made once per actor process.
     pub session: Vec<u8>,
     /// Grows with every gradient the process computes.
@@ -43,42 +51,106 @@ struct Session {
     used: u64,
 }
 
-/// The outcomes of recent pushes, by identity.
+/// A client's session id and the client.
+type Key = (String, Vec<u8>);
+
+/// Sessions in order of use, oldest first, each with the time of that use; an entry whose session was used
+/// again since (or forgotten) is passed over.
+#[derive(Debug, Default)]
+struct UseOrder {
+    entries: VecDeque<(Key, u64)>,
+}
+
+impl UseOrder {
+    fn used(&mut self, key: Key, at: u64) {
+        self.entries.push_back((key, at));
+    }
+
+    /// The least recently used session still remembered, taken out of the order.
+    fn oldest(&mut self, sessions: &HashMap<Key, Session>) -> Option<Key> {
+        while let Some((key, at)) = self.entries.pop_front() {
+            if sessions.get(&key).is_some_and(|s| s.used == at) {
+                return Some(key);
+            }
+        }
+        None
+    }
+
+    /// Drops the entries passed over, once they outnumber the live ones: constant work per use on average.
+    fn compact(&mut self, sessions: &HashMap<Key, Session>, live: usize) {
+        if self.entries.len() > 2 * live + 64 {
+            self.entries.retain(|(key, at)| sessions.get(key).is_some_and(|s| s.used == *at));
+        }
+    }
+}
+
+/// The outcomes of recent pushes, by client and identity.
 #[derive(Debug, Default)]
 pub struct SettledPushes {
-    sessions: HashMap<Vec<u8>, Session>,
+    sessions: HashMap<Key, Session>,
+    /// All sessions in order of use.
+    order: UseOrder,
+    /// Each client's sessions in order of use, and how many it has.
+    clients: HashMap<String, (UseOrder, usize)>,
     clock: u64,
 }
 
 impl SettledPushes {
     /// The first outcome of push `id`, if it was settled and is still remembered.
-    pub fn find(&mut self, id: &PushId) -> Option<Settled> {
-        self.clock += 1;
-        let session = self.sessions.get_mut(&id.session)?;
-        session.used = self.clock;
+    pub fn find(&self, id: &PushId) -> Option<Settled> {
+        let session = self.sessions.get(&(id.client.clone(), id.session.clone()))?;
         session.outcomes.iter().find(|(sequence, _)| *sequence == id.sequence).map(|(_, settled)| *settled)
     }
 
     /// Remembers the outcome of push `id`.
     pub fn record(&mut self, id: PushId, settled: Settled) {
         self.clock += 1;
-        if !self.sessions.contains_key(&id.session) && self.sessions.len() >= MAX_SESSIONS {
-            let oldest = self.sessions.iter().min_by_key(|(_, s)| s.used).map(|(key, _)| key.clone());
-            if let Some(oldest) = oldest {
-                self.sessions.remove(&oldest);
+        let key = (id.client, id.session);
+        if !self.sessions.contains_key(&key) {
+            let (order, count) = self.clients.entry(key.0.clone()).or_default();
+            let forget = if *count >= MAX_SESSIONS_PER_CLIENT {
+                order.oldest(&self.sessions)
+            } else if self.sessions.len() >= MAX_SESSIONS {
+                self.order.oldest(&self.sessions)
+            } else {
+                None
+            };
+            if let Some(forgotten) = forget {
+                self.forget(&forgotten);
             }
+            self.clients.entry(key.0.clone()).or_default().1 += 1;
         }
-        let session = self.sessions.entry(id.session).or_default();
+        let session = self.sessions.entry(key.clone()).or_default();
         session.used = self.clock;
         session.outcomes.push_back((id.sequence, settled));
         if session.outcomes.len() > OUTCOMES_PER_SESSION {
             session.outcomes.pop_front();
+        }
+        let (order, count) = self.clients.get_mut(&key.0).expect("the client was counted");
+        order.used(key.clone(), self.clock);
+        order.compact(&self.sessions, *count);
+        self.order.used(key, self.clock);
+        self.order.compact(&self.sessions, self.sessions.len());
+    }
+
+    fn forget(&mut self, key: &Key) {
+        self.sessions.remove(key);
+        if let Some((_, count)) = self.clients.get_mut(&key.0) {
+            *count -= 1;
+            if *count == 0 {
+                self.clients.remove(&key.0);
+            }
         }
     }
 
     /// Sessions remembered now.
     pub fn sessions(&self) -> usize {
         self.sessions.len()
+    }
+
+    /// Sessions remembered now of `client`.
+    pub fn sessions_of(&self, client: &str) -> usize {
+        self.clients.get(client).map_or(0, |(_, count)| *count)
     }
 }
 
@@ -87,7 +159,11 @@ mod tests {
     use super::*;
 
     fn id(session: u8, sequence: u64) -> PushId {
-        PushId { session: vec![session; 16], sequence }
+        from("c", vec![session; 16], sequence)
+    }
+
+    fn from(client: &str, session: Vec<u8>, sequence: u64) -> PushId {
+        PushId { client: client.into(), session, sequence }
     }
 
     #[test]
@@ -110,15 +186,33 @@ mod tests {
         assert_eq!(table.find(&id(1, 99 - OUTCOMES_PER_SESSION as u64)), None, "older than the window");
         assert!(table.find(&id(1, 100 - OUTCOMES_PER_SESSION as u64)).is_some());
         for n in 0..MAX_SESSIONS as u64 + 10 {
-            let session = PushId { session: n.to_le_bytes().to_vec(), sequence: 0 };
-            table.record(session, Settled { applied: true, version: n });
+            // Each from a client of its own: the table's bound, not a client's.
+            table.record(
+                from(&format!("client {n}"), n.to_le_bytes().to_vec(), 0),
+                Settled { applied: true, version: n },
+            );
             if n == 20 {
-                // Session 1 used again: it is not the least recently used any more when the table fills.
-                assert!(table.find(&id(1, 99)).is_some());
+                // Session 1 pushes again: it is not the least recently used any more when the table fills.
+                table.record(id(1, 100), Settled { applied: true, version: 100 });
             }
         }
         assert_eq!(table.sessions(), MAX_SESSIONS);
-        assert!(table.find(&id(1, 99)).is_some(), "recently used sessions stay");
-        assert_eq!(table.find(&PushId { session: 0u64.to_le_bytes().to_vec(), sequence: 0 }), None, "the oldest went");
+        assert!(table.find(&id(1, 100)).is_some(), "recently used sessions stay");
+        assert_eq!(table.find(&from("client 0", 0u64.to_le_bytes().to_vec(), 0)), None, "the oldest went");
+        assert!(table.find(&from("client 20", 20u64.to_le_bytes().to_vec(), 0)).is_some());
+    }
+
+    #[test]
+    fn a_client_rotating_sessions_pushes_out_only_its_own_and_answers_for_no_one_else() {
+        let mut table = SettledPushes::default();
+        table.record(from("honest", vec![1; 16], 5), Settled { applied: true, version: 9 });
+        for n in 0..(MAX_SESSIONS as u64 * 3) {
+            table.record(from("flood", n.to_le_bytes().to_vec(), 0), Settled { applied: true, version: n });
+        }
+        assert_eq!(table.sessions_of("flood"), MAX_SESSIONS_PER_CLIENT);
+        assert_eq!(table.find(&from("honest", vec![1; 16], 5)), Some(Settled { applied: true, version: 9 }), "kept");
+        assert_eq!(table.find(&from("flood", vec![1; 16], 5)), None, "another client's session is not its own");
+        // The flood's newest sessions are the ones kept.
+        assert!(table.find(&from("flood", (MAX_SESSIONS as u64 * 3 - 1).to_le_bytes().to_vec(), 0)).is_some());
     }
 }

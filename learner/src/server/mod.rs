@@ -6,12 +6,15 @@
 //! latest weights without queueing stale ones.
 //!
 //! - [`validate`]: the checks of one push, from a `GradientPush` to an accepted gradient or a refusal.
-//! - [`rate`]: the per-actor push rate limit.
+//! - [`rate`]: the push and weight rate limits, per actor and per client, and the weight streams a client may
+//!   hold.
+//! - [`share`]: each client's share of the gradients used, so that no client can churn the version.
 //! - [`aggregate`]: how gradients become updates (batch size from the actors, staleness weights, fairness).
 //! - `apply`: the apply thread (duplicates, batches, clip, optimizer, version, checkpoints).
 //! - [`dedup`]: the outcomes of recent pushes by identity, so that a push sent again is applied at most once.
 //! - [`order`]: the reproducible mode's slots and round-robin order of pushes.
 //! - `weights`: weight snapshots, encoded once per version, and their delivery to subscribers.
+//! - `writer`: the checkpoint writer thread, so that a slow disk never holds an update.
 //! - [`counters`]: the counters, the `metrics.jsonl` record and the Prometheus export, as typed values.
 //! - [`board`]: the TensorBoard event file of a learner start (the records as scalars, the config as text).
 //! - [`live_eval`]: evaluations and episode images of the current weights during training, at low priority.
@@ -31,8 +34,10 @@ pub mod live_eval;
 pub mod order;
 pub mod rate;
 mod service;
+pub mod share;
 pub mod validate;
 mod weights;
+mod writer;
 
 use std::future::Future;
 use std::path::PathBuf;
@@ -54,6 +59,7 @@ use vsn_proto::v1::learner_server::LearnerServer;
 
 use crate::checkpoint::{self, Checkpoint};
 pub use aggregate::AggregationRule;
+pub use apply::ApplyError;
 pub use board::TENSORBOARD_DIR;
 pub use counters::{CaptureMark, Counters, EvalPoint, MetricsRecord, Vitals};
 pub use live_eval::LiveEval;
@@ -62,6 +68,9 @@ use apply::{ApplyMessage, ApplySettings, apply_loop};
 use auth::{TokenCheck, codec_refusal};
 use service::{ConfigToml, Service};
 use weights::WeightSnapshot;
+
+/// The run dir's metrics file: one [`MetricsRecord`] a line.
+pub const METRICS_FILE: &str = "metrics.jsonl";
 
 /// The gRPC name of the learner service, as the health service reports it.
 pub const LEARNER_SERVICE: &str = "vsn.v1.Learner";
@@ -74,6 +83,9 @@ const APPLY_FAILURE_NOTICE: Duration = Duration::from_secs(2);
 
 /// Accepted gradients that may wait for the apply thread; a full queue holds handlers back.
 const APPLY_QUEUE: usize = 64;
+
+/// How often the watchdog looks at the apply thread.
+const WATCHDOG_TICK: Duration = Duration::from_millis(250);
 
 /// How `learner serve` runs.
 #[derive(Debug, Clone)]
@@ -89,6 +101,12 @@ pub struct ServeOptions {
     pub checkpoint_every: u64,
     /// Checkpoints kept.
     pub keep_checkpoints: usize,
+    /// Checkpoint writes that may fail in a row before the learner stops (0: no bound): a learner that cannot
+    /// save goes on for a while (a full disk may be freed) but not for ever with nothing saved.
+    pub max_checkpoint_failures: u32,
+    /// How long the apply thread may take no push while pushes wait for it before health turns NOT_SERVING
+    /// (SERVING again once it takes one).
+    pub apply_stall_limit: Duration,
     /// The gradient codec the actors must use.
     pub codec: Codec,
     /// Start from fresh weights even when the run dir holds checkpoints.
@@ -130,7 +148,13 @@ pub struct PushLimits {
     /// Pushes per second from one peer address, whatever actor ids they name, with a burst of as many; 0 for no
     /// limit. What a client cannot step around by choosing new ids.
     pub max_host_push_rate: f64,
+    /// `GetWeights` replies that carry parameters (0.7 MB each) per second to one client, with a burst of
+    /// [`WEIGHTS_BURST_SECONDS`] seconds' worth (every actor of a big host fetching at once); 0 for no limit.
+    pub max_host_weights_rate: f64,
 }
+
+/// The burst of [`PushLimits::max_host_weights_rate`], in seconds of its rate.
+pub const WEIGHTS_BURST_SECONDS: f64 = 15.0;
 
 impl Default for PushLimits {
     fn default() -> Self {
@@ -139,7 +163,9 @@ impl Default for PushLimits {
         // catches garbage, the clip bounds the step.
         // The host limit is above what one learner absorbs (BENCHMARKS.md "Across hosts"), so only a host that
         // floods it, with one id or many, meets it.
-        Self { max_push_rate: 50.0, max_gradient_norm: 1e6, max_host_push_rate: 2000.0 }
+        // Actors take their weights from push replies; `GetWeights` sends parameters only when an actor starts or
+        // a push was answered without them, so 20/s (a burst of 300) is far above what a host of actors asks.
+        Self { max_push_rate: 50.0, max_gradient_norm: 1e6, max_host_push_rate: 2000.0, max_host_weights_rate: 20.0 }
     }
 }
 
@@ -205,7 +231,8 @@ pub struct Prepared {
     service: Service,
     token: Option<String>,
     tls: Option<tonic::transport::ServerTlsConfig>,
-    apply_thread: std::thread::JoinHandle<Result<Checkpoint, checkpoint::CheckpointError>>,
+    apply_thread: std::thread::JoinHandle<Result<Checkpoint, ApplyError>>,
+    apply_stall_limit: Duration,
     apply_stop: mpsc::Sender<ApplyMessage>,
     shutdown_tx: watch::Sender<bool>,
     metrics_path: PathBuf,
@@ -227,12 +254,15 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     // Atomic, like checkpoints: a crash mid-write must not leave a config that blocks the next start.
     checkpoint::write_atomic(&config_path, config_text.as_bytes())
         .with_context(|| format!("cannot write {}", config_path.display()))?;
+    record_cpu(&options.run_dir, options.fresh, options.reproducible.is_some())?;
     let checkpoint_dir = options.run_dir.join("checkpoints");
     let initial = checkpoint::resume(&checkpoint_dir, options.fresh, options.seed, options.config.training.optimizer)?;
     let counters = Arc::new(Counters::default());
     counters.version.store(initial.version, Ordering::Relaxed);
-    let metrics_path = options.run_dir.join("metrics.jsonl");
-    if !options.fresh {
+    let metrics_path = options.run_dir.join(METRICS_FILE);
+    if options.fresh {
+        set_aside_metrics(&options.run_dir)?;
+    } else {
         counters.agent_steps_before.store(counters::recorded_agent_steps(&metrics_path), Ordering::Relaxed);
     }
     let board = options.tensorboard.then(|| open_board(&options, initial.version, &config_text)).flatten();
@@ -256,14 +286,23 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         scenario: options.config.scenario.to_toml_string(),
         training: toml::to_string(&options.config.training).expect("training serialises"),
     };
+    let reporting = writer::Reporting {
+        counters: counters.clone(),
+        max_failures: options.max_checkpoint_failures,
+        apply: apply_tx.clone(),
+    };
+    let writer = writer::CheckpointWriter::spawn(checkpoint_dir, options.keep_checkpoints, reporting)
+        .context("cannot start the checkpoint writer thread")?;
+    let streams = Arc::new(rate::StreamSlots::default());
     let settings = ApplySettings {
         training: options.config.training.clone(),
         aggregation: options.aggregation,
-        checkpoint_dir,
+        writer,
         checkpoint_every: options.checkpoint_every,
-        keep_checkpoints: options.keep_checkpoints,
         lineage: lineage.clone(),
         reproducible: options.reproducible,
+        streams: streams.clone(),
+        stall_limit: options.apply_stall_limit,
     };
     let thread_counters = counters.clone();
     // The clock a batch's quorum wait needs, on the apply thread itself.
@@ -299,10 +338,12 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     let service = Service {
         fingerprint: fingerprint(options.codec),
         limits: options.limits,
-        bounds: validate::StatsBounds::for_t_max(options.config.training.t_max),
+        bounds: validate::StatsBounds::for_run(&options.config),
         lineage,
         rate: Default::default(),
         host_rate: Default::default(),
+        weights_rate: Default::default(),
+        streams,
         slots: options.reproducible.map(|run| order::SlotTable::new(run.slots, options.seed)),
         config_toml,
         counters: counters.clone(),
@@ -316,6 +357,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         token: options.token,
         tls: options.tls,
         apply_thread,
+        apply_stall_limit: options.apply_stall_limit,
         apply_stop: apply_tx,
         shutdown_tx,
         metrics_path,
@@ -374,6 +416,7 @@ impl Prepared {
             token,
             tls,
             apply_thread,
+            apply_stall_limit,
             apply_stop,
             shutdown_tx,
             metrics_path,
@@ -395,6 +438,7 @@ impl Prepared {
         health.set_service_status(LEARNER_SERVICE, ServingStatus::Serving).await;
         // Health for Prometheus (the shipped alert rules): 1 while SERVING, 0 once NOT_SERVING.
         metrics::gauge!("vsn_learner_serving").set(1.0);
+        let watchdog = tokio::spawn(watchdog(counters.clone(), health.clone(), apply_stall_limit));
         let stop_streams = shutdown_tx.clone();
         let mut fired = shutdown_tx.subscribe();
         let apply_gone = apply_stop.clone();
@@ -408,6 +452,9 @@ impl Prepared {
             if apply_died {
                 tracing::error!("the apply thread stopped: health is NOT_SERVING and the learner exits");
             }
+            // Ended before the last word on health, which stays NOT_SERVING.
+            watchdog.abort();
+            let _ = watchdog.await;
             metrics::gauge!("vsn_learner_serving").set(0.0);
             health.set_service_status("", ServingStatus::NotServing).await;
             health.set_service_status(LEARNER_SERVICE, ServingStatus::NotServing).await;
@@ -449,6 +496,111 @@ impl Prepared {
         let state = joined?.map_err(|_| anyhow::anyhow!("the apply thread panicked"))?;
         Ok(state?)
     }
+}
+
+/// Turns health NOT_SERVING while the apply thread takes no push for `limit` though pushes wait for it (a stall:
+/// liveness must see it, not only a dead thread), and SERVING again once it takes one.
+async fn watchdog(counters: Arc<Counters>, health: tonic_health::server::HealthReporter, limit: Duration) {
+    let progress =
+        || (counters.pushes_received.load(Ordering::SeqCst), counters.updates_applied.load(Ordering::SeqCst));
+    let mut ticker = tokio::time::interval(WATCHDOG_TICK);
+    let mut watch = StallWatch::new(limit, progress(), std::time::Instant::now());
+    loop {
+        ticker.tick().await;
+        let waiting = counters.pushes_waiting();
+        let Some(stalled) = watch.observe(progress(), waiting, std::time::Instant::now()) else { continue };
+        let status = if stalled {
+            tracing::error!(
+                waiting,
+                limit_s = limit.as_secs_f64(),
+                "the apply thread has taken no push while pushes wait: health is NOT_SERVING until it does"
+            );
+            ServingStatus::NotServing
+        } else {
+            tracing::info!("the apply thread takes pushes again: health is SERVING");
+            ServingStatus::Serving
+        };
+        metrics::gauge!("vsn_learner_serving").set(if stalled { 0.0 } else { 1.0 });
+        health.set_service_status("", status).await;
+        health.set_service_status(LEARNER_SERVICE, status).await;
+    }
+}
+
+/// The watchdog's judgement: the apply thread is stalled when pushes have waited for it and its progress (pushes
+/// taken, updates applied) has not moved for `limit`.
+struct StallWatch {
+    limit: Duration,
+    progress: (u64, u64),
+    /// Since when the progress stood still with pushes waiting.
+    since: std::time::Instant,
+    stalled: bool,
+}
+
+impl StallWatch {
+    fn new(limit: Duration, progress: (u64, u64), now: std::time::Instant) -> Self {
+        Self { limit, progress, since: now, stalled: false }
+    }
+
+    /// Takes a look at `now`; gives the new judgement when it changed (`true`: stalled).
+    fn observe(&mut self, progress: (u64, u64), waiting: u64, now: std::time::Instant) -> Option<bool> {
+        if progress != self.progress || waiting == 0 {
+            (self.progress, self.since) = (progress, now);
+            return std::mem::replace(&mut self.stalled, false).then_some(false);
+        }
+        (!self.stalled && now - self.since >= self.limit).then(|| {
+            self.stalled = true;
+            true
+        })
+    }
+}
+
+/// The run dir's record of the CPU its checkpoints were computed on.
+pub const CPU_FILE: &str = "cpu.txt";
+
+/// This machine's CPU model (`/proc/cpuinfo`'s model name; the architecture where there is none).
+pub fn cpu_model() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = info.lines().find_map(|line| {
+        let (key, value) = line.split_once(':')?;
+        matches!(key.trim(), "model name" | "Processor" | "cpu model").then(|| value.trim().to_owned())
+    });
+    model.filter(|m| !m.is_empty()).unwrap_or_else(|| std::env::consts::ARCH.to_owned())
+}
+
+/// Records this machine's CPU model in the run dir; a resumed reproducible run on another model is warned
+/// about, since the matrix kernels are chosen at run time by CPU and bit-identical runs need the same binary on
+/// the same CPU model.
+fn record_cpu(run_dir: &std::path::Path, fresh: bool, reproducible: bool) -> Result<()> {
+    let path = run_dir.join(CPU_FILE);
+    let here = cpu_model();
+    if !fresh
+        && reproducible
+        && let Ok(recorded) = std::fs::read_to_string(&path)
+        && recorded.trim() != here
+    {
+        tracing::warn!(
+            recorded = %recorded.trim(),
+            here = %here,
+            "this reproducible run was computed on another CPU model: resumed here, its updates may differ in the \
+             last bits from a run that stayed there"
+        );
+    }
+    checkpoint::write_atomic(&path, format!("{here}\n").as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Moves a fresh run's predecessor's `metrics.jsonl` aside (to `metrics-previous-N.jsonl`), so that the run dir's
+/// file holds this run only and `learner plot` never mixes two.
+fn set_aside_metrics(run_dir: &std::path::Path) -> Result<()> {
+    let path = run_dir.join(METRICS_FILE);
+    if !path.exists() {
+        return Ok(());
+    }
+    let aside = checkpoint::first_free(|n| run_dir.join(format!("metrics-previous-{n}.jsonl")));
+    std::fs::rename(&path, &aside)
+        .with_context(|| format!("cannot move {} aside to {}", path.display(), aside.display()))?;
+    tracing::info!(kept = %aside.display(), "a fresh run: the earlier run's metrics are kept aside");
+    Ok(())
 }
 
 /// Runs a learner on `listener` until `shutdown`; the entry point of `learner serve` and of tests.

@@ -149,6 +149,14 @@ impl<T> TurnOrder<T> {
     pub fn turns(&self) -> u64 {
         self.turn
     }
+
+    /// The slots the current round waits for: before the first round, every slot without a push; then those
+    /// from the turn due to the round's end that have none waiting.
+    pub fn waiting_for(&self) -> Vec<u32> {
+        let slots = self.waiting.len() as u64;
+        let pending: Vec<u64> = if self.started { (self.turn % slots..slots).collect() } else { (0..slots).collect() };
+        pending.into_iter().filter(|&slot| self.waiting[slot as usize].is_empty()).map(|slot| slot as u32).collect()
+    }
 }
 
 #[cfg(test)]
@@ -201,6 +209,26 @@ mod tests {
         assert!(!order.done());
         assert!(order.take_turn().is_none(), "slot 1's second push has not come");
         assert_eq!(order.turns(), 4);
+    }
+
+    #[test]
+    fn the_round_says_which_slots_it_waits_for() {
+        let mut order = TurnOrder::new(3, 0);
+        assert_eq!(order.waiting_for(), [0, 1, 2]);
+        order.wait(1, ()).unwrap();
+        assert_eq!(order.waiting_for(), [0, 2], "nothing applied before every slot's first push");
+        order.wait(0, ()).unwrap();
+        order.wait(2, ()).unwrap();
+        while order.take_turn().is_some() {
+            order.done();
+        }
+        // A round done; slot 2 pushes again first: the next round waits for 0 and 1.
+        order.wait(2, ()).unwrap();
+        assert_eq!(order.waiting_for(), [0, 1]);
+        order.wait(0, ()).unwrap();
+        assert!(order.take_turn().is_some());
+        order.done();
+        assert_eq!(order.waiting_for(), [1], "slot 0 had its turn, 2 waits with its push");
     }
 
     #[test]

@@ -1,4 +1,5 @@
-//! The per-actor push rate limit: a token bucket per actor id, in a table of bounded size.
+//! Rate limits: a token bucket per key (an actor id, a client), in a table of bounded size; and the bound on
+//! weight streams one client may hold open.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -40,12 +41,22 @@ impl RateLimiter {
         self.admit_at(actor, rate, Instant::now())
     }
 
+    /// [`RateLimiter::admit`] with a bucket of `burst` tokens (at least 1) instead of one second's worth.
+    pub fn admit_burst(&self, key: &str, rate: f64, burst: f64) -> Result<(), RateRefusal> {
+        self.admit_burst_at(key, rate, burst, Instant::now())
+    }
+
     /// [`RateLimiter::admit`] at the instant `now`, which never goes back.
     pub fn admit_at(&self, actor: &str, rate: f64, now: Instant) -> Result<(), RateRefusal> {
+        self.admit_burst_at(actor, rate, rate, now)
+    }
+
+    /// [`RateLimiter::admit_burst`] at the instant `now`, which never goes back.
+    pub fn admit_burst_at(&self, actor: &str, rate: f64, burst: f64, now: Instant) -> Result<(), RateRefusal> {
         if rate <= 0.0 {
             return Ok(());
         }
-        let burst = rate.max(1.0);
+        let burst = burst.max(1.0);
         let mut buckets = self.buckets.lock().expect("rate limiter lock");
         if !buckets.contains_key(actor) && buckets.len() >= MAX_TRACKED_ACTORS {
             let refilled = |bucket: &Bucket| {
@@ -71,6 +82,66 @@ impl RateLimiter {
     /// Actor ids tracked now.
     pub fn tracked(&self) -> usize {
         self.buckets.lock().expect("rate limiter lock").len()
+    }
+}
+
+/// Weight streams one client may hold open at once: presence-only ones (what actors open, one each; they count
+/// as connected actors, which sets the batch size) and full ones (each sends every version's 0.7 MB).
+pub const MAX_PRESENCE_STREAMS_PER_CLIENT: usize = 1024;
+
+/// See [`MAX_PRESENCE_STREAMS_PER_CLIENT`].
+pub const MAX_FULL_STREAMS_PER_CLIENT: usize = 8;
+
+/// The weight streams open per client and kind.
+#[derive(Debug, Default)]
+pub struct StreamSlots {
+    open: Mutex<HashMap<(String, bool), usize>>,
+}
+
+/// One open stream's slot, given back when dropped.
+#[derive(Debug)]
+pub struct StreamSlot {
+    slots: std::sync::Arc<StreamSlots>,
+    key: (String, bool),
+}
+
+impl StreamSlots {
+    /// A slot for a stream of `client` (full, or presence only), unless it holds as many as it may; the bound
+    /// when refused.
+    pub fn take(self: &std::sync::Arc<Self>, client: &str, full: bool) -> Result<StreamSlot, usize> {
+        let bound = if full { MAX_FULL_STREAMS_PER_CLIENT } else { MAX_PRESENCE_STREAMS_PER_CLIENT };
+        let key = (client.to_owned(), full);
+        let mut open = self.open.lock().expect("stream slots lock");
+        let count = open.entry(key.clone()).or_default();
+        if *count >= bound {
+            return Err(bound);
+        }
+        *count += 1;
+        Ok(StreamSlot { slots: self.clone(), key })
+    }
+}
+
+impl StreamSlots {
+    /// The clients holding streams open, each with how many.
+    pub fn connected(&self) -> Vec<(String, usize)> {
+        let open = self.open.lock().expect("stream slots lock");
+        let mut clients: HashMap<&str, usize> = HashMap::new();
+        for ((client, _), count) in open.iter() {
+            *clients.entry(client.as_str()).or_default() += count;
+        }
+        clients.into_iter().map(|(client, count)| (client.to_owned(), count)).collect()
+    }
+}
+
+impl Drop for StreamSlot {
+    fn drop(&mut self) {
+        let mut open = self.slots.open.lock().expect("stream slots lock");
+        if let Some(count) = open.get_mut(&self.key) {
+            *count -= 1;
+            if *count == 0 {
+                open.remove(&self.key);
+            }
+        }
     }
 }
 
@@ -129,6 +200,27 @@ mod tests {
         assert_eq!(limiter.tracked(), 2, "id-7 (not refilled yet) and the newcomer");
         assert_eq!(limiter.admit_at("id-7", 2.0, later), Ok(()), "id-7 kept its bucket: 1.2 tokens");
         assert_eq!(limiter.admit_at("id-7", 2.0, later), Err(RateRefusal::OverRate));
+    }
+
+    #[test]
+    fn a_burst_of_its_own_then_the_rate() {
+        let limiter = RateLimiter::default();
+        let start = Instant::now();
+        let admitted = (0..400).filter(|_| limiter.admit_burst_at("c", 20.0, 300.0, start).is_ok()).count();
+        assert_eq!(admitted, 300);
+        let later = start + Duration::from_millis(500);
+        assert_eq!((0..50).filter(|_| limiter.admit_burst_at("c", 20.0, 300.0, later).is_ok()).count(), 10);
+    }
+
+    #[test]
+    fn a_client_holds_at_most_its_streams_and_a_closed_one_frees_its_slot() {
+        let slots = std::sync::Arc::new(StreamSlots::default());
+        let full: Vec<StreamSlot> = (0..MAX_FULL_STREAMS_PER_CLIENT).map(|_| slots.take("c", true).unwrap()).collect();
+        assert_eq!(slots.take("c", true).unwrap_err(), MAX_FULL_STREAMS_PER_CLIENT);
+        assert!(slots.take("c", false).is_ok(), "presence streams are counted apart");
+        assert!(slots.take("d", true).is_ok(), "another client has its own");
+        drop(full);
+        assert!(slots.take("c", true).is_ok());
     }
 
     #[test]

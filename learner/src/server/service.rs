@@ -39,6 +39,10 @@ pub(super) struct Service {
     pub(super) rate: RateLimiter,
     /// The same per client: the certificate's subject under mutual TLS, else the peer address.
     pub(super) host_rate: RateLimiter,
+    /// Weight messages sent by `GetWeights`, per client.
+    pub(super) weights_rate: RateLimiter,
+    /// Weight streams open, per client.
+    pub(super) streams: Arc<super::rate::StreamSlots>,
     /// The reproducible mode's actor slots; `None` when pushes are applied in order of arrival.
     pub(super) slots: Option<SlotTable>,
     pub(super) config_toml: ConfigToml,
@@ -62,15 +66,59 @@ fn apply_stopped(failed: &std::sync::atomic::AtomicBool) -> Status {
     }
 }
 
-/// Who sent `request`, as far as the client cannot choose it: the subject of its certificate under mutual TLS,
-/// else its address. (A shared token names no one: every actor of a run holds the same one.)
+/// Who sent `request`, as far as the client cannot choose it: the key of the per-client push limit and of a
+/// client's share of the duplicate table. Under mutual TLS, the certificate's identity
+/// ([`certificate_identity`]); else the peer's address ([`address_identity`]). A shared token names no one: every
+/// actor of a run holds the same one.
 fn client_identity<T>(request: &Request<T>) -> Option<String> {
-    let subject = request.peer_certs().and_then(|chain| {
-        let leaf = chain.first()?;
-        let (_, certificate) = x509_parser::parse_x509_certificate(leaf.as_ref()).ok()?;
-        Some(format!("certificate subject {:?}", certificate.subject().to_string()))
-    });
-    subject.or_else(|| request.remote_addr().map(|address| format!("host {}", address.ip())))
+    let certificate = request.peer_certs().and_then(|chain| chain.first().and_then(|leaf| certificate_identity(leaf)));
+    certificate.or_else(|| request.remote_addr().map(|address| address_identity(address.ip())))
+}
+
+/// A client certificate's identity: its subject; for an empty subject, its subject alternative names; for
+/// neither, its issuer and serial number (unique per issuing CA). An empty subject is said once, since a fleet
+/// whose certificates share a subject also shares one push budget.
+pub(super) fn certificate_identity(der: &[u8]) -> Option<String> {
+    let (_, certificate) = x509_parser::parse_x509_certificate(der).ok()?;
+    let subject = certificate.subject().to_string();
+    if !subject.is_empty() {
+        return Some(format!("certificate subject {subject:?}"));
+    }
+    static SAID: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    if !SAID.swap(true, Ordering::Relaxed) {
+        tracing::warn!(
+            "a client certificate has an empty subject: clients are told apart by their subject alternative names, \
+             else by issuer and serial number; give each actor host a certificate subject of its own"
+        );
+    }
+    let names = certificate
+        .subject_alternative_name()
+        .ok()
+        .flatten()
+        .map(|san| san.value.general_names.iter().map(|name| name.to_string()).collect::<Vec<_>>().join(", "));
+    Some(match names.filter(|names| !names.is_empty()) {
+        Some(names) => format!("certificate names {names:?}"),
+        None => format!(
+            "certificate serial {} of {:?}",
+            certificate.raw_serial_as_string(),
+            certificate.issuer().to_string()
+        ),
+    })
+}
+
+/// A peer address's identity: the IPv4 address, or the IPv6 /64 network (one host or site holds a whole /64, so
+/// addresses rotated within it are one client). An IPv4 address mapped into IPv6 is the IPv4 address.
+pub(super) fn address_identity(ip: std::net::IpAddr) -> String {
+    match ip {
+        std::net::IpAddr::V4(v4) => format!("host {v4}"),
+        std::net::IpAddr::V6(v6) => match v6.to_ipv4_mapped() {
+            Some(v4) => format!("host {v4}"),
+            None => {
+                let network = std::net::Ipv6Addr::from(u128::from(v6) & !((1u128 << 64) - 1));
+                format!("network {network}/64")
+            }
+        },
+    }
 }
 
 /// The codec a weights request asks for (unset: f32), or its refusal.
@@ -159,8 +207,8 @@ impl Learner for Service {
         let push = request.into_inner();
         let with_weights = push.reply_with_weights;
         self.checked_id(&push.actor_id)?;
-        if let Some(client) = client
-            && self.host_rate.admit(&client, self.limits.max_host_push_rate).is_err()
+        if let Some(client) = &client
+            && self.host_rate.admit(client, self.limits.max_host_push_rate).is_err()
         {
             self.counters.reject(Reason::HostRate);
             return Err(Status::resource_exhausted(format!(
@@ -185,7 +233,13 @@ impl Learner for Service {
         let mut accepted = validate(push, &self.fingerprint, &self.limits, &self.bounds, &self.lineage, current)
             .map_err(|refusal| self.refuse(&refusal))?;
         accepted.slot = slot;
+        accepted.client = client.unwrap_or_default();
+        if let Some(id) = &mut accepted.id {
+            id.client = accepted.client.clone();
+        }
         let (reply, answer) = oneshot::channel();
+        // Counted before the hand-over, so that a push the apply thread took is never more than those handed.
+        self.counters.pushes_queued.fetch_add(1, Ordering::SeqCst);
         self.apply
             .send(ApplyMessage::Gradient(accepted, reply))
             .await
@@ -201,11 +255,23 @@ impl Learner for Service {
     }
 
     async fn get_weights(&self, request: Request<GetWeightsRequest>) -> Result<Response<GetWeightsReply>, Status> {
+        let client = client_identity(&request);
         let request = request.into_inner();
         self.checked_id(&request.actor_id)?;
         let codec = self.codec(request.codec)?;
         let snapshot = self.weights.borrow().clone();
-        let weights = (request.known_version != Some(snapshot.version)).then(|| self.send_weights(&snapshot, codec));
+        let send = request.known_version != Some(snapshot.version);
+        let rate = self.limits.max_host_weights_rate;
+        if send
+            && let Some(client) = &client
+            && self.weights_rate.admit_burst(client, rate, rate * super::WEIGHTS_BURST_SECONDS).is_err()
+        {
+            self.counters.reject(Reason::WeightsRate);
+            return Err(Status::resource_exhausted(format!(
+                "weight requests from {client} above the limit of {rate} a second for one client"
+            )));
+        }
+        let weights = send.then(|| self.send_weights(&snapshot, codec));
         Ok(Response::new(GetWeightsReply { version: snapshot.version, weights }))
     }
 
@@ -215,10 +281,19 @@ impl Learner for Service {
         &self,
         request: Request<SubscribeRequest>,
     ) -> Result<Response<Self::SubscribeWeightsStream>, Status> {
+        let client = client_identity(&request).unwrap_or_default();
         let request = request.into_inner();
         self.checked_id(&request.actor_id)?;
         let codec = self.codec(request.codec)?;
+        let slot = self.streams.take(&client, !request.presence_only).map_err(|bound| {
+            self.counters.reject(Reason::Streams);
+            let kind = if request.presence_only { "presence-only" } else { "full" };
+            Status::resource_exhausted(format!(
+                "{client} holds {bound} {kind} weight streams open, as many as one client may"
+            ))
+        })?;
         let stream = weights::subscribe(
+            slot,
             self.weights.clone(),
             codec,
             request.presence_only,
@@ -231,6 +306,7 @@ impl Learner for Service {
 
     async fn status(&self, _request: Request<StatusRequest>) -> Result<Response<StatusReply>, Status> {
         let counters = &self.counters;
+        let (missing_slots, missing_slots_s) = counters.missing_slots.lock().expect("counters lock").clone();
         Ok(Response::new(StatusReply {
             version: counters.version.load(Ordering::Relaxed),
             updates_applied: counters.updates_applied.load(Ordering::Relaxed),
@@ -244,6 +320,8 @@ impl Learner for Service {
             pushes_applied: counters.pushes_applied.load(Ordering::Relaxed),
             pushes_received: counters.pushes_received.load(Ordering::Relaxed),
             gradients_dropped: counters.gradients_dropped(),
+            missing_slots,
+            missing_slots_s,
         }))
     }
 }
@@ -253,6 +331,17 @@ mod tests {
     use std::sync::atomic::AtomicBool;
 
     use super::*;
+
+    #[test]
+    fn ipv6_peers_are_one_client_per_64_network_and_ipv4_ones_per_address() {
+        let ip = |text: &str| text.parse::<std::net::IpAddr>().unwrap();
+        assert_eq!(address_identity(ip("192.0.2.7")), "host 192.0.2.7");
+        assert_eq!(address_identity(ip("::ffff:192.0.2.7")), "host 192.0.2.7");
+        let network = "network 2001:db8:1:2::/64";
+        assert_eq!(address_identity(ip("2001:db8:1:2::1")), network);
+        assert_eq!(address_identity(ip("2001:db8:1:2:ffff:1234:5678:9abc")), network, "rotated within the /64");
+        assert_ne!(address_identity(ip("2001:db8:1:3::1")), network);
+    }
 
     #[test]
     fn a_push_refused_because_the_apply_thread_failed_says_so() {

@@ -17,6 +17,8 @@ fn options(run_dir: &std::path::Path) -> ServeOptions {
         aggregation: AggregationRule { max_staleness: 1, ..AggregationRule::default() },
         checkpoint_every: 0,
         keep_checkpoints: 3,
+        max_checkpoint_failures: 10,
+        apply_stall_limit: Duration::from_secs(30),
         codec: Codec::F32Le,
         fresh: false,
         seed: 0,
@@ -181,7 +183,7 @@ async fn health_turns(
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_learner_whose_apply_thread_dies_turns_not_serving_and_stops_with_the_error() {
+async fn an_update_that_turns_the_optimizer_state_non_finite_is_never_published_and_stops_the_learner() {
     use tonic_health::pb::HealthCheckRequest;
     use tonic_health::pb::health_check_response::ServingStatus as Health;
     use tonic_health::pb::health_client::HealthClient;
@@ -189,8 +191,12 @@ async fn a_learner_whose_apply_thread_dies_turns_not_serving_and_stops_with_the_
     let dir = tempfile::tempdir().unwrap();
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
-    let prepared = prepare(ServeOptions { token: None, ..options(dir.path()) }).unwrap();
-    let apply = prepared.apply_stop.clone();
+    // No clip and no norm limit: a finite gradient of 1e20 passes validation, and its square overflows f32.
+    let mut config = RunConfig::default();
+    config.training.max_grad_norm = 0.0;
+    let limits = PushLimits { max_gradient_norm: 0.0, ..PushLimits::default() };
+    let prepared = prepare(ServeOptions { token: None, config, limits, ..options(dir.path()) }).unwrap();
+    let weights = prepared.service.weights.clone();
     let server = tokio::spawn(prepared.serve(listener, std::future::pending()));
     let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
     let mut health = HealthClient::new(channel.clone());
@@ -199,14 +205,36 @@ async fn a_learner_whose_apply_thread_dies_turns_not_serving_and_stops_with_the_
     let mut client = LearnerClient::new(channel);
     assert!(client.push_gradients(push(0)).await.unwrap().into_inner().applied);
 
-    // The apply thread dies (a panic: a checkpoint that cannot be written is retried, not fatal).
-    apply.send(ApplyMessage::Panic).await.unwrap();
-    // Liveness turns NOT_SERVING and the server stops with the error (what pushes are told meanwhile is
-    // `service::apply_stopped`, tested there).
+    let refused = client.push_gradients(push_of("in-process", 1, 1e20)).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::Unavailable, "{refused:?}");
+    assert!(refused.message().contains("can no longer apply updates"), "{refused:?}");
+    assert_eq!(weights.borrow().version, 1, "the non-finite update is never published");
+    // Liveness turns NOT_SERVING and the server stops with the reason.
     health_turns(&mut liveness, Health::NotServing).await;
     let ended = tokio::time::timeout(std::time::Duration::from_secs(30), server).await.expect("the server stops");
-    let error = ended.unwrap().expect_err("a dead apply thread is an error");
-    assert!(format!("{error:#}").contains("panicked"), "{error:#}");
+    let error = ended.unwrap().expect_err("a failed apply thread is an error");
+    assert!(format!("{error:#}").contains("made the optimizer state non-finite"), "{error:#}");
+    assert!(checkpoint::list(&dir.path().join("checkpoints")).unwrap().is_empty(), "nothing non-finite is saved");
+}
+
+#[test]
+fn the_watchdog_sees_a_stall_only_while_pushes_wait_and_nothing_moves() {
+    let t0 = std::time::Instant::now();
+    let at = |ms: u64| t0 + Duration::from_millis(ms);
+    let mut watch = StallWatch::new(Duration::from_secs(1), (0, 0), t0);
+    // Nothing waits: never a stall, however long nothing moves.
+    assert_eq!(watch.observe((0, 0), 0, at(5_000)), None);
+    // Pushes wait and nothing moves: a stall once the limit has passed, said once.
+    assert_eq!(watch.observe((0, 0), 3, at(5_500)), None);
+    assert_eq!(watch.observe((0, 0), 3, at(6_100)), Some(true));
+    assert_eq!(watch.observe((0, 0), 3, at(9_000)), None);
+    // The thread takes a push: SERVING again, said once.
+    assert_eq!(watch.observe((1, 0), 2, at(9_100)), Some(false));
+    assert_eq!(watch.observe((1, 0), 2, at(9_200)), None);
+    // Progress that goes on keeps it serving.
+    for step in 0..20 {
+        assert_eq!(watch.observe((2 + step, step), 2, at(9_300 + step * 900)), None);
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -433,4 +461,115 @@ fn a_changed_run_config_is_said_and_the_recorded_one_kept() {
     let kept = std::fs::read_to_string(dir.path().join("config-previous-1.toml")).unwrap();
     assert_eq!(RunConfig::from_toml_str(&kept).unwrap(), first, "the recorded one is kept whole");
     assert_eq!(config_changes("not [toml", &first.to_toml_string()), ["the recorded config.toml does not parse"]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn weights_for_one_client_are_rate_limited_and_its_streams_bounded() {
+    use vsn_proto::v1::GetWeightsRequest;
+    let dir = tempfile::tempdir().unwrap();
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let limits = PushLimits { max_host_weights_rate: 2.0, ..PushLimits::default() };
+    let prepared = prepare(ServeOptions { token: None, limits, ..options(dir.path()) }).unwrap();
+    let counters = prepared.counters.clone();
+    let server = tokio::spawn(prepared.serve(listener, std::future::pending()));
+    let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
+    let mut client = LearnerClient::new(channel).max_decoding_message_size(vsn_proto::MAX_MESSAGE_BYTES);
+    let ask = |known_version| GetWeightsRequest { actor_id: "w".into(), codec: Codec::F32Le as i32, known_version };
+    // A burst of 15 s at 2/s: 30 replies with parameters, then refusals.
+    let mut sent = 0;
+    for _ in 0..40 {
+        match client.get_weights(ask(None)).await {
+            Ok(reply) => sent += usize::from(reply.into_inner().weights.is_some()),
+            Err(status) => {
+                assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+                assert!(status.message().contains("weight requests from host 127.0.0.1"), "{status:?}");
+            }
+        }
+    }
+    assert_eq!(sent, 30);
+    assert_eq!(counters.rejected_by_reason.lock().unwrap().get(&validate::Reason::WeightsRate), Some(&10));
+    // Asking whether the held version is still the newest sends no parameters and is not limited.
+    assert!(client.get_weights(ask(Some(0))).await.unwrap().into_inner().weights.is_none());
+    // Full weight streams: 8 for one client, the 9th refused until one closes.
+    let subscribe = || SubscribeRequest { actor_id: "s".into(), codec: Codec::F32Le as i32, presence_only: false };
+    let mut streams = Vec::new();
+    for _ in 0..rate::MAX_FULL_STREAMS_PER_CLIENT {
+        let mut stream = client.subscribe_weights(subscribe()).await.unwrap().into_inner();
+        // Read, so that the connection's flow-control window stays open for the next calls.
+        assert_eq!(stream.message().await.unwrap().unwrap().version, 0);
+        streams.push(stream);
+    }
+    let refused = client.subscribe_weights(subscribe()).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::ResourceExhausted, "{refused:?}");
+    drop(streams.pop());
+    // The slot is given back once the stream's task sees it closed.
+    let start = std::time::Instant::now();
+    while client.subscribe_weights(subscribe()).await.map(|s| streams.push(s.into_inner())).is_err() {
+        assert!(start.elapsed() < Duration::from_secs(60), "a closed stream's slot is given back");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    server.abort();
+}
+
+#[test]
+fn the_run_dir_records_its_cpu_model() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join(CPU_FILE), "Some Other CPU\n").unwrap();
+    record_cpu(dir.path(), false, true).unwrap();
+    assert_eq!(std::fs::read_to_string(dir.path().join(CPU_FILE)).unwrap().trim(), cpu_model());
+    assert!(!cpu_model().is_empty());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reproducible_round_says_which_slots_it_waits_for_and_health_shows_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let reproducible = Some(Reproducible { slots: 2, updates: None });
+    let options =
+        ServeOptions { token: None, reproducible, apply_stall_limit: Duration::from_secs(1), ..options(dir.path()) };
+    let server = tokio::spawn(run(listener, options, std::future::pending()));
+    let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
+    let mut client = LearnerClient::new(channel);
+    for actor in ["slot-0", "slot-1"] {
+        let register = RegisterRequest { actor_id: actor.into(), fingerprint: Some(fingerprint(Codec::F32Le)) };
+        client.register(register).await.unwrap();
+    }
+    // Only slot 0 pushes: its push waits for its round, which waits for slot 1.
+    let mut pusher = client.clone();
+    let waiting = tokio::spawn(async move { pusher.push_gradients(push_of("slot-0", 0, 0.01)).await });
+    let start = std::time::Instant::now();
+    let missing = loop {
+        let status = client.status(StatusRequest {}).await.unwrap().into_inner();
+        if !status.missing_slots.is_empty() {
+            break status;
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "the missing slot is said");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    assert_eq!(missing.missing_slots, [1]);
+    assert!(missing.missing_slots_s >= 1.0, "{missing:?}");
+    let args = crate::cmd::health::HealthArgs {
+        address: format!("http://{address}"),
+        service: LEARNER_SERVICE.into(),
+        timeout_s: 10.0,
+        tls: Default::default(),
+        token_file: None,
+    };
+    let said = tokio::task::spawn_blocking(move || {
+        let mut out = Vec::new();
+        crate::cmd::health::run(&args, &mut out).map(|()| String::from_utf8(out).unwrap())
+    });
+    let said = said.await.unwrap().unwrap();
+    assert!(said.starts_with("SERVING\n") && said.contains("for the pushes of slots [1]"), "{said}");
+    // Slot 1 pushes: the round is applied and nothing is missing any more.
+    assert!(client.push_gradients(push_of("slot-1", 0, 0.01)).await.unwrap().into_inner().applied);
+    assert!(waiting.await.unwrap().unwrap().into_inner().applied);
+    let start = std::time::Instant::now();
+    while !client.status(StatusRequest {}).await.unwrap().into_inner().missing_slots.is_empty() {
+        assert!(start.elapsed() < Duration::from_secs(60), "cleared once the round moves");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    server.abort();
 }

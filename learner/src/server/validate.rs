@@ -46,6 +46,10 @@ pub enum Reason {
     Lineage,
     /// Over one peer address's push rate.
     HostRate,
+    /// Over one client's rate of weight messages (`GetWeights` that sends parameters).
+    WeightsRate,
+    /// A weight stream beyond those one client may hold open.
+    Streams,
 }
 
 impl Reason {
@@ -68,6 +72,8 @@ impl Reason {
             Reason::PushId => "push_id",
             Reason::Lineage => "lineage",
             Reason::HostRate => "host_rate",
+            Reason::WeightsRate => "weights_rate",
+            Reason::Streams => "streams",
         }
     }
 }
@@ -159,6 +165,8 @@ impl Refusal {
 pub struct Accepted {
     /// Who sent it.
     pub actor_id: String,
+    /// The client it came from (`service::client_identity`), set by the service; empty when unknown.
+    pub client: String,
     /// The decoded gradient, in parameter order.
     pub gradient: Vec<f32>,
     /// Its global norm, taken once here for the limit and reused for the clip.
@@ -176,21 +184,32 @@ pub struct Accepted {
 /// Environments one push may report at most: the bound of `envs_per_actor` and of an actor's `--envs`.
 pub const MAX_ENVS_PER_PUSH: u64 = vsn_common::config::MAX_ENVS_PER_ACTOR as u64;
 
-/// Appearances one finished episode may report at most: far above any scenario's object traffic.
-pub const MAX_APPEARED_PER_EPISODE: u64 = 100_000;
-
-/// What one rollout of the learner's settings can report: `t_max` steps of at most [`MAX_ENVS_PER_PUSH`]
-/// environments. The counters and metrics add what pushes claim, so a claim beyond this is refused.
+/// What one rollout of the run's settings can report, from its scenario and `t_max`: `t_max` steps of at most
+/// [`MAX_ENVS_PER_PUSH`] environments; episodes no shorter than the scenario's shortest (plus one each environment
+/// had under way); in each, no more objects than the scenario's most. The counters and metrics add what pushes
+/// claim, so a claim beyond this is refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StatsBounds {
     /// Agent steps one push may report: `t_max × MAX_ENVS_PER_PUSH`.
     pub max_agent_steps: u64,
+    /// The rollout length.
+    pub t_max: u64,
+    /// The shortest episode, in agent steps.
+    pub min_episode_steps: u64,
+    /// The most objects an episode holds.
+    pub max_objects: u64,
 }
 
 impl StatsBounds {
-    /// The bounds for rollouts of `t_max` steps.
-    pub fn for_t_max(t_max: u32) -> Self {
-        Self { max_agent_steps: u64::from(t_max) * MAX_ENVS_PER_PUSH }
+    /// The bounds for rollouts of `config`.
+    pub fn for_run(config: &vsn_common::config::RunConfig) -> Self {
+        let t_max = u64::from(config.training.t_max).max(1);
+        Self {
+            max_agent_steps: t_max * MAX_ENVS_PER_PUSH,
+            t_max,
+            min_episode_steps: u64::from(config.scenario.episode.agent_steps.min).max(1),
+            max_objects: u64::from(config.scenario.objects.count.max),
+        }
     }
 
     /// Checks one push's statistics; the refusal says which claim is impossible.
@@ -202,11 +221,20 @@ impl StatsBounds {
                 stats.agent_steps, self.max_agent_steps
             ));
         }
-        if stats.episodes > stats.agent_steps {
-            return refuse(format!("{} episodes finished in {} agent steps", stats.episodes, stats.agent_steps));
+        // Each environment (agent_steps / t_max of them) may finish one episode it had under way, then one per
+        // shortest episode.
+        let max_episodes = stats.agent_steps / self.min_episode_steps + stats.agent_steps.div_ceil(self.t_max);
+        if stats.episodes > max_episodes.min(stats.agent_steps) {
+            return refuse(format!(
+                "{} episodes finished in {} agent steps, where episodes take at least {} steps",
+                stats.episodes, stats.agent_steps, self.min_episode_steps
+            ));
         }
-        if stats.appeared > stats.episodes.saturating_mul(MAX_APPEARED_PER_EPISODE) {
-            return refuse(format!("{} appearances in {} episodes", stats.appeared, stats.episodes));
+        if stats.appeared > stats.episodes.saturating_mul(self.max_objects) {
+            return refuse(format!(
+                "{} appearances in {} episodes of at most {} objects",
+                stats.appeared, stats.episodes, self.max_objects
+            ));
         }
         if stats.captured > stats.appeared {
             return refuse(format!("{} captures of {} appearances", stats.captured, stats.appeared));
@@ -258,11 +286,21 @@ pub fn validate(
             return Err(Refusal::PushId(id.session.len()));
         }
         Some(id) if !id.session.is_empty() => {
-            Some(super::dedup::PushId { session: id.session.to_vec(), sequence: id.sequence })
+            Some(super::dedup::PushId { client: String::new(), session: id.session.to_vec(), sequence: id.sequence })
         }
         _ => None,
     };
-    Ok(Accepted { actor_id: push.actor_id, gradient, norm, base_version: push.base_version, stats, id, slot: None })
+    let actor_id = push.actor_id;
+    Ok(Accepted {
+        actor_id,
+        client: String::new(),
+        gradient,
+        norm,
+        base_version: push.base_version,
+        stats,
+        id,
+        slot: None,
+    })
 }
 
 #[cfg(test)]
@@ -272,8 +310,13 @@ mod tests {
 
     use super::*;
 
-    const LIMITS: PushLimits = PushLimits { max_push_rate: 0.0, max_gradient_norm: 1000.0, max_host_push_rate: 0.0 };
-    const BOUNDS: StatsBounds = StatsBounds { max_agent_steps: 160 };
+    const LIMITS: PushLimits = PushLimits {
+        max_push_rate: 0.0,
+        max_gradient_norm: 1000.0,
+        max_host_push_rate: 0.0,
+        max_host_weights_rate: 0.0,
+    };
+    const BOUNDS: StatsBounds = StatsBounds { max_agent_steps: 160, t_max: 20, min_episode_steps: 10, max_objects: 50 };
 
     fn push(values: &[f32], base_version: u64) -> GradientPush {
         GradientPush {
@@ -345,10 +388,14 @@ mod tests {
         };
         let with = |stats: WireStats| GradientPush { stats: Some(stats), ..push(&good, 0) };
         assert!(validate(with(base), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).is_ok());
+        let most = WireStats { episodes: 24, appeared: 24 * 50, captured: 0, ..base };
+        assert!(validate(with(most), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).is_ok(), "the bounds");
         let lies = [
             (WireStats { agent_steps: 1_000_000_000_000_000, ..base }, "agent steps"),
-            (WireStats { episodes: 161, ..base }, "episodes finished"),
-            (WireStats { appeared: 200_001, captured: 0, ..base }, "appearances in"),
+            // 8 environments of 20 steps each finish at most 160 / 10 + 8 episodes of 10 steps or more.
+            (WireStats { episodes: 25, ..base }, "episodes finished"),
+            // 2 episodes of at most 50 objects.
+            (WireStats { appeared: 101, captured: 0, ..base }, "appearances in"),
             (WireStats { captured: 10, ..base }, "captures of"),
             (WireStats { entropy: f64::NAN, ..base }, "entropy"),
             (WireStats { entropy: 2.0, ..base }, "entropy"),

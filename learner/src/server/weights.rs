@@ -64,8 +64,9 @@ pub(super) type WeightStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<We
 
 /// A stream of the newest weights in `codec`, now and after every update, until the subscriber goes or the
 /// learner shuts down; with `presence_only`, a stream that sends nothing. Counts the subscriber in `counters`
-/// while it is connected.
+/// while it is connected, and holds its client's stream `slot` until it ends.
 pub(super) fn subscribe(
+    slot: super::rate::StreamSlot,
     mut weights: watch::Receiver<Arc<WeightSnapshot>>,
     codec: Codec,
     presence_only: bool,
@@ -90,6 +91,7 @@ pub(super) fn subscribe(
         let connected = counters.subscribers.fetch_sub(1, Ordering::Relaxed) - 1;
         metrics::gauge!("vsn_learner_actors_connected").set(connected as f64);
         tracing::debug!(actor = %actor_id, "weight stream ended");
+        drop(slot);
     });
     Box::pin(ReceiverStream::new(rx))
 }
@@ -117,6 +119,8 @@ async fn forward(
                     _ = stopped(shutdown) => break,
                 }
             }
+            // A subscriber gone between versions frees its stream (and its client's slot) now, not at the next one.
+            () = tx.closed() => break,
             _ = stopped(shutdown) => break,
         }
     }

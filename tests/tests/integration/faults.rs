@@ -386,6 +386,15 @@ fn a_fresh_run_in_a_used_run_dir_keeps_its_own_checkpoints_and_moves_the_old_one
     assert_eq!(fresh.status().version, 0);
     assert_eq!(push_updates(&fresh, 5), 5);
     assert!(fresh.terminate());
+    // Its metrics are its own: the earlier run's lines are kept aside, so `learner plot` never mixes the two.
+    let versions = |file: &str| -> Vec<u64> {
+        let text = std::fs::read_to_string(run_dir.join(file)).unwrap();
+        text.lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["version"].as_u64().unwrap())
+            .collect()
+    };
+    assert_eq!(versions("metrics.jsonl").iter().max(), Some(&5), "the fresh run's metrics hold only its own lines");
+    assert_eq!(versions("metrics-previous-1.jsonl").iter().max(), Some(&20), "the earlier run's are kept aside");
     // Resuming continues the fresh run, not the older one with higher versions.
     let resumed = LearnerProcess::start(&run_dir, &args);
     assert_eq!(resumed.status().version, 5, "{}", resumed.log_text());
@@ -402,7 +411,6 @@ struct SmallDisk {
 impl SmallDisk {
     /// The mounted disk, or `None` after saying on the test's real stderr (shown in CI output) why not.
     fn mount(test: &str) -> Option<Self> {
-        use std::io::Write;
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("disk");
         std::fs::create_dir(&path).unwrap();
@@ -412,7 +420,7 @@ impl SmallDisk {
             .output()
             .map_or_else(|e| e.to_string(), |o| String::from_utf8_lossy(&o.stderr).into_owned());
         if !vsn_tests::is_mount_point(&path) {
-            let _ = writeln!(std::io::stderr(), "SKIPPED (not passed): {test}: cannot mount a tmpfs: {mounted}");
+            vsn_tests::skip(test, &format!("cannot mount a tmpfs: {mounted}"));
             return None;
         }
         Some(Self { path, _dir: dir })
@@ -444,6 +452,23 @@ fn a_full_disk_fails_checkpoints_loudly_while_training_goes_on() {
     let log = learner.log_text();
     assert!(log.contains("checkpoint write failed") && log.contains("No space left"), "{log}");
     assert_eq!(learner.status().version, 15);
+    // The disk fills up to the last byte: metrics lines fail, said and counted at once, and none is left torn;
+    // once there is room again, they are written again.
+    let filler = disk.path.join("filler");
+    let mut file = std::fs::File::create(&filler).unwrap();
+    while std::io::Write::write_all(&mut file, &[0u8; 4096]).is_ok() {}
+    drop(file);
+    learner.wait_for_log("a metrics line failing", MINUTE, |log| log.contains("cannot write a metrics line"));
+    let metrics_failures = || metric(&learner.scrape(), "vsn_learner_metrics_write_failures_total").unwrap_or(0.0);
+    wait_until("failed metrics lines counted", MINUTE, || metrics_failures() >= 1.0);
+    std::fs::remove_file(&filler).unwrap();
+    learner.wait_for_log("metrics lines again", MINUTE, |log| log.contains("metrics lines are written again"));
+    let lines = std::fs::read_to_string(disk.path.join("run/metrics.jsonl")).unwrap();
+    for line in lines.lines() {
+        assert!(serde_json::from_str::<serde_json::Value>(line).is_ok(), "a torn line: {line:?}");
+    }
+    let last: serde_json::Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
+    assert!(last["metrics_write_failures"].as_u64().unwrap() >= 1, "{last}");
     // The final checkpoint cannot be written either: the learner says so and exits non-zero.
     assert!(!learner.terminate(), "a lost final checkpoint is a failure");
     assert!(learner.log_text().contains("No space left"));
@@ -582,4 +607,116 @@ fn rotating_actor_ids_from_one_host_get_no_more_than_the_clients_limit() {
     assert_eq!(over_rate, 19, "one push got past the host's limit, whatever its id: {refusals:?}");
     assert!(refusals[1].message().contains("from host 127.0.0.1 above"), "{:?}", refusals[1]);
     assert_eq!(metric(&learner.scrape(), "vsn_learner_rejected_total{reason=\"host_rate\"}"), Some(19.0));
+}
+
+#[test]
+fn a_checkpoint_write_that_hangs_holds_no_update_and_is_said() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let checkpoints = run_dir.join("checkpoints");
+    std::fs::create_dir_all(&checkpoints).unwrap();
+    // A FIFO where the checkpoint of version 5 is written first: opening it for writing waits for a reader, as a
+    // write to a hung disk (an NFS mount gone away) waits.
+    let fifo = checkpoints.join(".checkpoint-000000000005.safetensors.tmp");
+    assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success(), "mkfifo");
+    let config = small_run_config(dir.path());
+    let mut learner = LearnerProcess::start(&run_dir, &["--config", config.as_str(), "--checkpoint-every", "5"]);
+    // Every push is applied while that write hangs, and each interval's checkpoint meanwhile is skipped, said.
+    assert_eq!(push_updates(&learner, 40), 40);
+    learner.wait_for_log("a skipped checkpoint said", MINUTE, |log| log.contains("checkpoint skipped"));
+    let health = vsn_tests::run("learner", &["health", "--address", &learner.uri()]);
+    assert!(health.status.success(), "health stays SERVING: {}", vsn_tests::stdout(&health));
+    assert!(vsn_learner::checkpoint::list(&checkpoints).unwrap().is_empty(), "nothing written yet");
+    // The disk comes back: the hung write goes through (and fails, as a FIFO cannot be synced), and the final
+    // checkpoint is written at the stop.
+    let drained = std::thread::spawn(move || std::fs::read(&fifo).unwrap().len());
+    assert!(drained.join().unwrap() > 100_000, "the checkpoint's bytes went to the reader");
+    learner.wait_for_log("the hung write's failure said", MINUTE, |log| log.contains("checkpoint write failed"));
+    assert!(learner.terminate(), "{}", learner.log_text());
+    let kept = vsn_learner::checkpoint::list(&checkpoints).unwrap();
+    assert_eq!(kept.first().map(|(v, _)| *v), Some(40), "the final checkpoint: {}", learner.log_text());
+}
+
+#[test]
+fn a_flood_of_cheap_pushes_from_another_client_neither_starves_the_actors_nor_fills_the_updates() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_run_config(dir.path());
+    // No per-id push limit: the flood rotates ids anyway, and the tiny scenario's actors push faster than 50/s.
+    let args = ["--config", config.as_str(), "--metrics", "127.0.0.1:0", "--max-push-rate", "0"];
+    let learner = LearnerProcess::start(&dir.path().join("run"), &args);
+    let mut actors: Vec<_> =
+        ["a", "b"].iter().map(|id| start_actor(&learner.uri(), &["--id", id, "--seed", "3"])).collect();
+    // The actors are pushing (a client that pushes alone is entitled to every update).
+    learner.wait_for("the actors pushing", MINUTE, |s| s.actors_connected == 2 && s.updates_applied >= 20);
+    // The flood: another client (127.0.0.2), zero gradients computed from the newest version, a new actor id
+    // for every push, eight in flight, as fast as the learner answers.
+    let (stop, flood_used) = (Arc::new(AtomicBool::new(false)), Arc::new(AtomicU64::new(0)));
+    let started = std::time::Instant::now();
+    let flood = {
+        let (uri, stop, used) = (learner.uri(), stop.clone(), flood_used.clone());
+        std::thread::spawn(move || {
+            runtime().block_on(async move {
+                let channel = tonic::transport::Endpoint::from_shared(uri)
+                    .unwrap()
+                    .local_address(Some("127.0.0.2".parse().unwrap()))
+                    .connect()
+                    .await
+                    .unwrap();
+                let client = LearnerClient::new(channel).max_encoding_message_size(usize::MAX);
+                let gradient = codec::encode(&vec![0.0; PARAMETER_COUNT], Codec::F32Le);
+                let (version, next_id) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+                let tasks: Vec<_> = (0..8)
+                    .map(|_| {
+                        let (mut client, gradient) = (client.clone(), gradient.clone());
+                        let (stop, used, version, next_id) =
+                            (stop.clone(), used.clone(), version.clone(), next_id.clone());
+                        tokio::spawn(async move {
+                            while !stop.load(Ordering::Relaxed) {
+                                let id = format!("flood-{}", next_id.fetch_add(1, Ordering::Relaxed));
+                                let push = gradient_push(&id, version.load(Ordering::Relaxed), gradient.clone());
+                                if let Ok(reply) = client.push_gradients(push).await {
+                                    let reply = reply.into_inner();
+                                    version.fetch_max(reply.version, Ordering::Relaxed);
+                                    used.fetch_add(u64::from(reply.applied), Ordering::Relaxed);
+                                }
+                            }
+                        })
+                    })
+                    .collect();
+                for task in tasks {
+                    task.await.unwrap();
+                }
+            })
+        })
+    };
+    // 300 more gradients used beside the flood, then the flood stops and the learner's counts are taken.
+    learner.wait_for("training beside the flood", 5 * MINUTE, |s| s.pushes_applied >= 320);
+    stop.store(true, Ordering::Relaxed);
+    flood.join().unwrap();
+    let seconds = started.elapsed().as_secs_f64();
+    let (flood_used, scraped) = (flood_used.load(Ordering::Relaxed), learner.scrape());
+    let (mut applied, mut dropped) = (0, 0);
+    for actor in &mut actors {
+        signal(actor, Signal::SIGTERM);
+        let status = wait_with_timeout(actor, MINUTE).expect("the actors stop on SIGTERM");
+        let log = actor_log(actor);
+        assert!(status.success(), "{log}");
+        (applied, dropped) = (applied + field(&log, "applied="), dropped + field(&log, "dropped="));
+    }
+    let used = metric(&scraped, "vsn_learner_gradients_used_total").unwrap();
+    // The actors' gradients are used, and at full weight: the flood did not churn the version (updates came at
+    // the actors' pace), so gradients stayed within the staleness tolerance (8).
+    assert!(dropped * 50 <= applied + dropped, "actors: {applied} used, {dropped} not");
+    let updates = metric(&scraped, "vsn_learner_updates_applied_total").unwrap();
+    assert!(updates <= 1.25 * (used - flood_used as f64), "{updates} updates for the actors' {used} - {flood_used}");
+    let fresh = metric(&scraped, "vsn_learner_staleness_bucket{le=\"8\"}").unwrap();
+    assert!(fresh >= 0.9 * used, "{fresh} of {used} gradients used within the tolerance");
+    // The flood got its client's share of the gradients used (an eighth of an actor's weight, as it holds no
+    // weight stream, beside 2 connected actors, and one more in every window of 64), and the few that waited
+    // their longest (4 a second at most): not the updates.
+    let bound = used * (0.125f64 / 2.125 * 64.0 + 1.0).ceil() / 64.0 + 4.0 * (seconds + 1.0);
+    assert!((flood_used as f64) <= bound, "flood {flood_used} of {used} used in {seconds:.1} s: more than {bound:.0}");
+    assert!(flood_used > 0, "a client beside others still gets its share");
 }

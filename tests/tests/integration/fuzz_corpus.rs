@@ -19,21 +19,24 @@ fn every_committed_fuzz_input_goes_through_its_target_without_breaking_an_invari
             .map(|entry| entry.unwrap().path())
             .collect();
         assert!(inputs.len() >= 2, "the corpus of {name} at {} is (nearly) empty", dir.display());
-        for input in inputs {
-            let bytes = std::fs::read(&input).unwrap();
-            if std::panic::catch_unwind(|| target(&bytes)).is_err() {
-                panic!("fuzz target {name} broke on {}", input.display());
+        let mut through = 0;
+        for input in &inputs {
+            let bytes = std::fs::read(input).unwrap();
+            match std::panic::catch_unwind(|| target(&bytes)) {
+                Ok(passed) => through += usize::from(passed),
+                Err(_) => panic!("fuzz target {name} broke on {}", input.display()),
             }
         }
+        // A corpus whose every input is refused on the way never exercises the target's invariants.
+        assert!(through >= 2, "only {through} of {} inputs of {name} get through to the invariants", inputs.len());
     }
 }
 
 #[test]
 fn the_seed_inputs_get_through_every_check_to_the_invariants() {
-    // Seeds that a target refuses on the way would make a poor start for its corpus. The checkpoint seed is a
-    // header without its megabytes of tensors: refused, by design.
+    // Seeds that a target refuses on the way would make a poor start for its corpus.
     for (name, bytes) in seeds() {
         let target = TARGETS.iter().find(|(n, _)| *n == name).unwrap().1;
-        assert_eq!(target(&bytes), name != "checkpoint", "seed of {name}: {bytes:?}");
+        assert!(target(&bytes), "seed of {name}: {bytes:?}");
     }
 }

@@ -1,7 +1,6 @@
 //! Training across hosts with their own addresses: the learner in one network namespace, actors in others,
 //! joined by veth pairs (`vsn_tests::netns`), with drills on the links between them.
 
-use std::io::Write;
 use std::path::Path;
 use std::process::Child;
 use std::time::Duration;
@@ -22,7 +21,7 @@ const ACTOR_METRICS: &str = "127.0.0.1:9100";
 /// machine cannot make one. As root with iproute2 (CI's machine kind) the cluster is made or the test fails.
 fn cluster_or_skip(test: &str, hosts: usize) -> Option<NetnsCluster> {
     if let Some(why) = unavailable() {
-        let _ = writeln!(std::io::stderr(), "SKIPPED (not passed): {test}: {why}");
+        vsn_tests::skip(test, &why);
         return None;
     }
     Some(NetnsCluster::create(hosts))

@@ -92,10 +92,8 @@ fn replay_scores_every_policy_on_tracker_output_with_its_quirks() {
 fn replay_on_the_real_tud_campus_tracks_when_fetched() {
     let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/mot-data/TUD-Campus");
     if !data.join("test.txt").is_file() {
-        println!(
-            "SKIPPED: MOT15 TUD-Campus data absent ({}); run scripts/fetch-mot-data.sh to fetch it",
-            data.display()
-        );
+        let why = format!("MOT15 TUD-Campus data absent ({}); run scripts/fetch-mot-data.sh", data.display());
+        vsn_tests::skip("replay on the real TUD-Campus tracks", &why);
         return;
     }
     for file in ["gt.txt", "test.txt"] {

@@ -171,3 +171,46 @@ fn reproducible_needs_updates_in_train_and_actor_slots_in_serve() {
     assert!(!output.status.success());
     assert!(stderr(&output).contains("--reproducible needs --actors N"), "{}", stderr(&output));
 }
+
+#[test]
+fn train_stops_with_the_learners_error_as_soon_as_its_apply_thread_fails() {
+    use vsn_tests::{binary, small_run_config, wait_until, wait_with_timeout};
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_run_config(dir.path());
+    let (run_dir, log_path) = (dir.path().join("run"), dir.path().join("train.log"));
+    let flags = ["--minutes", "10", "--actors", "2", "--checkpoint-every", "2", "--max-checkpoint-failures", "2"];
+    let child = std::process::Command::new(binary("learner"))
+        .args(["train", "--run-dir", run_dir.to_str().unwrap(), "--config", &config])
+        .args(flags)
+        .args(["--eval-every", "0", "--render-every", "0", "--no-tensorboard", "--eval-episodes", "2"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(&log_path).unwrap())
+        .spawn()
+        .unwrap();
+    // Stopped (SIGTERM, so that it stops its actors) if the test fails before it exits.
+    let mut child = vsn_tests::Terminated(child);
+    let checkpoints = run_dir.join("checkpoints");
+    let saved = || vsn_learner::checkpoint::list(&checkpoints).is_ok_and(|found| !found.is_empty());
+    wait_until("the first checkpoint", std::time::Duration::from_secs(120), saved);
+    // The disk goes bad under the running job: a file where the checkpoint folder was.
+    std::fs::rename(&checkpoints, dir.path().join("moved")).unwrap();
+    std::fs::write(&checkpoints, b"not a folder").unwrap();
+    // Two failed writes later the apply thread fails, and the job ends with its reason: not at --minutes 10.
+    let status = wait_with_timeout(&mut child.0, std::time::Duration::from_secs(120))
+        .expect("learner train exits once its learner has failed");
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(!status.success(), "{log}");
+    assert!(log.contains("the learner stopped before training ended"), "{log}");
+    assert!(log.contains("2 checkpoint writes in a row failed"), "{log}");
+}
+
+#[test]
+fn train_refuses_live_evaluation_seeds_that_overlap_the_final_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("easy.toml");
+    std::fs::write(&config, EASY_RUN).unwrap();
+    let overlapping = ["--updates", "10", "--live-eval-seed", "50", "--eval-seed", "1", "--eval-episodes", "100"];
+    let output = train(&dir.path().join("run"), &config, &overlapping);
+    assert!(!output.status.success());
+    assert!(stderr(&output).contains("overlap the final evaluation's (1..=100"), "{}", stderr(&output));
+}
