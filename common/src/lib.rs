@@ -55,3 +55,13 @@ pub fn unique_bytes() -> Vec<u8> {
 
 pub use config::{ConfigError, ScenarioConfig};
 pub use sim::{Action, Episode};
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn unique_bytes_are_sixteen_and_never_repeat() {
+        let drawn: std::collections::HashSet<Vec<u8>> = (0..1000).map(|_| super::unique_bytes()).collect();
+        assert_eq!(drawn.len(), 1000);
+        assert!(drawn.iter().all(|bytes| bytes.len() == 16));
+    }
+}

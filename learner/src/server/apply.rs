@@ -128,7 +128,12 @@ enum Wake {
     Deferred,
     /// Time to look at a reproducible round's slots.
     Slots,
+    /// Time to see whether the writer is free for a postponed checkpoint.
+    Checkpoint,
 }
+
+/// How often a postponed checkpoint looks for a free writer.
+const CATCH_UP_CHECK: std::time::Duration = std::time::Duration::from_millis(20);
 
 /// A push in the open batch: what its update needs besides the gradient (already in the batch's sum).
 struct Joined {
@@ -169,6 +174,7 @@ pub(super) fn apply_loop(
         batch: Batch::new(keep_squares),
         deferred: Deferred::default(),
         shares: ClientShares::default(),
+        checkpoint_due: false,
     };
     let mut clock = BatchClock::default();
     // Connection tasks may outlive the server and keep senders alive, so the loop ends on `Stop`, not on the
@@ -190,6 +196,12 @@ pub(super) fn apply_loop(
             (None, None) => applier.deferred.oldest().map(|since| (since + MAX_SHARE_WAIT, Wake::Deferred)),
             (_, Some(_)) => Some((Instant::now() + SLOT_CHECK, Wake::Slots)),
         };
+        applier.catch_up();
+        let wake = match wake {
+            _ if !applier.checkpoint_due => wake,
+            Some((at, why)) if at <= Instant::now() + CATCH_UP_CHECK => Some((at, why)),
+            _ => Some((Instant::now() + CATCH_UP_CHECK, Wake::Checkpoint)),
+        };
         let message = match wake {
             Some((at, why)) => {
                 let at = tokio::time::Instant::from_std(at);
@@ -204,6 +216,7 @@ pub(super) fn apply_loop(
                         applier.retry_deferred();
                         continue;
                     }
+                    (Err(_elapsed), Wake::Checkpoint) => continue,
                     (Err(_elapsed), Wake::Slots) => {
                         if let Some(order) = &mut order {
                             order.watch_slots(&applier.counters, applier.settings.stall_limit);
@@ -362,6 +375,8 @@ struct Applier {
     deferred: Deferred<(Accepted, ReplyTo)>,
     /// Each client's share of the recent gradients used.
     shares: ClientShares,
+    /// A checkpoint interval was met while the writer was busy: the newest state goes to it once it is free.
+    checkpoint_due: bool,
 }
 
 impl Applier {
@@ -533,7 +548,8 @@ impl Applier {
     }
 
     /// Hands a checkpoint to the writer every `checkpoint_every` versions. A writer still busy with the last one
-    /// (a slow or hung disk) costs this interval's checkpoint, said and counted, never an update.
+    /// (a slow or hung disk) postpones it, said once and counted, never an update: the newest state is handed over
+    /// once the writer is free (`catch_up`), so intervals met meanwhile coalesce into one write.
     fn checkpoint_if_due(&mut self) {
         let (every, version) = (self.settings.checkpoint_every, self.state.version);
         if every == 0 || version - self.last_tried < every {
@@ -541,15 +557,26 @@ impl Applier {
         }
         self.last_tried = version;
         if let Offer::Busy { version: writing, busy } = self.settings.writer.offer(&self.state) {
-            self.counters.checkpoint_skipped();
-            tracing::warn!(
-                version,
-                writing,
-                busy_s = busy.as_secs_f64(),
-                last_saved = self.settings.writer.last_saved(),
-                dir = %self.settings.writer.dir().display(),
-                "checkpoint skipped: the writer is still writing an earlier one (a slow or hung disk); training goes on"
-            );
+            self.counters.checkpoint_postponed();
+            if !std::mem::replace(&mut self.checkpoint_due, true) {
+                tracing::warn!(
+                    version,
+                    writing,
+                    busy_s = busy.as_secs_f64(),
+                    last_saved = self.settings.writer.last_saved(),
+                    dir = %self.settings.writer.dir().display(),
+                    "checkpoint postponed: the writer is still writing an earlier one (a slow or hung disk); training \
+                     goes on and the newest state is written once the writer is free"
+                );
+            }
+        }
+    }
+
+    /// Hands the newest state to the writer when a checkpoint was postponed and the writer is free now.
+    fn catch_up(&mut self) {
+        if self.checkpoint_due && matches!(self.settings.writer.offer(&self.state), Offer::Taken) {
+            self.checkpoint_due = false;
+            tracing::info!(version = self.state.version, "postponed checkpoint handed to the writer");
         }
     }
 

@@ -61,8 +61,9 @@ pub struct Counters {
     pub weight_bytes_sent: AtomicU64,
     /// Checkpoint writes that failed (training went on; the next interval tried again).
     pub checkpoint_failures: AtomicU64,
-    /// Checkpoints not written because the writer was still busy with an earlier one (a slow or hung disk).
-    pub checkpoints_skipped: AtomicU64,
+    /// Checkpoint intervals met while the writer was still busy with an earlier one (a slow or hung disk): their
+    /// state is written, the newest at that time, once the writer is free.
+    pub checkpoints_postponed: AtomicU64,
     /// Lines that could not be written to `metrics.jsonl` (training went on; later lines are tried again).
     pub metrics_write_failures: AtomicU64,
     /// Pushes the handlers handed to the apply thread; those beyond `pushes_received` wait in its queue.
@@ -178,9 +179,9 @@ pub struct MetricsRecord {
     /// Checkpoint writes that failed so far.
     #[serde(default)]
     pub checkpoint_failures: u64,
-    /// Checkpoints skipped so far because the writer was still busy with an earlier one.
+    /// Checkpoint intervals postponed so far because the writer was still busy with an earlier one.
     #[serde(default)]
-    pub checkpoints_skipped: u64,
+    pub checkpoints_postponed: u64,
     /// Lines of this file that could not be written so far (counted in the next line that could).
     #[serde(default)]
     pub metrics_write_failures: u64,
@@ -240,10 +241,10 @@ impl Counters {
         metrics::counter!("vsn_learner_checkpoint_failures_total").increment(1);
     }
 
-    /// Counts one checkpoint skipped because the writer was busy.
-    pub fn checkpoint_skipped(&self) {
-        self.checkpoints_skipped.fetch_add(1, Ordering::Relaxed);
-        metrics::counter!("vsn_learner_checkpoints_skipped_total").increment(1);
+    /// Counts one checkpoint interval postponed because the writer was busy.
+    pub fn checkpoint_postponed(&self) {
+        self.checkpoints_postponed.fetch_add(1, Ordering::Relaxed);
+        metrics::counter!("vsn_learner_checkpoints_postponed_total").increment(1);
     }
 
     /// Counts one line that could not be written to `metrics.jsonl`.
@@ -343,7 +344,7 @@ impl Counters {
             weight_messages_sent: self.weight_messages_sent.load(Ordering::Relaxed),
             weight_bytes_sent: self.weight_bytes_sent.load(Ordering::Relaxed),
             checkpoint_failures: self.checkpoint_failures.load(Ordering::Relaxed),
-            checkpoints_skipped: self.checkpoints_skipped.load(Ordering::Relaxed),
+            checkpoints_postponed: self.checkpoints_postponed.load(Ordering::Relaxed),
             metrics_write_failures: self.metrics_write_failures.load(Ordering::Relaxed),
             duplicates: self.duplicates.load(Ordering::Relaxed),
             out_of_step: self.out_of_step.load(Ordering::Relaxed),

@@ -83,7 +83,14 @@ fn a_killed_learner_restarts_from_its_checkpoint_and_the_actors_reconnect() {
     let address = learner.address.clone();
     let mut actors: Vec<_> =
         (0..2).map(|i| start_actor(&learner.uri(), &["--id", &format!("actor-{i}"), "--seed", "2"])).collect();
-    let last_seen = learner.wait_for("updates before the kill", MINUTE, |s| s.updates_applied >= 12);
+    learner.wait_for("updates before the kill", MINUTE, |s| s.updates_applied >= 12);
+    // Checkpoints are written beside the updates, so a kill during a write loses that write's interval and the
+    // updates made meanwhile; with the actors held, the writer catches up with the newest state.
+    actors.iter().for_each(|a| signal(a, Signal::SIGSTOP));
+    let last_seen = learner.status();
+    let newest = || vsn_learner::checkpoint::list(&run_dir.join("checkpoints")).unwrap().first().map(|(v, _)| *v);
+    wait_until("the checkpoints caught up", MINUTE, || newest().is_some_and(|v| v + every >= last_seen.version));
+    actors.iter().for_each(|a| signal(a, Signal::SIGCONT));
 
     learner.child.kill().unwrap();
     learner.child.wait().unwrap();
@@ -95,11 +102,7 @@ fn a_killed_learner_restarts_from_its_checkpoint_and_the_actors_reconnect() {
     let checkpoints = vsn_learner::checkpoint::list(&run_dir.join("checkpoints")).unwrap();
     // Newest first.
     let (saved_version, saved_path) = checkpoints.first().cloned().expect("a checkpoint was written before the kill");
-    // The kill may land while the checkpoint of the last interval is being written: then that interval is lost.
-    assert!(
-        saved_version + every >= last_seen.version,
-        "at most {every} updates lost: {saved_version} vs {last_seen:?}"
-    );
+    assert!(saved_version + every >= last_seen.version, "{saved_version} vs {last_seen:?}");
     let saved = vsn_learner::checkpoint::load(&saved_path).unwrap();
 
     // Hold the actors so that the restarted learner's first weights are the checkpoint's.
@@ -620,21 +623,25 @@ fn a_checkpoint_write_that_hangs_holds_no_update_and_is_said() {
     let fifo = checkpoints.join(".checkpoint-000000000005.safetensors.tmp");
     assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success(), "mkfifo");
     let config = small_run_config(dir.path());
-    let mut learner = LearnerProcess::start(&run_dir, &["--config", config.as_str(), "--checkpoint-every", "5"]);
-    // Every push is applied while that write hangs, and each interval's checkpoint meanwhile is skipped, said.
+    let args = ["--config", config.as_str(), "--checkpoint-every", "5", "--metrics", "127.0.0.1:0"];
+    let mut learner = LearnerProcess::start(&run_dir, &args);
+    // Every push is applied while that write hangs, and the intervals met meanwhile are postponed, said.
     assert_eq!(push_updates(&learner, 40), 40);
-    learner.wait_for_log("a skipped checkpoint said", MINUTE, |log| log.contains("checkpoint skipped"));
+    learner.wait_for_log("a postponed checkpoint said", MINUTE, |log| log.contains("checkpoint postponed"));
+    let postponed = metric(&learner.scrape(), "vsn_learner_checkpoints_postponed_total");
+    assert_eq!(postponed, Some(7.0), "versions 10, 15, … 40");
     let health = vsn_tests::run("learner", &["health", "--address", &learner.uri()]);
     assert!(health.status.success(), "health stays SERVING: {}", vsn_tests::stdout(&health));
     assert!(vsn_learner::checkpoint::list(&checkpoints).unwrap().is_empty(), "nothing written yet");
-    // The disk comes back: the hung write goes through (and fails, as a FIFO cannot be synced), and the final
-    // checkpoint is written at the stop.
+    // The disk comes back: the hung write goes through (and fails, as a FIFO cannot be synced), and the newest
+    // state, postponed, is written then, without another push.
     let drained = std::thread::spawn(move || std::fs::read(&fifo).unwrap().len());
     assert!(drained.join().unwrap() > 100_000, "the checkpoint's bytes went to the reader");
     learner.wait_for_log("the hung write's failure said", MINUTE, |log| log.contains("checkpoint write failed"));
+    let newest = || vsn_learner::checkpoint::list(&checkpoints).unwrap().first().map(|(v, _)| *v);
+    wait_until("the postponed checkpoint written", MINUTE, || newest() == Some(40));
     assert!(learner.terminate(), "{}", learner.log_text());
-    let kept = vsn_learner::checkpoint::list(&checkpoints).unwrap();
-    assert_eq!(kept.first().map(|(v, _)| *v), Some(40), "the final checkpoint: {}", learner.log_text());
+    assert!(learner.log_text().contains("final checkpoint written already"), "{}", learner.log_text());
 }
 
 #[test]

@@ -188,4 +188,27 @@ fn under_mutual_tls_the_push_limit_is_per_certificate_subject_whatever_ids_a_cli
         let named = format!("certificate subject \"CN={name}\"");
         assert!(over[0].message().contains(&named), "{name}: {:?}", over[0]);
     }
+    // A certificate with an empty subject is told apart by its alternative names, and the learner says so.
+    let key = KeyPair::generate().unwrap();
+    let mut params = CertificateParams::new(vec!["actor-host-7".to_owned()]).unwrap();
+    params.distinguished_name = DistinguishedName::new();
+    let (cert, key) = (params.signed_by(&key, &ca).unwrap().pem(), key.serialize_pem());
+    let tls = ClientTlsConfig::new()
+        .ca_certificate(Certificate::from_pem(ca.pem()))
+        .identity(Identity::from_pem(cert, key))
+        .domain_name("localhost");
+    let refusals: Vec<tonic::Status> = runtime().block_on(async {
+        let uri = format!("https://localhost:{port}");
+        let channel = Endpoint::from_shared(uri).unwrap().tls_config(tls).unwrap().connect().await.unwrap();
+        let mut client = LearnerClient::new(channel);
+        let mut refusals = Vec::new();
+        for n in 0..2 {
+            refusals.push(
+                client.push_gradients(gradient_push(&format!("anonymous-{n}"), 0, Vec::new())).await.unwrap_err(),
+            );
+        }
+        refusals
+    });
+    assert!(refusals[1].message().contains("certificate names \"DNSName(actor-host-7)\""), "{:?}", refusals[1]);
+    assert!(learner.log_text().contains("a client certificate has an empty subject"), "{}", learner.log_text());
 }
