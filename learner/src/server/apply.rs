@@ -549,13 +549,18 @@ impl Applier {
 
     /// Hands a checkpoint to the writer every `checkpoint_every` versions. A writer still busy with the last one
     /// (a slow or hung disk) postpones it, said once and counted, never an update: the newest state is handed over
-    /// once the writer is free (`catch_up`), so intervals met meanwhile coalesce into one write.
+    /// once the writer is free (`catch_up`), so intervals met meanwhile coalesce into one write. In the
+    /// reproducible mode the interval waits for the writer instead, so that the checkpoints written are the same.
     fn checkpoint_if_due(&mut self) {
         let (every, version) = (self.settings.checkpoint_every, self.state.version);
         if every == 0 || version - self.last_tried < every {
             return;
         }
         self.last_tried = version;
+        // A reproducible run's checkpoints are of the same versions run after run: it waits for the writer.
+        if self.settings.reproducible.is_some() {
+            self.settings.writer.wait_idle();
+        }
         if let Offer::Busy { version: writing, busy } = self.settings.writer.offer(&self.state) {
             self.counters.checkpoint_postponed();
             if !std::mem::replace(&mut self.checkpoint_due, true) {

@@ -135,7 +135,7 @@ impl CheckpointWriter {
     }
 
     /// Waits until no write is in flight, saying so when that takes long (a hung disk at shutdown).
-    fn wait_idle(&self) {
+    pub(super) fn wait_idle(&self) {
         let start = Instant::now();
         let mut said = false;
         while self.shared.busy.load(Ordering::SeqCst) && self.thread.as_ref().is_some_and(|t| !t.is_finished()) {

@@ -402,7 +402,13 @@ fn a_fresh_run_in_a_used_run_dir_keeps_its_own_checkpoints_and_moves_the_old_one
     let resumed = LearnerProcess::start(&run_dir, &args);
     assert_eq!(resumed.status().version, 5, "{}", resumed.log_text());
     let aside = vsn_learner::checkpoint::list(&run_dir.join("checkpoints/previous-1")).unwrap();
-    assert_eq!(aside.iter().map(|(v, _)| *v).collect::<Vec<_>>(), [20, 15], "the earlier run's are kept aside");
+    // The earlier run's two newest (the final one, 20, and an interval's: 15, or a later state when that interval
+    // was postponed while the writer was busy) are kept aside.
+    let kept: Vec<u64> = aside.iter().map(|(v, _)| *v).collect();
+    assert!(
+        kept.len() == 2 && kept[0] == 20 && (15..20).contains(&kept[1]),
+        "the earlier run's are kept aside: {kept:?}"
+    );
 }
 
 /// A 2 MiB tmpfs mounted on a temporary folder (room for one checkpoint, not two), unmounted when dropped.
