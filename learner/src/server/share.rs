@@ -105,47 +105,36 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_flood_beside_connected_actors_gets_its_weight_and_no_more() {
-        let mut shares = ClientShares::default();
-        let now = Instant::now();
-        let connected = [("actors".to_owned(), 2)];
-        // The flood always has a push ready, the actors' host most of the time: each push that is not over its
-        // share is used, the flood's first.
-        let (mut flood, mut actors) = (0, 0);
+    /// Two clients that always have a push ready, `first`'s tried first each time: how many of each are used
+    /// over 3,000 tries, given the streams `connected` holds.
+    fn race(first: &str, second: &str, connected: &[(String, usize)]) -> (usize, usize) {
+        let (mut shares, now) = (ClientShares::default(), Instant::now());
+        let mut used = (0, 0);
         for _ in 0..3000 {
-            shares.arrived("flood", now);
-            shares.arrived("actors", now);
-            if !shares.over_share("flood", &connected, now) {
-                shares.used("flood");
-                flood += 1;
+            shares.arrived(first, now);
+            shares.arrived(second, now);
+            if !shares.over_share(first, connected, now) {
+                shares.used(first);
+                used.0 += 1;
             }
-            if !shares.over_share("actors", &connected, now) {
-                shares.used("actors");
-                actors += 1;
+            if !shares.over_share(second, connected, now) {
+                shares.used(second);
+                used.1 += 1;
             }
         }
-        let flood_share = flood as f64 / (flood + actors) as f64;
+        used
+    }
+
+    #[test]
+    fn a_flood_beside_connected_actors_gets_its_weight_and_no_more() {
         // Its share of a window, and one more.
         let most = |share: f64| (share * WINDOW as f64 + 1.0).ceil() / WINDOW as f64;
+        let (flood, actors) = race("flood", "actors", &[("actors".to_owned(), 2)]);
+        let flood_share = flood as f64 / (flood + actors) as f64;
         let weight = UNCONNECTED_WEIGHT / (2.0 + UNCONNECTED_WEIGHT);
         assert!(flood_share <= most(weight) && flood_share > weight * 0.8, "{flood_share} for {weight}");
         // A client of 2 connected actors beside one of 1: a third.
-        let mut shares = ClientShares::default();
-        let connected = [("actors".to_owned(), 2), ("other".to_owned(), 1)];
-        let (mut other, mut actors) = (0, 0);
-        for _ in 0..3000 {
-            shares.arrived("other", now);
-            shares.arrived("actors", now);
-            if !shares.over_share("other", &connected, now) {
-                shares.used("other");
-                other += 1;
-            }
-            if !shares.over_share("actors", &connected, now) {
-                shares.used("actors");
-                actors += 1;
-            }
-        }
+        let (other, actors) = race("other", "actors", &[("actors".to_owned(), 2), ("other".to_owned(), 1)]);
         let share = other as f64 / (other + actors) as f64;
         assert!(share <= most(1.0 / 3.0) && share >= 1.0 / 3.0 - 1.0 / WINDOW as f64, "1 of 3: {share}");
     }
