@@ -411,14 +411,16 @@ impl Applier {
             return;
         }
         let now = Instant::now();
-        let connected = self.settings.streams.connected();
+        // The streams are looked up only where another client is active: never on a single host's path.
         let over_share = now.saturating_duration_since(since) < MAX_SHARE_WAIT
-            && self.shares.over_share(&push.client, &connected, now);
+            && self.shares.others_active(&push.client, now)
+            && self.shares.over_share(&push.client, &self.settings.streams.connected(), now);
         if !over_share && !self.batch.has(&push.actor_id) {
             self.join(push, reply, staleness);
             return;
         }
         // A client may keep a few pushes waiting for each actor it has connected.
+        let connected = self.settings.streams.connected();
         let actors = connected.iter().find(|(client, _)| *client == push.client).map_or(1, |(_, n)| (*n).max(1));
         let waiting =
             Waiting { actor_id: push.actor_id.clone(), client: push.client.clone(), since, item: (push, reply) };

@@ -52,6 +52,12 @@ impl ClientShares {
         }
     }
 
+    /// Whether any client other than `client` is active at `now`: without one, no push is over its share (and the
+    /// caller need not look up the streams).
+    pub fn others_active(&self, client: &str, now: Instant) -> bool {
+        self.seen.iter().any(|(c, at)| c != client && now.saturating_duration_since(*at) < ACTIVE)
+    }
+
     /// Whether `client` has had more than its share of the recent gradients used, given the clients holding
     /// streams and how many (`connected`); `false` while it is the only active client.
     pub fn over_share(&self, client: &str, connected: &[(String, usize)], now: Instant) -> bool {
