@@ -634,8 +634,9 @@ fn a_checkpoint_write_that_hangs_holds_no_update_and_is_said() {
     // Every push is applied while that write hangs, and the intervals met meanwhile are postponed, said.
     assert_eq!(push_updates(&learner, 40), 40);
     learner.wait_for_log("a postponed checkpoint said", MINUTE, |log| log.contains("checkpoint postponed"));
-    let postponed = metric(&learner.scrape(), "vsn_learner_checkpoints_postponed_total");
-    assert_eq!(postponed, Some(7.0), "versions 10, 15, … 40");
+    // Counted after the reply of the push that met the interval: waited for, not read at once.
+    let postponed = || metric(&learner.scrape(), "vsn_learner_checkpoints_postponed_total");
+    wait_until("versions 10, 15, … 40 postponed", MINUTE, || postponed() == Some(7.0));
     let health = vsn_tests::run("learner", &["health", "--address", &learner.uri()]);
     assert!(health.status.success(), "health stays SERVING: {}", vsn_tests::stdout(&health));
     assert!(vsn_learner::checkpoint::list(&checkpoints).unwrap().is_empty(), "nothing written yet");
