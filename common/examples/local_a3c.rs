@@ -46,14 +46,20 @@ fn main() {
     let mut last_print = 0.0;
     let mut mean = vec![0.0f32; PARAMETER_COUNT];
     let mut squares = vec![0.0f32; PARAMETER_COUNT];
+    // The gradient noise scale (McCandlish et al. 2018), from each batch: the single gradients' mean squared norm
+    // S and the batch mean's squared norm M give |G|² = (B·M − S)/(B − 1) and tr Σ = B·(S − M)/(B − 1), averaged
+    // over a print interval; B_noise = tr Σ / |G|².
+    let (mut noise_trace, mut noise_signal) = (0.0f64, 0.0f64);
     while start.elapsed().as_secs_f64() < seconds && updates < budget {
         let mut result = worker.rollout_for(updates);
         let mut norm = clip_global_norm(&mut result.gradient, training.max_grad_norm);
+        let mut single_squares = norm.min(training.max_grad_norm).powi(2);
         mean.copy_from_slice(&result.gradient);
         squares.iter_mut().zip(&result.gradient).for_each(|(q, g)| *q = g * g);
         for _ in 1..batch {
             let mut more = worker.rollout_for(updates);
             norm = clip_global_norm(&mut more.gradient, training.max_grad_norm);
+            single_squares += norm.min(training.max_grad_norm).powi(2);
             mean.iter_mut().zip(&more.gradient).for_each(|(m, g)| *m += g);
             squares.iter_mut().zip(&more.gradient).for_each(|(q, g)| *q += g * g);
             result.stats.agent_steps += more.stats.agent_steps;
@@ -63,6 +69,12 @@ fn main() {
         }
         mean.iter_mut().for_each(|m| *m /= batch as f32);
         squares.iter_mut().for_each(|q| *q /= batch as f32);
+        if batch > 1 {
+            let b = batch as f64;
+            let (s, m) = (single_squares / b, vsn_common::optim::global_norm(&mean).powi(2));
+            noise_signal += (b * m - s) / (b - 1.0);
+            noise_trace += b * (s - m) / (b - 1.0);
+        }
         let lr = training.lr_for_batch(updates, batch);
         let single = training.batch_lr_scaling.single_gradient_statistics().then_some(squares.as_slice());
         optimizer.apply_mean(&training, lr, &mut params, &mean, single, batch as u64);
@@ -81,15 +93,17 @@ fn main() {
             last_print = t;
             let s = result.stats;
             println!(
-                "t={t:.0}s updates={updates} steps/s={:.0} capture={:.1}% ent={:.3} |g|={norm:.2} live={:.2} sum={:.1} vloss={:.3}",
+                "t={t:.0}s updates={updates} steps/s={:.0} capture={:.1}% ent={:.3} |g|={norm:.2} live={:.2} sum={:.1} vloss={:.3} B_noise={:.2}",
                 steps as f64 / t,
                 100.0 * captured as f64 / appeared.max(1) as f64,
                 s.entropy,
                 s.live_g_fraction,
                 s.summed_feature_norm,
-                s.value_loss
+                s.value_loss,
+                noise_trace / noise_signal
             );
             (captured, appeared) = (0, 0);
+            (noise_trace, noise_signal) = (0.0, 0.0);
         }
     }
     println!("episodes {episodes}");

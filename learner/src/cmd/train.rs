@@ -327,8 +327,9 @@ fn progress_line(counters: &Counters, elapsed_s: f64, mark: &mut CaptureMark) ->
     let vitals = record.vitals;
     let per_s = |count: u64| count as f64 / elapsed_s.max(1e-9);
     let wasted: u64 = record.dropped_by_reason.values().sum();
+    let noise = vitals.noise_scale.map_or_else(|| "-".to_owned(), |b| format!("{b:.1}"));
     format!(
-        "pushes used {} ({:.1}/s) in {} updates (batch {}) | wasted {wasted} | env steps/s {:.0} computed, {:.0} learned | staleness {:.1} | capture {recent} | entropy {:.3} | |g| {:.2} | live g {:.2} | Σ {:.1}",
+        "pushes used {} ({:.1}/s) in {} updates (batch {}, noise scale {noise}) | wasted {wasted} | env steps/s {:.0} computed, {:.0} learned | staleness {:.1} | capture {recent} | entropy {:.3} | |g| {:.2} | live g {:.2} | Σ {:.1}",
         record.pushes_applied,
         per_s(record.pushes_applied),
         record.updates,

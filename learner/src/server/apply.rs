@@ -27,6 +27,7 @@ use super::Reproducible;
 use super::aggregate::{AggregationRule, Batch, BatchClock, Deferred, MAX_DEFERRED_PER_ACTOR, Member, Taken, Waiting};
 use super::counters::{Counters, Dropped, Vitals};
 use super::dedup::{Settled, SettledPushes};
+use super::noise::NoiseScale;
 use super::order::TurnOrder;
 use super::rate::StreamSlots;
 use super::share::{ClientShares, MAX_SHARE_WAIT};
@@ -175,6 +176,7 @@ pub(super) fn apply_loop(
         deferred: Deferred::default(),
         shares: ClientShares::default(),
         checkpoint_due: false,
+        noise: NoiseScale::default(),
     };
     let mut clock = BatchClock::default();
     // Connection tasks may outlive the server and keep senders alive, so the loop ends on `Stop`, not on the
@@ -377,6 +379,8 @@ struct Applier {
     shares: ClientShares,
     /// A checkpoint interval was met while the writer was busy: the newest state goes to it once it is free.
     checkpoint_due: bool,
+    /// The gradient noise scale of the pushes, estimated from the updates.
+    noise: NoiseScale,
 }
 
 impl Applier {
@@ -517,7 +521,14 @@ impl Applier {
         self.publish.send_replace(snapshot.clone());
 
         let mut stats = RolloutStats::default();
-        let mut vitals = Vitals { batch_size: n as u64, learning_rate: lr, ..Vitals::default() };
+        let clip = training.max_grad_norm;
+        let squared_norms: Vec<f64> = members
+            .iter()
+            .map(|m| (f64::from(m.weight) * if clip > 0.0 { m.item.norm.min(clip) } else { m.item.norm }).powi(2))
+            .collect();
+        self.noise.observe(&mean, &squared_norms);
+        let noise_scale = self.noise.estimate();
+        let mut vitals = Vitals { batch_size: n as u64, learning_rate: lr, noise_scale, ..Vitals::default() };
         let mean = 1.0 / n as f64;
         for member in &members {
             let s = &member.item.stats;

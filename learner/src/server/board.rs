@@ -108,6 +108,11 @@ pub(super) fn scalars(record: &MetricsRecord, previous: Option<(f64, u64, u64)>)
         ("system/duplicates".to_owned(), record.duplicates as f64),
         ("system/checkpoint_failures".to_owned(), record.checkpoint_failures as f64),
     ];
+    if let Some(noise) = vitals.noise_scale {
+        scalars.push(("vitals/gradient_noise_scale".to_owned(), noise));
+        let efficiency = super::noise::batch_efficiency(noise, vitals.batch_size as usize);
+        scalars.push(("vitals/batch_efficiency".to_owned(), efficiency));
+    }
     if let Some(pct) = record.recent_capture_pct {
         scalars.push(("charts/capture_pct".to_owned(), pct));
     }

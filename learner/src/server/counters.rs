@@ -125,6 +125,10 @@ pub struct Vitals {
     /// Pushes the update averaged.
     #[serde(default)]
     pub batch_size: u64,
+    /// The gradient noise scale B_noise in pushes, averaged over recent updates ([`super::noise`]); absent until
+    /// estimated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_scale: Option<f64>,
 }
 
 /// The captures and appearances at the previous record, for the capture ratio since then.
@@ -395,6 +399,11 @@ fn export_update(stats: &RolloutStats, vitals: &Vitals, pushes: u64, version: u6
         metrics::gauge!("vsn_learner_capture_ratio").set(captured as f64 / appeared as f64);
     }
     metrics::histogram!("vsn_learner_grad_norm").record(vitals.grad_norm);
+    if let Some(noise) = vitals.noise_scale {
+        metrics::gauge!("vsn_learner_gradient_noise_scale").set(noise);
+        let efficiency = super::noise::batch_efficiency(noise, pushes as usize);
+        metrics::gauge!("vsn_learner_batch_efficiency").set(efficiency);
+    }
     metrics::gauge!("vsn_learner_policy_entropy").set(stats.entropy);
     metrics::gauge!("vsn_learner_live_g_fraction").set(stats.live_g_fraction);
 }

@@ -31,6 +31,7 @@ pub mod board;
 pub mod counters;
 pub mod dedup;
 pub mod live_eval;
+pub mod noise;
 pub mod order;
 pub mod rate;
 mod service;
