@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use vsn_proto::cli::{ClientTlsArgs, CodecOption, LogOption, MetricsOption, shutdown_signal};
+use vsn_runtime::cli::{ClientTlsArgs, CodecOption, LogOption, MetricsOption, shutdown_signal};
 
 use crate::{ActorOptions, ActorSummary, run};
 

@@ -17,11 +17,13 @@
 //!   and the learned policy for evaluation.
 //! - [`eval`]: runs policies on shared seeds in parallel; per-episode capture ratios, the summary table, traces.
 //! - [`explain`]: relation contributions (the paper's section 5): which relations drive the chosen action.
+//! - [`registry`]: the policies by name (baselines, the learned policy, the oracle), built for evaluation, and
+//!   evaluation on a thread pool with a trace file.
 //! - [`replay`]: real tracker output (MOTChallenge files) as the objects of an episode.
-//! - [`telemetry`]: logging (text or JSON) and the Prometheus metrics endpoint every binary offers.
 //!
-//! Architecture invariant: this crate knows nothing of gRPC, prost or any wire format (the metrics endpoint is
-//! plain HTTP with Prometheus text).
+//! Architecture invariant: this crate knows nothing of processes, networks or files a run leaves: no gRPC,
+//! prost, tokio or HTTP (checked by `tests/tests/integration/architecture.rs`), no checkpoint or metrics file
+//! format (those are `vsn-artifacts`).
 
 pub mod a3c;
 pub mod config;
@@ -33,9 +35,9 @@ pub mod observe;
 pub mod optim;
 pub mod oracle;
 pub mod policy;
+pub mod registry;
 pub mod replay;
 pub mod sim;
-pub mod telemetry;
 
 /// Sixteen random bytes from the operating system (with the clock, the process id and a count of the calls in
 /// this process mixed in, should it have none to give): an identity for a learner start or an actor's pushes

@@ -3,7 +3,7 @@
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use vsn_proto::cli::LogOption;
+use vsn_runtime::cli::LogOption;
 
 use crate::cmd;
 

@@ -4,13 +4,10 @@
 //! - [`cli`]: the `learner` command line, dispatching to [`cmd`].
 //! - [`cmd`]: one module per subcommand (`train`, `serve`, `eval`, …) and what they share.
 //! - [`server`]: the gRPC service: push validation, rate limits, the apply thread, weight delivery, counters.
-//! - [`checkpoint`]: safetensors checkpoints, written atomically, resumed from the newest valid one.
-//! - [`tensorboard`]: TensorBoard event files (TFRecord framing of the `tensorboard` protobuf events).
-//! - [`draw`]: pictures of the scene (embedded-graphics on an RGB canvas), GIF and PNG output.
+//!
+//! The files a run leaves (checkpoints, metrics records, TensorBoard events, pictures) are `vsn-artifacts`';
+//! the policies by name `vsn_common::registry`'s; the process plumbing `vsn-runtime`'s.
 
-pub mod checkpoint;
 pub mod cli;
 pub mod cmd;
-pub mod draw;
 pub mod server;
-pub mod tensorboard;

@@ -5,13 +5,13 @@
 //!
 //! # Layout
 //! - [`v1`]: the generated messages and the `Learner` service.
-//! - [`tensorboard`]: the few messages of TensorBoard's event files, generated too.
 //! - [`codec`]: flat `f32` vectors as f32 or bf16 bytes, checked on decode.
 //! - [`convert`]: this build's model fingerprint and its check; rollout statistics to and from the wire.
 //! - [`transport`]: HTTP/2 settings both ends share, TLS from PEM files, token files.
-//! - [`cli`]: the command-line options and process plumbing both binaries share.
+//!
+//! Architecture invariant: this crate is the wire only; the options and plumbing of a process are
+//! `vsn-runtime`'s, the files a run leaves `vsn-artifacts`'.
 
-pub mod cli;
 pub mod codec;
 pub mod convert;
 pub mod transport;
@@ -20,13 +20,6 @@ pub mod transport;
 #[allow(missing_docs)]
 pub mod v1 {
     tonic::include_proto!("vsn.v1");
-}
-
-/// Package `tensorboard`, generated: the `Event` and `Summary` messages the learner's event files hold, with
-/// TensorFlow's field numbers.
-#[allow(missing_docs)]
-pub mod tensorboard {
-    tonic::include_proto!("tensorboard");
 }
 
 /// The largest message either side accepts. A gradient of the paper's network is about 0.7 MB in f32; the

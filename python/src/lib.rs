@@ -16,14 +16,15 @@ use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonl
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use rayon::prelude::*;
+use vsn_artifacts::checkpoint::load_weights;
 use vsn_common::ScenarioConfig;
 use vsn_common::a3c::NetworkPolicy;
 use vsn_common::config::RunConfig;
 use vsn_common::eval::policy_seed;
 use vsn_common::observe::{ENTITY_DIM, EntityVector, ObservationHistory, RELATION_DIM, RelationBatch, relation_count};
 use vsn_common::policy::Policy;
+use vsn_common::registry::{PolicyName, evaluate_on_pool, resolve_policies};
 use vsn_common::sim::{Action, Episode};
-use vsn_learner::cmd::support::{PolicyName, evaluate_on_pool, load_weights, resolve_policies};
 
 /// A scenario from TOML text: a scenario's keys, or a run config's `[scenario]` table; the calibrated defaults
 /// when `None`.
@@ -202,7 +203,7 @@ impl Scene {
         if !(16..=4096).contains(&size) {
             return Err(PyValueError::new_err(format!("size {size} is not within 16..=4096")));
         }
-        let mut canvas = vsn_learner::draw::Canvas::new(size);
+        let mut canvas = vsn_artifacts::draw::Canvas::new(size);
         canvas.draw_scene(&self.state.episode);
         let (width, height) = canvas.dimensions();
         let pixels = Array3::from_shape_vec((height as usize, width as usize, 3), canvas.rgb()).expect("RGB frame");
@@ -664,5 +665,8 @@ fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
     module.add("ENTITY_DIM", ENTITY_DIM)?;
     module.add("RELATION_DIM", RELATION_DIM)?;
     module.add("ACTIONS", Action::COUNT)?;
+    // The baselines as the Rust registry names them, in Table 1's order, so that Python lists none of its own.
+    let baselines: Vec<&str> = vsn_common::policy::Baseline::ALL.iter().map(|b| b.name()).collect();
+    module.add("BASELINES", baselines)?;
     Ok(())
 }

@@ -9,10 +9,10 @@
 use std::path::Path;
 
 use prost::Message;
+use vsn_artifacts::checkpoint;
 use vsn_common::config::{RunConfig, TrainingConfig};
 use vsn_common::model::PARAMETER_COUNT;
 use vsn_common::{ScenarioConfig, replay};
-use vsn_learner::checkpoint;
 use vsn_learner::server::PushLimits;
 use vsn_learner::server::validate::{StatsBounds, validate};
 use vsn_proto::codec;

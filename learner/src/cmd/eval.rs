@@ -9,7 +9,7 @@ use clap::Args;
 use vsn_common::eval::PolicySummary;
 use vsn_common::oracle::reachable;
 
-use super::support::{
+use super::tables::{
     PolicyName, add_versus, evaluate_on_pool, load_weights, resolve_policies, scenario_or_default, seed_range,
     versus_index, write_summaries,
 };

@@ -9,7 +9,7 @@ use clap::Args;
 use vsn_common::explain::{StepExplanation, explain_episode};
 use vsn_common::sim::Aabb;
 
-use crate::draw::{self, Canvas, GifWriter};
+use vsn_artifacts::draw::{self, Canvas, GifWriter};
 
 /// Options of `learner explain`.
 #[derive(Debug, Args)]
@@ -57,8 +57,8 @@ fn parse_steps(text: &str) -> Result<Range<u32>, String> {
 
 /// Runs `learner explain`.
 pub fn run(args: &ExplainArgs, out: &mut dyn Write) -> Result<()> {
-    let config = super::support::scenario_or_default(args.config.as_deref())?;
-    let weights = super::support::load_weights(&args.checkpoint)?;
+    let config = super::tables::scenario_or_default(args.config.as_deref())?;
+    let weights = super::tables::load_weights(&args.checkpoint)?;
     let explained = explain_episode(&weights, &config, args.seed, args.steps.clone(), args.sensor, !args.stochastic)
         .context("cannot explain the episode")?;
     if explained.is_empty() {

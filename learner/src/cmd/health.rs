@@ -13,9 +13,9 @@ use clap::Args;
 use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
-use vsn_proto::cli::ClientTlsArgs;
 use vsn_proto::v1::StatusRequest;
 use vsn_proto::v1::learner_client::LearnerClient;
+use vsn_runtime::cli::ClientTlsArgs;
 
 /// Options of `learner health`.
 #[derive(Debug, Args)]

@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use vsn_common::ScenarioConfig;
 use vsn_common::config::{BatchLrScaling, Credit, OptimizerKind, RunConfig, TrainingConfig};
-use vsn_proto::cli::{CodecOption, MetricsOption};
+use vsn_runtime::cli::{CodecOption, MetricsOption};
 
 use crate::server::{AggregationRule, LiveEval, PushLimits, ServeOptions};
 

@@ -11,7 +11,7 @@
 //! - [`health`]: one gRPC health check, for container probes.
 //! - [`token`]: a cluster's shared secret, made once (compose makes it at first start).
 //! - [`learner_args`]: the learner options `serve`, `train` and `sweep` share.
-//! - [`support`]: policy names, weight loading, scenario loading, evaluation and summary output.
+//! - [`tables`]: what the commands that print policy tables share: `--versus`, seed ranges, the output.
 
 pub mod eval;
 pub mod explain;
@@ -21,7 +21,7 @@ pub mod plot;
 pub mod render;
 pub mod replay;
 pub mod serve;
-pub mod support;
 pub mod sweep;
+pub mod tables;
 pub mod token;
 pub mod train;

@@ -10,7 +10,7 @@ use clap::Args;
 use embedded_graphics::pixelcolor::Rgb888;
 use embedded_graphics::prelude::Point;
 
-use crate::draw::{self, Canvas};
+use vsn_artifacts::draw::{self, Canvas};
 
 /// Options of `learner plot`.
 #[derive(Debug, Args)]

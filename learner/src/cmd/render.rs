@@ -9,8 +9,8 @@ use clap::Args;
 use vsn_common::eval::policy_seed;
 use vsn_common::sim::{Action, Episode};
 
-use super::support::{PolicyName, load_weights, resolve_policies, scenario_or_default};
-use crate::draw::{Canvas, GifWriter};
+use super::tables::{PolicyName, load_weights, resolve_policies, scenario_or_default};
+use vsn_artifacts::draw::{Canvas, GifWriter};
 
 /// Options of `learner render`.
 #[derive(Debug, Args)]

@@ -11,11 +11,11 @@ use vsn_common::eval::{EpisodeOutcome, PolicySummary, policy_seed};
 use vsn_common::replay::{ReplaySettings, build_tracks, parse_mot};
 use vsn_common::sim::Action;
 
-use super::support::{
+use super::tables::{
     PolicyName, add_versus, load_weights, resolve_policies, scenario_or_default, seed_range, versus_index,
     write_summaries,
 };
-use crate::draw::{Canvas, GifWriter};
+use vsn_artifacts::draw::{Canvas, GifWriter};
 
 /// Tracker file formats.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use vsn_proto::cli::shutdown_signal;
+use vsn_runtime::cli::shutdown_signal;
 
 use super::learner_args::LearnerArgs;
 use crate::server;

@@ -19,9 +19,9 @@ use serde::Serialize;
 use vsn_common::eval::PolicySummary;
 
 use super::learner_args::LearnerArgs;
-use super::support::{PolicyName, evaluate_on_pool, resolve_policies, seed_range};
+use super::tables::{PolicyName, evaluate_on_pool, resolve_policies, seed_range};
 use super::train::{self, TrainArgs};
-use crate::checkpoint;
+use vsn_artifacts::checkpoint;
 
 /// Options of `learner sweep`.
 #[derive(Debug, Args)]

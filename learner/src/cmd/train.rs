@@ -14,13 +14,13 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use tokio::process::{Child, Command};
 use vsn_common::ScenarioConfig;
 use vsn_common::eval::{PolicySummary, format_table};
-use vsn_proto::cli::shutdown_signal;
+use vsn_runtime::cli::shutdown_signal;
 
 use super::learner_args::LearnerArgs;
-use super::support::{PolicyName, evaluate_on_pool, resolve_policies, seed_range, write_summaries};
-use crate::checkpoint::Checkpoint;
+use super::tables::{PolicyName, evaluate_on_pool, resolve_policies, seed_range, write_summaries};
 use crate::server::{self, CaptureMark, Counters};
-use crate::tensorboard::EventWriter;
+use vsn_artifacts::checkpoint::Checkpoint;
+use vsn_artifacts::tensorboard::EventWriter;
 
 /// Options of `learner train`.
 #[derive(Debug, Args)]

@@ -34,7 +34,7 @@ use super::share::{ClientShares, MAX_SHARE_WAIT};
 use super::validate::Accepted;
 use super::weights::WeightSnapshot;
 use super::writer::{CheckpointWriter, Offer};
-use crate::checkpoint::{Checkpoint, CheckpointError};
+use vsn_artifacts::checkpoint::{Checkpoint, CheckpointError};
 
 /// Why the apply thread stopped before it was told to: what training cannot go on from.
 #[derive(Debug, Error)]

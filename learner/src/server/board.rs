@@ -8,7 +8,7 @@
 use std::path::Path;
 
 use super::counters::{EvalPoint, MetricsRecord};
-use crate::tensorboard::{EventWriter, Png};
+use vsn_artifacts::tensorboard::{EventWriter, Png};
 
 /// The folder of a run dir that holds its event files.
 pub const TENSORBOARD_DIR: &str = "tensorboard";

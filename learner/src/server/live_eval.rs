@@ -16,8 +16,8 @@ use vsn_common::eval::evaluate;
 use super::board::EvalReport;
 use super::counters::EvalPoint;
 use super::weights::WeightSnapshot;
-use crate::cmd::support::{PolicyName, resolve_policies};
-use crate::draw::episode_strip;
+use vsn_artifacts::draw::episode_strip;
+use vsn_common::registry::{PolicyName, resolve_policies};
 
 /// Frames in an episode image, and the side of each.
 const STRIP_TILES: usize = 8;
@@ -138,11 +138,17 @@ fn evaluate_now(
 }
 
 /// One episode (the first held-out seed) of `rl-deterministic` with the weights `params`, as a strip of frames.
-fn draw_now(settings: &LiveEval, scenario: &ScenarioConfig, params: Arc<Vec<f32>>) -> Option<crate::tensorboard::Png> {
+fn draw_now(
+    settings: &LiveEval,
+    scenario: &ScenarioConfig,
+    params: Arc<Vec<f32>>,
+) -> Option<vsn_artifacts::tensorboard::Png> {
     let name = PolicyName::RlDeterministic;
-    let drawn = resolve_policies(&[name], Some(params)).and_then(|mut policies| {
+    let drawn = resolve_policies(&[name], Some(params)).map_err(anyhow::Error::from).and_then(|mut policies| {
         let mut policy = (policies.remove(0).factory)();
-        episode_strip(scenario, policy.as_mut(), name.as_str(), settings.first_seed, STRIP_TILES, STRIP_SIDE)
+        let strip =
+            episode_strip(scenario, policy.as_mut(), name.as_str(), settings.first_seed, STRIP_TILES, STRIP_SIDE);
+        Ok(strip?)
     });
     drawn.map_err(|error| tracing::warn!(error = %format!("{error:#}"), "episode image skipped")).ok()
 }

@@ -58,12 +58,13 @@ use vsn_proto::convert::fingerprint;
 use vsn_proto::v1::Codec;
 use vsn_proto::v1::learner_server::LearnerServer;
 
-use crate::checkpoint::{self, Checkpoint};
 pub use aggregate::AggregationRule;
 pub use apply::ApplyError;
 pub use board::TENSORBOARD_DIR;
 pub use counters::{CaptureMark, Counters, EvalPoint, MetricsRecord, Vitals};
 pub use live_eval::LiveEval;
+use vsn_artifacts::checkpoint::{self, Checkpoint};
+use vsn_artifacts::run_dir;
 
 use apply::{ApplyMessage, ApplySettings, apply_loop};
 use auth::{TokenCheck, codec_refusal};
@@ -179,8 +180,8 @@ fn record_config_change(run_dir: &std::path::Path, new: &str) -> Result<()> {
     if changes.is_empty() {
         return Ok(());
     }
-    let kept = checkpoint::first_free(|n| run_dir.join(format!("config-previous-{n}.toml")));
-    checkpoint::write_atomic(&kept, old.as_bytes()).with_context(|| format!("cannot write {}", kept.display()))?;
+    let kept = run_dir::first_free(|n| run_dir.join(format!("config-previous-{n}.toml")));
+    run_dir::write_atomic(&kept, old.as_bytes()).with_context(|| format!("cannot write {}", kept.display()))?;
     tracing::warn!(
         changes = %changes.join(", "),
         kept = %kept.display(),
@@ -253,7 +254,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     let config_text = options.config.to_toml_string();
     record_config_change(&options.run_dir, &config_text)?;
     // Atomic, like checkpoints: a crash mid-write must not leave a config that blocks the next start.
-    checkpoint::write_atomic(&config_path, config_text.as_bytes())
+    run_dir::write_atomic(&config_path, config_text.as_bytes())
         .with_context(|| format!("cannot write {}", config_path.display()))?;
     record_cpu(&options.run_dir, options.fresh, options.reproducible.is_some())?;
     let checkpoint_dir = options.run_dir.join("checkpoints");
@@ -400,7 +401,7 @@ fn set_aside_events(dir: &std::path::Path) -> std::io::Result<()> {
     if files.is_empty() {
         return Ok(());
     }
-    let aside = checkpoint::first_free(|n| dir.join(format!("previous-{n}")));
+    let aside = run_dir::first_free(|n| dir.join(format!("previous-{n}")));
     std::fs::create_dir_all(&aside)?;
     for file in files {
         std::fs::rename(&file, aside.join(file.file_name().expect("a file name")))?;
@@ -586,7 +587,7 @@ fn record_cpu(run_dir: &std::path::Path, fresh: bool, reproducible: bool) -> Res
              last bits from a run that stayed there"
         );
     }
-    checkpoint::write_atomic(&path, format!("{here}\n").as_bytes())
+    run_dir::write_atomic(&path, format!("{here}\n").as_bytes())
         .with_context(|| format!("cannot write {}", path.display()))
 }
 
@@ -597,7 +598,7 @@ fn set_aside_metrics(run_dir: &std::path::Path) -> Result<()> {
     if !path.exists() {
         return Ok(());
     }
-    let aside = checkpoint::first_free(|n| run_dir.join(format!("metrics-previous-{n}.jsonl")));
+    let aside = run_dir::first_free(|n| run_dir.join(format!("metrics-previous-{n}.jsonl")));
     std::fs::rename(&path, &aside)
         .with_context(|| format!("cannot move {} aside to {}", path.display(), aside.display()))?;
     tracing::info!(kept = %aside.display(), "a fresh run: the earlier run's metrics are kept aside");

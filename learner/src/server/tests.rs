@@ -272,7 +272,7 @@ async fn a_checkpoint_that_cannot_be_written_is_counted_and_retried_while_traini
     for version in 6..8 {
         assert!(client.push_gradients(push(version)).await.unwrap().into_inner().applied);
     }
-    let newest = || crate::checkpoint::list(&checkpoints).unwrap().first().map(|(v, _)| *v);
+    let newest = || vsn_artifacts::checkpoint::list(&checkpoints).unwrap().first().map(|(v, _)| *v);
     eventually("the checkpoint of version 8", || newest() == Some(8)).await;
     assert_eq!(failures(), 3);
     let _ = stop.send(());

@@ -17,7 +17,7 @@ use tokio::sync::mpsc;
 
 use super::apply::{ApplyError, ApplyMessage};
 use super::counters::Counters;
-use crate::checkpoint::{self, Checkpoint, CheckpointError};
+use vsn_artifacts::checkpoint::{self, Checkpoint, CheckpointError};
 
 /// How long the final checkpoint waits for a write in flight before saying so.
 const SAY_WAITING_AFTER: Duration = Duration::from_secs(5);

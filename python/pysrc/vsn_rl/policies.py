@@ -9,8 +9,8 @@ import numpy as np
 
 from vsn_rl import _native
 
-#: The baselines, in Table 1's order.
-BASELINES = ("random", "random-no-stay", "lawn-mower", "greedy")
+#: The baselines, in Table 1's order, as the Rust registry names them.
+BASELINES = tuple(_native.BASELINES)
 
 
 def _per_agent(env, actions: list):

@@ -88,7 +88,7 @@ fn a_killed_learner_restarts_from_its_checkpoint_and_the_actors_reconnect() {
     // updates made meanwhile; with the actors held, the writer catches up with the newest state.
     actors.iter().for_each(|a| signal(a, Signal::SIGSTOP));
     let last_seen = learner.status();
-    let newest = || vsn_learner::checkpoint::list(&run_dir.join("checkpoints")).unwrap().first().map(|(v, _)| *v);
+    let newest = || vsn_artifacts::checkpoint::list(&run_dir.join("checkpoints")).unwrap().first().map(|(v, _)| *v);
     wait_until("the checkpoints caught up", MINUTE, || newest().is_some_and(|v| v + every >= last_seen.version));
     actors.iter().for_each(|a| signal(a, Signal::SIGCONT));
 
@@ -99,11 +99,11 @@ fn a_killed_learner_restarts_from_its_checkpoint_and_the_actors_reconnect() {
     for actor in &mut actors {
         assert!(still_running(actor), "actors back off and retry without a learner: {}", actor_log(actor));
     }
-    let checkpoints = vsn_learner::checkpoint::list(&run_dir.join("checkpoints")).unwrap();
+    let checkpoints = vsn_artifacts::checkpoint::list(&run_dir.join("checkpoints")).unwrap();
     // Newest first.
     let (saved_version, saved_path) = checkpoints.first().cloned().expect("a checkpoint was written before the kill");
     assert!(saved_version + every >= last_seen.version, "{saved_version} vs {last_seen:?}");
-    let saved = vsn_learner::checkpoint::load(&saved_path).unwrap();
+    let saved = vsn_artifacts::checkpoint::load(&saved_path).unwrap();
 
     // Hold the actors so that the restarted learner's first weights are the checkpoint's.
     actors.iter().for_each(|a| signal(a, Signal::SIGSTOP));
@@ -145,7 +145,7 @@ fn bad_checkpoints_are_refused_and_the_previous_valid_one_is_used() {
         }
     });
     assert!(learner.terminate());
-    let checkpoints = vsn_learner::checkpoint::list(&run_dir.join("checkpoints")).unwrap();
+    let checkpoints = vsn_artifacts::checkpoint::list(&run_dir.join("checkpoints")).unwrap();
     let versions: Vec<u64> = checkpoints.iter().map(|(v, _)| *v).collect();
     assert_eq!(versions, vec![4, 2], "newest first");
 
@@ -401,7 +401,7 @@ fn a_fresh_run_in_a_used_run_dir_keeps_its_own_checkpoints_and_moves_the_old_one
     // Resuming continues the fresh run, not the older one with higher versions.
     let resumed = LearnerProcess::start(&run_dir, &args);
     assert_eq!(resumed.status().version, 5, "{}", resumed.log_text());
-    let aside = vsn_learner::checkpoint::list(&run_dir.join("checkpoints/previous-1")).unwrap();
+    let aside = vsn_artifacts::checkpoint::list(&run_dir.join("checkpoints/previous-1")).unwrap();
     // The earlier run's two newest (the final one, 20, and an interval's: 15, or a later state when that interval
     // was postponed while the writer was busy) are kept aside.
     let kept: Vec<u64> = aside.iter().map(|(v, _)| *v).collect();
@@ -452,7 +452,7 @@ fn a_full_disk_fails_checkpoints_loudly_while_training_goes_on() {
     assert_eq!(push_updates(&learner, 5), 5);
     let checkpoints = disk.path.join("run/checkpoints");
     wait_until("the first checkpoint", MINUTE, || {
-        vsn_learner::checkpoint::list(&checkpoints).is_ok_and(|found| found.len() == 1)
+        vsn_artifacts::checkpoint::list(&checkpoints).is_ok_and(|found| found.len() == 1)
     });
     // The second does not fit beside the first: it fails, is said and counted, and training goes on.
     assert_eq!(push_updates(&learner, 10), 15);
@@ -481,7 +481,7 @@ fn a_full_disk_fails_checkpoints_loudly_while_training_goes_on() {
     // The final checkpoint cannot be written either: the learner says so and exits non-zero.
     assert!(!learner.terminate(), "a lost final checkpoint is a failure");
     assert!(learner.log_text().contains("No space left"));
-    let kept = vsn_learner::checkpoint::list(&checkpoints).unwrap();
+    let kept = vsn_artifacts::checkpoint::list(&checkpoints).unwrap();
     assert_eq!(kept.iter().map(|(v, _)| *v).collect::<Vec<_>>(), [5], "the last good checkpoint is kept whole");
 }
 
@@ -639,13 +639,13 @@ fn a_checkpoint_write_that_hangs_holds_no_update_and_is_said() {
     wait_until("versions 10, 15, … 40 postponed", MINUTE, || postponed() == Some(7.0));
     let health = vsn_tests::run("learner", &["health", "--address", &learner.uri()]);
     assert!(health.status.success(), "health stays SERVING: {}", vsn_tests::stdout(&health));
-    assert!(vsn_learner::checkpoint::list(&checkpoints).unwrap().is_empty(), "nothing written yet");
+    assert!(vsn_artifacts::checkpoint::list(&checkpoints).unwrap().is_empty(), "nothing written yet");
     // The disk comes back: the hung write goes through (and fails, as a FIFO cannot be synced), and the newest
     // state, postponed, is written then, without another push.
     let drained = std::thread::spawn(move || std::fs::read(&fifo).unwrap().len());
     assert!(drained.join().unwrap() > 100_000, "the checkpoint's bytes went to the reader");
     learner.wait_for_log("the hung write's failure said", MINUTE, |log| log.contains("checkpoint write failed"));
-    let newest = || vsn_learner::checkpoint::list(&checkpoints).unwrap().first().map(|(v, _)| *v);
+    let newest = || vsn_artifacts::checkpoint::list(&checkpoints).unwrap().first().map(|(v, _)| *v);
     wait_until("the postponed checkpoint written", MINUTE, || newest() == Some(40));
     assert!(learner.terminate(), "{}", learner.log_text());
     assert!(learner.log_text().contains("final checkpoint written already"), "{}", learner.log_text());

@@ -2,6 +2,7 @@
 //! one per file. Each module starts the project's real binaries as processes and talks to them over real gRPC,
 //! HTTP and files; the support code they share is the `vsn_tests` library (`tests/src/lib.rs`).
 
+mod architecture;
 mod eval_cli;
 mod explain_cli;
 mod faults;

@@ -60,7 +60,7 @@ fn a_sweep_trains_ranks_and_keeps_the_best_checkpoint() {
             serde_json::from_str(&std::fs::read_to_string(run_dir.join("eval.json")).unwrap()).unwrap();
         let own_det = own.iter().find(|s| s["policy"] == "rl-deterministic").unwrap()["mean_capture_pct"].as_f64();
         assert_eq!(own_det, t["select_rl_deterministic_pct"].as_f64(), "{t}");
-        let (_, newest) = vsn_learner::checkpoint::list(&run_dir.join("checkpoints")).unwrap().remove(0);
+        let (_, newest) = vsn_artifacts::checkpoint::list(&run_dir.join("checkpoints")).unwrap().remove(0);
         let eval = run(
             "learner",
             &[
@@ -122,12 +122,12 @@ fn a_sweep_trains_ranks_and_keeps_the_best_checkpoint() {
     assert!(again.status.success(), "{}", stderr(&again));
     for trial in ["trial-0", "trial-1"] {
         let checkpoints = sweep_dir.join(trial).join("checkpoints");
-        let new = vsn_learner::checkpoint::list(&checkpoints).unwrap();
+        let new = vsn_artifacts::checkpoint::list(&checkpoints).unwrap();
         assert_eq!(new.iter().map(|(v, _)| *v).collect::<Vec<_>>(), [3], "{trial}: only the new run's");
-        let old = vsn_learner::checkpoint::list(&checkpoints.join("previous-1")).unwrap();
+        let old = vsn_artifacts::checkpoint::list(&checkpoints.join("previous-1")).unwrap();
         assert!(!old.is_empty() && old.iter().all(|(v, _)| *v >= 10), "{trial}: the first sweep's, set aside: {old:?}");
     }
-    let kept = vsn_learner::checkpoint::load(&best).unwrap();
+    let kept = vsn_artifacts::checkpoint::load(&best).unwrap();
     assert_eq!(kept.version, 3, "best.safetensors is the second sweep's");
     assert_ne!(std::fs::read(&best).unwrap(), old_best);
 

@@ -190,7 +190,7 @@ fn train_stops_with_the_learners_error_as_soon_as_its_apply_thread_fails() {
     // Stopped (SIGTERM, so that it stops its actors) if the test fails before it exits.
     let mut child = vsn_tests::Terminated(child);
     let checkpoints = run_dir.join("checkpoints");
-    let saved = || vsn_learner::checkpoint::list(&checkpoints).is_ok_and(|found| !found.is_empty());
+    let saved = || vsn_artifacts::checkpoint::list(&checkpoints).is_ok_and(|found| !found.is_empty());
     wait_until("the first checkpoint", std::time::Duration::from_secs(120), saved);
     // The disk goes bad under the running job: a file where the checkpoint folder was.
     std::fs::rename(&checkpoints, dir.path().join("moved")).unwrap();

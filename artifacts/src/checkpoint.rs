@@ -11,7 +11,6 @@
 
 use std::collections::HashMap;
 use std::fs::{self, File};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
@@ -42,6 +41,9 @@ pub struct Checkpoint {
 /// Why a checkpoint could not be read or written.
 #[derive(Debug, Error)]
 pub enum CheckpointError {
+    /// A write of the run dir failed.
+    #[error(transparent)]
+    Write(#[from] crate::run_dir::WriteError),
     /// The file system refused.
     #[error("{path}: {source}")]
     Io {
@@ -75,6 +77,12 @@ pub enum CheckpointError {
         found: OptimizerKind,
         /// The optimizer of the config.
         wanted: OptimizerKind,
+    },
+    /// A folder given for its checkpoints holds none.
+    #[error("{} holds no readable checkpoint", dir.display())]
+    NoneFound {
+        /// The folder.
+        dir: PathBuf,
     },
     /// Checkpoints exist but none reads back.
     #[error("{} holds checkpoints but none is readable (newest: {newest}); use --fresh to start over", dir.display())]
@@ -383,11 +391,6 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError {
     move |source| CheckpointError::Io { path, source }
 }
 
-/// The first of `path(1)`, `path(2)`, … that does not exist yet: where something kept aside goes.
-pub fn first_free(path: impl Fn(u32) -> PathBuf) -> PathBuf {
-    (1..).map(path).find(|candidate| !candidate.exists()).expect("some numbered path is free")
-}
-
 /// Moves the checkpoints in `dir` (an earlier run's) into a new `dir/previous-N/`, so that a fresh run's
 /// checkpoints are the only ones a resume, `eval --checkpoint` or pruning sees; returns that folder, or `None`
 /// when there was nothing to move. Nothing is deleted.
@@ -396,7 +399,7 @@ pub fn set_aside(dir: &Path) -> Result<Option<PathBuf>, CheckpointError> {
     if found.is_empty() {
         return Ok(None);
     }
-    let aside = first_free(|n| dir.join(format!("previous-{n}")));
+    let aside = crate::run_dir::first_free(|n| dir.join(format!("previous-{n}")));
     fs::create_dir(&aside).map_err(io(&aside))?;
     for (_, path) in found {
         let to = aside.join(path.file_name().expect("a checkpoint file has a name"));
@@ -406,31 +409,24 @@ pub fn set_aside(dir: &Path) -> Result<Option<PathBuf>, CheckpointError> {
     Ok(Some(aside))
 }
 
-/// Writes `bytes` to `path` so that a crash leaves the old file or the new one, never a part: a hidden temporary
-/// file beside it, fsync, rename over `path`, fsync of the folder.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
-    let temp = dir.join(format!(".{name}.tmp"));
-    let written = File::create(&temp).and_then(|mut file| {
-        file.write_all(bytes)?;
-        file.sync_all()
-    });
-    if let Err(source) = written {
-        // A part-written file would hold space a full disk needs back (and the next try would meet it).
-        let _ = fs::remove_file(&temp);
-        return Err(CheckpointError::Io { path: temp, source });
+/// The flat weights of a checkpoint file, or of the newest valid checkpoint of a run dir (its `checkpoints/`)
+/// or of a checkpoint folder.
+pub fn load_weights(path: &Path) -> Result<Vec<f32>, CheckpointError> {
+    if path.is_dir() {
+        let dir = if path.join("checkpoints").is_dir() { path.join("checkpoints") } else { path.to_owned() };
+        let Some((_, checkpoint)) = load_newest_valid(&dir)?.logged().found else {
+            return Err(CheckpointError::NoneFound { dir });
+        };
+        return Ok(checkpoint.params);
     }
-    fs::rename(&temp, path).map_err(io(path))?;
-    File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))?;
-    Ok(())
+    Ok(load(path)?.params)
 }
 
 /// Writes a checkpoint atomically into `dir` and keeps only the newest `keep`; returns its path.
 pub fn save(dir: &Path, checkpoint: &Checkpoint, keep: usize) -> Result<PathBuf, CheckpointError> {
     fs::create_dir_all(dir).map_err(io(dir))?;
     let path = dir.join(format!("{PREFIX}{:012}{SUFFIX}", checkpoint.version));
-    write_atomic(&path, &encode(checkpoint))?;
+    crate::run_dir::write_atomic(&path, &encode(checkpoint))?;
     for (_, old) in list(dir)?.into_iter().skip(keep.max(1)) {
         // A checkpoint that cannot be pruned only costs disk space.
         let _ = fs::remove_file(old);

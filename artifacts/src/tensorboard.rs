@@ -10,10 +10,10 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
-use prost::Message;
-use vsn_proto::tensorboard::{
+use crate::events::{
     DataType, Event, Summary, SummaryMetadata, TensorProto, TensorShapeProto, event, summary, summary_metadata,
 };
+use prost::Message;
 
 /// The CRC-32C of `data`, masked as TFRecord masks it (rotated right by 15 bits, plus a constant), so that a
 /// CRC of data that holds CRCs stays well-distributed.
@@ -101,7 +101,7 @@ impl EventWriter {
         let tensor = TensorProto {
             dtype: DataType::DtString as i32,
             tensor_shape: Some(TensorShapeProto { dim: Vec::new() }),
-            string_val: vec![text.as_bytes().to_vec().into()],
+            string_val: vec![text.as_bytes().to_vec()],
         };
         let metadata = SummaryMetadata {
             plugin_data: Some(summary_metadata::PluginData { plugin_name: "text".into(), content: Default::default() }),
@@ -120,7 +120,7 @@ impl EventWriter {
             height: png.height as i32,
             width: png.width as i32,
             colorspace: 3,
-            encoded_image_string: png.bytes.clone().into(),
+            encoded_image_string: png.bytes.clone(),
         };
         let value =
             summary::Value { tag: tag.to_owned(), metadata: None, value: Some(summary::value::Value::Image(image)) };

@@ -4,7 +4,6 @@
 use std::convert::Infallible;
 use std::path::Path;
 
-use anyhow::{Context, Result};
 use embedded_graphics::mono_font::MonoTextStyle;
 use embedded_graphics::mono_font::ascii::FONT_6X10;
 use embedded_graphics::pixelcolor::Rgb888;
@@ -17,6 +16,32 @@ use vsn_common::policy::Policy;
 use vsn_common::sim::{Aabb, Action, Episode};
 
 use crate::tensorboard::Png;
+
+/// A picture that could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum DrawError {
+    /// The file could not be created.
+    #[error("cannot create {}: {source}", path.display())]
+    Create {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+    /// PNG encoding or writing failed.
+    #[error("cannot write the PNG: {0}")]
+    Png(#[from] png::EncodingError),
+    /// GIF encoding or writing failed.
+    #[error("cannot write the GIF: {0}")]
+    Gif(#[from] gif::EncodingError),
+}
+
+/// The result of drawing and writing pictures.
+pub type Result<T, E = DrawError> = std::result::Result<T, E>;
+
+fn create(path: &Path) -> Result<std::fs::File> {
+    std::fs::File::create(path).map_err(|source| DrawError::Create { path: path.to_owned(), source })
+}
 
 /// Every colour a picture uses; GIF frames index into it.
 pub const PALETTE: [Rgb888; 8] = [
@@ -168,7 +193,7 @@ impl Canvas {
 
     /// Writes the picture as a PNG file.
     pub fn save_png(&self, path: &Path) -> Result<()> {
-        let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+        let file = create(path)?;
         let (width, height) = self.dimensions();
         encode_png(std::io::BufWriter::new(file), width, height, &self.rgb())
     }
@@ -263,7 +288,7 @@ pub struct GifWriter {
 impl GifWriter {
     /// Creates `path` for frames of this size, shown `delay_cs` hundredths of a second each, looping.
     pub fn create(path: &Path, (width, height): (u32, u32), delay_cs: u16) -> Result<Self> {
-        let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+        let file = create(path)?;
         let palette: Vec<u8> = PALETTE.iter().flat_map(|c| [c.r(), c.g(), c.b()]).collect();
         let mut encoder = gif::Encoder::new(std::io::BufWriter::new(file), width as u16, height as u16, &palette)?;
         encoder.set_repeat(gif::Repeat::Infinite)?;

@@ -4,11 +4,11 @@
 
 use std::path::PathBuf;
 
+use crate::telemetry::{self, LogFormat, TelemetryError};
 use clap::{Args, ValueEnum};
-use vsn_common::telemetry::{self, LogFormat, TelemetryError};
 
-use crate::transport::ClientTlsFiles;
-use crate::v1::Codec;
+use vsn_proto::transport::ClientTlsFiles;
+use vsn_proto::v1::Codec;
 
 /// The codec of gradients and weights, on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

@@ -1,21 +1,23 @@
-//! What several commands share: the policy names and their controllers, weights from a checkpoint or run dir,
-//! the scenario of `--config`, the parallel evaluation and the summary output.
+//! The policies by name, as the command lines, the tables and the Python package call them: the baselines,
+//! the learned policy (most likely action or sampled) and the oracle planner, each built into the
+//! [`NamedPolicy`] that [`crate::eval`] runs; and [`evaluate_on_pool`], an evaluation on a thread pool of a given
+//! size with an optional trace file.
 
 use std::fmt;
 use std::fs::File;
 use std::io::{BufWriter, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
 
-use anyhow::{Context, Result, bail};
-use vsn_common::ScenarioConfig;
-use vsn_common::a3c::NetworkPolicy;
-use vsn_common::eval::{NamedPolicy, PolicyFactory, PolicySummary, evaluate, format_table, pair_with};
-use vsn_common::oracle::Oracle;
-use vsn_common::policy::Baseline;
+use thiserror::Error;
 
-use crate::checkpoint;
+use crate::ScenarioConfig;
+use crate::a3c::NetworkPolicy;
+use crate::eval::{NamedPolicy, PolicyFactory, PolicySummary, evaluate};
+use crate::model::LayoutMismatch;
+use crate::oracle::Oracle;
+use crate::policy::Baseline;
 
 /// A policy as the command line and the tables name it: a baseline, or the learned policy taking its most
 /// likely action (`rl-deterministic`) or sampling (`rl-stochastic`).
@@ -27,7 +29,7 @@ pub enum PolicyName {
     RlDeterministic,
     /// The learned policy, sampled actions.
     RlStochastic,
-    /// The planner that sees the future (`vsn_common::oracle`): a reference, not a policy a camera could run.
+    /// The planner that sees the future ([`crate::oracle`]): a reference, not a policy a camera could run.
     Oracle,
 }
 
@@ -51,6 +53,11 @@ impl PolicyName {
             PolicyName::Oracle => "oracle",
         }
     }
+
+    /// Whether the policy is the learned one, so needs weights.
+    pub fn is_learned(self) -> bool {
+        matches!(self, PolicyName::RlDeterministic | PolicyName::RlStochastic)
+    }
 }
 
 impl fmt::Display for PolicyName {
@@ -60,7 +67,7 @@ impl fmt::Display for PolicyName {
 }
 
 /// A policy name this build does not know.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
 #[error("unknown policy {name:?}; known policies: {}", known_names())]
 pub struct UnknownPolicy {
     /// The name given.
@@ -87,12 +94,43 @@ impl FromStr for PolicyName {
     }
 }
 
+/// Why a list of policies cannot be built or evaluated.
+#[derive(Debug, Error)]
+pub enum RegistryError {
+    /// A name given twice.
+    #[error("policy {0:?} is listed twice")]
+    Twice(&'static str),
+    /// A learned policy without weights.
+    #[error("policy {0:?} needs --checkpoint")]
+    NeedsWeights(&'static str),
+    /// Weights of another layout.
+    #[error("the weights do not fit the model: {0}")]
+    Weights(#[from] LayoutMismatch),
+    /// An empty list.
+    #[error("no policy given")]
+    Empty,
+    /// The evaluation's worker threads.
+    #[error("cannot start the worker threads: {0}")]
+    Threads(#[from] rayon::ThreadPoolBuildError),
+    /// The trace file.
+    #[error("cannot write the trace file {path}: {source}")]
+    Trace {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        source: std::io::Error,
+    },
+}
+
 /// The controllers of `names`, each listed once; the learned ones need `weights`.
-pub fn resolve_policies(names: &[PolicyName], weights: Option<Arc<Vec<f32>>>) -> Result<Vec<NamedPolicy>> {
+pub fn resolve_policies(
+    names: &[PolicyName],
+    weights: Option<Arc<Vec<f32>>>,
+) -> Result<Vec<NamedPolicy>, RegistryError> {
     let mut policies = Vec::with_capacity(names.len());
     for (index, &name) in names.iter().enumerate() {
         if names[..index].contains(&name) {
-            bail!("policy {:?} is listed twice", name.as_str());
+            return Err(RegistryError::Twice(name.as_str()));
         }
         let mut label = name.as_str();
         let factory: PolicyFactory = match name {
@@ -103,7 +141,7 @@ pub fn resolve_policies(names: &[PolicyName], weights: Option<Arc<Vec<f32>>>) ->
             }
             PolicyName::RlDeterministic | PolicyName::RlStochastic => {
                 let Some(weights) = weights.clone() else {
-                    bail!("policy {:?} needs --checkpoint", name.as_str());
+                    return Err(RegistryError::NeedsWeights(name.as_str()));
                 };
                 let deterministic = name == PolicyName::RlDeterministic;
                 // Checked once here, so that the factory cannot fail.
@@ -114,21 +152,9 @@ pub fn resolve_policies(names: &[PolicyName], weights: Option<Arc<Vec<f32>>>) ->
         policies.push(NamedPolicy { name: label.to_owned(), factory });
     }
     if policies.is_empty() {
-        bail!("no policy given");
+        return Err(RegistryError::Empty);
     }
     Ok(policies)
-}
-
-/// The flat weights of a checkpoint file, or of the newest valid checkpoint of a run dir.
-pub fn load_weights(path: &Path) -> Result<Vec<f32>> {
-    if path.is_dir() {
-        let dir = if path.join("checkpoints").is_dir() { path.join("checkpoints") } else { path.to_owned() };
-        let Some((_, checkpoint)) = checkpoint::load_newest_valid(&dir)?.logged().found else {
-            bail!("{} holds no readable checkpoint", dir.display());
-        };
-        return Ok(checkpoint.params);
-    }
-    Ok(checkpoint::load(path)?.params)
 }
 
 /// Evaluates `policies` on `seeds`, on `threads` threads (all cores when `None`), tracing to `trace` if given.
@@ -138,75 +164,21 @@ pub fn evaluate_on_pool(
     seeds: &[u64],
     threads: Option<u16>,
     trace: Option<&Path>,
-) -> Result<Vec<PolicySummary>> {
+) -> Result<Vec<PolicySummary>, RegistryError> {
     let mut pool = rayon::ThreadPoolBuilder::new();
     if let Some(threads) = threads {
         pool = pool.num_threads(usize::from(threads));
     }
-    let pool = pool.build().context("cannot start the worker threads")?;
-    let mut trace = match trace {
-        Some(path) => Some(BufWriter::new(
-            File::create(path).with_context(|| format!("cannot create trace file {}", path.display()))?,
-        )),
-        None => None,
+    let pool = pool.build()?;
+    let Some(path) = trace else {
+        // Without a trace nothing is written, so nothing can fail.
+        return Ok(pool.install(|| evaluate(config, policies, seeds, None)).expect("no trace to write"));
     };
-    let summaries = pool.install(|| evaluate(config, policies, seeds, trace.as_mut().map(|t| t as &mut dyn Write)));
-    let summaries = summaries.context("cannot write the trace")?;
-    if let Some(mut trace) = trace {
-        trace.flush().context("cannot write the trace")?;
-    }
+    let failed = |source: std::io::Error| RegistryError::Trace { path: path.to_owned(), source };
+    let mut out = BufWriter::new(File::create(path).map_err(failed)?);
+    let summaries = pool.install(|| evaluate(config, policies, seeds, Some(&mut out))).map_err(failed)?;
+    out.flush().map_err(failed)?;
     Ok(summaries)
-}
-
-/// The position of the `--versus` policy among `policies`; refused before anything runs when it is not there.
-pub fn versus_index(versus: Option<PolicyName>, policies: &[PolicyName]) -> Result<Option<usize>> {
-    let Some(reference) = versus else { return Ok(None) };
-    match policies.iter().position(|&p| p == reference) {
-        Some(index) => Ok(Some(index)),
-        None => {
-            let listed: Vec<&str> = policies.iter().map(|p| p.as_str()).collect();
-            bail!(
-                "--versus {reference} is not among --policy ({}): a paired difference needs both run",
-                listed.join(",")
-            )
-        }
-    }
-}
-
-/// With a `--versus` position ([`versus_index`]), sets every other summary's paired difference from the one
-/// there; `summaries` start with one per policy in `--policy` order (a row's label may differ from its flag name,
-/// as the oracle's does).
-pub fn add_versus(summaries: &mut [PolicySummary], reference: Option<usize>) -> Result<()> {
-    if let Some(index) = reference {
-        let label = summaries[index].policy.clone();
-        pair_with(summaries, &label).context("--versus")?;
-    }
-    Ok(())
-}
-
-/// The episode seeds `first`, `first + 1`, … of `episodes` episodes; `flags` names the options in the error.
-pub fn seed_range(first: u64, episodes: u64, flags: &str) -> Result<Vec<u64>> {
-    let last = first.checked_add(episodes.saturating_sub(1)).with_context(|| format!("{flags} overflows u64"))?;
-    Ok((first..=last).collect())
-}
-
-/// The scenario of `--config`, or the calibrated defaults without one.
-pub fn scenario_or_default(path: Option<&Path>) -> Result<ScenarioConfig> {
-    Ok(match path {
-        Some(path) => ScenarioConfig::from_file(path)?,
-        None => ScenarioConfig::default(),
-    })
-}
-
-/// Writes policy summaries as pretty JSON or as the Table 1 layout.
-pub fn write_summaries(out: &mut dyn Write, summaries: &[PolicySummary], json: bool) -> Result<()> {
-    if json {
-        serde_json::to_writer_pretty(&mut *out, summaries)?;
-        writeln!(out)?;
-    } else {
-        write!(out, "{}", format_table(summaries))?;
-    }
-    Ok(())
 }
 
 #[cfg(test)]
@@ -231,5 +203,6 @@ mod tests {
         let message = refusal(&[PolicyName::RlStochastic]);
         assert!(message.contains("needs --checkpoint"), "{message}");
         assert_eq!(resolve_policies(&[greedy], None).unwrap()[0].name, "greedy");
+        assert!(matches!(resolve_policies(&[], None), Err(RegistryError::Empty)));
     }
 }
