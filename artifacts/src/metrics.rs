@@ -141,3 +141,21 @@ pub fn recorded_agent_steps(path: &std::path::Path) -> u64 {
     // Lines from before `total_agent_steps` existed hold only their start's steps.
     last.and_then(|line| line["total_agent_steps"].as_u64().or_else(|| line["agent_steps"].as_u64())).unwrap_or(0)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_recorded_agent_steps_are_the_last_lines_total_or_its_steps() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.jsonl");
+        assert_eq!(recorded_agent_steps(&path), 0, "no file");
+        std::fs::write(&path, "{\"agent_steps\": 5}\n{\"agent_steps\": 9}\n\n").unwrap();
+        assert_eq!(recorded_agent_steps(&path), 9, "a line from before the total existed");
+        std::fs::write(&path, "{\"agent_steps\": 9, \"total_agent_steps\": 30}\n").unwrap();
+        assert_eq!(recorded_agent_steps(&path), 30);
+        std::fs::write(&path, "{\"agent_steps\": 9}\n{\"agent_ste").unwrap();
+        assert_eq!(recorded_agent_steps(&path), 9, "a torn last line is passed over");
+    }
+}

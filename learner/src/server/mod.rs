@@ -31,6 +31,7 @@ pub mod board;
 pub mod counters;
 pub mod dedup;
 pub mod live_eval;
+mod metrics_task;
 pub mod noise;
 pub mod order;
 pub mod rate;
@@ -265,7 +266,9 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     if options.fresh {
         set_aside_metrics(&options.run_dir)?;
     } else {
-        counters.agent_steps_before.store(counters::recorded_agent_steps(&metrics_path), Ordering::Relaxed);
+        counters
+            .agent_steps_before
+            .store(vsn_artifacts::metrics::recorded_agent_steps(&metrics_path), Ordering::Relaxed);
     }
     let board = options.tensorboard.then(|| open_board(&options, initial.version, &config_text)).flatten();
     // Unique to this start, so that weights, and gradients computed from them, name the start they come from.
@@ -430,7 +433,7 @@ impl Prepared {
         // The metrics writer has its own stop, given once the apply thread has applied what was gathered, so that
         // the last line counts every push.
         let (metrics_stop, metrics_stopped) = watch::channel(false);
-        let metrics = counters::write_metrics(metrics_path, counters.clone(), board, evals, metrics_stopped);
+        let metrics = metrics_task::write_metrics(metrics_path, counters.clone(), board, evals, metrics_stopped);
         let metrics = tokio::spawn(metrics);
         let server = LearnerServer::new(service)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
