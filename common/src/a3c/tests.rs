@@ -1,0 +1,198 @@
+//! The worker's tests: rollouts, updates against autodiff, weights in and out.
+
+use super::*;
+use crate::observe::EntityVector;
+
+mod rollouts {
+    use super::*;
+    use crate::config::Span;
+
+    fn small_scenario() -> ScenarioConfig {
+        let mut scenario = ScenarioConfig::default();
+        scenario.sensors.count = Span::new(1, 3);
+        scenario.objects.count = Span::new(1, 8);
+        scenario.episode.agent_steps = Span::new(5, 12);
+        scenario
+    }
+
+    #[test]
+    fn rollout_gives_a_finite_gradient_of_the_model_size() {
+        let training = TrainingConfig { envs_per_actor: 3, t_max: 6, ..TrainingConfig::default() };
+        let mut worker = A3cWorker::new(small_scenario(), training, 5);
+        let result = worker.rollout();
+        assert_eq!(result.gradient.len(), crate::model::PARAMETER_COUNT);
+        assert!(result.gradient.iter().all(|g| g.is_finite()));
+        assert!(result.gradient.iter().any(|&g| g != 0.0));
+        assert_eq!(result.stats.agent_steps, 18);
+        assert!(result.stats.entropy > 1.0 && result.stats.entropy <= (5f64).ln() + 1e-6, "{:?}", result.stats);
+        assert!(result.stats.live_g_fraction > 0.0);
+    }
+
+    #[test]
+    fn acting_on_an_observations_entities_is_acting_on_the_episode() {
+        let weights = crate::model::RelationalNet::new(&Device::flex()).to_flat();
+        let mut on_episode = NetworkPolicy::new(&weights, true).unwrap();
+        let mut on_entities = NetworkPolicy::new(&weights, true).unwrap();
+        let mut episode = Episode::new(&small_scenario(), 4);
+        let mut history = ObservationHistory::new(&episode);
+        on_episode.begin_episode(&episode, 0);
+        let mut actions = vec![Action::Stay; episode.sensors().len()];
+        for _ in 0..4 {
+            on_episode.act(&episode, &mut actions);
+            let sensors = episode.sensors().len();
+            let entities: Vec<EntityVector> = (0..sensors)
+                .map(|i| *history.sensor(i))
+                .chain(episode.visible_objects().map(|o| *history.object(o.id)))
+                .collect();
+            for (s, action) in actions.iter().enumerate() {
+                assert_eq!(on_entities.act_on_entities(&entities, sensors, s).0, *action, "sensor {s}");
+            }
+            episode.step(&actions);
+            history.record(&episode);
+        }
+    }
+
+    #[test]
+    fn returns_discount_within_episodes_only() {
+        let training = TrainingConfig { envs_per_actor: 1, t_max: 3, gamma: 0.5, ..TrainingConfig::default() };
+        let mut worker = A3cWorker::new(small_scenario(), training, 1);
+        worker.rollout.clear();
+        // One trajectory: rewards 1, 2 (episode ends), then 4 in the next episode of the same slot.
+        for (reward, done) in [(1.0, false), (2.0, true), (4.0, false)] {
+            worker.rollout.rewards.push(reward);
+            worker.rollout.dones.push(done);
+            worker.rollout.keys.push(0);
+            worker.rollout.actions.push(0);
+        }
+        let returns = worker.returns();
+        // The last transition bootstraps from V of the current state; the first two do not see it.
+        assert_eq!(returns[1], 2.0);
+        assert_eq!(returns[0], 1.0 + 0.5 * 2.0);
+        let bootstrap = worker.bootstrap_values()[0];
+        assert!((returns[2] - (4.0 + 0.5 * bootstrap)).abs() < 1e-6, "{returns:?} with V = {bootstrap}");
+    }
+}
+
+mod update_tests {
+    use super::*;
+    use crate::config::Span;
+    use crate::model::RelationInput;
+
+    impl A3cWorker {
+        /// g run again on the stored rows under autodiff: the segment sums of every stored transition.
+        fn rerun_sums(&self) -> Tensor<2> {
+            let sums = self
+                .rollout
+                .steps
+                .iter()
+                .map(|step| {
+                    let input = RelationInput::new(&step.features, &step.row_segments, step.segments, &self.device);
+                    self.model.relation_sums(&input, None).1
+                })
+                .collect();
+            Tensor::cat(sums, 0)
+        }
+
+        /// The update as it was before activations were kept: g run again on the stored rows under autodiff.
+        fn gradient_by_rerun(&mut self, returns: &[f32]) -> Vec<f32> {
+            let (logits, values) = self.model.heads(self.rerun_sums());
+            let (loss, _, _) = self.loss(logits, values, returns);
+            self.model.flat_gradients(&loss.backward())
+        }
+
+        /// The mean negative log-likelihood of the greedy rule's actions under the current weights, on the stored
+        /// rows.
+        fn imitation_nll(&self) -> f32 {
+            let (logits, _) = self.model.heads(self.rerun_sums());
+            let n = self.rollout.len();
+            let labels = Tensor::<1, Int>::from_data(TensorData::new(self.rollout.labels.clone(), [n]), &self.device);
+            let chosen = log_softmax(logits, 1).gather(1, labels.unsqueeze_dim::<2>(1));
+            chosen.mean().neg().into_scalar::<f32>()
+        }
+    }
+
+    #[test]
+    fn the_update_from_kept_activations_equals_a_rerun_under_autodiff() {
+        let mut scenario = ScenarioConfig::default();
+        scenario.sensors.count = Span::new(1, 4);
+        scenario.objects.count = Span::new(0, 10);
+        scenario.episode.agent_steps = Span::new(4, 9);
+        for (train_all_sensors, imitating) in [(false, false), (true, false), (false, true)] {
+            let training =
+                TrainingConfig { envs_per_actor: 4, t_max: 6, train_all_sensors, ..TrainingConfig::default() };
+            let mut worker = A3cWorker::new(scenario.clone(), training, 17);
+            let mut stats = RolloutStats::default();
+            worker.act(&mut stats, imitating);
+            let returns = worker.returns();
+            // Dropout off in both: its generator is shared by every thread of the test binary, so seeding it
+            // would not give both the same mask.
+            let model = std::mem::replace(&mut worker.model, RelationalNet::new(&worker.device));
+            worker.model = model.without_dropout();
+            let got = worker.gradient(&returns, &mut stats);
+            let expected = worker.gradient_by_rerun(&returns);
+            let scale = expected.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+            assert!(scale > 0.0);
+            let worst = expected.iter().zip(&got).map(|(e, g)| (e - g).abs()).fold(0.0f32, f32::max);
+            assert!(
+                worst <= 1e-5 * scale,
+                "train_all_sensors {train_all_sensors}, imitating {imitating}: largest difference {worst} against \
+                 largest gradient {scale}"
+            );
+        }
+    }
+
+    #[test]
+    fn imitation_trains_towards_the_greedy_rule_until_its_last_update() {
+        let mut scenario = ScenarioConfig::default();
+        scenario.episode.agent_steps = Span::new(10, 20);
+        // The policy term alone, so that a small step along the gradient must make the labels likelier.
+        let training = TrainingConfig {
+            envs_per_actor: 4,
+            t_max: 8,
+            imitation_updates: 10,
+            entropy_beta: 0.0,
+            value_coef: 0.0,
+            loss_dropout: 0.0,
+            ..TrainingConfig::default()
+        };
+        let mut worker = A3cWorker::new(scenario, training, 23);
+        let gradient = worker.rollout_for(9).gradient;
+        assert!(worker.rollout.imitating);
+        assert_eq!(worker.rollout.labels.len(), worker.rollout.len());
+        assert!(worker.rollout.labels.iter().all(|l| (0..Action::COUNT as i32).contains(l)));
+        // The policy acts, so its sampled actions are not the labels.
+        assert!(worker.rollout.labels.iter().zip(&worker.rollout.actions).any(|(l, a)| l != a));
+        let before = worker.imitation_nll();
+        let norm = gradient.iter().map(|g| g * g).sum::<f32>().sqrt();
+        assert!(norm > 0.0);
+        let stepped: Vec<f32> = worker.weights().iter().zip(&gradient).map(|(w, g)| w - 0.01 * g / norm).collect();
+        let model = std::mem::replace(&mut worker.model, RelationalNet::new(&worker.device));
+        worker.model = model.with_flat(&stepped).unwrap();
+        let after = worker.imitation_nll();
+        assert!(after < before, "the greedy rule's actions got no likelier: {before} → {after}");
+
+        worker.rollout_for(10);
+        assert!(!worker.rollout.imitating, "version 10 is past the 10 imitation updates");
+        assert!(worker.rollout.labels.is_empty());
+    }
+}
+
+mod weight_tests {
+    use super::*;
+
+    #[test]
+    fn gradients_flow_to_every_layer_after_weights_are_loaded() {
+        let training = TrainingConfig { envs_per_actor: 4, t_max: 10, ..TrainingConfig::default() };
+        let mut worker = A3cWorker::new(ScenarioConfig::default(), training, 3);
+        let weights = worker.weights();
+        worker.set_weights(&weights).unwrap();
+        let gradient = worker.rollout().gradient;
+        let mut offset = 0;
+        for (name, shape) in crate::model::parameter_layout() {
+            let n: usize = shape.iter().product();
+            let nonzero = gradient[offset..offset + n].iter().filter(|g| **g != 0.0).count();
+            assert!(nonzero > 0, "{name} got no gradient after set_weights");
+            offset += n;
+        }
+    }
+}

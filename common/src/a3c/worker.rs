@@ -1,0 +1,375 @@
+//! The A3C worker: environments, rollouts with kept activations, n-step returns, the loss and its flat gradient.
+
+use burn::module::Module;
+use burn::tensor::activation::log_softmax;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+use crate::config::ScenarioConfig;
+use crate::config::{Credit, TrainingConfig};
+use crate::kernel::{self, BackwardScratch, RelationActivations, RelationWeights};
+use crate::model::{RELATION_FEATURES, RELATION_PARAMETER_COUNT, RelationalNet};
+use crate::observe::{ObservationHistory, RelationBatch};
+use crate::policy::{Greedy, Policy};
+use crate::sim::{Action, Episode};
+
+use super::*;
+
+struct EnvSlot {
+    episode: Episode,
+    history: ObservationHistory,
+    main: usize,
+}
+
+/// What one agent step kept of its trained segments for the update. Kept in a pool: its buffers only grow.
+#[derive(Clone, Default)]
+struct TrainedStep {
+    /// The trained rows, 60 values each, and the segment of each.
+    features: Vec<f32>,
+    row_segments: Vec<u32>,
+    /// g's activations of those rows.
+    activations: RelationActivations,
+    /// The trained segments' relation sums, `[segments × 256]`, one segment per transition of the step in order.
+    summed: Vec<f32>,
+    segments: usize,
+}
+
+/// Stored transitions of one rollout, step-major.
+#[derive(Default)]
+struct Rollout {
+    steps: Vec<TrainedStep>,
+    actions: Vec<i32>,
+    rewards: Vec<f32>,
+    dones: Vec<bool>,
+    /// `env * max_sensors + sensor`, the trajectory each transition belongs to.
+    keys: Vec<usize>,
+    /// While imitating: the greedy rule's action index in each transition's state.
+    labels: Vec<i32>,
+    /// Whether this rollout's loss imitates the greedy rule (see `TrainingConfig::imitation_updates`).
+    imitating: bool,
+}
+
+impl Rollout {
+    fn clear(&mut self) {
+        self.steps.clear();
+        self.actions.clear();
+        self.rewards.clear();
+        self.dones.clear();
+        self.keys.clear();
+        self.labels.clear();
+    }
+
+    fn len(&self) -> usize {
+        self.actions.len()
+    }
+}
+
+/// Several environments, a local copy of the network, and the A3C loss.
+pub struct A3cWorker {
+    scenario: ScenarioConfig,
+    training: TrainingConfig,
+    device: Device,
+    inference_device: Device,
+    model: RelationalNet,
+    /// The same weights without autodiff, for f and the heads when acting.
+    inference: RelationalNet,
+    /// g's weights for the fused kernels.
+    weights: RelationWeights,
+    envs: Vec<EnvSlot>,
+    max_sensors: usize,
+    rng: Pcg64Mcg,
+    /// The trained segments of a step (the main agents', or all with `train_all_sensors`).
+    batch: RelationBatch,
+    /// The segments of a step that only act.
+    acting: RelationBatch,
+    /// One block of g's activations and the segment sums, for passes that keep nothing.
+    acting_scratch: (RelationActivations, Vec<f32>),
+    /// Steps' buffers from earlier rollouts, reused.
+    step_pool: Vec<TrainedStep>,
+    backward_scratch: BackwardScratch,
+    rollout: Rollout,
+    actions: Vec<Action>,
+    /// The greedy rule and its actions for one environment's step, the labels of imitation.
+    greedy: Greedy,
+    greedy_actions: Vec<Action>,
+}
+
+impl A3cWorker {
+    /// A worker with `training.envs_per_actor` environments; `seed` drives its episodes, its action draws and
+    /// dropout. The weights are random until [`A3cWorker::set_weights`].
+    pub fn new(scenario: ScenarioConfig, training: TrainingConfig, seed: u64) -> Self {
+        let device = Device::flex().autodiff();
+        device.seed(seed);
+        let inference_device = Device::flex();
+        let model = RelationalNet::new(&device).with_dropout(training.loss_dropout);
+        let inference = model.valid();
+        let weights = RelationWeights::from_flat(&model.to_flat());
+        let mut rng = Pcg64Mcg::seed_from_u64(seed);
+        let envs = (0..training.envs_per_actor).map(|_| Self::fresh_env(&scenario, &mut rng)).collect();
+        let max_sensors = scenario.sensors.count.max as usize;
+        Self {
+            scenario,
+            training,
+            device,
+            inference_device,
+            model,
+            inference,
+            weights,
+            envs,
+            max_sensors,
+            rng,
+            batch: RelationBatch::new(),
+            acting: RelationBatch::new(),
+            acting_scratch: Default::default(),
+            step_pool: Vec::new(),
+            backward_scratch: BackwardScratch::default(),
+            rollout: Rollout::default(),
+            actions: Vec::new(),
+            greedy: Greedy::default(),
+            greedy_actions: Vec::new(),
+        }
+    }
+
+    fn fresh_env(scenario: &ScenarioConfig, rng: &mut Pcg64Mcg) -> EnvSlot {
+        let seed = TRAINING_SEED_BIT | rng.random::<u64>();
+        let episode = Episode::new(scenario, seed);
+        let history = ObservationHistory::new(&episode);
+        let main = rng.random_range(0..episode.sensors().len());
+        EnvSlot { episode, history, main }
+    }
+
+    /// Loads the global weights (flat, in parameter order) into the local model.
+    pub fn set_weights(&mut self, flat: &[f32]) -> Result<(), crate::model::LayoutMismatch> {
+        let model = std::mem::replace(&mut self.model, RelationalNet::new(&self.device));
+        self.model = model.with_flat(flat)?;
+        self.inference = self.model.valid();
+        self.weights = RelationWeights::from_flat(flat);
+        Ok(())
+    }
+
+    /// The local weights, flat.
+    pub fn weights(&self) -> Vec<f32> {
+        self.model.to_flat()
+    }
+
+    /// Runs `t_max` steps in every environment and returns the gradient of the A3C loss on the trained
+    /// transitions, never imitating.
+    pub fn rollout(&mut self) -> RolloutGradient {
+        self.rollout_for(u64::MAX)
+    }
+
+    /// [`Self::rollout`] from weights the learner made after using `gradients` gradients: below
+    /// `training.imitation_updates` the loss imitates the greedy rule instead of following the policy gradient.
+    pub fn rollout_for(&mut self, gradients: u64) -> RolloutGradient {
+        let mut stats = RolloutStats::default();
+        let imitating = gradients < self.training.imitation_updates;
+        self.act(&mut stats, imitating);
+        let returns = self.returns();
+        let gradient = self.gradient(&returns, &mut stats);
+        RolloutGradient { gradient, stats }
+    }
+
+    /// The acting part of a rollout: `t_max` steps in every environment, transitions stored.
+    fn act(&mut self, stats: &mut RolloutStats, imitating: bool) {
+        self.step_pool.append(&mut self.rollout.steps);
+        self.rollout.clear();
+        self.rollout.imitating = imitating;
+        let all = self.training.train_all_sensors;
+        // Per environment: its first trained segment and its first acting-only segment.
+        let mut firsts = Vec::with_capacity(self.envs.len());
+        for _ in 0..self.training.t_max {
+            self.batch.clear();
+            self.acting.clear();
+            firsts.clear();
+            for env in &self.envs {
+                let sensors = env.episode.sensors().len();
+                let (episode, history) = (&env.episode, &env.history);
+                firsts.push(if all {
+                    (self.batch.push_environment(episode, history, 0..sensors), 0)
+                } else {
+                    let main = env.main;
+                    (
+                        self.batch.push_environment(episode, history, [main]),
+                        self.acting.push_environment(episode, history, (0..sensors).filter(|&s| s != main)),
+                    )
+                });
+            }
+            let mut step = self.step_pool.pop().unwrap_or_default();
+            step.features.clear();
+            step.features.extend_from_slice(self.batch.features());
+            step.row_segments.clear();
+            step.row_segments.extend_from_slice(self.batch.row_segments());
+            step.segments = self.batch.segments();
+            let TrainedStep { features, row_segments, activations, summed, segments } = &mut step;
+            relation_sums(&self.weights, features, row_segments, *segments, activations, summed);
+            let trained_probabilities = heads(&self.inference, summed, *segments, &self.inference_device).0;
+            self.rollout.steps.push(step);
+            let acting_probabilities = if self.acting.segments() == 0 {
+                Vec::new()
+            } else {
+                let device = &self.inference_device;
+                action_probabilities(&self.inference, &self.weights, &self.acting, &mut self.acting_scratch, device).0
+            };
+            for (e, env) in self.envs.iter_mut().enumerate() {
+                let (trained_first, acting_first) = firsts[e];
+                let sensors = env.episode.sensors().len();
+                self.actions.clear();
+                for s in 0..sensors {
+                    let (probabilities, segment) = if all {
+                        (&trained_probabilities, trained_first + s)
+                    } else if s == env.main {
+                        (&trained_probabilities, trained_first)
+                    } else {
+                        (&acting_probabilities, acting_first + s - usize::from(s > env.main))
+                    };
+                    let p = &probabilities[segment * Action::COUNT..(segment + 1) * Action::COUNT];
+                    let index = choose(p, false, &mut self.rng);
+                    self.actions.push(Action::from_index(index).expect("5 actions"));
+                }
+                if imitating {
+                    // The greedy rule keeps nothing between steps but its buffers' sizes.
+                    self.greedy.begin_episode(&env.episode, 0);
+                    self.greedy_actions.clear();
+                    self.greedy_actions.resize(sensors, Action::Stay);
+                    self.greedy.act(&env.episode, &mut self.greedy_actions);
+                }
+                let trained: &mut dyn Iterator<Item = usize> =
+                    if all { &mut (0..sensors) } else { &mut std::iter::once(env.main) };
+                let step_start = self.rollout.len();
+                for s in trained {
+                    self.rollout.actions.push(self.actions[s].index() as i32);
+                    self.rollout.keys.push(e * self.max_sensors + s);
+                    if imitating {
+                        self.rollout.labels.push(self.greedy_actions[s].index() as i32);
+                    }
+                }
+                let team_reward = env.episode.step(&self.actions) as f32;
+                env.history.record(&env.episode);
+                let done = env.episode.is_done();
+                for t in step_start..self.rollout.len() {
+                    let sensor = self.rollout.keys[t] - e * self.max_sensors;
+                    let reward = match self.training.credit {
+                        Credit::Team => team_reward,
+                        Credit::Sensor => env.episode.sensor_rewards()[sensor] as f32,
+                    };
+                    self.rollout.rewards.push(reward);
+                    self.rollout.dones.push(done);
+                }
+                if done {
+                    stats.episodes += 1;
+                    stats.captured += u64::from(env.episode.captured());
+                    stats.appeared += u64::from(env.episode.appeared());
+                    *env = Self::fresh_env(&self.scenario, &mut self.rng);
+                }
+            }
+            stats.agent_steps += self.envs.len() as u64;
+        }
+    }
+
+    /// n-step returns of every stored transition, bootstrapped from the value of each trajectory's current state.
+    fn returns(&mut self) -> Vec<f32> {
+        let mut running = self.bootstrap_values();
+        let gamma = self.training.gamma as f32;
+        let mut returns = vec![0.0f32; self.rollout.len()];
+        for t in (0..self.rollout.len()).rev() {
+            let key = self.rollout.keys[t];
+            let next = if self.rollout.dones[t] { 0.0 } else { running[key] };
+            running[key] = self.rollout.rewards[t] + gamma * next;
+            returns[t] = running[key];
+        }
+        returns
+    }
+
+    /// V of every sensor's current state, indexed `env * max_sensors + sensor`, in one inference pass.
+    fn bootstrap_values(&mut self) -> Vec<f32> {
+        self.batch.clear();
+        let mut firsts = Vec::with_capacity(self.envs.len());
+        for env in &self.envs {
+            firsts.push(self.batch.push_environment(&env.episode, &env.history, 0..env.episode.sensors().len()));
+        }
+        let device = &self.inference_device;
+        let values =
+            action_probabilities(&self.inference, &self.weights, &self.batch, &mut self.acting_scratch, device).1;
+        let mut running = vec![0.0f32; self.envs.len() * self.max_sensors];
+        for (e, env) in self.envs.iter().enumerate() {
+            for s in 0..env.episode.sensors().len() {
+                running[e * self.max_sensors + s] = values[firsts[e] + s];
+            }
+        }
+        running
+    }
+
+    /// The A3C loss of the stored transitions from their action logits and values, `[n, 5]` and `[n]`: the loss,
+    /// the mean entropy and the mean squared value error. While imitating, the policy term is the cross-entropy
+    /// to the greedy rule's actions instead.
+    fn loss(&self, logits: Tensor<2>, values: Tensor<1>, returns: &[f32]) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
+        let n = self.rollout.len();
+        let log_probs = log_softmax(logits, 1);
+        let probs = log_probs.clone().exp();
+        let targets = if self.rollout.imitating { &self.rollout.labels } else { &self.rollout.actions };
+        let actions = Tensor::<1, Int>::from_data(TensorData::new(targets.clone(), [n]), &self.device);
+        let chosen = log_probs.clone().gather(1, actions.unsqueeze_dim::<2>(1)).squeeze_dim::<1>(1);
+        let entropy = (probs * log_probs).sum_dim(1).squeeze_dim::<1>(1).neg();
+        let returns = Tensor::<1>::from_data(TensorData::new(returns.to_vec(), [n]), &self.device);
+        let advantage = (returns.clone() - values.clone()).detach();
+        let value_error = (returns - values).powf_scalar(2.0).mean();
+        let policy_loss = if self.rollout.imitating { chosen.mean().neg() } else { (chosen * advantage).mean().neg() };
+        let entropy_mean = entropy.mean();
+        let loss = policy_loss - entropy_mean.clone().mul_scalar(self.training.entropy_beta)
+            + value_error.clone().mul_scalar(self.training.value_coef);
+        (loss, entropy_mean, value_error)
+    }
+
+    fn gradient(&mut self, returns: &[f32], stats: &mut RolloutStats) -> Vec<f32> {
+        let n = self.rollout.len();
+        let steps = &self.rollout.steps;
+        let mut summed = Vec::with_capacity(n * RELATION_FEATURES);
+        for step in steps {
+            summed.extend_from_slice(&step.summed);
+        }
+        let norms: f64 = summed
+            .chunks_exact(RELATION_FEATURES)
+            .map(|segment| f64::from(segment.iter().map(|v| v * v).sum::<f32>().sqrt()))
+            .sum();
+        stats.summed_feature_norm = if n == 0 { 0.0 } else { norms / n as f64 };
+        // The segment sums are where autodiff starts: burn differentiates f and the heads, the kernel g.
+        let summed_leaf =
+            Tensor::<2>::from_data(TensorData::new(summed, [n, RELATION_FEATURES]), &self.device).require_grad();
+        let (logits, values) = self.model.heads(summed_leaf.clone());
+        let (loss, entropy_mean, value_error) = self.loss(logits, values, returns);
+        let gradients = loss.backward();
+        let mut flat = self.model.flat_gradients(&gradients);
+        let d_summed = summed_leaf
+            .grad(&gradients)
+            .expect("the segment sums are a leaf of the loss")
+            .try_into_vec_as::<f32>()
+            .expect("gradients read back as f32");
+        let relation_gradient = &mut flat[..RELATION_PARAMETER_COUNT];
+        let mut first = 0;
+        let mut live = [false; RELATION_FEATURES];
+        for step in steps {
+            let d_step = &d_summed[first * RELATION_FEATURES..(first + step.segments) * RELATION_FEATURES];
+            first += step.segments;
+            kernel::backward(
+                &self.weights,
+                &step.features,
+                &step.row_segments,
+                &step.activations,
+                d_step,
+                relation_gradient,
+                &mut self.backward_scratch,
+            );
+            step.activations.mark_live_units(&mut live);
+        }
+
+        stats.entropy = f64::from(entropy_mean.inner().into_scalar::<f32>());
+        stats.value_loss = f64::from(value_error.inner().into_scalar::<f32>());
+        stats.live_g_fraction = live.iter().filter(|&&l| l).count() as f64 / RELATION_FEATURES as f64;
+        flat
+    }
+}
+
+#[cfg(test)]
+#[path = "tests.rs"]
+mod tests;
