@@ -15,7 +15,10 @@
 //! - [`order`]: the reproducible mode's slots and round-robin order of pushes.
 //! - `weights`: weight snapshots, encoded once per version, and their delivery to subscribers.
 //! - `writer`: the checkpoint writer thread, so that a slow disk never holds an update.
-//! - [`counters`]: the counters, the `metrics.jsonl` record and the Prometheus export, as typed values.
+//! - [`counters`]: the counters and the Prometheus export, as typed values; `metrics_task` writes them to
+//!   `metrics.jsonl` (the record is `vsn_artifacts::metrics`'); [`noise`]: the gradient noise scale.
+//! - `options`: [`ServeOptions`], [`PushLimits`], [`Reproducible`]; `run_files`: the run dir's config changes,
+//!   CPU record, and the metrics and events of an earlier run set aside; `watchdog`: NOT_SERVING on a stall.
 //! - [`board`]: the TensorBoard event file of a learner start (the records as scalars, the config as text).
 //! - [`live_eval`]: evaluations and episode images of the current weights during training, at low priority.
 //! - `auth`: the token check and the layer that counts refusals tonic makes itself.
@@ -38,8 +41,17 @@ pub mod rate;
 mod service;
 pub mod share;
 pub mod validate;
+
+mod options;
+mod run_files;
+mod watchdog;
 mod weights;
 mod writer;
+
+pub use options::*;
+pub use run_files::{CPU_FILE, cpu_model};
+use run_files::{open_board, record_config_change, record_cpu, set_aside_metrics};
+use watchdog::watchdog;
 
 use std::future::Future;
 use std::path::PathBuf;
@@ -89,140 +101,6 @@ const APPLY_QUEUE: usize = 64;
 
 /// How often the watchdog looks at the apply thread.
 const WATCHDOG_TICK: Duration = Duration::from_millis(250);
-
-/// How `learner serve` runs.
-#[derive(Debug, Clone)]
-pub struct ServeOptions {
-    /// Where checkpoints and metrics go.
-    pub run_dir: PathBuf,
-    /// The scenario and A3C settings handed to actors.
-    pub config: RunConfig,
-    /// How pushes are gathered into updates: the batch size's target staleness, the down-weighting of stale
-    /// gradients and the bound beyond which they are dropped.
-    pub aggregation: AggregationRule,
-    /// Versions (optimizer steps) between checkpoints.
-    pub checkpoint_every: u64,
-    /// Checkpoints kept.
-    pub keep_checkpoints: usize,
-    /// Checkpoint writes that may fail in a row before the learner stops (0: no bound): a learner that cannot
-    /// save goes on for a while (a full disk may be freed) but not for ever with nothing saved.
-    pub max_checkpoint_failures: u32,
-    /// How long the apply thread may take no push while pushes wait for it before health turns NOT_SERVING
-    /// (SERVING again once it takes one).
-    pub apply_stall_limit: Duration,
-    /// The gradient codec the actors must use.
-    pub codec: Codec,
-    /// Start from fresh weights even when the run dir holds checkpoints.
-    pub fresh: bool,
-    /// Seed of the initial weights.
-    pub seed: u64,
-    /// Limits on what one actor may push.
-    pub limits: PushLimits,
-    /// The shared secret every Learner RPC must carry as `authorization: Bearer TOKEN`; none when `None`.
-    pub token: Option<String>,
-    /// TLS (and, with a client CA, mutual TLS); plain HTTP/2 when `None`.
-    pub tls: Option<tonic::transport::ServerTlsConfig>,
-    /// The reproducible mode: pushes applied in a fixed round-robin order over actor slots; in order of arrival
-    /// when `None`.
-    pub reproducible: Option<Reproducible>,
-    /// TensorBoard event files in `RUN_DIR/tensorboard` (one a start); none when false.
-    pub tensorboard: bool,
-    /// Evaluations and episode images of the current weights while serving.
-    pub live_eval: LiveEval,
-}
-
-/// A reproducible run (see [`order`]): the same seed, scenario, slot count and binary give the same updates, so
-/// bit-identical checkpoints, run after run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Reproducible {
-    /// Actor slots: exactly this many actors take part, each pushing in its turn.
-    pub slots: u32,
-    /// Updates to apply in this start; pushes after them are answered "not applied". No end when `None`.
-    pub updates: Option<u64>,
-}
-
-/// Limits that bound how much one actor, buggy or poisoned, can move the model.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PushLimits {
-    /// Pushes per second one actor id may make, with a burst of as many; 0 for no limit.
-    pub max_push_rate: f64,
-    /// Gradients whose global norm (before clipping) exceeds this are refused; 0 for no limit.
-    pub max_gradient_norm: f64,
-    /// Pushes per second from one peer address, whatever actor ids they name, with a burst of as many; 0 for no
-    /// limit. What a client cannot step around by choosing new ids.
-    pub max_host_push_rate: f64,
-    /// `GetWeights` replies that carry parameters (0.7 MB each) per second to one client, with a burst of
-    /// [`WEIGHTS_BURST_SECONDS`] seconds' worth (every actor of a big host fetching at once); 0 for no limit.
-    pub max_host_weights_rate: f64,
-}
-
-/// The burst of [`PushLimits::max_host_weights_rate`], in seconds of its rate.
-pub const WEIGHTS_BURST_SECONDS: f64 = 15.0;
-
-impl Default for PushLimits {
-    fn default() -> Self {
-        // Far above what training sends (BENCHMARKS.md has actors' push rates and gradient norms), so only a broken
-        // or hostile actor meets them. Every applied gradient is clipped to `max_grad_norm` anyway; the norm limit
-        // catches garbage, the clip bounds the step.
-        // The host limit is above what one learner absorbs (BENCHMARKS.md "Across hosts"), so only a host that
-        // floods it, with one id or many, meets it.
-        // Actors take their weights from push replies; `GetWeights` sends parameters only when an actor starts or
-        // a push was answered without them, so 20/s (a burst of 300) is far above what a host of actors asks.
-        Self { max_push_rate: 50.0, max_gradient_norm: 1e6, max_host_push_rate: 2000.0, max_host_weights_rate: 20.0 }
-    }
-}
-
-/// When the run dir records another run config than `new` (TOML), says which keys changed and keeps the
-/// recorded one as `config-previous-N.toml`, so that a changed scenario or setting is never swapped in silently.
-fn record_config_change(run_dir: &std::path::Path, new: &str) -> Result<()> {
-    let path = run_dir.join("config.toml");
-    let Ok(old) = std::fs::read_to_string(&path) else { return Ok(()) };
-    let changes = config_changes(&old, new);
-    if changes.is_empty() {
-        return Ok(());
-    }
-    let kept = run_dir::first_free(|n| run_dir.join(format!("config-previous-{n}.toml")));
-    run_dir::write_atomic(&kept, old.as_bytes()).with_context(|| format!("cannot write {}", kept.display()))?;
-    tracing::warn!(
-        changes = %changes.join(", "),
-        kept = %kept.display(),
-        "the run config differs from the one this run dir recorded; the recorded one is kept"
-    );
-    Ok(())
-}
-
-/// The keys whose values differ between two run configs (TOML), as `key: old → new`; a recorded config that no
-/// longer parses is one change.
-fn config_changes(old: &str, new: &str) -> Vec<String> {
-    fn flatten(prefix: &str, value: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
-        match value {
-            toml::Value::Table(table) => {
-                for (key, value) in table {
-                    let key = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
-                    flatten(&key, value, out);
-                }
-            }
-            other => {
-                out.insert(prefix.to_owned(), other.to_string());
-            }
-        }
-    }
-    let parse = |text: &str| text.parse::<toml::Table>().map(toml::Value::Table);
-    let (Ok(old), Ok(new)) = (parse(old), parse(new)) else {
-        return vec!["the recorded config.toml does not parse".into()];
-    };
-    let (mut before, mut after) = Default::default();
-    flatten("", &old, &mut before);
-    flatten("", &new, &mut after);
-    let keys: std::collections::BTreeSet<&String> = before.keys().chain(after.keys()).collect();
-    keys.into_iter()
-        .filter(|key| before.get(*key) != after.get(*key))
-        .map(|key| {
-            let show = |v: Option<&String>| v.cloned().unwrap_or_else(|| "(unset)".into());
-            format!("{key}: {} → {}", show(before.get(key)), show(after.get(key)))
-        })
-        .collect()
-}
 
 /// Completes once the shutdown flag is set (or its sender is gone).
 async fn stopped(shutdown: &mut watch::Receiver<bool>) {
@@ -373,45 +251,6 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
     })
 }
 
-/// The event file of this start, after moving a fresh run's predecessors aside (to `tensorboard/previous-N`,
-/// which TensorBoard shows as a run of its own); none, said once, when it cannot be written.
-fn open_board(options: &ServeOptions, start_version: u64, config_toml: &str) -> Option<board::Board> {
-    let dir = options.run_dir.join(TENSORBOARD_DIR);
-    if options.fresh
-        && let Err(error) = set_aside_events(&dir)
-    {
-        tracing::warn!(%error, dir = %dir.display(), "cannot move the earlier run's TensorBoard events aside");
-    }
-    match board::Board::create(&options.run_dir, start_version, config_toml) {
-        Ok(board) => {
-            tracing::info!(path = %board.path().display(), "TensorBoard events");
-            Some(board)
-        }
-        Err(error) => {
-            tracing::warn!(%error, dir = %dir.display(), "cannot write TensorBoard events; training goes on without");
-            None
-        }
-    }
-}
-
-/// Moves the event files directly in `dir` into `dir/previous-N`.
-fn set_aside_events(dir: &std::path::Path) -> std::io::Result<()> {
-    let Ok(entries) = std::fs::read_dir(dir) else { return Ok(()) };
-    let files: Vec<PathBuf> = entries
-        .filter_map(|entry| entry.ok().map(|e| e.path()))
-        .filter(|path| path.is_file() && path.file_name().is_some_and(|n| n.to_string_lossy().contains("tfevents")))
-        .collect();
-    if files.is_empty() {
-        return Ok(());
-    }
-    let aside = run_dir::first_free(|n| dir.join(format!("previous-{n}")));
-    std::fs::create_dir_all(&aside)?;
-    for file in files {
-        std::fs::rename(&file, aside.join(file.file_name().expect("a file name")))?;
-    }
-    Ok(())
-}
-
 impl Prepared {
     /// Serves on `listener` until `shutdown` completes; then ends the weight streams, drains the apply queue and
     /// writes the final checkpoint, which it returns.
@@ -501,111 +340,6 @@ impl Prepared {
         let state = joined?.map_err(|_| anyhow::anyhow!("the apply thread panicked"))?;
         Ok(state?)
     }
-}
-
-/// Turns health NOT_SERVING while the apply thread takes no push for `limit` though pushes wait for it (a stall:
-/// liveness must see it, not only a dead thread), and SERVING again once it takes one.
-async fn watchdog(counters: Arc<Counters>, health: tonic_health::server::HealthReporter, limit: Duration) {
-    let progress =
-        || (counters.pushes_received.load(Ordering::SeqCst), counters.updates_applied.load(Ordering::SeqCst));
-    let mut ticker = tokio::time::interval(WATCHDOG_TICK);
-    let mut watch = StallWatch::new(limit, progress(), std::time::Instant::now());
-    loop {
-        ticker.tick().await;
-        let waiting = counters.pushes_waiting();
-        let Some(stalled) = watch.observe(progress(), waiting, std::time::Instant::now()) else { continue };
-        let status = if stalled {
-            tracing::error!(
-                waiting,
-                limit_s = limit.as_secs_f64(),
-                "the apply thread has taken no push while pushes wait: health is NOT_SERVING until it does"
-            );
-            ServingStatus::NotServing
-        } else {
-            tracing::info!("the apply thread takes pushes again: health is SERVING");
-            ServingStatus::Serving
-        };
-        metrics::gauge!("vsn_learner_serving").set(if stalled { 0.0 } else { 1.0 });
-        health.set_service_status("", status).await;
-        health.set_service_status(LEARNER_SERVICE, status).await;
-    }
-}
-
-/// The watchdog's judgement: the apply thread is stalled when pushes have waited for it and its progress (pushes
-/// taken, updates applied) has not moved for `limit`.
-struct StallWatch {
-    limit: Duration,
-    progress: (u64, u64),
-    /// Since when the progress stood still with pushes waiting.
-    since: std::time::Instant,
-    stalled: bool,
-}
-
-impl StallWatch {
-    fn new(limit: Duration, progress: (u64, u64), now: std::time::Instant) -> Self {
-        Self { limit, progress, since: now, stalled: false }
-    }
-
-    /// Takes a look at `now`; gives the new judgement when it changed (`true`: stalled).
-    fn observe(&mut self, progress: (u64, u64), waiting: u64, now: std::time::Instant) -> Option<bool> {
-        if progress != self.progress || waiting == 0 {
-            (self.progress, self.since) = (progress, now);
-            return std::mem::replace(&mut self.stalled, false).then_some(false);
-        }
-        (!self.stalled && now - self.since >= self.limit).then(|| {
-            self.stalled = true;
-            true
-        })
-    }
-}
-
-/// The run dir's record of the CPU its checkpoints were computed on.
-pub const CPU_FILE: &str = "cpu.txt";
-
-/// This machine's CPU model (`/proc/cpuinfo`'s model name; the architecture where there is none).
-pub fn cpu_model() -> String {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let model = info.lines().find_map(|line| {
-        let (key, value) = line.split_once(':')?;
-        matches!(key.trim(), "model name" | "Processor" | "cpu model").then(|| value.trim().to_owned())
-    });
-    model.filter(|m| !m.is_empty()).unwrap_or_else(|| std::env::consts::ARCH.to_owned())
-}
-
-/// Records this machine's CPU model in the run dir; a resumed reproducible run on another model is warned
-/// about, since the matrix kernels are chosen at run time by CPU and bit-identical runs need the same binary on
-/// the same CPU model.
-fn record_cpu(run_dir: &std::path::Path, fresh: bool, reproducible: bool) -> Result<()> {
-    let path = run_dir.join(CPU_FILE);
-    let here = cpu_model();
-    if !fresh
-        && reproducible
-        && let Ok(recorded) = std::fs::read_to_string(&path)
-        && recorded.trim() != here
-    {
-        tracing::warn!(
-            recorded = %recorded.trim(),
-            here = %here,
-            "this reproducible run was computed on another CPU model: resumed here, its updates may differ in the \
-             last bits from a run that stayed there"
-        );
-    }
-    run_dir::write_atomic(&path, format!("{here}\n").as_bytes())
-        .with_context(|| format!("cannot write {}", path.display()))
-}
-
-/// Moves a fresh run's predecessor's `metrics.jsonl` aside (to `metrics-previous-N.jsonl`), so that the run dir's
-/// file holds this run only and `learner plot` never mixes two.
-fn set_aside_metrics(run_dir: &std::path::Path) -> Result<()> {
-    let path = run_dir.join(METRICS_FILE);
-    if !path.exists() {
-        return Ok(());
-    }
-    let aside = run_dir::first_free(|n| run_dir.join(format!("metrics-previous-{n}.jsonl")));
-    std::fs::rename(&path, &aside)
-        .with_context(|| format!("cannot move {} aside to {}", path.display(), aside.display()))?;
-    tracing::info!(kept = %aside.display(), "a fresh run: the earlier run's metrics are kept aside");
-    Ok(())
 }
 
 /// Runs a learner on `listener` until `shutdown`; the entry point of `learner serve` and of tests.

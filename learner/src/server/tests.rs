@@ -7,6 +7,8 @@ use vsn_proto::codec;
 use vsn_proto::v1::learner_client::LearnerClient;
 use vsn_proto::v1::{GradientPush, RegisterRequest, StatusRequest, SubscribeRequest};
 
+use super::run_files::config_changes;
+use super::watchdog::StallWatch;
 use super::*;
 use std::time::Duration;
 
