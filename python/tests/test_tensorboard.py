@@ -118,7 +118,7 @@ def metrics_by_version(run_dir):
 
 
 def test_the_framing_constants_of_the_rust_unit_test_are_tensorboards():
-    # learner/src/tensorboard.rs checks a hand-computed record of b"abc" with these masked CRC-32C values.
+    # artifacts/src/tensorboard.rs checks a hand-computed record of b"abc" with these masked CRC-32C values.
     assert masked_crc32c(b"abc") == 0x21F1576E
     assert masked_crc32c((3).to_bytes(8, "little")) == 0x0E4999B0
     assert masked_crc32c(b"123456789") == 0xC78AB0E5
