@@ -113,21 +113,15 @@ pub fn run_actor(args: Args) -> Result<ActorSummary> {
 pub fn main() -> ExitCode {
     let args = Args::parse();
     args.log.init();
-    match run_actor(args) {
-        Ok(summary) => {
-            tracing::info!(
-                applied = summary.applied,
-                dropped = summary.dropped,
-                connections = summary.connections,
-                "actor stopped"
-            );
-            ExitCode::SUCCESS
-        }
-        Err(error) => {
-            eprintln!("error: {error:#}");
-            ExitCode::FAILURE
-        }
-    }
+    let result = run_actor(args).map(|summary| {
+        tracing::info!(
+            applied = summary.applied,
+            dropped = summary.dropped,
+            connections = summary.connections,
+            "actor stopped"
+        );
+    });
+    vsn_runtime::cli::exit_code(result)
 }
 
 #[cfg(test)]

@@ -61,13 +61,7 @@ pub fn main() -> ExitCode {
         Command::Health(args) => cmd::health::run(&args, &mut stdout),
         Command::Token(args) => cmd::token::run(&args, &mut stdout),
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(error) => {
-            eprintln!("error: {error:#}");
-            ExitCode::FAILURE
-        }
-    }
+    vsn_runtime::cli::exit_code(result)
 }
 
 #[cfg(test)]

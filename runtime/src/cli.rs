@@ -139,3 +139,15 @@ pub fn shutdown_signal() -> impl std::future::Future<Output = ()> {
         }
     }
 }
+
+/// The exit status of a command's `result`: success, or the error printed to stderr as `error: …` (with its
+/// chain of causes, as anyhow's alternate form gives it) and a failure status. Both binaries end this way.
+pub fn exit_code<E: std::fmt::Display>(result: Result<(), E>) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
