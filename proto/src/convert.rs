@@ -55,33 +55,32 @@ impl ModelFingerprint {
     }
 }
 
+/// The rollout statistics' fields, listed once: the wire message and `common`'s type hold the same ones, and a
+/// field added to one but not the other fails to compile here.
+macro_rules! rollout_stats {
+    ($from:expr => $to:ident) => {
+        $to {
+            agent_steps: $from.agent_steps,
+            episodes: $from.episodes,
+            captured: $from.captured,
+            appeared: $from.appeared,
+            entropy: $from.entropy,
+            live_g_fraction: $from.live_g_fraction,
+            summed_feature_norm: $from.summed_feature_norm,
+            value_loss: $from.value_loss,
+        }
+    };
+}
+
 impl From<&RolloutStats> for v1::RolloutStats {
     fn from(stats: &RolloutStats) -> Self {
-        Self {
-            agent_steps: stats.agent_steps,
-            episodes: stats.episodes,
-            captured: stats.captured,
-            appeared: stats.appeared,
-            entropy: stats.entropy,
-            live_g_fraction: stats.live_g_fraction,
-            summed_feature_norm: stats.summed_feature_norm,
-            value_loss: stats.value_loss,
-        }
+        rollout_stats!(stats => Self)
     }
 }
 
 impl From<v1::RolloutStats> for RolloutStats {
     fn from(stats: v1::RolloutStats) -> Self {
-        Self {
-            agent_steps: stats.agent_steps,
-            episodes: stats.episodes,
-            captured: stats.captured,
-            appeared: stats.appeared,
-            entropy: stats.entropy,
-            live_g_fraction: stats.live_g_fraction,
-            summed_feature_norm: stats.summed_feature_norm,
-            value_loss: stats.value_loss,
-        }
+        rollout_stats!(stats => Self)
     }
 }
 
