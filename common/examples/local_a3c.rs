@@ -53,13 +53,13 @@ fn main() {
     while start.elapsed().as_secs_f64() < seconds && updates < budget {
         let mut result = worker.rollout_for(updates);
         let mut norm = clip_global_norm(&mut result.gradient, training.max_grad_norm);
-        let mut single_squares = norm.min(training.max_grad_norm).powi(2);
+        let mut single_squares = vsn_common::optim::clipped_norm(norm, training.max_grad_norm).powi(2);
         mean.copy_from_slice(&result.gradient);
         squares.iter_mut().zip(&result.gradient).for_each(|(q, g)| *q = g * g);
         for _ in 1..batch {
             let mut more = worker.rollout_for(updates);
             norm = clip_global_norm(&mut more.gradient, training.max_grad_norm);
-            single_squares += norm.min(training.max_grad_norm).powi(2);
+            single_squares += vsn_common::optim::clipped_norm(norm, training.max_grad_norm).powi(2);
             mean.iter_mut().zip(&more.gradient).for_each(|(m, g)| *m += g);
             squares.iter_mut().zip(&more.gradient).for_each(|(q, g)| *q += g * g);
             result.stats.agent_steps += more.stats.agent_steps;

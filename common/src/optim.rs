@@ -128,9 +128,14 @@ pub fn clip_global_norm(gradient: &mut [f32], max_norm: f64) -> f64 {
     norm
 }
 
+/// The global norm that a gradient of norm `norm` has after [`clip_to_norm`] with `max_norm` (0 disables it).
+pub fn clipped_norm(norm: f64, max_norm: f64) -> f64 {
+    if max_norm > 0.0 && norm > max_norm { max_norm } else { norm }
+}
+
 /// [`clip_global_norm`] for a gradient whose global norm `norm` is already known.
 pub fn clip_to_norm(gradient: &mut [f32], norm: f64, max_norm: f64) {
-    if max_norm > 0.0 && norm > max_norm {
+    if clipped_norm(norm, max_norm) < norm {
         let scale = (max_norm / norm) as f32;
         gradient.iter_mut().for_each(|g| *g *= scale);
     }

@@ -524,7 +524,7 @@ impl Applier {
         let clip = training.max_grad_norm;
         let squared_norms: Vec<f64> = members
             .iter()
-            .map(|m| (f64::from(m.weight) * if clip > 0.0 { m.item.norm.min(clip) } else { m.item.norm }).powi(2))
+            .map(|m| (f64::from(m.weight) * vsn_common::optim::clipped_norm(m.item.norm, clip)).powi(2))
             .collect();
         self.noise.observe(&mean, &squared_norms);
         let noise_scale = self.noise.estimate();
