@@ -147,3 +147,40 @@ pub(super) fn set_aside_metrics(run_dir: &std::path::Path) -> Result<()> {
     tracing::info!(kept = %aside.display(), "a fresh run: the earlier run's metrics are kept aside");
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vsn_common::config::RunConfig;
+
+    #[test]
+    fn a_changed_run_config_is_said_and_the_recorded_one_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = RunConfig::default();
+        record_config_change(dir.path(), &first.to_toml_string()).unwrap();
+        assert!(!dir.path().join("config-previous-1.toml").exists(), "nothing recorded before: nothing kept");
+        std::fs::write(dir.path().join("config.toml"), first.to_toml_string()).unwrap();
+        record_config_change(dir.path(), &first.to_toml_string()).unwrap();
+        assert!(!dir.path().join("config-previous-1.toml").exists(), "the same config: nothing kept");
+        let mut second = first.clone();
+        second.training.lr = 1e-3;
+        second.scenario.sensors.count = vsn_common::config::Span::new(3, 3);
+        let changes = config_changes(&first.to_toml_string(), &second.to_toml_string());
+        assert_eq!(changes.len(), 2, "{changes:?}");
+        assert!(changes.iter().any(|c| c.starts_with("training.lr: 0.0007 → 0.001")), "{changes:?}");
+        assert!(changes.iter().any(|c| c.starts_with("scenario.sensors.count:")), "{changes:?}");
+        record_config_change(dir.path(), &second.to_toml_string()).unwrap();
+        let kept = std::fs::read_to_string(dir.path().join("config-previous-1.toml")).unwrap();
+        assert_eq!(RunConfig::from_toml_str(&kept).unwrap(), first, "the recorded one is kept whole");
+        assert_eq!(config_changes("not [toml", &first.to_toml_string()), ["the recorded config.toml does not parse"]);
+    }
+
+    #[test]
+    fn the_run_dir_records_its_cpu_model() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(CPU_FILE), "Some Other CPU\n").unwrap();
+        record_cpu(dir.path(), false, true).unwrap();
+        assert_eq!(std::fs::read_to_string(dir.path().join(CPU_FILE)).unwrap().trim(), cpu_model());
+        assert!(!cpu_model().is_empty());
+    }
+}

@@ -1,0 +1,281 @@
+//! The apply thread's state, the global parameters and optimizer among it, and what it does with a push: answer a
+//! copy with its first outcome, drop it when too stale, keep it for a later batch, or join it to the open batch;
+//! and what it does with a batch: one optimizer step, published, answered and checkpointed.
+
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Instant;
+
+use tokio::sync::watch;
+use tonic::Status;
+use vsn_common::a3c::RolloutStats;
+use vsn_common::optim::{clip_to_norm, clipped_norm};
+use vsn_proto::v1::PushReply;
+
+use super::super::aggregate::{Batch, Deferred, MAX_DEFERRED_PER_ACTOR, Member, Taken, Waiting};
+use super::super::counters::{Counters, Dropped, Vitals};
+use super::super::dedup::{PushId, Settled, SettledPushes};
+use super::super::noise::NoiseScale;
+use super::super::share::{ClientShares, MAX_SHARE_WAIT};
+use super::super::validate::Accepted;
+use super::super::weights::WeightSnapshot;
+use super::super::writer::Offer;
+use super::{ApplyError, ApplySettings, Outcome, ReplyTo};
+use vsn_artifacts::checkpoint::Checkpoint;
+
+/// A push in the open batch: what its update needs besides the gradient (already in the batch's sum).
+pub(super) struct Joined {
+    stats: RolloutStats,
+    /// Its global norm before the clip.
+    norm: f64,
+    id: Option<PushId>,
+    reply: ReplyTo,
+}
+
+/// The global state and what applies to it.
+pub(super) struct Applier {
+    pub(super) state: Checkpoint,
+    pub(super) settings: ApplySettings,
+    /// Outcomes of recent pushes by identity: in this thread, so that checking and applying are one step.
+    pub(super) settled: SettledPushes,
+    pub(super) publish: watch::Sender<Arc<WeightSnapshot>>,
+    pub(super) counters: Arc<Counters>,
+    /// The version at which a checkpoint was last handed to the writer (or found it busy).
+    pub(super) last_tried: u64,
+    /// The pushes gathered for the next update.
+    pub(super) batch: Batch<Joined>,
+    /// Pushes whose actor has one in the open batch, waiting for a later one.
+    pub(super) deferred: Deferred<(Accepted, ReplyTo)>,
+    /// Each client's share of the recent gradients used.
+    pub(super) shares: ClientShares,
+    /// A checkpoint interval was met while the writer was busy: the newest state goes to it once it is free.
+    pub(super) checkpoint_due: bool,
+    /// The gradient noise scale of the pushes, estimated from the updates.
+    pub(super) noise: NoiseScale,
+}
+
+impl Applier {
+    /// Versions between `push`'s base and the current weights.
+    pub(super) fn staleness(&self, push: &Accepted) -> u64 {
+        self.state.version - push.base_version.min(self.state.version)
+    }
+
+    /// Answers `push` with its first outcome when it was settled before (sent again after its reply was lost) and
+    /// gives `None`; gives `reply` back, still to be answered, when it was not.
+    pub(super) fn reply_unless_settled(&mut self, push: &Accepted, reply: ReplyTo) -> Option<ReplyTo> {
+        let Some(first) = push.id.as_ref().and_then(|id| self.settled.find(id)) else { return Some(reply) };
+        self.counters.duplicates.fetch_add(1, Ordering::Relaxed);
+        metrics::counter!("vsn_learner_duplicate_pushes_total").increment(1);
+        let sequence = push.id.as_ref().map_or(0, |id| id.sequence);
+        tracing::info!(actor = %push.actor_id, sequence, applied = first.applied, version = first.version, "duplicate push answered with its first outcome");
+        let answer = PushReply { applied: first.applied, version: first.version, weights: None, duplicate: true };
+        let _ = reply.send(Ok(Outcome { reply: answer, snapshot: self.publish.borrow().clone() }));
+        None
+    }
+
+    /// Takes a push in order of arrival (it first arrived at `since`): dropped when too stale, kept for a later
+    /// batch when its actor has one in the open batch or its client is over its share (the latter at most
+    /// `MAX_SHARE_WAIT` since it arrived), else joined to the open batch.
+    pub(super) fn offer(&mut self, push: Accepted, reply: ReplyTo, since: Instant) {
+        let staleness = self.staleness(&push);
+        let rule = self.settings.aggregation;
+        if staleness > rule.max_staleness {
+            let (base, max) = (push.base_version, rule.max_staleness);
+            tracing::info!(actor = %push.actor_id, staleness, base, max, "stale gradient dropped");
+            self.not_applied(push, reply, Dropped::Stale);
+            return;
+        }
+        let now = Instant::now();
+        // The streams are looked up only where another client is active: never on a single host's path.
+        let over_share = now.saturating_duration_since(since) < MAX_SHARE_WAIT
+            && self.shares.others_active(&push.client, now)
+            && self.shares.over_share(&push.client, &self.settings.streams.connected(), now);
+        if !over_share && !self.batch.has(&push.actor_id) {
+            self.join(push, reply, staleness);
+            return;
+        }
+        // A client may keep a few pushes waiting for each actor it has connected.
+        let connected = self.settings.streams.connected();
+        let actors = connected.iter().find(|(client, _)| *client == push.client).map_or(1, |(_, n)| (*n).max(1));
+        let waiting =
+            Waiting { actor_id: push.actor_id.clone(), client: push.client.clone(), since, item: (push, reply) };
+        if let Err((push, reply)) = self.deferred.defer(waiting, MAX_DEFERRED_PER_ACTOR * actors) {
+            tracing::debug!(actor = %push.actor_id, client = %push.client, "push not used: its actor or client has as many waiting as it may");
+            self.not_applied(push, reply, Dropped::OverShare);
+        }
+    }
+
+    /// Offers again every push waiting for a later batch.
+    pub(super) fn retry_deferred(&mut self) {
+        for waiting in self.deferred.take_all() {
+            let (push, reply) = waiting.item;
+            let Some(reply) = self.reply_unless_settled(&push, reply) else { continue };
+            self.offer(push, reply, waiting.since);
+        }
+    }
+
+    /// Clips `push` and adds it to the open batch with its staleness weight.
+    pub(super) fn join(&mut self, mut push: Accepted, reply: ReplyTo, staleness: u64) {
+        clip_to_norm(&mut push.gradient, push.norm, self.settings.training.max_grad_norm);
+        let weight = self.settings.aggregation.weight(staleness);
+        if weight < 1.0 {
+            self.counters.downweighted();
+        }
+        metrics::histogram!("vsn_learner_staleness").record(staleness as f64);
+        // Counted in its client's share as it joins, so that pushes joining one batch together see each other.
+        self.shares.used(&push.client);
+        let joined = Joined { stats: push.stats, norm: push.norm, id: push.id.take(), reply };
+        self.batch.add(Member { actor_id: push.actor_id, staleness, weight, item: joined }, &push.gradient);
+    }
+
+    /// Settles `push` without applying it (for `why`): counted, remembered by identity, answered with the current
+    /// version and weights.
+    pub(super) fn not_applied(&mut self, push: Accepted, reply: ReplyTo, why: Dropped) {
+        self.counters.dropped(why);
+        self.settle_unapplied(push, reply);
+    }
+
+    /// Remembers `push` as not applied and answers it with the current version and weights (its count is the
+    /// caller's).
+    pub(super) fn settle_unapplied(&mut self, mut push: Accepted, reply: ReplyTo) {
+        self.answer_unapplied(push.id.take(), reply);
+    }
+
+    /// Records the push of identity `id` as not applied and answers `reply` with the current version and weights.
+    pub(super) fn answer_unapplied(&mut self, id: Option<PushId>, reply: ReplyTo) {
+        let version = self.state.version;
+        if let Some(id) = id {
+            self.settled.record(id, Settled { applied: false, version });
+        }
+        let answer = PushReply { applied: false, version, ..PushReply::default() };
+        let _ = reply.send(Ok(Outcome { reply: answer, snapshot: self.publish.borrow().clone() }));
+    }
+
+    /// Answers every push of the open batch "not applied" and empties it.
+    pub(super) fn abandon_batch(&mut self) {
+        for member in self.batch.take().members {
+            self.counters.dropped(Dropped::AfterEnd);
+            self.answer_unapplied(member.item.id, member.item.reply);
+        }
+    }
+
+    /// Applies the open batch's mean as one optimizer step (nothing when it is empty), publishes the new version,
+    /// answers its pushes, checkpoints when one is due, and opens the next batch with the pushes that waited.
+    pub(super) fn apply_batch(&mut self) -> Result<(), ApplyError> {
+        if self.batch.is_empty() {
+            return Ok(());
+        }
+        let Taken { mean, mean_square, members } = self.batch.take();
+        let n = members.len();
+        let training = &self.settings.training;
+        let state = &mut self.state;
+        let lr = training.lr_for_batch(state.updates, n);
+        state.optimizer.apply_mean(training, lr, &mut state.params, &mean, mean_square.as_deref(), n as u64);
+        // Never published or saved: the batch's pushes are told why, and the newest checkpoint stays finite.
+        let non_finite = if !state.params.iter().all(|p| p.is_finite()) {
+            Some("the parameters")
+        } else {
+            (!state.optimizer.is_finite()).then_some("the optimizer state")
+        };
+        if let Some(what) = non_finite {
+            let error = ApplyError::NonFinite { version: state.version + 1, gradients: n, what };
+            for member in members {
+                let status = format!("the learner can no longer apply updates: {error}");
+                let _ = member.item.reply.send(Err(Status::unavailable(status)));
+            }
+            return Err(error);
+        }
+        state.version += 1;
+        state.updates += n as u64;
+        let snapshot =
+            Arc::new(WeightSnapshot::new(state.version, state.updates, &state.params, self.settings.lineage.clone()));
+        self.publish.send_replace(snapshot.clone());
+
+        let mut stats = RolloutStats::default();
+        let clip = training.max_grad_norm;
+        let squared_norms: Vec<f64> =
+            members.iter().map(|m| (f64::from(m.weight) * clipped_norm(m.item.norm, clip)).powi(2)).collect();
+        self.noise.observe(&mean, &squared_norms);
+        let noise_scale = self.noise.estimate();
+        let mut vitals = Vitals { batch_size: n as u64, learning_rate: lr, noise_scale, ..Vitals::default() };
+        let mean = 1.0 / n as f64;
+        for member in &members {
+            let s = &member.item.stats;
+            (stats.agent_steps, stats.episodes) = (stats.agent_steps + s.agent_steps, stats.episodes + s.episodes);
+            (stats.captured, stats.appeared) = (stats.captured + s.captured, stats.appeared + s.appeared);
+            vitals.entropy += s.entropy * mean;
+            vitals.live_g_fraction += s.live_g_fraction * mean;
+            vitals.summed_feature_norm += s.summed_feature_norm * mean;
+            vitals.value_loss += s.value_loss * mean;
+            vitals.grad_norm += member.item.norm * mean;
+            vitals.staleness += member.staleness as f64 * mean;
+        }
+        self.counters.updated(state.version, n as u64, &stats, vitals);
+        let version = state.version;
+        for member in members {
+            let Joined { id, reply, .. } = member.item;
+            if let Some(id) = id {
+                self.settled.record(id, Settled { applied: true, version });
+            }
+            let answer = PushReply { applied: true, version, ..PushReply::default() };
+            let _ = reply.send(Ok(Outcome { reply: answer, snapshot: snapshot.clone() }));
+        }
+        self.checkpoint_if_due();
+        for waiting in self.deferred.take_one_each() {
+            let (push, reply) = waiting.item;
+            let Some(reply) = self.reply_unless_settled(&push, reply) else { continue };
+            self.offer(push, reply, waiting.since);
+        }
+        Ok(())
+    }
+
+    /// Hands a checkpoint to the writer every `checkpoint_every` versions. A writer still busy with the last one
+    /// (a slow or hung disk) postpones it, said once and counted, never an update: the newest state is handed over
+    /// once the writer is free (`catch_up`), so intervals met meanwhile coalesce into one write. In the
+    /// reproducible mode the interval waits for the writer instead, so that the checkpoints written are the same.
+    pub(super) fn checkpoint_if_due(&mut self) {
+        let (every, version) = (self.settings.checkpoint_every, self.state.version);
+        if every == 0 || version - self.last_tried < every {
+            return;
+        }
+        self.last_tried = version;
+        // A reproducible run's checkpoints are of the same versions run after run: it waits for the writer.
+        if self.settings.reproducible.is_some() {
+            self.settings.writer.wait_idle();
+        }
+        if let Offer::Busy { version: writing, busy } = self.settings.writer.offer(&self.state) {
+            self.counters.checkpoint_postponed();
+            if !std::mem::replace(&mut self.checkpoint_due, true) {
+                tracing::warn!(
+                    version,
+                    writing,
+                    busy_s = busy.as_secs_f64(),
+                    last_saved = self.settings.writer.last_saved(),
+                    dir = %self.settings.writer.dir().display(),
+                    "checkpoint postponed: the writer is still writing an earlier one (a slow or hung disk); training \
+                     goes on and the newest state is written once the writer is free"
+                );
+            }
+        }
+    }
+
+    /// Hands the newest state to the writer when a checkpoint was postponed and the writer is free now.
+    pub(super) fn catch_up(&mut self) {
+        if self.checkpoint_due && matches!(self.settings.writer.offer(&self.state), Offer::Taken) {
+            self.checkpoint_due = false;
+            tracing::info!(version = self.state.version, "postponed checkpoint handed to the writer");
+        }
+    }
+
+    /// The final checkpoint (not optional: its failure is the thread's), after the write in flight, and the state.
+    pub(super) fn finish(self) -> Result<Checkpoint, ApplyError> {
+        let version = self.state.version;
+        match self.settings.writer.write_final(&self.state)? {
+            Some(path) => tracing::info!(path = %path.display(), version, "final checkpoint written"),
+            // The interval's checkpoint was of this very version: said too, so that a stop always says where the
+            // final state is.
+            None => tracing::info!(version, "final checkpoint written already, at the last interval"),
+        }
+        Ok(self.state)
+    }
+}

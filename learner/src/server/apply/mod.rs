@@ -1,0 +1,266 @@
+//! The apply thread: the one owner of the global parameters and the optimizer. It takes accepted gradients in
+//! order of arrival (or, in the reproducible mode, in the round-robin order of `order`), answers a push sent
+//! again with its first outcome, gathers the others into batches by the rule of `aggregate` (dropping those more
+//! than `max_staleness` versions old), and applies each batch's weighted mean as one optimizer step: it bumps the
+//! version, publishes the new weights, answers every push of the batch, and checkpoints every `checkpoint_every`
+//! versions (by the writer thread of `writer`) and once more at the end. In the reproducible mode a batch is a
+//! round of one push per slot.
+//!
+//! `apply_loop` (here) waits for pushes and deadlines; `applier` holds the state and applies batches;
+//! `reproducible` takes a reproducible run's pushes in round-robin turns.
+//!
+//! The thread fails, and with it the learner, only for what training cannot go on from: an update that turns the
+//! parameters or the optimizer state non-finite (it is never published or saved), `max_checkpoint_failures`
+//! checkpoint writes failing in a row (the writer's report), or a final checkpoint that cannot be written.
+
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Instant;
+
+use thiserror::Error;
+
+use tokio::sync::{mpsc, oneshot, watch};
+use tonic::Status;
+use vsn_common::config::TrainingConfig;
+use vsn_proto::v1::PushReply;
+
+use super::Reproducible;
+use super::aggregate::{AggregationRule, Batch, BatchClock, Deferred};
+use super::counters::Counters;
+use super::dedup::SettledPushes;
+use super::noise::NoiseScale;
+use super::order::TurnOrder;
+use super::rate::StreamSlots;
+use super::share::{ClientShares, MAX_SHARE_WAIT};
+use super::validate::Accepted;
+use super::weights::WeightSnapshot;
+use super::writer::CheckpointWriter;
+use applier::Applier;
+use reproducible::InOrder;
+use vsn_artifacts::checkpoint::{Checkpoint, CheckpointError};
+
+mod applier;
+mod reproducible;
+
+/// Why the apply thread stopped before it was told to: what training cannot go on from.
+#[derive(Debug, Error)]
+pub enum ApplyError {
+    /// An update made the parameters or the optimizer's statistics infinite or NaN. It was not published or
+    /// saved: the newest checkpoint holds the last finite state.
+    #[error(
+        "the update to version {version} ({gradients} gradients) made {what} non-finite, so it was neither \
+         published nor saved; with the gradient clip (training.max_grad_norm) or the norm limit \
+         (--max-gradient-norm) off, one huge gradient overflows f32"
+    )]
+    NonFinite {
+        /// The version the update would have made.
+        version: u64,
+        /// Gradients the update averaged.
+        gradients: usize,
+        /// "the parameters" or "the optimizer state".
+        what: &'static str,
+    },
+    /// Checkpoint writes failed this many times in a row: the learner stops rather than train on with nothing
+    /// saved (its newest checkpoint is on disk), so that an orchestrator restarts it and an operator sees it.
+    #[error(
+        "{failures} checkpoint writes in a row failed (the last, of version {version}: {last}); the learner stops \
+         rather than train on with nothing saved (--max-checkpoint-failures)"
+    )]
+    CheckpointsFailing {
+        /// Failures in a row.
+        failures: u32,
+        /// The version of the last write tried.
+        version: u64,
+        /// The last failure.
+        last: CheckpointError,
+    },
+    /// The final checkpoint could not be written.
+    #[error("the final checkpoint: {0}")]
+    FinalCheckpoint(#[from] CheckpointError),
+}
+
+/// Where the outcome of one push goes: the outcome, or a refusal the apply thread makes (a reproducible run's slot
+/// with too many pushes waiting).
+pub(super) type ReplyTo = oneshot::Sender<Result<Outcome, Status>>;
+
+/// What the apply thread receives: gradients, then one stop.
+pub(super) enum ApplyMessage {
+    /// An accepted push and where its outcome goes.
+    Gradient(Accepted, ReplyTo),
+    /// Everything queued before this is applied; then the final checkpoint.
+    Stop,
+    /// What training cannot go on from, found beside the apply thread (by the checkpoint writer): the thread
+    /// fails with it.
+    Failed(ApplyError),
+}
+
+/// What became of one gradient: the reply (applied or dropped, and the version after it) and the weights of that
+/// version, for a push that asked for them.
+pub(super) struct Outcome {
+    /// The reply, without weights.
+    pub(super) reply: PushReply,
+    /// The newest weights when the gradient was done with.
+    pub(super) snapshot: Arc<WeightSnapshot>,
+}
+
+/// What the apply thread needs besides its queue.
+pub(super) struct ApplySettings {
+    /// The A3C settings: the clip and the learning-rate schedule.
+    pub(super) training: TrainingConfig,
+    /// How pushes are gathered into updates, weighted and dropped.
+    pub(super) aggregation: AggregationRule,
+    /// The thread that writes checkpoints.
+    pub(super) writer: CheckpointWriter,
+    /// Versions between checkpoints (0: only the final one).
+    pub(super) checkpoint_every: u64,
+    /// This learner start's lineage, carried by every snapshot.
+    pub(super) lineage: bytes::Bytes,
+    /// The reproducible mode's slots and gradient budget; pushes in order of arrival when `None`.
+    pub(super) reproducible: Option<Reproducible>,
+    /// The weight streams each client holds open: its weight in the clients' shares.
+    pub(super) streams: Arc<StreamSlots>,
+    /// How long a reproducible round may wait for a slot's push before the slots it waits for are said.
+    pub(super) stall_limit: std::time::Duration,
+}
+
+/// How often a reproducible run looks at the slots its round waits for.
+const SLOT_CHECK: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// Why the apply thread woke without a message.
+#[derive(Clone, Copy)]
+enum Wake {
+    /// The open batch's deadline.
+    Batch,
+    /// A push waiting over its client's share has waited its longest.
+    Deferred,
+    /// Time to look at a reproducible round's slots.
+    Slots,
+    /// Time to see whether the writer is free for a postponed checkpoint.
+    Checkpoint,
+}
+
+/// How often a postponed checkpoint looks for a free writer.
+const CATCH_UP_CHECK: std::time::Duration = std::time::Duration::from_millis(20);
+
+/// Gathers and applies gradients until `Stop`; then applies what is gathered, writes the final checkpoint and
+/// returns the state. `timer` is a current-thread runtime with a clock, for a batch's quorum wait.
+pub(super) fn apply_loop(
+    state: Checkpoint,
+    settings: ApplySettings,
+    requests: &mut mpsc::Receiver<ApplyMessage>,
+    publish: watch::Sender<Arc<WeightSnapshot>>,
+    counters: Arc<Counters>,
+    timer: &tokio::runtime::Runtime,
+) -> Result<Checkpoint, ApplyError> {
+    let mut order = settings.reproducible.map(|run| InOrder {
+        turns: TurnOrder::new(run.slots, state.version),
+        end: run.updates.map(|updates| state.updates + updates),
+        out_of_step: false,
+        unapplied: Vec::new(),
+        progress: (0, Instant::now()),
+        said_missing: false,
+    });
+    // Squares of each push only when the rule's statistics take them.
+    let keep_squares = settings.training.batch_lr_scaling.single_gradient_statistics();
+    let mut applier = Applier {
+        last_tried: state.version,
+        state,
+        settings,
+        settled: SettledPushes::default(),
+        publish,
+        counters,
+        batch: Batch::new(keep_squares),
+        deferred: Deferred::default(),
+        shares: ClientShares::default(),
+        checkpoint_due: false,
+        noise: NoiseScale::default(),
+    };
+    let mut clock = BatchClock::default();
+    // Connection tasks may outlive the server and keep senders alive, so the loop ends on `Stop`, not on the
+    // channel closing.
+    loop {
+        let target = match order {
+            Some(_) => usize::MAX,
+            None => applier.settings.aggregation.batch_size(applier.counters.subscribers.load(Ordering::Relaxed)),
+        };
+        if applier.batch.len() >= target {
+            applier.apply_batch()?;
+            continue;
+        }
+        // A batch waits for its quorum no longer than the deadline, so stragglers never hold an update; with no
+        // batch open, a push waiting over its client's share waits no longer than `MAX_SHARE_WAIT`.
+        // A reproducible round is looked at every second, so that the slots it waits for are said.
+        let wake = match (applier.batch.opened(), &order) {
+            (Some(opened), None) => Some((applier.settings.aggregation.deadline(&clock, opened, target), Wake::Batch)),
+            (None, None) => applier.deferred.oldest().map(|since| (since + MAX_SHARE_WAIT, Wake::Deferred)),
+            (_, Some(_)) => Some((Instant::now() + SLOT_CHECK, Wake::Slots)),
+        };
+        applier.catch_up();
+        let wake = match wake {
+            _ if !applier.checkpoint_due => wake,
+            Some((at, why)) if at <= Instant::now() + CATCH_UP_CHECK => Some((at, why)),
+            _ => Some((Instant::now() + CATCH_UP_CHECK, Wake::Checkpoint)),
+        };
+        let message = match wake {
+            Some((at, why)) => {
+                let at = tokio::time::Instant::from_std(at);
+                // The timer is made inside the runtime, which owns the clock.
+                match (timer.block_on(async { tokio::time::timeout_at(at, requests.recv()).await }), why) {
+                    (Ok(message), _) => message,
+                    (Err(_elapsed), Wake::Batch) => {
+                        applier.apply_batch()?;
+                        continue;
+                    }
+                    (Err(_elapsed), Wake::Deferred) => {
+                        applier.retry_deferred();
+                        continue;
+                    }
+                    (Err(_elapsed), Wake::Checkpoint) => continue,
+                    (Err(_elapsed), Wake::Slots) => {
+                        if let Some(order) = &mut order {
+                            order.watch_slots(&applier.counters, applier.settings.stall_limit);
+                        }
+                        continue;
+                    }
+                }
+            }
+            None => requests.blocking_recv(),
+        };
+        let (push, reply) = match message {
+            Some(ApplyMessage::Gradient(push, reply)) => (push, reply),
+            Some(ApplyMessage::Stop) | None => break,
+            Some(ApplyMessage::Failed(error)) => return Err(error),
+        };
+        let now = Instant::now();
+        clock.arrived(now);
+        applier.counters.received(&push.stats);
+        applier.shares.arrived(&push.client, now);
+        let Some(reply) = applier.reply_unless_settled(&push, reply) else { continue };
+        match &mut order {
+            Some(order) => {
+                order.arrive(&mut applier, push, reply)?;
+                order.watch_slots(&applier.counters, applier.settings.stall_limit);
+            }
+            None => applier.offer(push, reply, now),
+        }
+    }
+    // A reproducible run's round cut short by the stop is not applied: which slots had their turn depends on
+    // timing, and the final checkpoint must not.
+    if order.is_some() {
+        applier.abandon_batch();
+    }
+    // What is gathered, and every push still waiting for a later batch, is applied before the final checkpoint.
+    while !applier.batch.is_empty() || !applier.deferred.is_empty() {
+        if applier.batch.is_empty() {
+            // Nothing waits for its share any longer: the run is ending.
+            let waited = Instant::now().checked_sub(MAX_SHARE_WAIT).unwrap_or_else(Instant::now);
+            for waiting in applier.deferred.take_all() {
+                let (push, reply) = waiting.item;
+                let Some(reply) = applier.reply_unless_settled(&push, reply) else { continue };
+                applier.offer(push, reply, waited);
+            }
+        }
+        applier.apply_batch()?;
+    }
+    applier.finish()
+}

@@ -1,0 +1,117 @@
+//! The server in this process on port 0, driven over real gRPC: what needs no separate process. This module holds
+//! the helpers; `serving` the paths of a healthy run (register, push, weights, duplicates, rate limits),
+//! `batches` how pushes become updates, `failures` what the learner does when something breaks.
+
+use tokio::sync::oneshot;
+use tonic::transport::Endpoint;
+use vsn_common::model::PARAMETER_COUNT;
+use vsn_proto::codec;
+use vsn_proto::v1::learner_client::LearnerClient;
+use vsn_proto::v1::{GradientPush, RegisterRequest, StatusRequest, SubscribeRequest};
+
+use super::watchdog::StallWatch;
+use super::*;
+use std::time::Duration;
+
+mod batches;
+mod failures;
+mod serving;
+
+pub(super) fn options(run_dir: &std::path::Path) -> ServeOptions {
+    ServeOptions {
+        run_dir: run_dir.to_owned(),
+        config: RunConfig::default(),
+        aggregation: AggregationRule { max_staleness: 1, ..AggregationRule::default() },
+        checkpoint_every: 0,
+        keep_checkpoints: 3,
+        max_checkpoint_failures: 10,
+        apply_stall_limit: Duration::from_secs(30),
+        codec: Codec::F32Le,
+        fresh: false,
+        seed: 0,
+        limits: PushLimits::default(),
+        token: Some("secret".into()),
+        tls: None,
+        reproducible: None,
+        tensorboard: true,
+        live_eval: LiveEval { every: None, render_every: None, episodes: 1, first_seed: 1 },
+    }
+}
+
+pub(super) fn push(base_version: u64) -> GradientPush {
+    push_of("in-process", base_version, 0.01)
+}
+
+/// A push of `actor` from `base_version` with a gradient of `value` in every parameter.
+pub(super) fn push_of(actor: &str, base_version: u64, value: f32) -> GradientPush {
+    GradientPush {
+        actor_id: actor.into(),
+        fingerprint: Some(fingerprint(Codec::F32Le)),
+        base_version,
+        gradient: codec::encode(&vec![value; PARAMETER_COUNT], Codec::F32Le).into(),
+        stats: Some(vsn_proto::v1::RolloutStats { agent_steps: 160, ..Default::default() }),
+        reply_with_weights: false,
+        id: None,
+        lineage: Default::default(),
+    }
+}
+
+/// Polls `done` until it holds, at most 60 s.
+pub(super) async fn eventually(what: &str, done: impl Fn() -> bool) {
+    let start = std::time::Instant::now();
+    while !done() {
+        assert!(start.elapsed() < std::time::Duration::from_secs(60), "timed out waiting for {what}");
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+}
+
+/// Waits (at most 60 s) until the health watch says `wanted`.
+pub(super) async fn health_turns(
+    watch: &mut tonic::Streaming<tonic_health::pb::HealthCheckResponse>,
+    wanted: tonic_health::pb::health_check_response::ServingStatus,
+) {
+    let turned = async { while watch.message().await.unwrap().expect("the watch goes on").status() != wanted {} };
+    tokio::time::timeout(std::time::Duration::from_secs(60), turned).await.expect("the health status turns");
+}
+
+/// A learner of `aggregation` on port 0 with `actors` presence streams open; its address, counters, stop and
+/// task, and the streams.
+pub(super) async fn learner_with_actors(
+    dir: &std::path::Path,
+    aggregation: AggregationRule,
+    actors: usize,
+) -> (
+    LearnerClient<tonic::transport::Channel>,
+    Arc<Counters>,
+    oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<Checkpoint>>,
+    Vec<tonic::Streaming<vsn_proto::v1::Weights>>,
+) {
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let (stop, stop_signal) = oneshot::channel::<()>();
+    let prepared = prepare(ServeOptions { token: None, aggregation, ..options(dir) }).unwrap();
+    let counters = prepared.counters.clone();
+    let server = tokio::spawn(prepared.serve(listener, async {
+        let _ = stop_signal.await;
+    }));
+    let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
+    let client = LearnerClient::new(channel);
+    let mut presence = Vec::new();
+    for n in 0..actors {
+        let request =
+            SubscribeRequest { actor_id: format!("actor-{n}"), codec: Codec::F32Le as i32, presence_only: true };
+        presence.push(client.clone().subscribe_weights(request).await.unwrap().into_inner());
+    }
+    eventually("the actors connected", || counters.subscribers.load(Ordering::Relaxed) == actors).await;
+    (client, counters, stop, server, presence)
+}
+
+/// Sends `push` (asking for the weights) as a task of its own.
+pub(super) fn send(
+    client: &LearnerClient<tonic::transport::Channel>,
+    push: GradientPush,
+) -> tokio::task::JoinHandle<std::result::Result<tonic::Response<vsn_proto::v1::PushReply>, tonic::Status>> {
+    let mut client = client.clone();
+    tokio::spawn(async move { client.push_gradients(GradientPush { reply_with_weights: true, ..push }).await })
+}
