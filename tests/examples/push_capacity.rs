@@ -7,13 +7,18 @@
 //! computed from the newest weights it has, and takes the learner's new weights from the push reply (`reply`,
 //! holding a presence-only stream as a real actor does, so the learner aggregates as it would for so many
 //! actors); `stream` rows instead hold a full weight stream per actor and push without asking for weights (what
-//! actors did before weights came with push replies), for comparison. The learner runs with its default
+//! actors did before weights came with push replies), for comparison, up to the learner's bound on one host's
+//! full streams (`MAX_FULL_STREAMS_PER_CLIENT`: these actors share one host). The learner runs with its default
 //! staleness bound. Learner-side figures come from the learner's own Prometheus counters, read before and after
 //! each window: pushes received, gradients used and dropped, updates, weight messages and weight bytes sent.
 //!
 //! `cargo build --release && cargo run --release -p vsn-tests --example push_capacity -- [SECONDS] [ACTORS,…]
 //! [real|constant]`: `constant` pushes a constant 1e-6 gradient without statistics instead, as the benchmark
 //! did before real gradients, for comparison on one machine.
+
+// The actors' allocator, so that the simulated actors cost what real ones do.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -26,6 +31,7 @@ use vsn_proto::codec;
 use vsn_proto::convert::fingerprint;
 use vsn_proto::v1::learner_client::LearnerClient;
 use vsn_proto::v1::{Codec, GradientPush, RolloutStats, SubscribeRequest};
+use vsn_learner::server::rate::MAX_FULL_STREAMS_PER_CLIENT;
 use vsn_tests::{LearnerProcess, metric};
 
 async fn client(uri: &str) -> LearnerClient<tonic::transport::Channel> {
@@ -200,7 +206,7 @@ async fn main() {
     let mut args = std::env::args().skip(1);
     let seconds: f64 = args.next().map_or(5.0, |s| s.parse().expect("SECONDS is a number"));
     let counts: Vec<usize> = args.next().map_or_else(
-        || vec![1, 16, 64, 256],
+        || vec![1, 8, 16, 64, 256],
         |list| list.split(',').map(|n| n.parse().expect("ACTORS is a comma-separated list of counts")).collect(),
     );
     let gradients = match args.next().as_deref() {
@@ -214,7 +220,8 @@ async fn main() {
     println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
     for &actors in &counts {
         for delivery in [Delivery::Stream, Delivery::Reply] {
-            if delivery == Delivery::Stream && actors > 64 {
+            // One host may hold only so many full weight streams open, and these actors share one host.
+            if delivery == Delivery::Stream && actors > MAX_FULL_STREAMS_PER_CLIENT {
                 continue;
             }
             let row = measure(seconds, actors, delivery, &gradients).await;
