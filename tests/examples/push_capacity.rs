@@ -26,12 +26,12 @@ use std::time::{Duration, Instant};
 
 use vsn_common::a3c::A3cWorker;
 use vsn_common::model::PARAMETER_COUNT;
+use vsn_learner::server::rate::MAX_FULL_STREAMS_PER_CLIENT;
 use vsn_proto::MAX_MESSAGE_BYTES;
 use vsn_proto::codec;
 use vsn_proto::convert::fingerprint;
 use vsn_proto::v1::learner_client::LearnerClient;
 use vsn_proto::v1::{Codec, GradientPush, RolloutStats, SubscribeRequest};
-use vsn_learner::server::rate::MAX_FULL_STREAMS_PER_CLIENT;
 use vsn_tests::{LearnerProcess, metric};
 
 async fn client(uri: &str) -> LearnerClient<tonic::transport::Channel> {

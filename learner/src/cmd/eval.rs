@@ -2,51 +2,33 @@
 
 use std::io::Write;
 use std::path::PathBuf;
-use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use clap::Args;
 use vsn_common::eval::PolicySummary;
 use vsn_common::oracle::reachable;
 
-use super::tables::{
-    PolicyName, add_versus, evaluate_on_pool, load_weights, resolve_policies, scenario_or_default, seed_range,
-    versus_index, write_summaries,
-};
+use super::tables::{PolicyTableArgs, ScenarioArgs, evaluate_on_pool, seed_range};
 
 /// Options of `learner eval`.
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// Policies to run, comma-separated: random, random-no-stay, lawn-mower, greedy, rl-deterministic,
-    /// rl-stochastic (these two need --checkpoint), and oracle (a planner that sees the future: not a real policy).
-    #[arg(long, value_delimiter = ',', default_value = "random,random-no-stay,lawn-mower,greedy")]
-    pub policy: Vec<PolicyName>,
+    /// The policies and how the table is printed.
+    #[command(flatten)]
+    pub table: PolicyTableArgs,
+    /// The scenario and the first episode seed.
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
     /// Episodes per policy; episode seeds are SEED, SEED+1, ….
     #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
     pub episodes: u64,
-    /// The first episode seed.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Scenario config (TOML); the calibrated defaults otherwise.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Prints the figures as JSON instead of a table.
-    #[arg(long)]
-    pub json: bool,
     /// Writes every simulation tick of every episode to this file as JSON Lines.
     #[arg(long)]
     pub trace: Option<PathBuf>,
-    /// A checkpoint file, or a run dir (its newest valid checkpoint), for the rl-* policies.
-    #[arg(long)]
-    pub checkpoint: Option<PathBuf>,
     /// Adds the bound no policy can pass: per episode, the objects some sensor could hold wholly in view at all
     /// (from where it starts, while the object is in the scene), over those that appeared.
     #[arg(long)]
     pub bound: bool,
-    /// Adds a column with every other policy's paired difference from this one over the same episodes (the mean
-    /// of the per-episode differences, with its 95% interval); it must be among --policy.
-    #[arg(long)]
-    pub versus: Option<PolicyName>,
     /// Worker threads; all cores by default.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..))]
     pub threads: Option<u16>,
@@ -66,19 +48,12 @@ fn bound(config: &vsn_common::ScenarioConfig, seeds: &[u64]) -> Result<PolicySum
 
 /// Runs `learner eval`, writing the table or JSON to `out`.
 pub fn run(args: &EvalArgs, out: &mut dyn Write) -> Result<()> {
-    let versus = versus_index(args.versus, &args.policy)?;
-    let config = scenario_or_default(args.config.as_deref())?;
-    let weights = match &args.checkpoint {
-        Some(path) => Some(Arc::new(load_weights(path)?)),
-        None => None,
-    };
-    let policies = resolve_policies(&args.policy, weights)?;
-    let seeds = seed_range(args.seed, args.episodes, "--seed + --episodes")?;
+    let (policies, versus) = args.table.resolve()?;
+    let config = args.scenario.scenario()?;
+    let seeds = seed_range(args.scenario.seed, args.episodes, "--seed + --episodes")?;
     let mut summaries = evaluate_on_pool(&config, &policies, &seeds, args.threads, args.trace.as_deref())?;
     if args.bound {
         summaries.push(bound(&config, &seeds)?);
     }
-    add_versus(&mut summaries, versus)?;
-
-    write_summaries(out, &summaries, args.json)
+    args.table.write(out, &mut summaries, versus)
 }

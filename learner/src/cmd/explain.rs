@@ -9,6 +9,7 @@ use clap::Args;
 use vsn_common::explain::{StepExplanation, explain_episode};
 use vsn_common::sim::Aabb;
 
+use super::tables::ScenarioArgs;
 use vsn_artifacts::draw::{self, Canvas, GifWriter};
 
 /// Options of `learner explain`.
@@ -17,9 +18,9 @@ pub struct ExplainArgs {
     /// A checkpoint file, or a run dir (its newest valid checkpoint).
     #[arg(long)]
     pub checkpoint: PathBuf,
-    /// The episode seed.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
+    /// The scenario and the episode's seed.
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
     /// Agent steps to explain, `FIRST..END` (END excluded), e.g. 10..20.
     #[arg(long, default_value = "10..20", value_parser = parse_steps)]
     pub steps: Range<u32>,
@@ -29,9 +30,6 @@ pub struct ExplainArgs {
     /// Sample the actions instead of taking the most likely one.
     #[arg(long)]
     pub stochastic: bool,
-    /// Scenario config (TOML); the calibrated defaults otherwise.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
     /// Prints every relation's contribution as JSON (one object a step, in an array).
     #[arg(long)]
     pub json: bool,
@@ -57,12 +55,13 @@ fn parse_steps(text: &str) -> Result<Range<u32>, String> {
 
 /// Runs `learner explain`.
 pub fn run(args: &ExplainArgs, out: &mut dyn Write) -> Result<()> {
-    let config = super::tables::scenario_or_default(args.config.as_deref())?;
+    let config = args.scenario.scenario()?;
     let weights = super::tables::load_weights(&args.checkpoint)?;
-    let explained = explain_episode(&weights, &config, args.seed, args.steps.clone(), args.sensor, !args.stochastic)
-        .context("cannot explain the episode")?;
+    let explained =
+        explain_episode(&weights, &config, args.scenario.seed, args.steps.clone(), args.sensor, !args.stochastic)
+            .context("cannot explain the episode")?;
     if explained.is_empty() {
-        bail!("episode {} ends before step {}", args.seed, args.steps.start);
+        bail!("episode {} ends before step {}", args.scenario.seed, args.steps.start);
     }
     if let Some(path) = &args.out {
         let mut gif = GifWriter::create(path, Canvas::new(args.size).dimensions(), 50)?;

@@ -9,7 +9,7 @@ use clap::Args;
 use vsn_common::eval::policy_seed;
 use vsn_common::sim::{Action, Episode};
 
-use super::tables::{PolicyName, load_weights, resolve_policies, scenario_or_default};
+use super::tables::{PolicyName, ScenarioArgs, load_weights, resolve_policies};
 use vsn_artifacts::draw::{Canvas, GifWriter};
 
 /// Options of `learner render`.
@@ -21,9 +21,6 @@ pub struct RenderArgs {
     /// A checkpoint file or run dir for the rl-* policies.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// The episode seed.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
     /// Write an animated GIF here.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -39,9 +36,9 @@ pub struct RenderArgs {
     /// Hundredths of a second a frame is shown.
     #[arg(long, default_value_t = 10)]
     pub delay_cs: u16,
-    /// Scenario config (TOML); the calibrated defaults otherwise.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    /// The scenario and the episode's seed.
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
 }
 
 /// Runs `learner render`; returns the number of frames.
@@ -49,7 +46,7 @@ pub fn run(args: &RenderArgs, out: &mut dyn Write) -> Result<usize> {
     if args.out.is_none() && args.frames.is_none() {
         bail!("give --out FILE.gif or --frames DIR (or both)");
     }
-    let config = scenario_or_default(args.config.as_deref())?;
+    let config = args.scenario.scenario()?;
     let name = match (&args.policy, &args.checkpoint) {
         (Some(name), _) => *name,
         (None, Some(_)) => PolicyName::RlDeterministic,
@@ -61,8 +58,8 @@ pub fn run(args: &RenderArgs, out: &mut dyn Write) -> Result<usize> {
     if let Some(dir) = &args.frames {
         std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
     }
-    let mut episode = Episode::new(&config, args.seed);
-    controller.begin_episode(&episode, policy_seed(args.seed));
+    let mut episode = Episode::new(&config, args.scenario.seed);
+    controller.begin_episode(&episode, policy_seed(args.scenario.seed));
     let mut gif = match &args.out {
         Some(path) => Some(GifWriter::create(path, Canvas::new(args.size).dimensions(), args.delay_cs)?),
         None => None,
@@ -79,7 +76,7 @@ pub fn run(args: &RenderArgs, out: &mut dyn Write) -> Result<usize> {
         };
         canvas.caption(&format!(
             "{name}  seed {}  step {:>3}  captured {}/{} ({pct:.1}%)",
-            args.seed,
+            args.scenario.seed,
             episode.agent_step(),
             episode.captured(),
             episode.appeared()

@@ -3,7 +3,6 @@
 
 use std::io::Write;
 use std::path::PathBuf;
-use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
@@ -11,10 +10,7 @@ use vsn_common::eval::{EpisodeOutcome, PolicySummary, policy_seed};
 use vsn_common::replay::{ReplaySettings, build_tracks, parse_mot};
 use vsn_common::sim::Action;
 
-use super::tables::{
-    PolicyName, add_versus, load_weights, resolve_policies, scenario_or_default, seed_range, versus_index,
-    write_summaries,
-};
+use super::tables::{PolicyTableArgs, ScenarioArgs, seed_range};
 use vsn_artifacts::draw::{Canvas, GifWriter};
 
 /// Tracker file formats.
@@ -36,18 +32,15 @@ pub struct ReplayArgs {
     /// Frame size in pixels, WIDTHxHEIGHT.
     #[arg(long, default_value = "640x480", value_parser = parse_frame_size)]
     pub frame_size: (f64, f64),
-    /// A checkpoint file or run dir, for the rl-* policies.
-    #[arg(long)]
-    pub checkpoint: Option<PathBuf>,
-    /// Policies, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "random,random-no-stay,lawn-mower,greedy")]
-    pub policy: Vec<PolicyName>,
+    /// The policies and how the table is printed.
+    #[command(flatten)]
+    pub table: PolicyTableArgs,
+    /// The scenario of the sensors (count, view sizes, speeds) and the first seed of their draws.
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
     /// Episodes per policy: the same tracks, with sensors drawn from seeds SEED, SEED+1, ….
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
     pub episodes: u64,
-    /// First seed of the sensor draws.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
     /// Frames per agent step.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub ticks_per_step: u32,
@@ -58,16 +51,6 @@ pub struct ReplayArgs {
     /// tracked box side.
     #[arg(long)]
     pub view_scale: Option<f64>,
-    /// Scenario config for the sensors (count, view sizes, speeds); the calibrated defaults otherwise.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Adds a column with every other policy's paired difference from this one over the same sensor draws (the mean
-    /// of the per-episode differences, with its 95% interval); it must be among --policy.
-    #[arg(long)]
-    pub versus: Option<PolicyName>,
-    /// Prints the figures as JSON instead of a table.
-    #[arg(long)]
-    pub json: bool,
     /// Draws the first policy's first episode over the tracks as an animated GIF (one frame an agent step).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -85,8 +68,8 @@ fn parse_frame_size(text: &str) -> Result<(f64, f64), String> {
 
 /// Runs `learner replay`; returns one summary a policy.
 pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>> {
-    let versus = versus_index(args.versus, &args.policy)?;
-    let scenario = scenario_or_default(args.config.as_deref())?;
+    let (policies, versus) = args.table.resolve()?;
+    let scenario = args.scenario.scenario()?;
     let text = std::fs::read_to_string(&args.tracks)
         .with_context(|| format!("cannot read tracker output {}", args.tracks.display()))?;
     let TrackFormat::Mot = args.format;
@@ -99,13 +82,11 @@ pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>>
         view_scale = args.view_scale.unwrap_or_else(|| tracks.view_scale(&scenario)),
         "tracks loaded"
     );
-    let weights = args.checkpoint.as_deref().map(load_weights).transpose()?.map(Arc::new);
-    let policies = resolve_policies(&args.policy, weights)?;
     if let Some(scale) = args.view_scale {
         anyhow::ensure!(scale > 0.0 && scale.is_finite(), "--view-scale must be a positive number, got {scale}");
     }
     let settings = ReplaySettings { scenario, ticks_per_step: args.ticks_per_step, view_scale: args.view_scale };
-    let seeds = seed_range(args.seed, args.episodes, "--seed + --episodes")?;
+    let seeds = seed_range(args.scenario.seed, args.episodes, "--seed + --episodes")?;
     let mut summaries = Vec::new();
     let mut overlay = match &args.out {
         Some(path) => Some(GifWriter::create(path, Canvas::new(400).dimensions(), 8)?),
@@ -147,7 +128,6 @@ pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>>
     if summaries.iter().all(|s| s.appeared == 0) {
         bail!("no object appeared in the replay");
     }
-    add_versus(&mut summaries, versus)?;
-    write_summaries(out, &summaries, args.json)?;
+    args.table.write(out, &mut summaries, versus)?;
     Ok(summaries)
 }

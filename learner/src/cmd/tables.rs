@@ -1,16 +1,72 @@
-//! What the commands that print policy tables share (`eval`, `replay`, `train`, `sweep`, …): the `--versus`
-//! pairing, the seed ranges, the scenario of `--config` and the table or JSON output. The policies by name and
-//! their evaluation are `vsn_common::registry`'s, re-exported here for the commands.
+//! What the commands that print policy tables share (`eval`, `replay`, `train`, `sweep`, …): the options of a
+//! table of policies ([`PolicyTableArgs`]) and of a scenario ([`ScenarioArgs`]), flattened into each command's,
+//! the `--versus` pairing, the seed ranges and the table or JSON output. The policies by name and their
+//! evaluation are `vsn_common::registry`'s, re-exported here for the commands.
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
+use clap::Args;
 use vsn_common::ScenarioConfig;
-use vsn_common::eval::{PolicySummary, format_table, pair_with};
+use vsn_common::eval::{NamedPolicy, PolicySummary, format_table, pair_with};
 
 pub use vsn_artifacts::checkpoint::load_weights;
 pub use vsn_common::registry::{PolicyName, evaluate_on_pool, resolve_policies};
+
+/// The policies a table compares and how it is printed (`eval`, `replay`).
+#[derive(Debug, Args)]
+pub struct PolicyTableArgs {
+    /// Policies to run, comma-separated: random, random-no-stay, lawn-mower, greedy, rl-deterministic,
+    /// rl-stochastic (these two need --checkpoint), and oracle (a planner that sees the future: not a real policy).
+    #[arg(long, value_delimiter = ',', default_value = "random,random-no-stay,lawn-mower,greedy")]
+    pub policy: Vec<PolicyName>,
+    /// A checkpoint file, or a run dir (its newest valid checkpoint), for the rl-* policies.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Adds a column with every other policy's paired difference from this one over the same episodes (the mean
+    /// of the per-episode differences, with its 95% interval); it must be among --policy.
+    #[arg(long)]
+    pub versus: Option<PolicyName>,
+    /// Prints the figures as JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl PolicyTableArgs {
+    /// The policies, the rl-* ones with the checkpoint's weights, and the position of `--versus` among them:
+    /// everything refused here is refused before an episode runs.
+    pub fn resolve(&self) -> Result<(Vec<NamedPolicy>, Option<usize>)> {
+        let versus = versus_index(self.versus, &self.policy)?;
+        let weights = self.checkpoint.as_deref().map(load_weights).transpose()?.map(Arc::new);
+        Ok((resolve_policies(&self.policy, weights)?, versus))
+    }
+
+    /// Adds the paired differences from the `versus` position and writes the table or JSON to `out`.
+    pub fn write(&self, out: &mut dyn Write, summaries: &mut [PolicySummary], versus: Option<usize>) -> Result<()> {
+        add_versus(summaries, versus)?;
+        write_summaries(out, summaries, self.json)
+    }
+}
+
+/// The scenario of `--config` and the first episode seed (`eval`, `replay`, `render`, `explain`).
+#[derive(Debug, Args)]
+pub struct ScenarioArgs {
+    /// Scenario config (TOML); the calibrated defaults otherwise.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The first episode seed (of the sensor draws, for `replay`).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+impl ScenarioArgs {
+    /// The scenario of `--config`, or the calibrated defaults.
+    pub fn scenario(&self) -> Result<ScenarioConfig> {
+        scenario_or_default(self.config.as_deref())
+    }
+}
 
 /// The position of the `--versus` policy among `policies`; refused before anything runs when it is not there.
 pub fn versus_index(versus: Option<PolicyName>, policies: &[PolicyName]) -> Result<Option<usize>> {
