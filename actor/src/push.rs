@@ -57,7 +57,7 @@ pub(crate) enum PushOutcome {
 }
 
 /// What became of one push.
-pub(crate) enum Sent {
+pub(crate) enum PushAnswer {
     /// The learner answered: applied, dropped, or refused in a way the actor goes on from; with the newest
     /// weights when the reply carried them.
     Answered(Option<Weights>),
@@ -67,7 +67,7 @@ pub(crate) enum Sent {
 }
 
 /// Sends one push and counts what the learner did with it in `summary`.
-pub(crate) async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSummary) -> Result<Sent> {
+pub(crate) async fn send(client: &mut Client, push: &GradientPush, summary: &mut ActorSummary) -> Result<PushAnswer> {
     match client.push_gradients(push.clone()).await {
         Ok(reply) => {
             let reply = reply.into_inner();
@@ -85,11 +85,11 @@ pub(crate) async fn send(client: &mut Client, push: &GradientPush, summary: &mut
                 summary.dropped += 1;
                 metrics::counter!("vsn_actor_pushes_total", "outcome" => "stale").increment(1);
             }
-            Ok(Sent::Answered(reply.weights))
+            Ok(PushAnswer::Answered(reply.weights))
         }
         Err(status) if is_transient(&status) => {
             tracing::info!(%status, "push failed; reconnecting");
-            Ok(Sent::Reconnect)
+            Ok(PushAnswer::Reconnect)
         }
         Err(status) if status.code() == Code::ResourceExhausted => {
             // Over the learner's per-actor push rate: this gradient is lost, the next one waits a little.
@@ -97,7 +97,7 @@ pub(crate) async fn send(client: &mut Client, push: &GradientPush, summary: &mut
             metrics::counter!("vsn_actor_pushes_total", "outcome" => "rate_limited").increment(1);
             tracing::warn!(status = %status.message(), "push refused for rate; slowing down");
             tokio::time::sleep(Duration::from_millis(500)).await;
-            Ok(Sent::Answered(None))
+            Ok(PushAnswer::Answered(None))
         }
         Err(status) if status.code() == Code::FailedPrecondition => {
             // The learner is at an older version than these weights: it restarted from a checkpoint while the
@@ -105,29 +105,38 @@ pub(crate) async fn send(client: &mut Client, push: &GradientPush, summary: &mut
             summary.dropped += 1;
             metrics::counter!("vsn_actor_pushes_total", "outcome" => "version_gone").increment(1);
             tracing::info!(status = %status.message(), "the learner restarted or went back to an older checkpoint; reconnecting");
-            Ok(Sent::Reconnect)
+            Ok(PushAnswer::Reconnect)
         }
         Err(status) if status.code() == Code::OutOfRange => {
             // A gradient norm over the learner's limit: one bad rollout, not a broken actor.
             summary.dropped += 1;
             metrics::counter!("vsn_actor_pushes_total", "outcome" => "norm_refused").increment(1);
             tracing::warn!(status = %status.message(), "gradient refused; going on");
-            Ok(Sent::Answered(None))
+            Ok(PushAnswer::Answered(None))
         }
         Err(status) => bail!("the learner refused a gradient: {}", status.message()),
     }
 }
 
+/// Who pushes and how it wants its weights, for the tasks that push and fetch.
+#[derive(Debug, Clone)]
+pub(crate) struct Identity {
+    /// The actor id the learner knows the actor by.
+    actor_id: String,
+    /// The codec of the weights it asks for.
+    codec: Codec,
+}
+
 /// What one push, sent and answered, left: its counts, and the newest weights or the push back to resend.
-pub(crate) struct Settled {
+pub(crate) struct PushResult {
     /// What the learner did with it (one of `applied`, `dropped`), to add to the actor's summary.
     counts: ActorSummary,
     /// How it ended.
-    next: Next,
+    next: AfterPush,
 }
 
 /// How a settled push ended.
-pub(crate) enum Next {
+pub(crate) enum AfterPush {
     /// Answered; the newest weights the learner gave with the answer (or fetched after it).
     Weights(Arc<VersionedWeights>),
     /// The connection broke: register again and resend this push.
@@ -139,27 +148,27 @@ pub(crate) enum Next {
 /// its own while the next rollout goes on.
 pub(crate) async fn push_and_refresh(
     mut client: Client,
-    who: (String, Codec),
+    who: Identity,
     push: GradientPush,
     held: Arc<VersionedWeights>,
-) -> Result<Settled> {
+) -> Result<PushResult> {
     let mut counts = ActorSummary::default();
     let next = match send(&mut client, &push, &mut counts).await? {
-        Sent::Reconnect => Next::Resend(Box::new(push)),
-        Sent::Answered(Some(weights)) => Next::Weights(decode_weights(&weights)?),
-        Sent::Answered(None) => match fetch_weights(&mut client, &who.0, who.1, Some(&held)).await? {
-            Ok(weights) => Next::Weights(weights),
-            Err(status) if is_transient(&status) => Next::Resend(Box::new(push)),
+        PushAnswer::Reconnect => AfterPush::Resend(Box::new(push)),
+        PushAnswer::Answered(Some(weights)) => AfterPush::Weights(decode_weights(&weights)?),
+        PushAnswer::Answered(None) => match fetch_weights(&mut client, &who.actor_id, who.codec, Some(&held)).await? {
+            Ok(weights) => AfterPush::Weights(weights),
+            Err(status) if is_transient(&status) => AfterPush::Resend(Box::new(push)),
             Err(status) => bail!("the learner refused to send weights: {}", status.message()),
         },
     };
-    Ok(Settled { counts, next })
+    Ok(PushResult { counts, next })
 }
 
 /// The pushes of one connection still waiting for their answers, oldest first, at most
 /// [`ActorOptions::pushes_in_flight`] of them while a rollout runs.
 pub(crate) struct InFlight {
-    tasks: VecDeque<tokio::task::JoinHandle<Result<Settled>>>,
+    tasks: VecDeque<tokio::task::JoinHandle<Result<PushResult>>>,
     /// Pushes whose connection broke, to send again after registering.
     resend: Vec<GradientPush>,
 }
@@ -170,7 +179,7 @@ impl InFlight {
     }
 
     /// Sends `push` over the connection as a task of its own, the newest of those in flight.
-    fn send(&mut self, connection: &Connection, who: &(String, Codec), push: GradientPush) {
+    fn send(&mut self, connection: &Connection, who: &Identity, push: GradientPush) {
         let task = push_and_refresh(connection.client.clone(), who.clone(), push, connection.weights.clone());
         self.tasks.push_back(tokio::spawn(task));
     }
@@ -184,9 +193,11 @@ impl InFlight {
         summary.dropped += settled.counts.dropped;
         match settled.next {
             // Answers can overtake one another; keep the newest weights.
-            Next::Weights(weights) if weights.version >= connection.weights.version => connection.weights = weights,
-            Next::Weights(_) => {}
-            Next::Resend(push) => self.resend.push(*push),
+            AfterPush::Weights(weights) if weights.version >= connection.weights.version => {
+                connection.weights = weights
+            }
+            AfterPush::Weights(_) => {}
+            AfterPush::Resend(push) => self.resend.push(*push),
         }
         Ok(true)
     }
@@ -218,7 +229,7 @@ pub(crate) async fn push_loop(
     pending: &mut Vec<GradientPush>,
     identity: &mut PushIdentity,
 ) -> Result<PushOutcome> {
-    let who = (options.actor_id.clone(), options.codec);
+    let who = Identity { actor_id: options.actor_id.clone(), codec: options.codec };
     let mut in_flight = InFlight::new();
     // Left over from a broken connection: one at a time, in the order they were computed.
     let mut leftover = std::mem::take(pending).into_iter();
@@ -264,7 +275,7 @@ pub(crate) async fn push_loop(
         .context("the rollout thread panicked")?;
         *worker_slot = Some(worker);
         loaded_version = Some(version);
-        record_rollout(&result.stats, &result.gradient, started.elapsed());
+        record_rollout(&result.stats, started.elapsed());
         let push = GradientPush {
             actor_id: options.actor_id.clone(),
             fingerprint: Some(fingerprint(options.codec)),
@@ -287,15 +298,10 @@ pub(crate) async fn push_loop(
     Ok(if pending.is_empty() { outcome } else { PushOutcome::Reconnect })
 }
 
-/// Exports one rollout to Prometheus.
-pub(crate) fn record_rollout(stats: &RolloutStats, gradient: &[f32], took: Duration) {
+/// Exports what only the actor knows of one rollout: how long it took and the env steps it computed (used or
+/// not). What the gradients taught (episodes, captures, the gradient norm) is the learner's to export, once,
+/// for the gradients it used (`vsn_learner_*`).
+pub(crate) fn record_rollout(stats: &RolloutStats, took: Duration) {
     metrics::histogram!("vsn_actor_rollout_seconds").record(took.as_secs_f64());
-    metrics::histogram!("vsn_actor_grad_norm").record(vsn_common::optim::global_norm(gradient));
     metrics::counter!("vsn_actor_env_steps_total").increment(stats.agent_steps);
-    metrics::counter!("vsn_actor_episodes_total").increment(stats.episodes);
-    metrics::counter!("vsn_actor_captured_total").increment(stats.captured);
-    metrics::counter!("vsn_actor_appeared_total").increment(stats.appeared);
-    if stats.appeared > 0 {
-        metrics::gauge!("vsn_actor_capture_ratio").set(stats.captured as f64 / stats.appeared as f64);
-    }
 }

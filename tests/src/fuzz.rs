@@ -68,7 +68,7 @@ pub fn push(data: &[u8]) -> bool {
     };
     assert_eq!(accepted.gradient.len(), PARAMETER_COUNT);
     assert!(accepted.gradient.iter().all(|v| v.is_finite()));
-    assert!(accepted.norm.is_finite() && accepted.norm <= limits.max_gradient_norm, "norm {}", accepted.norm);
+    assert!(accepted.norm.is_finite() && accepted.norm <= limits.refuse_norm_above, "norm {}", accepted.norm);
     assert!(accepted.base_version <= current);
     assert!(bounds.check(&accepted.stats).is_ok());
     true

@@ -202,8 +202,10 @@ pub struct LearnerArgs {
     #[arg(long, default_value_t = PushLimits::default().max_push_rate)]
     pub max_push_rate: f64,
     /// Gradients with a global norm above this, before clipping, are refused with OUT_OF_RANGE (0: no limit).
-    #[arg(long, default_value_t = PushLimits::default().max_gradient_norm)]
-    pub max_gradient_norm: f64,
+    /// Not the clip (training.max_grad_norm), which scales the gradients it lets through. Also
+    /// `--max-gradient-norm`, its earlier name.
+    #[arg(long, alias = "max-gradient-norm", default_value_t = PushLimits::default().refuse_norm_above)]
+    pub refuse_norm_above: f64,
     /// Pushes per second from one client, whatever actor ids it names (0: no limit). A client is its
     /// certificate's subject under mutual TLS, else its address.
     #[arg(long, default_value_t = PushLimits::default().max_host_push_rate)]
@@ -268,7 +270,7 @@ impl LearnerArgs {
             tls: None,
             limits: PushLimits {
                 max_push_rate: self.max_push_rate,
-                max_gradient_norm: self.max_gradient_norm,
+                refuse_norm_above: self.refuse_norm_above,
                 max_host_push_rate: self.max_host_push_rate,
                 max_host_weights_rate: self.max_host_weights_rate,
             },

@@ -59,12 +59,12 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             .with_context(|| format!("cannot listen on {}", args.listen))?;
         let address = listener.local_addr()?;
         args.learner.metrics.start().await?;
-        let prepared = server::prepare(options)?;
+        let learner = server::prepare(options)?;
         let shutdown = shutdown_signal();
         // One line on stdout, so that a parent process can learn the port when listening on port 0.
         println!("listening on {address}");
         tracing::info!(%address, "learner serving");
-        let last = prepared.serve(listener, shutdown).await?;
+        let last = learner.serve(listener, shutdown).await?;
         tracing::info!(version = last.version, "learner stopped");
         Ok(())
     })

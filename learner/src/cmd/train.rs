@@ -13,14 +13,13 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use tokio::process::{Child, Command};
 use vsn_common::ScenarioConfig;
-use vsn_common::eval::{PolicySummary, format_table};
+use vsn_common::eval::PolicySummary;
 use vsn_runtime::cli::shutdown_signal;
 
 use super::learner_args::LearnerArgs;
 use super::tables::{PolicyName, evaluate_on_pool, resolve_policies, seed_range, write_summaries};
 use crate::server::{self, CaptureMark, Counters};
 use vsn_artifacts::checkpoint::Checkpoint;
-use vsn_artifacts::tensorboard::EventWriter;
 
 /// Options of `learner train`.
 #[derive(Debug, Args)]
@@ -102,10 +101,10 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.context("cannot bind loopback")?;
         args.learner.metrics.start().await?;
         let address = listener.local_addr()?.to_string();
-        let prepared = server::prepare(options)?;
-        let counters = prepared.counters.clone();
+        let learner = server::prepare(options)?;
+        let counters = learner.counters.clone();
         let (stop_server, server_stopped) = tokio::sync::oneshot::channel::<()>();
-        let mut server = tokio::spawn(prepared.serve(listener, async move {
+        let mut server = tokio::spawn(learner.serve(listener, async move {
             let _ = server_stopped.await;
         }));
         // Counted from before the actors start: --updates are this start's gradients used (pushes applied).
@@ -149,8 +148,10 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
     })?;
     let version = trained.version;
     let summaries = final_evaluation(&config.scenario, trained, args)?;
-    if !args.learner.no_tensorboard {
-        board_final_table(&args.run_dir, version, &summaries);
+    if !args.learner.no_tensorboard
+        && let Err(error) = server::board::write_final_evaluation(&args.run_dir, version, &summaries)
+    {
+        tracing::warn!(%error, "cannot write the final evaluation to TensorBoard");
     }
     write_summaries(out, &summaries, args.json)?;
     Ok(summaries)
@@ -351,21 +352,6 @@ fn final_evaluation(scenario: &ScenarioConfig, trained: Checkpoint, args: &Train
     let summaries = evaluate_on_pool(scenario, &policies, &seeds, None, None)?;
     write_json(&args.run_dir.join("eval.json"), &summaries)?;
     Ok(summaries)
-}
-
-/// The final evaluation in TensorBoard at the final version: the table as text, each policy's figure as a
-/// scalar (`final/POLICY`). A failure is said and costs nothing else.
-fn board_final_table(run_dir: &Path, version: u64, summaries: &[PolicySummary]) {
-    let written = EventWriter::create(&run_dir.join(server::TENSORBOARD_DIR)).and_then(|mut writer| {
-        let table = format_table(summaries);
-        writer.text("eval/table_1", version, &format!("```\n{table}```"))?;
-        let scalars: Vec<(String, f64)> =
-            summaries.iter().map(|s| (format!("final/{}", s.policy), s.mean_capture_pct)).collect();
-        writer.scalars(version, &scalars)
-    });
-    if let Err(error) = written {
-        tracing::warn!(%error, "cannot write the final evaluation to TensorBoard");
-    }
 }
 
 /// Writes `value` as pretty JSON to `path`.

@@ -9,6 +9,7 @@ use std::path::Path;
 
 use super::counters::{EvalPoint, MetricsRecord};
 use vsn_artifacts::tensorboard::{EventWriter, Png};
+use vsn_common::eval::{PolicySummary, format_table};
 
 /// The folder of a run dir that holds its event files.
 pub const TENSORBOARD_DIR: &str = "tensorboard";
@@ -25,18 +26,29 @@ pub struct EvalReport {
     pub frames: Option<Png>,
 }
 
-/// The event file of this learner start.
+/// The TensorBoard event file of one learner start, which the metrics writer adds each record to.
 #[derive(Debug)]
-pub(super) struct Board {
+pub(super) struct StartEvents {
     writer: EventWriter,
     /// The newest step written: a record at it or before is not written again (the first record of a resumed
     /// start is at the version the previous start wrote last).
     last_step: u64,
-    /// Elapsed seconds, updates and agent steps of the previous record written, for the rates in between.
-    previous: Option<(f64, u64, u64)>,
+    /// The previous record written, for the rates in between.
+    previous: Option<RatePoint>,
 }
 
-impl Board {
+/// Where the counters behind a record's rates stood when it was written.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct RatePoint {
+    /// Seconds since the learner started.
+    pub(super) elapsed_s: f64,
+    /// Gradients used.
+    pub(super) updates: u64,
+    /// Agent steps of the gradients used.
+    pub(super) agent_steps: u64,
+}
+
+impl StartEvents {
     /// A new event file in `run_dir/tensorboard`, with the run config (TOML) as text at `start_version`.
     pub(super) fn create(run_dir: &Path, start_version: u64, config_toml: &str) -> std::io::Result<Self> {
         let mut writer = EventWriter::create(&run_dir.join(TENSORBOARD_DIR))?;
@@ -51,7 +63,7 @@ impl Board {
 
     /// Writes `record` as scalars at its version, when the version moved on since the last one written.
     pub(super) fn record(&mut self, record: &MetricsRecord) -> std::io::Result<()> {
-        let now = (record.elapsed_s, record.updates, record.agent_steps);
+        let now = RatePoint { elapsed_s: record.elapsed_s, updates: record.updates, agent_steps: record.agent_steps };
         if record.version <= self.last_step {
             return Ok(());
         }
@@ -79,10 +91,22 @@ impl Board {
     }
 }
 
-/// The scalars of `record`; rates over the time since `previous` (elapsed seconds, updates, agent steps), or
-/// since the start.
-pub(super) fn scalars(record: &MetricsRecord, previous: Option<(f64, u64, u64)>) -> Vec<(String, f64)> {
-    let (since_s, since_updates, since_steps) = previous.unwrap_or((0.0, 0, 0));
+/// Writes `learner train`'s final evaluation at the final `version`, in an event file of its own beside the
+/// learner's (whose writer ended with the learner): the table as text, each policy's figure as a scalar
+/// (`final/POLICY`).
+pub fn write_final_evaluation(run_dir: &Path, version: u64, summaries: &[PolicySummary]) -> std::io::Result<()> {
+    let mut writer = EventWriter::create(&run_dir.join(TENSORBOARD_DIR))?;
+    let table = format_table(summaries);
+    writer.text("eval/table_1", version, &format!("```\n{table}```"))?;
+    let scalars: Vec<(String, f64)> =
+        summaries.iter().map(|s| (format!("final/{}", s.policy), s.mean_capture_pct)).collect();
+    writer.scalars(version, &scalars)
+}
+
+/// The scalars of `record`; rates over the time since `previous`, or since the start.
+pub(super) fn scalars(record: &MetricsRecord, previous: Option<RatePoint>) -> Vec<(String, f64)> {
+    let RatePoint { elapsed_s: since_s, updates: since_updates, agent_steps: since_steps } =
+        previous.unwrap_or_default();
     let span = (record.elapsed_s - since_s).max(1e-9);
     let vitals = &record.vitals;
     let mut scalars = vec![
@@ -141,7 +165,7 @@ mod tests {
         counters.reject(Reason::Rate);
         let record = counters.record(4.0, &mut CaptureMark::default());
         let scalars: std::collections::BTreeMap<String, f64> =
-            scalars(&record, Some((2.0, 0, 20))).into_iter().collect();
+            scalars(&record, Some(RatePoint { elapsed_s: 2.0, updates: 0, agent_steps: 20 })).into_iter().collect();
         assert_eq!(scalars["losses/entropy"], 1.25);
         assert_eq!(scalars["charts/learning_rate"], 1e-4);
         assert_eq!(scalars["charts/capture_pct"], 50.0);
@@ -161,7 +185,7 @@ mod tests {
     fn a_version_is_written_once_and_a_resumed_start_goes_on_after_its_checkpoint() {
         let dir = tempfile::tempdir().unwrap();
         let counters = Counters::default();
-        let mut board = Board::create(dir.path(), 10, "[training]\n").unwrap();
+        let mut board = StartEvents::create(dir.path(), 10, "[training]\n").unwrap();
         let before = std::fs::metadata(board.path()).unwrap().len();
         counters.version.store(10, std::sync::atomic::Ordering::Relaxed);
         board.record(&counters.record(2.0, &mut CaptureMark::default())).unwrap();

@@ -6,26 +6,37 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::watch;
 
-use super::board::{Board, EvalReport};
+use super::board::{EvalReport, StartEvents};
 use super::counters::{CaptureMark, Counters};
 use super::stopped;
 
 /// How often a line goes to `metrics.jsonl`.
 const METRICS_EVERY: Duration = Duration::from_secs(2);
 
-/// Appends one [`MetricsRecord`](super::counters::MetricsRecord) line to `path` every 2 s, and a last one at shutdown; writes each to `board`
-/// too, with the live evaluations that `evals` brings (which go into the line as well).
+/// Where a learner start reports: its `metrics.jsonl`, its TensorBoard event file, and the live evaluation's
+/// results to add to both.
+pub(super) struct Reports {
+    /// The run dir's `metrics.jsonl`.
+    pub(super) path: PathBuf,
+    /// This start's TensorBoard event file, when TensorBoard is on.
+    pub(super) board: Option<StartEvents>,
+    /// The live evaluation's reports, when it runs.
+    pub(super) evals: Option<std::sync::mpsc::Receiver<EvalReport>>,
+}
+
+/// Appends one [`MetricsRecord`](super::counters::MetricsRecord) line to the reports' `metrics.jsonl` every 2 s,
+/// and a last one at shutdown; writes each to its TensorBoard file too, with the live evaluations that come
+/// (which go into the line as well).
 ///
 /// A line that cannot be written (a full disk, a folder gone) is said at once, counted
 /// (`metrics_write_failures`, in the next line that is written) and cut back out, so the file never holds a torn
 /// line; the next line tries again, reopening the file. TensorBoard and the live evaluations go on meanwhile.
 pub(super) async fn write_metrics(
-    path: PathBuf,
+    reports: Reports,
     counters: std::sync::Arc<Counters>,
-    mut board: Option<Board>,
-    evals: Option<std::sync::mpsc::Receiver<EvalReport>>,
     mut shutdown: watch::Receiver<bool>,
 ) {
+    let Reports { path, mut board, evals } = reports;
     let start = Instant::now();
     let mut ticker = tokio::time::interval(METRICS_EVERY);
     let mut mark = CaptureMark::default();

@@ -24,7 +24,7 @@
 //! - `auth`: the token check and the layer that counts refusals tonic makes itself.
 //! - `service`: the RPC handlers.
 //!
-//! This file holds the set-up and the listener: [`prepare`] the state, then [`Prepared::serve`] on a listener
+//! This file holds the set-up and the listener: [`prepare`] the state, then [`Learner::serve`] on a listener
 //! until a shutdown future completes, or both at once with [`run`].
 
 pub mod aggregate;
@@ -50,11 +50,10 @@ mod writer;
 
 pub use options::*;
 pub use run_files::{CPU_FILE, cpu_model};
-use run_files::{open_board, record_config_change, record_cpu, set_aside_metrics};
+use run_files::{open_events, record_config_change, record_cpu, set_aside_metrics};
 use watchdog::watchdog;
 
 use std::future::Future;
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
@@ -79,7 +78,7 @@ pub use live_eval::LiveEval;
 use vsn_artifacts::checkpoint::{self, Checkpoint};
 use vsn_artifacts::run_dir;
 
-use apply::{ApplyMessage, ApplySettings, apply_loop};
+use apply::{ApplySettings, ApplyThread};
 use auth::{TokenCheck, codec_refusal};
 use service::{ConfigToml, Service};
 use weights::WeightSnapshot;
@@ -107,18 +106,17 @@ async fn stopped(shutdown: &mut watch::Receiver<bool>) {
     let _ = shutdown.wait_for(|&stop| stop).await;
 }
 
-/// A learner that has been set up and is ready to serve.
-pub struct Prepared {
+/// A learner set up and ready to serve: its gRPC service, the apply thread that owns the parameters, and what
+/// reports on it. [`Learner::serve`] runs it to its final checkpoint.
+pub struct Learner {
     service: Service,
     token: Option<String>,
     tls: Option<tonic::transport::ServerTlsConfig>,
-    apply_thread: std::thread::JoinHandle<Result<Checkpoint, ApplyError>>,
+    apply: ApplyThread,
+    /// How long pushes may wait with nothing applied before health says NOT_SERVING.
     apply_stall_limit: Duration,
-    apply_stop: mpsc::Sender<ApplyMessage>,
     shutdown_tx: watch::Sender<bool>,
-    metrics_path: PathBuf,
-    board: Option<board::Board>,
-    evals: Option<std::sync::mpsc::Receiver<board::EvalReport>>,
+    reports: metrics_task::Reports,
     /// Dropped when serving ends, which stops the live evaluation thread.
     live_stop: Option<std::sync::mpsc::Sender<()>>,
     /// The counters, for progress displays.
@@ -126,7 +124,7 @@ pub struct Prepared {
 }
 
 /// Loads or creates the global state, writes the run dir's config, and starts the apply thread.
-pub fn prepare(options: ServeOptions) -> Result<Prepared> {
+pub fn prepare(options: ServeOptions) -> Result<Learner> {
     std::fs::create_dir_all(&options.run_dir)
         .with_context(|| format!("cannot create run dir {}", options.run_dir.display()))?;
     let config_path = options.run_dir.join("config.toml");
@@ -148,7 +146,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
             .agent_steps_before
             .store(vsn_artifacts::metrics::recorded_agent_steps(&metrics_path), Ordering::Relaxed);
     }
-    let board = options.tensorboard.then(|| open_board(&options, initial.version, &config_text)).flatten();
+    let board = options.tensorboard.then(|| open_events(&options, initial.version, &config_text)).flatten();
     // Unique to this start, so that weights, and gradients computed from them, name the start they come from.
     let lineage = bytes::Bytes::from(vsn_common::unique_bytes());
     let initial_snapshot = WeightSnapshot::new(initial.version, initial.updates, &initial.params, lineage.clone());
@@ -187,36 +185,7 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         streams: streams.clone(),
         stall_limit: options.apply_stall_limit,
     };
-    let thread_counters = counters.clone();
-    // The clock a batch's quorum wait needs, on the apply thread itself.
-    let timer = tokio::runtime::Builder::new_current_thread()
-        .enable_time()
-        .build()
-        .context("cannot make the apply thread's timer")?;
-    let apply_failed = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let thread_failed = apply_failed.clone();
-    let apply_thread = std::thread::Builder::new()
-        .name("apply".into())
-        .spawn(move || {
-            // The queue outlives the loop, so that a push refused because the loop ended sees the flag set.
-            let mut queue = apply_rx;
-            let ended = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                apply_loop(initial, settings, &mut queue, publish, thread_counters, &timer)
-            }));
-            match ended {
-                Ok(Ok(state)) => Ok(state),
-                Ok(Err(error)) => {
-                    thread_failed.store(true, Ordering::SeqCst);
-                    // Said at once: the server notices the thread is gone and stops, but the reason is here.
-                    tracing::error!(%error, "the apply thread failed; the learner can no longer apply updates");
-                    Err(error)
-                }
-                Err(panic) => {
-                    thread_failed.store(true, Ordering::SeqCst);
-                    std::panic::resume_unwind(panic)
-                }
-            }
-        })
+    let apply = ApplyThread::spawn(initial, settings, (apply_tx, apply_rx), publish, counters.clone())
         .context("cannot start the apply thread")?;
     let service = Service {
         fingerprint: fingerprint(options.codec),
@@ -230,49 +199,33 @@ pub fn prepare(options: ServeOptions) -> Result<Prepared> {
         slots: options.reproducible.map(|run| order::SlotTable::new(run.slots, options.seed)),
         config_toml,
         counters: counters.clone(),
-        apply: apply_tx.clone(),
-        apply_failed,
+        apply: apply.queue(),
+        apply_failed: apply.failed(),
         weights,
         shutdown,
     };
-    Ok(Prepared {
+    Ok(Learner {
         service,
         token: options.token,
         tls: options.tls,
-        apply_thread,
+        apply,
         apply_stall_limit: options.apply_stall_limit,
-        apply_stop: apply_tx,
         shutdown_tx,
-        metrics_path,
-        board,
-        evals,
+        reports: metrics_task::Reports { path: metrics_path, board, evals },
         live_stop,
         counters,
     })
 }
 
-impl Prepared {
+impl Learner {
     /// Serves on `listener` until `shutdown` completes; then ends the weight streams, drains the apply queue and
     /// writes the final checkpoint, which it returns.
     pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()> + Send) -> Result<Checkpoint> {
-        let Prepared {
-            service,
-            token,
-            tls,
-            apply_thread,
-            apply_stall_limit,
-            apply_stop,
-            shutdown_tx,
-            metrics_path,
-            board,
-            evals,
-            live_stop,
-            counters,
-        } = self;
+        let Learner { service, token, tls, apply, apply_stall_limit, shutdown_tx, reports, live_stop, counters } = self;
         // The metrics writer has its own stop, given once the apply thread has applied what was gathered, so that
         // the last line counts every push.
         let (metrics_stop, metrics_stopped) = watch::channel(false);
-        let metrics = metrics_task::write_metrics(metrics_path, counters.clone(), board, evals, metrics_stopped);
+        let metrics = metrics_task::write_metrics(reports, counters.clone(), metrics_stopped);
         let metrics = tokio::spawn(metrics);
         let server = LearnerServer::new(service)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -285,7 +238,7 @@ impl Prepared {
         let watchdog = tokio::spawn(watchdog(counters.clone(), health.clone(), apply_stall_limit));
         let stop_streams = shutdown_tx.clone();
         let mut fired = shutdown_tx.subscribe();
-        let apply_gone = apply_stop.clone();
+        let apply_gone = apply.queue();
         let signal = async move {
             // The apply thread drops its queue's receiver when it ends; before a shutdown only a failure or a
             // panic ends it. Liveness then says so, and the learner stops so that an orchestrator restarts it.
@@ -333,12 +286,10 @@ impl Prepared {
         }
         let _ = shutdown_tx.send(true);
         drop(live_stop);
-        let _ = apply_stop.send(ApplyMessage::Stop).await;
-        let joined = tokio::task::spawn_blocking(move || apply_thread.join()).await.context("apply thread join");
+        let state = apply.stop().await;
         let _ = metrics_stop.send(true);
         let _ = metrics.await;
-        let state = joined?.map_err(|_| anyhow::anyhow!("the apply thread panicked"))?;
-        Ok(state?)
+        Ok(state??)
     }
 }
 

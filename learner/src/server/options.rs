@@ -62,7 +62,7 @@ pub struct PushLimits {
     /// Pushes per second one actor id may make, with a burst of as many; 0 for no limit.
     pub max_push_rate: f64,
     /// Gradients whose global norm (before clipping) exceeds this are refused; 0 for no limit.
-    pub max_gradient_norm: f64,
+    pub refuse_norm_above: f64,
     /// Pushes per second from one peer address, whatever actor ids they name, with a burst of as many; 0 for no
     /// limit. What a client cannot step around by choosing new ids.
     pub max_host_push_rate: f64,
@@ -83,6 +83,6 @@ impl Default for PushLimits {
         // floods it, with one id or many, meets it.
         // Actors take their weights from push replies; `GetWeights` sends parameters only when an actor starts or
         // a push was answered without them, so 20/s (a burst of 300) is far above what a host of actors asks.
-        Self { max_push_rate: 50.0, max_gradient_norm: 1e6, max_host_push_rate: 2000.0, max_host_weights_rate: 20.0 }
+        Self { max_push_rate: 50.0, refuse_norm_above: 1e6, max_host_push_rate: 2000.0, max_host_weights_rate: 20.0 }
     }
 }

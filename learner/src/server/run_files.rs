@@ -62,14 +62,14 @@ pub(super) fn config_changes(old: &str, new: &str) -> Vec<String> {
 
 /// The event file of this start, after moving a fresh run's predecessors aside (to `tensorboard/previous-N`,
 /// which TensorBoard shows as a run of its own); none, said once, when it cannot be written.
-pub(super) fn open_board(options: &ServeOptions, start_version: u64, config_toml: &str) -> Option<board::Board> {
+pub(super) fn open_events(options: &ServeOptions, start_version: u64, config_toml: &str) -> Option<board::StartEvents> {
     let dir = options.run_dir.join(TENSORBOARD_DIR);
     if options.fresh
         && let Err(error) = set_aside_events(&dir)
     {
         tracing::warn!(%error, dir = %dir.display(), "cannot move the earlier run's TensorBoard events aside");
     }
-    match board::Board::create(&options.run_dir, start_version, config_toml) {
+    match board::StartEvents::create(&options.run_dir, start_version, config_toml) {
         Ok(board) => {
             tracing::info!(path = %board.path().display(), "TensorBoard events");
             Some(board)

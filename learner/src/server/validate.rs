@@ -106,7 +106,7 @@ pub enum Refusal {
     Norm {
         /// The gradient's global L2 norm, before any clip.
         norm: f64,
-        /// `--max-gradient-norm`.
+        /// `--refuse-norm-above`.
         limit: f64,
     },
     /// The base version is newer than the learner's.
@@ -273,8 +273,8 @@ pub fn validate(
     }
     let gradient = codec::decode(&push.gradient, fingerprint.codec, PARAMETER_COUNT)?;
     let norm = global_norm(&gradient);
-    if limits.max_gradient_norm > 0.0 && norm > limits.max_gradient_norm {
-        return Err(Refusal::Norm { norm, limit: limits.max_gradient_norm });
+    if limits.refuse_norm_above > 0.0 && norm > limits.refuse_norm_above {
+        return Err(Refusal::Norm { norm, limit: limits.refuse_norm_above });
     }
     if push.base_version > current {
         return Err(Refusal::FutureVersion { base: push.base_version, current });
@@ -312,7 +312,7 @@ mod tests {
 
     const LIMITS: PushLimits = PushLimits {
         max_push_rate: 0.0,
-        max_gradient_norm: 1000.0,
+        refuse_norm_above: 1000.0,
         max_host_push_rate: 0.0,
         max_host_weights_rate: 0.0,
     };
@@ -433,7 +433,7 @@ mod tests {
 
     #[test]
     fn no_norm_limit_when_zero() {
-        let limits = PushLimits { max_gradient_norm: 0.0, ..LIMITS };
+        let limits = PushLimits { refuse_norm_above: 0.0, ..LIMITS };
         let huge = vec![1e6f32; PARAMETER_COUNT];
         assert!(validate(push(&huge, 0), &fingerprint(Codec::F32Le), &limits, &BOUNDS, b"", 5).is_ok());
     }

@@ -14,7 +14,7 @@
 //! checkpoint writes failing in a row (the writer's report), or a final checkpoint that cannot be written.
 
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use thiserror::Error;
@@ -50,7 +50,7 @@ pub enum ApplyError {
     #[error(
         "the update to version {version} ({gradients} gradients) made {what} non-finite, so it was neither \
          published nor saved; with the gradient clip (training.max_grad_norm) or the norm limit \
-         (--max-gradient-norm) off, one huge gradient overflows f32"
+         (--refuse-norm-above) off, one huge gradient overflows f32"
     )]
     NonFinite {
         /// The version the update would have made.
@@ -142,9 +142,73 @@ enum Wake {
 /// How often a postponed checkpoint looks for a free writer.
 const CATCH_UP_CHECK: std::time::Duration = std::time::Duration::from_millis(20);
 
+/// The running apply thread: its queue (every handler holds a sender), whether it failed, and its handle.
+pub(super) struct ApplyThread {
+    queue: mpsc::Sender<ApplyMessage>,
+    failed: Arc<AtomicBool>,
+    handle: std::thread::JoinHandle<Result<Checkpoint, ApplyError>>,
+}
+
+impl ApplyThread {
+    /// Starts the thread on `state`, taking messages from `queue`'s receiver and publishing each version on
+    /// `publish`. A failure sets the flag of [`ApplyThread::failed`] before the thread ends, and is said at once.
+    pub(super) fn spawn(
+        state: Checkpoint,
+        settings: ApplySettings,
+        queue: (mpsc::Sender<ApplyMessage>, mpsc::Receiver<ApplyMessage>),
+        publish: watch::Sender<Arc<WeightSnapshot>>,
+        counters: Arc<Counters>,
+    ) -> std::io::Result<Self> {
+        let (sender, mut receiver) = queue;
+        // The clock a batch's quorum wait needs, on the apply thread itself.
+        let timer = tokio::runtime::Builder::new_current_thread().enable_time().build()?;
+        let failed = Arc::new(AtomicBool::new(false));
+        let thread_failed = failed.clone();
+        let handle = std::thread::Builder::new().name("apply".into()).spawn(move || {
+            // The receiver outlives the loop, so that a push refused because the loop ended sees the flag set.
+            let ended = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                apply_loop(state, settings, &mut receiver, publish, counters, &timer)
+            }));
+            match ended {
+                Ok(Ok(state)) => Ok(state),
+                Ok(Err(error)) => {
+                    thread_failed.store(true, Ordering::SeqCst);
+                    // Said at once: the server notices the thread is gone and stops, but the reason is here.
+                    tracing::error!(%error, "the apply thread failed; the learner can no longer apply updates");
+                    Err(error)
+                }
+                Err(panic) => {
+                    thread_failed.store(true, Ordering::SeqCst);
+                    std::panic::resume_unwind(panic)
+                }
+            }
+        })?;
+        Ok(Self { queue: sender, failed, handle })
+    }
+
+    /// A sender into the thread's queue.
+    pub(super) fn queue(&self) -> mpsc::Sender<ApplyMessage> {
+        self.queue.clone()
+    }
+
+    /// Set once the thread has failed (an error or a panic).
+    pub(super) fn failed(&self) -> Arc<AtomicBool> {
+        self.failed.clone()
+    }
+
+    /// Tells the thread to apply what is queued and write the final checkpoint, and waits for it.
+    pub(super) async fn stop(self) -> anyhow::Result<Result<Checkpoint, ApplyError>> {
+        let _ = self.queue.send(ApplyMessage::Stop).await;
+        let handle = self.handle;
+        let joined = tokio::task::spawn_blocking(move || handle.join()).await;
+        let joined = joined.map_err(|e| anyhow::anyhow!("the apply thread's join: {e}"))?;
+        joined.map_err(|_| anyhow::anyhow!("the apply thread panicked"))
+    }
+}
+
 /// Gathers and applies gradients until `Stop`; then applies what is gathered, writes the final checkpoint and
 /// returns the state. `timer` is a current-thread runtime with a clock, for a batch's quorum wait.
-pub(super) fn apply_loop(
+fn apply_loop(
     state: Checkpoint,
     settings: ApplySettings,
     requests: &mut mpsc::Receiver<ApplyMessage>,

@@ -15,10 +15,10 @@ async fn an_update_that_turns_the_optimizer_state_non_finite_is_never_published_
     // No clip and no norm limit: a finite gradient of 1e20 passes validation, and its square overflows f32.
     let mut config = RunConfig::default();
     config.training.max_grad_norm = 0.0;
-    let limits = PushLimits { max_gradient_norm: 0.0, ..PushLimits::default() };
-    let prepared = prepare(ServeOptions { token: None, config, limits, ..options(dir.path()) }).unwrap();
-    let weights = prepared.service.weights.clone();
-    let server = tokio::spawn(prepared.serve(listener, std::future::pending()));
+    let limits = PushLimits { refuse_norm_above: 0.0, ..PushLimits::default() };
+    let learner = prepare(ServeOptions { token: None, config, limits, ..options(dir.path()) }).unwrap();
+    let weights = learner.service.weights.clone();
+    let server = tokio::spawn(learner.serve(listener, std::future::pending()));
     let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
     let mut health = HealthClient::new(channel.clone());
     let mut liveness = health.watch(HealthCheckRequest { service: String::new() }).await.unwrap().into_inner();
@@ -68,10 +68,10 @@ async fn a_checkpoint_that_cannot_be_written_is_counted_and_retried_while_traini
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
     let options = ServeOptions { checkpoint_every: 2, token: None, ..options(dir.path()) };
-    let prepared = prepare(options).unwrap();
-    let counters = prepared.counters.clone();
+    let learner = prepare(options).unwrap();
+    let counters = learner.counters.clone();
     let (stop, stop_signal) = oneshot::channel::<()>();
-    let server = tokio::spawn(prepared.serve(listener, async {
+    let server = tokio::spawn(learner.serve(listener, async {
         let _ = stop_signal.await;
     }));
     // A file stands where the checkpoint folder goes: every write fails until it is gone.

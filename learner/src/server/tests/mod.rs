@@ -90,9 +90,9 @@ pub(super) async fn learner_with_actors(
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
     let (stop, stop_signal) = oneshot::channel::<()>();
-    let prepared = prepare(ServeOptions { token: None, aggregation, ..options(dir) }).unwrap();
-    let counters = prepared.counters.clone();
-    let server = tokio::spawn(prepared.serve(listener, async {
+    let learner = prepare(ServeOptions { token: None, aggregation, ..options(dir) }).unwrap();
+    let counters = learner.counters.clone();
+    let server = tokio::spawn(learner.serve(listener, async {
         let _ = stop_signal.await;
     }));
     let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();

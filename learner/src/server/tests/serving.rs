@@ -158,9 +158,9 @@ async fn weights_for_one_client_are_rate_limited_and_its_streams_bounded() {
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
     let limits = PushLimits { max_host_weights_rate: 2.0, ..PushLimits::default() };
-    let prepared = prepare(ServeOptions { token: None, limits, ..options(dir.path()) }).unwrap();
-    let counters = prepared.counters.clone();
-    let server = tokio::spawn(prepared.serve(listener, std::future::pending()));
+    let learner = prepare(ServeOptions { token: None, limits, ..options(dir.path()) }).unwrap();
+    let counters = learner.counters.clone();
+    let server = tokio::spawn(learner.serve(listener, std::future::pending()));
     let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
     let mut client = LearnerClient::new(channel).max_decoding_message_size(vsn_proto::MAX_MESSAGE_BYTES);
     let ask = |known_version| GetWeightsRequest { actor_id: "w".into(), codec: Codec::F32Le as i32, known_version };

@@ -5,7 +5,7 @@ use super::*;
 #[test]
 fn hostile_messages_are_refused_precisely_counted_and_change_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let learner = LearnerProcess::start(dir.path(), &["--metrics", "127.0.0.1:0", "--max-gradient-norm", "1000"]);
+    let learner = LearnerProcess::start(dir.path(), &["--metrics", "127.0.0.1:0", "--refuse-norm-above", "1000"]);
     // Forwards 300 kB of a connection, then cuts it: in the middle of a 0.7 MB push.
     let proxy = CutProxy::start_limited(&learner.address, Some(300_000));
     runtime().block_on(async {
