@@ -24,7 +24,7 @@ pub struct Args {
     /// This actor's name in the learner's logs; host name and process id by default.
     #[arg(long)]
     pub id: Option<String>,
-    /// The codec.
+    #[allow(missing_docs)] // a flattened option group: its own fields' docs are the help
     #[command(flatten)]
     pub codec: CodecOption,
     /// Seed of episodes and action draws; random by default.
@@ -39,13 +39,13 @@ pub struct Args {
     /// File holding the learner's shared secret (see `learner serve --token-file`).
     #[arg(long)]
     pub token_file: Option<std::path::PathBuf>,
-    /// The Prometheus endpoint.
+    #[allow(missing_docs)] // a flattened option group: its own fields' docs are the help
     #[command(flatten)]
     pub metrics: MetricsOption,
-    /// The log format.
+    #[allow(missing_docs)] // a flattened option group: its own fields' docs are the help
     #[command(flatten)]
     pub log: LogOption,
-    /// TLS to the learner.
+    #[allow(missing_docs)] // a flattened option group: its own fields' docs are the help
     #[command(flatten)]
     pub tls: ClientTlsArgs,
 }

@@ -11,15 +11,15 @@ use crate::cmd;
 #[derive(Debug, Parser)]
 #[command(name = "learner", version, about)]
 pub struct Cli {
-    /// The log format.
+    #[allow(missing_docs)] // a flattened option group: its own fields' docs are the help
     #[command(flatten)]
     pub log: LogOption,
-    /// What to do.
+    #[allow(missing_docs)] // the subcommands' docs are the help
     #[command(subcommand)]
     pub command: Command,
 }
 
-/// The subcommands.
+/// What `learner` does: one variant a subcommand, its options and `run` in `cmd/`.
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Trains locally: a learner and actor processes on loopback, then the evaluation against the baselines.

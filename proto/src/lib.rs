@@ -22,6 +22,6 @@ pub mod v1 {
     tonic::include_proto!("vsn.v1");
 }
 
-/// The largest message either side accepts. A gradient of the paper's network is about 0.7 MB in f32; the
-/// margin leaves room for larger layouts while refusing absurd ones.
+/// The largest message either side accepts: many times a gradient of the paper's network (4 bytes a parameter
+/// in f32), leaving room for larger layouts while refusing absurd ones.
 pub const MAX_MESSAGE_BYTES: usize = 16 * 1024 * 1024;

@@ -1,4 +1,4 @@
-//! Transport settings both ends share: TLS from PEM files, and HTTP/2 settings so that a 0.7 MB gradient or
+//! Transport settings both ends share: TLS from PEM files, and HTTP/2 settings so that a whole gradient or
 //! weight message moves in few frames.
 //!
 //! h2's defaults (16 KiB frames, 64 KiB–1 MiB windows) split one message into about 44 frames and make the

@@ -3,7 +3,7 @@
 //! does not count against the learner (both processes still share the machine's cores).
 //!
 //! Each simulated actor does what a real one does between rollouts: it pushes a real A3C gradient (one of eight
-//! computed at the start by rollouts of the default scenario, 0.7 MB in f32, with their rollout statistics) as
+//! computed at the start by rollouts of the default scenario, 4 bytes a parameter in f32, with their rollout statistics) as
 //! computed from the newest weights it has, and takes the learner's new weights from the push reply (`reply`,
 //! holding a presence-only stream as a real actor does, so the learner aggregates as it would for so many
 //! actors); `stream` rows instead hold a full weight stream per actor and push without asking for weights (what

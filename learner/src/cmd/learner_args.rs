@@ -63,7 +63,7 @@ pub struct TrainingOverrides {
     /// Global-norm gradient clip (0 for none).
     #[arg(long)]
     pub max_grad_norm: Option<f64>,
-    /// The optimizer.
+    /// The optimizer: rmsprop (A3C's shared RMSProp) or adam.
     #[arg(long, value_enum)]
     pub optimizer: Option<OptimizerArg>,
     /// Environments per actor.

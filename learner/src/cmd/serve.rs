@@ -33,7 +33,7 @@ pub struct ServeArgs {
     /// Actor slots of a --reproducible run: exactly this many actors take part.
     #[arg(long, requires = "reproducible", value_parser = clap::value_parser!(u32).range(1..))]
     pub actors: Option<u32>,
-    /// The learner.
+    #[allow(missing_docs)] // a flattened option group: its own fields' docs are the help
     #[command(flatten)]
     pub learner: LearnerArgs,
 }

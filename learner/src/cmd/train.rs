@@ -37,7 +37,7 @@ pub struct TrainArgs {
     /// Actor processes; one per core by default.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub actors: Option<u32>,
-    /// The learner.
+    #[allow(missing_docs)] // a flattened option group: its own fields' docs are the help
     #[command(flatten)]
     pub learner: LearnerArgs,
     /// Episodes of the final evaluation, on seeds from --eval-seed (training never uses these seeds).

@@ -66,7 +66,7 @@ pub struct PushLimits {
     /// Pushes per second from one peer address, whatever actor ids they name, with a burst of as many; 0 for no
     /// limit. What a client cannot step around by choosing new ids.
     pub max_host_push_rate: f64,
-    /// `GetWeights` replies that carry parameters (0.7 MB each) per second to one client, with a burst of
+    /// `GetWeights` replies that carry parameters (the whole parameter vector each) per second to one client, with a burst of
     /// [`WEIGHTS_BURST_SECONDS`] seconds' worth (every actor of a big host fetching at once); 0 for no limit.
     pub max_host_weights_rate: f64,
 }

@@ -86,7 +86,7 @@ impl RateLimiter {
 }
 
 /// Weight streams one client may hold open at once: presence-only ones (what actors open, one each; they count
-/// as connected actors, which sets the batch size) and full ones (each sends every version's 0.7 MB).
+/// as connected actors, which sets the batch size) and full ones (each sends every version's parameters).
 pub const MAX_PRESENCE_STREAMS_PER_CLIENT: usize = 1024;
 
 /// See [`MAX_PRESENCE_STREAMS_PER_CLIENT`].

@@ -127,7 +127,7 @@ fn namespace_hosts_train_through_a_partition_a_100_mbit_link_and_a_50_ms_delay()
     let back = applied(&cluster.host(1).netns);
     wait_until("the partitioned host's pushes applied again", MINUTE, || applied(&cluster.host(1).netns) > back);
 
-    // 100 Mbit/s each way on host 2's link: a push and its reply (0.7 MB each) take about 56 ms on the wire;
+    // 100 Mbit/s each way on host 2's link: a push and its reply (4 bytes a parameter each, 0.7 MB) take about 56 ms on the wire;
     // training goes on from every host.
     cluster.limit_rate(2, 100);
     let before = [1, 2, 3].map(|i| applied(&cluster.host(i).netns));

@@ -6,8 +6,8 @@ use super::*;
 fn hostile_messages_are_refused_precisely_counted_and_change_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let learner = LearnerProcess::start(dir.path(), &["--metrics", "127.0.0.1:0", "--refuse-norm-above", "1000"]);
-    // Forwards 300 kB of a connection, then cuts it: in the middle of a 0.7 MB push.
-    let proxy = CutProxy::start_limited(&learner.address, Some(300_000));
+    // Forwards half a push's bytes (4 a parameter) of a connection, then cuts it: in the middle of the push.
+    let proxy = CutProxy::start_limited(&learner.address, Some(2 * PARAMETER_COUNT as u64));
     runtime().block_on(async {
         let mut client = learner.client().await;
         let client = &mut client;

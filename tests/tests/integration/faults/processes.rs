@@ -110,9 +110,9 @@ fn a_cut_off_actor_reconnects_and_its_stale_gradient_is_dropped_and_counted() {
     let mut cut_off = start_actor(&proxy.uri(), &["--id", "cut-off", "--seed", "4"]);
     learner.wait_for("both actors training", MINUTE, |s| s.actors_connected == 2 && s.updates_applied >= 6);
 
-    // Cut the link 200 kB into the cut-off actor's next push (a push is 0.7 MB; nothing else it sends comes
-    // near 200 kB): the push is on the wire, so the actor has exactly one gradient to send again.
-    proxy.cut_mid_message(200_000);
+    // Cut the link a third of the way into the cut-off actor's next push (4 bytes a parameter; nothing else it
+    // sends comes near that): the push is on the wire, so the actor has exactly one gradient to send again.
+    proxy.cut_mid_message(4 * PARAMETER_COUNT as u64 / 3);
     wait_until("the cut in the middle of a push", MINUTE, || proxy.is_cut());
     let at_cut = learner.status();
     // While it is cut off, the other actor moves the weights on by more than the staleness bound.
