@@ -175,6 +175,44 @@ mod update_tests {
         assert!(!worker.rollout.imitating, "version 10 is past the 10 imitation updates");
         assert!(worker.rollout.labels.is_empty());
     }
+
+    #[test]
+    fn the_oracle_teacher_labels_a_step_with_what_the_oracle_does_in_that_state() {
+        use crate::oracle::Oracle;
+        let mut scenario = ScenarioConfig::default();
+        scenario.episode.agent_steps = Span::new(10, 20);
+        let training = TrainingConfig {
+            envs_per_actor: 2,
+            imitation_updates: 10,
+            imitation_teacher: crate::config::Teacher::Oracle,
+            ..TrainingConfig::default()
+        };
+        let mut worker = A3cWorker::new(scenario.clone(), training, 11);
+        // What an oracle of its own does in each environment's state before the rollout: the first step's labels.
+        let expected: Vec<i32> = worker
+            .envs
+            .iter()
+            .map(|env| {
+                let mut oracle = Oracle::default();
+                oracle.begin_episode(&env.episode, 0);
+                let mut actions = vec![Action::Stay; env.episode.sensors().len()];
+                oracle.act(&env.episode, &mut actions);
+                actions[env.main].index() as i32
+            })
+            .collect();
+        let mut stats = RolloutStats::default();
+        worker.act(&mut stats, true);
+        assert_eq!(worker.rollout.labels.len(), worker.rollout.len());
+        // Transitions are stored step by step, environment by environment, one main sensor each.
+        assert_eq!(&worker.rollout.labels[..expected.len()], &expected[..]);
+        assert!(worker.envs.iter().all(|env| env.oracle.is_some()), "each episode read its future once");
+        // The oracle is not the greedy rule: over a rollout their labels differ somewhere.
+        let oracle_labels = worker.rollout.labels.clone();
+        let mut greedy =
+            A3cWorker::new(scenario, TrainingConfig { envs_per_actor: 2, ..TrainingConfig::default() }, 11);
+        greedy.act(&mut RolloutStats::default(), true);
+        assert_ne!(oracle_labels, greedy.rollout.labels, "the same seed, another teacher");
+    }
 }
 
 mod weight_tests {

@@ -7,10 +7,11 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
 use crate::config::ScenarioConfig;
-use crate::config::{Credit, TrainingConfig};
+use crate::config::{Credit, Teacher, TrainingConfig};
 use crate::kernel::{self, BackwardScratch, RelationActivations, RelationWeights};
 use crate::model::{RELATION_FEATURES, RELATION_PARAMETER_COUNT, RelationalNet};
 use crate::observe::{ObservationHistory, RelationBatch};
+use crate::oracle::Oracle;
 use crate::policy::{Greedy, Policy};
 use crate::sim::{Action, Episode};
 
@@ -20,6 +21,8 @@ struct EnvSlot {
     episode: Episode,
     history: ObservationHistory,
     main: usize,
+    /// The oracle teacher of this episode, made (and its future read) the first time it labels a step.
+    oracle: Option<Oracle>,
 }
 
 /// What one agent step kept of its trained segments for the update. Kept in a pool: its buffers only grow.
@@ -90,9 +93,10 @@ pub struct A3cWorker {
     backward_scratch: BackwardScratch,
     rollout: Rollout,
     actions: Vec<Action>,
-    /// The greedy rule and its actions for one environment's step, the labels of imitation.
+    /// The greedy rule (kept for its buffers), and the teacher's actions for one environment's step, the labels
+    /// of imitation.
     greedy: Greedy,
-    greedy_actions: Vec<Action>,
+    teacher_actions: Vec<Action>,
 }
 
 impl A3cWorker {
@@ -127,7 +131,7 @@ impl A3cWorker {
             rollout: Rollout::default(),
             actions: Vec::new(),
             greedy: Greedy::default(),
-            greedy_actions: Vec::new(),
+            teacher_actions: Vec::new(),
         }
     }
 
@@ -136,7 +140,7 @@ impl A3cWorker {
         let episode = Episode::new(scenario, seed);
         let history = ObservationHistory::new(&episode);
         let main = rng.random_range(0..episode.sensors().len());
-        EnvSlot { episode, history, main }
+        EnvSlot { episode, history, main, oracle: None }
     }
 
     /// Loads the global weights (flat, in parameter order) into the local model.
@@ -228,11 +232,24 @@ impl A3cWorker {
                     self.actions.push(Action::from_index(index).expect("5 actions"));
                 }
                 if imitating {
-                    // The greedy rule keeps nothing between steps but its buffers' sizes.
-                    self.greedy.begin_episode(&env.episode, 0);
-                    self.greedy_actions.clear();
-                    self.greedy_actions.resize(sensors, Action::Stay);
-                    self.greedy.act(&env.episode, &mut self.greedy_actions);
+                    self.teacher_actions.clear();
+                    self.teacher_actions.resize(sensors, Action::Stay);
+                    match self.training.imitation_teacher {
+                        Teacher::Greedy => {
+                            // The greedy rule keeps nothing between steps but its buffers' sizes.
+                            self.greedy.begin_episode(&env.episode, 0);
+                            self.greedy.act(&env.episode, &mut self.teacher_actions);
+                        }
+                        Teacher::Oracle => {
+                            let episode = &env.episode;
+                            let oracle = env.oracle.get_or_insert_with(|| {
+                                let mut oracle = Oracle::default();
+                                oracle.begin_episode(episode, 0);
+                                oracle
+                            });
+                            oracle.act(episode, &mut self.teacher_actions);
+                        }
+                    }
                 }
                 let trained: &mut dyn Iterator<Item = usize> =
                     if all { &mut (0..sensors) } else { &mut std::iter::once(env.main) };
@@ -241,7 +258,7 @@ impl A3cWorker {
                     self.rollout.actions.push(self.actions[s].index() as i32);
                     self.rollout.keys.push(e * self.max_sensors + s);
                     if imitating {
-                        self.rollout.labels.push(self.greedy_actions[s].index() as i32);
+                        self.rollout.labels.push(self.teacher_actions[s].index() as i32);
                     }
                 }
                 let team_reward = env.episode.step(&self.actions) as f32;

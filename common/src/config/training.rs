@@ -63,6 +63,19 @@ pub enum Credit {
     Sensor,
 }
 
+/// Whose actions the imitation phase (`imitation_updates`) trains the policy towards, in the states the policy
+/// visits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Teacher {
+    /// The greedy rule: what a camera that sees only the present would do.
+    #[default]
+    Greedy,
+    /// The planner that sees the future (`oracle::Oracle`), a privileged teacher: it runs in the actors at
+    /// training time only, reading each training episode's future once when it starts imitating on it.
+    Oracle,
+}
+
 /// The A3C settings: rollouts, losses and the optimizer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -124,6 +137,8 @@ pub struct TrainingConfig {
     /// value loss as usual; 0 for none. 2,000 by default (beyond the paper): the same policy gradient after it
     /// learns several times faster and was not worse at 30 minutes (BENCHMARKS.md).
     pub imitation_updates: u64,
+    /// The teacher of the imitation phase; the greedy rule by default.
+    pub imitation_teacher: Teacher,
 }
 
 /// The most environments one actor may simulate (`envs_per_actor`, `actor --envs`); the learner refuses rollout
@@ -154,6 +169,7 @@ impl Default for TrainingConfig {
             envs_per_actor: 8,
             loss_dropout: crate::model::DROPOUT,
             imitation_updates: 2_000,
+            imitation_teacher: Teacher::Greedy,
         }
     }
 }

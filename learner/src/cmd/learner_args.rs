@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use vsn_common::ScenarioConfig;
-use vsn_common::config::{BatchLrScaling, Credit, OptimizerKind, RunConfig, TrainingConfig};
+use vsn_common::config::{BatchLrScaling, Credit, OptimizerKind, RunConfig, Teacher, TrainingConfig};
 use vsn_runtime::cli::{CodecOption, MetricsOption};
 
 use crate::server::{AggregationRule, LiveEval, PushLimits, ServeOptions};
@@ -81,6 +81,28 @@ pub struct TrainingOverrides {
     /// Gradients used at the start that imitate the greedy rule (behaviour cloning on the policy's own states).
     #[arg(long)]
     pub imitation_updates: Option<u64>,
+    /// Whose actions imitation trains towards: greedy (the rule) or oracle (the planner that sees the future,
+    /// run in the actors at training time only).
+    #[arg(long, value_enum)]
+    pub imitation_teacher: Option<TeacherArg>,
+}
+
+/// The imitation teacher, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum TeacherArg {
+    /// The greedy rule.
+    Greedy,
+    /// The planner that sees the future.
+    Oracle,
+}
+
+impl From<TeacherArg> for Teacher {
+    fn from(value: TeacherArg) -> Self {
+        match value {
+            TeacherArg::Greedy => Teacher::Greedy,
+            TeacherArg::Oracle => Teacher::Oracle,
+        }
+    }
 }
 
 /// The batch learning-rate rule, on the command line.
@@ -136,6 +158,9 @@ impl TrainingOverrides {
         set!(envs_per_actor, train_all_sensors, loss_dropout, imitation_updates, batch_lr_warmup);
         if let Some(scaling) = self.batch_lr_scaling {
             training.batch_lr_scaling = scaling.into();
+        }
+        if let Some(teacher) = self.imitation_teacher {
+            training.imitation_teacher = teacher.into();
         }
         if let Some(credit) = self.credit {
             training.credit = credit.into();

@@ -7,7 +7,7 @@
 
 use std::path::Path;
 
-use super::counters::{EvalPoint, MetricsRecord};
+use vsn_artifacts::metrics::{EvalPoint, MetricsRecord};
 use vsn_artifacts::tensorboard::{EventWriter, Png};
 use vsn_common::eval::{PolicySummary, format_table};
 
