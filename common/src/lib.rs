@@ -34,6 +34,7 @@ pub mod model;
 pub mod observe;
 pub mod optim;
 pub mod oracle;
+pub mod planner;
 pub mod policy;
 pub mod registry;
 pub mod replay;

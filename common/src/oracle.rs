@@ -33,10 +33,10 @@ const SLACK: f64 = 1e-9;
 
 /// One object's true boxes: from agent step `first_step` on, the boxes of each tick of each step it is present.
 #[derive(Debug, Clone, Default)]
-struct Track {
-    first_step: usize,
+pub(crate) struct Track {
+    pub(crate) first_step: usize,
     /// `steps[j]` holds the boxes of step `first_step + j`, one a tick in which the object is present.
-    steps: Vec<Vec<Aabb>>,
+    pub(crate) steps: Vec<Vec<Aabb>>,
 }
 
 /// The true future of an episode: every object's track, indexed by object id.
@@ -160,15 +160,34 @@ fn earliest_hold(sensor: &Sensor, track: &Track, now: usize, horizon: usize) -> 
     None
 }
 
+/// What the oracle knows of the future.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Foresight {
+    /// Every object's true track, those still to enter included: the oracle.
+    #[default]
+    Everything,
+    /// The true tracks of the objects in the scene now, nothing of those still to enter: a diagnostic that
+    /// splits the oracle's lead into what knowing the arrivals is worth and what knowing the present objects'
+    /// motion is worth.
+    PresentObjects,
+}
+
 /// The planner that sees the future (module docs). Labelled `oracle (sees the future)` in every table.
 #[derive(Debug, Clone, Default)]
 pub struct Oracle {
     future: Future,
+    foresight: Foresight,
+    scratch: Assignment,
 }
 
 impl Oracle {
     /// The name tables give it, saying it is not a real policy.
     pub const LABEL: &'static str = "oracle (sees the future)";
+
+    /// An oracle that knows `foresight` of the future.
+    pub fn with_foresight(foresight: Foresight) -> Self {
+        Self { foresight, ..Self::default() }
+    }
 }
 
 impl Policy for Oracle {
@@ -182,36 +201,66 @@ impl Policy for Oracle {
             // Asked about another episode than the one it read: read this one.
             self.future = Future::read(episode);
         }
-        let sensors = episode.sensors();
-        // Every (sensor, uncaptured object) pair that can meet within the horizon: (steps to the hold, steps the
-        // object has left, sensor, object, first action).
-        let mut pairs = Vec::new();
-        for (id, track) in self.future.tracks.iter().enumerate() {
-            if episode.objects()[id].captured || track.first_step + track.steps.len() <= now {
+        let present = |id: usize| episode.objects()[id].is_visible();
+        let known = |id: usize| self.foresight == Foresight::Everything || present(id);
+        let tracks =
+            self.future.tracks.iter().enumerate().filter(|&(id, _)| known(id) && !episode.objects()[id].captured);
+        self.scratch.assign(episode.sensors(), tracks, now, HORIZON, actions);
+    }
+}
+
+/// The oracle's assignment of sensors to the objects they can hold soonest, with its buffers.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Assignment {
+    /// (steps to the hold, steps the object has left, sensor, object, first action).
+    pairs: Vec<(usize, usize, usize, usize, Action)>,
+    sensor_taken: Vec<bool>,
+    object_taken: Vec<bool>,
+}
+
+impl Assignment {
+    /// Writes every sensor's action: every (sensor, track) pair that can meet within `horizon` steps of `now`,
+    /// earliest first (ties: the object that leaves sooner), each sensor and track once, each sensor taking the
+    /// first move of its way there; a sensor left over heads for its own earliest hold, taken or not; a sensor
+    /// that can hold nothing stays. `tracks` are `(object id, track)`.
+    pub(crate) fn assign<'a>(
+        &mut self,
+        sensors: &[Sensor],
+        tracks: impl Iterator<Item = (usize, &'a Track)>,
+        now: usize,
+        horizon: usize,
+        actions: &mut [Action],
+    ) {
+        self.pairs.clear();
+        let mut objects = 0;
+        for (id, track) in tracks {
+            objects = objects.max(id + 1);
+            if track.first_step + track.steps.len() <= now {
                 continue;
             }
             let leaves = track.first_step + track.steps.len() - now;
             for (index, sensor) in sensors.iter().enumerate() {
-                if let Some((steps, action)) = earliest_hold(sensor, track, now, HORIZON) {
-                    pairs.push((steps, leaves, index, id, action));
+                if let Some((steps, action)) = earliest_hold(sensor, track, now, horizon) {
+                    self.pairs.push((steps, leaves, index, id, action));
                 }
             }
         }
-        pairs.sort_by_key(|&(steps, leaves, sensor, id, _)| (steps, leaves, sensor, id));
+        self.pairs.sort_by_key(|&(steps, leaves, sensor, id, _)| (steps, leaves, sensor, id));
         actions.fill(Action::Stay);
-        let mut sensor_taken = vec![false; sensors.len()];
-        let mut object_taken = vec![false; self.future.tracks.len()];
-        for &(_, _, sensor, id, action) in &pairs {
-            if !sensor_taken[sensor] && !object_taken[id] {
-                sensor_taken[sensor] = true;
-                object_taken[id] = true;
+        self.sensor_taken.clear();
+        self.sensor_taken.resize(sensors.len(), false);
+        self.object_taken.clear();
+        self.object_taken.resize(objects, false);
+        for &(_, _, sensor, id, action) in &self.pairs {
+            if !self.sensor_taken[sensor] && !self.object_taken[id] {
+                self.sensor_taken[sensor] = true;
+                self.object_taken[id] = true;
                 actions[sensor] = action;
             }
         }
-        // A sensor left over heads for its own earliest hold, taken or not.
-        for &(_, _, sensor, _, action) in &pairs {
-            if !sensor_taken[sensor] {
-                sensor_taken[sensor] = true;
+        for &(_, _, sensor, _, action) in &self.pairs {
+            if !self.sensor_taken[sensor] {
+                self.sensor_taken[sensor] = true;
                 actions[sensor] = action;
             }
         }

@@ -17,6 +17,7 @@ use crate::a3c::NetworkPolicy;
 use crate::eval::{NamedPolicy, PolicyFactory, PolicySummary, evaluate};
 use crate::model::LayoutMismatch;
 use crate::oracle::Oracle;
+use crate::planner::Planner;
 use crate::policy::Baseline;
 
 /// A policy as the command line and the tables name it: a baseline, or the learned policy taking its most
@@ -31,6 +32,9 @@ pub enum PolicyName {
     RlStochastic,
     /// The planner that sees the future ([`crate::oracle`]): a reference, not a policy a camera could run.
     Oracle,
+    /// The oracle's assignment over tracks predicted from the present alone ([`crate::planner`]): a hand-made
+    /// policy a camera network could run.
+    Planner,
 }
 
 impl PolicyName {
@@ -51,6 +55,7 @@ impl PolicyName {
             PolicyName::RlDeterministic => "rl-deterministic",
             PolicyName::RlStochastic => "rl-stochastic",
             PolicyName::Oracle => "oracle",
+            PolicyName::Planner => "planner",
         }
     }
 
@@ -76,8 +81,9 @@ pub struct UnknownPolicy {
 
 /// Every policy name, the baselines first.
 fn known_names() -> String {
-    let learned = [PolicyName::RlDeterministic, PolicyName::RlStochastic, PolicyName::Oracle].map(PolicyName::as_str);
-    Baseline::ALL.map(Baseline::name).iter().chain(&learned).copied().collect::<Vec<_>>().join(", ")
+    let others = [PolicyName::Planner, PolicyName::RlDeterministic, PolicyName::RlStochastic, PolicyName::Oracle]
+        .map(PolicyName::as_str);
+    Baseline::ALL.map(Baseline::name).iter().chain(&others).copied().collect::<Vec<_>>().join(", ")
 }
 
 impl FromStr for PolicyName {
@@ -89,6 +95,7 @@ impl FromStr for PolicyName {
             "rl-deterministic" => Ok(PolicyName::RlDeterministic),
             "rl-stochastic" => Ok(PolicyName::RlStochastic),
             "oracle" => Ok(PolicyName::Oracle),
+            "planner" => Ok(PolicyName::Planner),
             _ => Baseline::from_name(name).map(PolicyName::Baseline).ok_or(UnknownPolicy { name: name.to_owned() }),
         }
     }
@@ -139,6 +146,7 @@ pub fn resolve_policies(
                 label = Oracle::LABEL;
                 Box::new(|| Box::new(Oracle::default()))
             }
+            PolicyName::Planner => Box::new(|| Box::new(Planner::default())),
             PolicyName::RlDeterministic | PolicyName::RlStochastic => {
                 let Some(weights) = weights.clone() else {
                     return Err(RegistryError::NeedsWeights(name.as_str()));

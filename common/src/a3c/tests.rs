@@ -75,7 +75,7 @@ mod rollouts {
 
 mod update_tests {
     use super::*;
-    use crate::config::Span;
+    use crate::config::{KickstartWeighting, LossPhase, Span};
     use crate::model::RelationInput;
 
     impl A3cWorker {
@@ -117,12 +117,27 @@ mod update_tests {
         scenario.sensors.count = Span::new(1, 4);
         scenario.objects.count = Span::new(0, 10);
         scenario.episode.agent_steps = Span::new(4, 9);
-        for (train_all_sensors, imitating) in [(false, false), (true, false), (false, true)] {
-            let training =
-                TrainingConfig { envs_per_actor: 4, t_max: 6, train_all_sensors, ..TrainingConfig::default() };
+        let phases = [
+            (false, LossPhase::Reinforcement),
+            (true, LossPhase::Reinforcement),
+            (false, LossPhase::Imitation),
+            (false, LossPhase::Kickstart(0.5)),
+            (true, LossPhase::Kickstart(0.5)),
+        ];
+        for (train_all_sensors, phase) in phases {
+            // The second kickstarting case weights by agreement.
+            let kickstart_weighting =
+                if train_all_sensors { KickstartWeighting::Agreement } else { KickstartWeighting::Uniform };
+            let training = TrainingConfig {
+                envs_per_actor: 4,
+                t_max: 6,
+                train_all_sensors,
+                kickstart_weighting,
+                ..TrainingConfig::default()
+            };
             let mut worker = A3cWorker::new(scenario.clone(), training, 17);
             let mut stats = RolloutStats::default();
-            worker.act(&mut stats, imitating);
+            worker.act(&mut stats, phase);
             let returns = worker.returns();
             // Dropout off in both: its generator is shared by every thread of the test binary, so seeding it
             // would not give both the same mask.
@@ -135,7 +150,7 @@ mod update_tests {
             let worst = expected.iter().zip(&got).map(|(e, g)| (e - g).abs()).fold(0.0f32, f32::max);
             assert!(
                 worst <= 1e-5 * scale,
-                "train_all_sensors {train_all_sensors}, imitating {imitating}: largest difference {worst} against \
+                "train_all_sensors {train_all_sensors}, {phase:?}: largest difference {worst} against \
                  largest gradient {scale}"
             );
         }
@@ -157,7 +172,7 @@ mod update_tests {
         };
         let mut worker = A3cWorker::new(scenario, training, 23);
         let gradient = worker.rollout_for(9).gradient;
-        assert!(worker.rollout.imitating);
+        assert_eq!(worker.rollout.phase, LossPhase::Imitation);
         assert_eq!(worker.rollout.labels.len(), worker.rollout.len());
         assert!(worker.rollout.labels.iter().all(|l| (0..Action::COUNT as i32).contains(l)));
         // The policy acts, so its sampled actions are not the labels.
@@ -172,7 +187,7 @@ mod update_tests {
         assert!(after < before, "the greedy rule's actions got no likelier: {before} → {after}");
 
         worker.rollout_for(10);
-        assert!(!worker.rollout.imitating, "version 10 is past the 10 imitation updates");
+        assert_eq!(worker.rollout.phase, LossPhase::Reinforcement, "version 10 is past the 10 imitation updates");
         assert!(worker.rollout.labels.is_empty());
     }
 
@@ -201,17 +216,104 @@ mod update_tests {
             })
             .collect();
         let mut stats = RolloutStats::default();
-        worker.act(&mut stats, true);
+        worker.act(&mut stats, LossPhase::Imitation);
         assert_eq!(worker.rollout.labels.len(), worker.rollout.len());
         // Transitions are stored step by step, environment by environment, one main sensor each.
         assert_eq!(&worker.rollout.labels[..expected.len()], &expected[..]);
-        assert!(worker.envs.iter().all(|env| env.oracle.is_some()), "each episode read its future once");
+        assert!(worker.envs.iter().all(|env| env.teacher.is_some()), "each episode read its future once");
         // The oracle is not the greedy rule: over a rollout their labels differ somewhere.
         let oracle_labels = worker.rollout.labels.clone();
         let mut greedy =
             A3cWorker::new(scenario, TrainingConfig { envs_per_actor: 2, ..TrainingConfig::default() }, 11);
-        greedy.act(&mut RolloutStats::default(), true);
+        greedy.act(&mut RolloutStats::default(), LossPhase::Imitation);
         assert_ne!(oracle_labels, greedy.rollout.labels, "the same seed, another teacher");
+    }
+
+    #[test]
+    fn the_planner_teacher_labels_a_step_with_what_the_planner_does_in_that_state() {
+        use crate::planner::Planner;
+        let mut scenario = ScenarioConfig::default();
+        scenario.episode.agent_steps = Span::new(10, 20);
+        let training = TrainingConfig {
+            envs_per_actor: 3,
+            imitation_updates: 10,
+            imitation_teacher: crate::config::Teacher::Planner,
+            ..TrainingConfig::default()
+        };
+        let mut worker = A3cWorker::new(scenario, training, 13);
+        let expected: Vec<i32> = worker
+            .envs
+            .iter()
+            .map(|env| {
+                let mut planner = Planner::default();
+                planner.begin_episode(&env.episode, 0);
+                let mut actions = vec![Action::Stay; env.episode.sensors().len()];
+                planner.act(&env.episode, &mut actions);
+                actions[env.main].index() as i32
+            })
+            .collect();
+        worker.act(&mut RolloutStats::default(), LossPhase::Imitation);
+        assert_eq!(&worker.rollout.labels[..expected.len()], &expected[..]);
+    }
+
+    #[test]
+    fn the_kickstarting_gradient_is_the_policy_gradient_plus_the_weighted_imitation_gradient() {
+        let mut scenario = ScenarioConfig::default();
+        scenario.episode.agent_steps = Span::new(10, 20);
+        // The policy terms alone, and the policy that acted is the one differentiated.
+        let training = TrainingConfig {
+            envs_per_actor: 3,
+            t_max: 6,
+            entropy_beta: 0.0,
+            value_coef: 0.0,
+            loss_dropout: 0.0,
+            ..TrainingConfig::default()
+        };
+        let mut worker = A3cWorker::new(scenario, training, 29);
+        worker.act(&mut RolloutStats::default(), LossPhase::Kickstart(0.3));
+        let returns = worker.returns();
+        let mut gradient_in = |phase| {
+            worker.rollout.phase = phase;
+            worker.gradient(&returns, &mut RolloutStats::default())
+        };
+        let kickstart = gradient_in(LossPhase::Kickstart(0.3));
+        let reinforce = gradient_in(LossPhase::Reinforcement);
+        let imitate = gradient_in(LossPhase::Imitation);
+        let scale = kickstart.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+        assert!(scale > 0.0);
+        let worst_with = |weight: f32| {
+            kickstart
+                .iter()
+                .zip(reinforce.iter().zip(&imitate))
+                .map(|(k, (r, i))| (k - (r + weight * i)).abs())
+                .fold(0.0f32, f32::max)
+        };
+        // Three backward passes, each summing g's gradient over every row in f32, agree to rounding (about 1e-4 of
+        // the largest entry); a weight off by 0.01 is off by far more, so the bound tells the two apart.
+        let tolerance = 1e-3 * scale;
+        let worst = worst_with(0.3);
+        assert!(worst <= tolerance, "largest difference {worst} against largest gradient {scale}");
+        assert!(worst_with(0.31) > tolerance, "the check cannot tell 0.3 from 0.31");
+    }
+
+    #[test]
+    fn kickstarting_labels_the_transitions_and_anneals_to_the_policy_gradient() {
+        let training = TrainingConfig {
+            envs_per_actor: 2,
+            t_max: 4,
+            imitation_updates: 10,
+            kickstart_weight: 0.4,
+            kickstart_updates: 20,
+            ..TrainingConfig::default()
+        };
+        assert_eq!(training.loss_phase(9), LossPhase::Imitation);
+        assert_eq!(training.loss_phase(10), LossPhase::Kickstart(0.4));
+        assert_eq!(training.loss_phase(20), LossPhase::Kickstart(0.2));
+        assert_eq!(training.loss_phase(30), LossPhase::Reinforcement);
+        let mut worker = A3cWorker::new(ScenarioConfig::default(), training, 5);
+        worker.rollout_for(15);
+        assert_eq!(worker.rollout.phase, LossPhase::Kickstart(0.4 * 0.75));
+        assert_eq!(worker.rollout.labels.len(), worker.rollout.len(), "kickstarting needs the teacher's labels");
     }
 }
 

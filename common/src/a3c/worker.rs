@@ -7,11 +7,12 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
 use crate::config::ScenarioConfig;
-use crate::config::{Credit, Teacher, TrainingConfig};
+use crate::config::{Credit, KickstartWeighting, LossPhase, Teacher, TrainingConfig};
 use crate::kernel::{self, BackwardScratch, RelationActivations, RelationWeights};
 use crate::model::{RELATION_FEATURES, RELATION_PARAMETER_COUNT, RelationalNet};
 use crate::observe::{ObservationHistory, RelationBatch};
 use crate::oracle::Oracle;
+use crate::planner::Planner;
 use crate::policy::{Greedy, Policy};
 use crate::sim::{Action, Episode};
 
@@ -21,8 +22,8 @@ struct EnvSlot {
     episode: Episode,
     history: ObservationHistory,
     main: usize,
-    /// The oracle teacher of this episode, made (and its future read) the first time it labels a step.
-    oracle: Option<Oracle>,
+    /// The teacher of this episode, made (and the oracle's future read) the first time it labels a step.
+    teacher: Option<Box<dyn Policy>>,
 }
 
 /// What one agent step kept of its trained segments for the update. Kept in a pool: its buffers only grow.
@@ -39,7 +40,6 @@ struct TrainedStep {
 }
 
 /// Stored transitions of one rollout, step-major.
-#[derive(Default)]
 struct Rollout {
     steps: Vec<TrainedStep>,
     actions: Vec<i32>,
@@ -47,13 +47,32 @@ struct Rollout {
     dones: Vec<bool>,
     /// `env * max_sensors + sensor`, the trajectory each transition belongs to.
     keys: Vec<usize>,
-    /// While imitating: the greedy rule's action index in each transition's state.
+    /// While the loss imitates: the teacher's action index in each transition's state.
     labels: Vec<i32>,
-    /// Whether this rollout's loss imitates the greedy rule (see `TrainingConfig::imitation_updates`).
-    imitating: bool,
+    /// This rollout's policy loss (see `TrainingConfig::loss_phase`).
+    phase: LossPhase,
+}
+
+impl Default for Rollout {
+    fn default() -> Self {
+        Self {
+            steps: Vec::new(),
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            dones: Vec::new(),
+            keys: Vec::new(),
+            labels: Vec::new(),
+            phase: LossPhase::Reinforcement,
+        }
+    }
 }
 
 impl Rollout {
+    /// Whether the loss has a cross-entropy to the teacher, so the transitions need its labels.
+    fn labelled(&self) -> bool {
+        self.phase != LossPhase::Reinforcement
+    }
+
     fn clear(&mut self) {
         self.steps.clear();
         self.actions.clear();
@@ -93,9 +112,7 @@ pub struct A3cWorker {
     backward_scratch: BackwardScratch,
     rollout: Rollout,
     actions: Vec<Action>,
-    /// The greedy rule (kept for its buffers), and the teacher's actions for one environment's step, the labels
-    /// of imitation.
-    greedy: Greedy,
+    /// The teacher's actions for one environment's step, the labels of imitation.
     teacher_actions: Vec<Action>,
 }
 
@@ -130,7 +147,6 @@ impl A3cWorker {
             backward_scratch: BackwardScratch::default(),
             rollout: Rollout::default(),
             actions: Vec::new(),
-            greedy: Greedy::default(),
             teacher_actions: Vec::new(),
         }
     }
@@ -140,7 +156,7 @@ impl A3cWorker {
         let episode = Episode::new(scenario, seed);
         let history = ObservationHistory::new(&episode);
         let main = rng.random_range(0..episode.sensors().len());
-        EnvSlot { episode, history, main, oracle: None }
+        EnvSlot { episode, history, main, teacher: None }
     }
 
     /// Loads the global weights (flat, in parameter order) into the local model.
@@ -164,21 +180,22 @@ impl A3cWorker {
     }
 
     /// [`Self::rollout`] from weights the learner made after using `gradients` gradients: below
-    /// `training.imitation_updates` the loss imitates the greedy rule instead of following the policy gradient.
+    /// `training.imitation_updates` the loss imitates the teacher instead of following the policy gradient, and
+    /// the Kickstarting weight follows (`TrainingConfig::loss_phase`).
     pub fn rollout_for(&mut self, gradients: u64) -> RolloutGradient {
         let mut stats = RolloutStats::default();
-        let imitating = gradients < self.training.imitation_updates;
-        self.act(&mut stats, imitating);
+        self.act(&mut stats, self.training.loss_phase(gradients));
         let returns = self.returns();
         let gradient = self.gradient(&returns, &mut stats);
         RolloutGradient { gradient, stats }
     }
 
     /// The acting part of a rollout: `t_max` steps in every environment, transitions stored.
-    fn act(&mut self, stats: &mut RolloutStats, imitating: bool) {
+    fn act(&mut self, stats: &mut RolloutStats, phase: LossPhase) {
         self.step_pool.append(&mut self.rollout.steps);
         self.rollout.clear();
-        self.rollout.imitating = imitating;
+        self.rollout.phase = phase;
+        let imitating = self.rollout.labelled();
         let all = self.training.train_all_sensors;
         // Per environment: its first trained segment and its first acting-only segment.
         let mut firsts = Vec::with_capacity(self.envs.len());
@@ -234,22 +251,18 @@ impl A3cWorker {
                 if imitating {
                     self.teacher_actions.clear();
                     self.teacher_actions.resize(sensors, Action::Stay);
-                    match self.training.imitation_teacher {
-                        Teacher::Greedy => {
-                            // The greedy rule keeps nothing between steps but its buffers' sizes.
-                            self.greedy.begin_episode(&env.episode, 0);
-                            self.greedy.act(&env.episode, &mut self.teacher_actions);
-                        }
-                        Teacher::Oracle => {
-                            let episode = &env.episode;
-                            let oracle = env.oracle.get_or_insert_with(|| {
-                                let mut oracle = Oracle::default();
-                                oracle.begin_episode(episode, 0);
-                                oracle
-                            });
-                            oracle.act(episode, &mut self.teacher_actions);
-                        }
-                    }
+                    let teacher = self.training.imitation_teacher;
+                    let episode = &env.episode;
+                    let teacher = env.teacher.get_or_insert_with(|| {
+                        let mut policy: Box<dyn Policy> = match teacher {
+                            Teacher::Greedy => Box::new(Greedy::default()),
+                            Teacher::Oracle => Box::new(Oracle::default()),
+                            Teacher::Planner => Box::new(Planner::default()),
+                        };
+                        policy.begin_episode(episode, 0);
+                        policy
+                    });
+                    teacher.act(episode, &mut self.teacher_actions);
                 }
                 let trained: &mut dyn Iterator<Item = usize> =
                     if all { &mut (0..sensors) } else { &mut std::iter::once(env.main) };
@@ -319,19 +332,35 @@ impl A3cWorker {
 
     /// The A3C loss of the stored transitions from their action logits and values, `[n, 5]` and `[n]`: the loss,
     /// the mean entropy and the mean squared value error. While imitating, the policy term is the cross-entropy
-    /// to the greedy rule's actions instead.
+    /// to the teacher's actions instead; while kickstarting, that cross-entropy with its weight is added to it.
     fn loss(&self, logits: Tensor<2>, values: Tensor<1>, returns: &[f32]) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
         let n = self.rollout.len();
         let log_probs = log_softmax(logits, 1);
         let probs = log_probs.clone().exp();
-        let targets = if self.rollout.imitating { &self.rollout.labels } else { &self.rollout.actions };
-        let actions = Tensor::<1, Int>::from_data(TensorData::new(targets.clone(), [n]), &self.device);
-        let chosen = log_probs.clone().gather(1, actions.unsqueeze_dim::<2>(1)).squeeze_dim::<1>(1);
-        let entropy = (probs * log_probs).sum_dim(1).squeeze_dim::<1>(1).neg();
+        let log_prob_of = |targets: &[i32]| {
+            let indices = Tensor::<1, Int>::from_data(TensorData::new(targets.to_vec(), [n]), &self.device);
+            log_probs.clone().gather(1, indices.unsqueeze_dim::<2>(1)).squeeze_dim::<1>(1)
+        };
+        let entropy = (probs * log_probs.clone()).sum_dim(1).squeeze_dim::<1>(1).neg();
         let returns = Tensor::<1>::from_data(TensorData::new(returns.to_vec(), [n]), &self.device);
         let advantage = (returns.clone() - values.clone()).detach();
         let value_error = (returns - values).powf_scalar(2.0).mean();
-        let policy_loss = if self.rollout.imitating { chosen.mean().neg() } else { (chosen * advantage).mean().neg() };
+        // Per transition: −log π(a) · advantage and −log π(teacher's a).
+        let policy_gradient = || (log_prob_of(&self.rollout.actions) * advantage.clone()).neg();
+        let cross_entropy = || log_prob_of(&self.rollout.labels).neg();
+        let policy_loss = match (self.rollout.phase, self.training.kickstart_weighting) {
+            (LossPhase::Imitation, _) => cross_entropy().mean(),
+            (LossPhase::Kickstart(weight), KickstartWeighting::Uniform) => {
+                policy_gradient().mean() + cross_entropy().mean().mul_scalar(weight)
+            }
+            (LossPhase::Kickstart(weight), KickstartWeighting::Agreement) => {
+                let cross_entropy = cross_entropy();
+                let agreement = cross_entropy.clone().neg().exp().detach();
+                let reinforce = policy_gradient() * agreement.clone().neg().add_scalar(1.0);
+                reinforce.mean() + (cross_entropy * agreement).mean().mul_scalar(weight)
+            }
+            (LossPhase::Reinforcement, _) => policy_gradient().mean(),
+        };
         let entropy_mean = entropy.mean();
         let loss = policy_loss - entropy_mean.clone().mul_scalar(self.training.entropy_beta)
             + value_error.clone().mul_scalar(self.training.value_coef);

@@ -74,6 +74,37 @@ pub enum Teacher {
     /// The planner that sees the future (`oracle::Oracle`), a privileged teacher: it runs in the actors at
     /// training time only, reading each training episode's future once when it starts imitating on it.
     Oracle,
+    /// The planner that sees only the present (`planner::Planner`): the oracle's assignment over tracks predicted
+    /// from the boxes a camera sees, a policy the cameras could run themselves.
+    Planner,
+}
+
+/// How the Kickstarting cross-entropy is weighted across a rollout's transitions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum KickstartWeighting {
+    /// Every transition the same: `policy gradient + w · cross-entropy` (Kickstarting).
+    #[default]
+    Uniform,
+    /// ADVISOR-style (Weihs et al. 2021), per state by how well the policy can follow the teacher there: with
+    /// `p` the policy's probability of the teacher's action (held constant in the gradient), a transition's
+    /// terms are `(1 − p) · policy gradient + w · p · cross-entropy`, so the policy imitates where it can tell
+    /// what the teacher does and learns from reward where the teacher acts on what it cannot see. ADVISOR
+    /// measures `p` with an auxiliary head trained by imitation alone; this uses the policy's own head.
+    Agreement,
+}
+
+/// What a rollout's policy loss is, by the gradients the learner had used when it made the rollout's weights
+/// ([`TrainingConfig::loss_phase`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LossPhase {
+    /// The cross-entropy to the teacher's actions alone (behaviour cloning on the policy's own states).
+    Imitation,
+    /// The policy gradient plus the cross-entropy to the teacher's actions with this weight (Kickstarting,
+    /// Schmitt et al. 2018).
+    Kickstart(f64),
+    /// The policy gradient alone.
+    Reinforcement,
 }
 
 /// The A3C settings: rollouts, losses and the optimizer.
@@ -139,6 +170,14 @@ pub struct TrainingConfig {
     pub imitation_updates: u64,
     /// The teacher of the imitation phase; the greedy rule by default.
     pub imitation_teacher: Teacher,
+    /// Weight of the cross-entropy to the teacher added to the policy gradient when imitation ends (Kickstarting),
+    /// annealed linearly to 0 over `kickstart_updates` gradients; 0 for none (the default: imitation, then the
+    /// policy gradient alone).
+    pub kickstart_weight: f64,
+    /// Gradients after `imitation_updates` over which `kickstart_weight` anneals to 0.
+    pub kickstart_updates: u64,
+    /// How the Kickstarting cross-entropy is weighted across transitions.
+    pub kickstart_weighting: KickstartWeighting,
 }
 
 /// The most environments one actor may simulate (`envs_per_actor`, `actor --envs`); the learner refuses rollout
@@ -170,6 +209,9 @@ impl Default for TrainingConfig {
             loss_dropout: crate::model::DROPOUT,
             imitation_updates: 2_000,
             imitation_teacher: Teacher::Greedy,
+            kickstart_weight: 0.0,
+            kickstart_updates: 0,
+            kickstart_weighting: KickstartWeighting::Uniform,
         }
     }
 }
@@ -199,6 +241,7 @@ impl TrainingConfig {
             ("entropy_beta", self.entropy_beta),
             ("value_coef", self.value_coef),
             ("max_grad_norm", self.max_grad_norm),
+            ("kickstart_weight", self.kickstart_weight),
         ];
         for (field, value) in non_negative {
             if !(value >= 0.0 && value.is_finite()) {
@@ -228,6 +271,20 @@ impl TrainingConfig {
             return Err(err("envs_per_actor", f64::from(self.envs_per_actor), "between 1 and 1024"));
         }
         Ok(())
+    }
+
+    /// The policy loss of a rollout from weights made after `gradients` used ones: imitation below
+    /// `imitation_updates`, then the policy gradient with the annealed Kickstarting weight while it is above 0.
+    pub fn loss_phase(&self, gradients: u64) -> LossPhase {
+        if gradients < self.imitation_updates {
+            return LossPhase::Imitation;
+        }
+        let after = gradients - self.imitation_updates;
+        if self.kickstart_weight > 0.0 && after < self.kickstart_updates {
+            let left = 1.0 - after as f64 / self.kickstart_updates as f64;
+            return LossPhase::Kickstart(self.kickstart_weight * left);
+        }
+        LossPhase::Reinforcement
     }
 
     /// The learning rate of an update that averages `batch` gradients after `gradients` used ones: the annealed

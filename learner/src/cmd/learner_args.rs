@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use vsn_common::ScenarioConfig;
-use vsn_common::config::{BatchLrScaling, Credit, OptimizerKind, RunConfig, Teacher, TrainingConfig};
+use vsn_common::config::{
+    BatchLrScaling, Credit, KickstartWeighting, OptimizerKind, RunConfig, Teacher, TrainingConfig,
+};
 use vsn_runtime::cli::{CodecOption, MetricsOption};
 
 use crate::server::{AggregationRule, LiveEval, PushLimits, ServeOptions};
@@ -81,10 +83,39 @@ pub struct TrainingOverrides {
     /// Gradients used at the start that imitate the greedy rule (behaviour cloning on the policy's own states).
     #[arg(long)]
     pub imitation_updates: Option<u64>,
-    /// Whose actions imitation trains towards: greedy (the rule) or oracle (the planner that sees the future,
-    /// run in the actors at training time only).
+    /// Whose actions imitation trains towards: greedy (the rule), oracle (the planner that sees the future, run
+    /// in the actors at training time only) or planner (the planner that sees only the present).
     #[arg(long, value_enum)]
     pub imitation_teacher: Option<TeacherArg>,
+    /// Weight of the cross-entropy to the teacher added to the policy gradient after imitation (Kickstarting),
+    /// annealed to 0 over --kickstart-updates gradients; 0 for none.
+    #[arg(long)]
+    pub kickstart_weight: Option<f64>,
+    /// Gradients after imitation over which --kickstart-weight anneals to 0.
+    #[arg(long)]
+    pub kickstart_updates: Option<u64>,
+    /// How the Kickstarting cross-entropy is weighted: uniform, or agreement (ADVISOR-style: per state by the
+    /// policy's probability of the teacher's action, the policy gradient by the rest).
+    #[arg(long, value_enum)]
+    pub kickstart_weighting: Option<KickstartWeightingArg>,
+}
+
+/// The Kickstarting weighting, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum KickstartWeightingArg {
+    /// Every transition the same.
+    Uniform,
+    /// By the policy's agreement with the teacher (ADVISOR-style).
+    Agreement,
+}
+
+impl From<KickstartWeightingArg> for KickstartWeighting {
+    fn from(value: KickstartWeightingArg) -> Self {
+        match value {
+            KickstartWeightingArg::Uniform => KickstartWeighting::Uniform,
+            KickstartWeightingArg::Agreement => KickstartWeighting::Agreement,
+        }
+    }
 }
 
 /// The imitation teacher, on the command line.
@@ -94,6 +125,8 @@ pub enum TeacherArg {
     Greedy,
     /// The planner that sees the future.
     Oracle,
+    /// The planner that sees only the present.
+    Planner,
 }
 
 impl From<TeacherArg> for Teacher {
@@ -101,6 +134,7 @@ impl From<TeacherArg> for Teacher {
         match value {
             TeacherArg::Greedy => Teacher::Greedy,
             TeacherArg::Oracle => Teacher::Oracle,
+            TeacherArg::Planner => Teacher::Planner,
         }
     }
 }
@@ -156,8 +190,12 @@ impl TrainingOverrides {
         }
         set!(lr, lr_final, lr_anneal_updates, entropy_beta, gamma, t_max, value_coef, max_grad_norm);
         set!(envs_per_actor, train_all_sensors, loss_dropout, imitation_updates, batch_lr_warmup);
+        set!(kickstart_weight, kickstart_updates);
         if let Some(scaling) = self.batch_lr_scaling {
             training.batch_lr_scaling = scaling.into();
+        }
+        if let Some(weighting) = self.kickstart_weighting {
+            training.kickstart_weighting = weighting.into();
         }
         if let Some(teacher) = self.imitation_teacher {
             training.imitation_teacher = teacher.into();

@@ -18,8 +18,9 @@ pub use vsn_common::registry::{PolicyName, evaluate_on_pool, resolve_policies};
 /// The policies a table compares and how it is printed (`eval`, `replay`).
 #[derive(Debug, Args)]
 pub struct PolicyTableArgs {
-    /// Policies to run, comma-separated: random, random-no-stay, lawn-mower, greedy, rl-deterministic,
-    /// rl-stochastic (these two need --checkpoint), and oracle (a planner that sees the future: not a real policy).
+    /// Policies to run, comma-separated: random, random-no-stay, lawn-mower, greedy, planner (the oracle's
+    /// assignment over the present alone), rl-deterministic, rl-stochastic (these two need --checkpoint), and
+    /// oracle (a planner that sees the future: not a real policy).
     #[arg(long, value_delimiter = ',', default_value = "random,random-no-stay,lawn-mower,greedy")]
     pub policy: Vec<PolicyName>,
     /// A checkpoint file, or a run dir (its newest valid checkpoint), for the rl-* policies.
