@@ -165,6 +165,7 @@ mod update_tests {
             envs_per_actor: 4,
             t_max: 8,
             imitation_updates: 10,
+            kickstart_weight: 0.0,
             entropy_beta: 0.0,
             value_coef: 0.0,
             loss_dropout: 0.0,

@@ -171,10 +171,13 @@ pub struct TrainingConfig {
     /// The teacher of the imitation phase; the greedy rule by default.
     pub imitation_teacher: Teacher,
     /// Weight of the cross-entropy to the teacher added to the policy gradient when imitation ends (Kickstarting),
-    /// annealed linearly to 0 over `kickstart_updates` gradients; 0 for none (the default: imitation, then the
-    /// policy gradient alone).
+    /// annealed linearly to 0 over `kickstart_updates` gradients; 0 for none (imitation, then the policy gradient
+    /// alone). 1 by default (beyond the paper): the policy reaches the teacher's level several times sooner and
+    /// ends where imitation alone does (BENCHMARKS.md, "Kickstarting").
     pub kickstart_weight: f64,
-    /// Gradients after `imitation_updates` over which `kickstart_weight` anneals to 0.
+    /// Gradients after `imitation_updates` over which `kickstart_weight` anneals to 0; 20,000 by default. With
+    /// `imitation_updates = 0` kickstarting starts at the first gradient (set `kickstart_weight = 0` for the
+    /// policy gradient alone).
     pub kickstart_updates: u64,
     /// How the Kickstarting cross-entropy is weighted across transitions.
     pub kickstart_weighting: KickstartWeighting,
@@ -209,8 +212,8 @@ impl Default for TrainingConfig {
             loss_dropout: crate::model::DROPOUT,
             imitation_updates: 2_000,
             imitation_teacher: Teacher::Greedy,
-            kickstart_weight: 0.0,
-            kickstart_updates: 0,
+            kickstart_weight: 1.0,
+            kickstart_updates: 20_000,
             kickstart_weighting: KickstartWeighting::Uniform,
         }
     }

@@ -36,8 +36,10 @@ fn short_training_on_an_easy_scenario_beats_random() {
     let config = dir.path().join("easy.toml");
     std::fs::write(&config, EASY_RUN).unwrap();
     let run_dir = dir.path().join("run");
-    // The policy gradient itself: with the default warm start these 2,000 gradients would all imitate.
-    let output = train(&run_dir, &config, &["--updates", "2000", "--actors", "2", "--imitation-updates", "0"]);
+    // The policy gradient itself: with the default warm start these 2,000 gradients would all imitate, and
+    // without imitation the default kickstarting would start at the first one.
+    let args = ["--updates", "2000", "--actors", "2", "--imitation-updates", "0", "--kickstart-weight", "0"];
+    let output = train(&run_dir, &config, &args);
     assert!(output.status.success(), "learner train failed: {}", stderr(&output));
     let rows: Vec<Value> = serde_json::from_str(&stdout(&output)).unwrap();
     let pct = |name: &str| {
