@@ -3,8 +3,9 @@
 #
 # maturin builds vsn-python alone, and cargo resolves features over that package's graph only; every crate whose
 # features differ there (and everything above it: burn's stack, mostly) is compiled a second time, which cost CI
-# about 8 minutes (BENCHMARKS.md, "CI's time"). python/Cargo.toml and artifacts/Cargo.toml name the missing
-# features so both builds agree; this check says which crate drifted when a dependency change breaks that.
+# about 8 minutes (BENCHMARKS.md, "The Python wheel's build"). python/Cargo.toml and artifacts/Cargo.toml name
+# the missing features so both builds agree; this check says which crate drifted when a dependency change breaks
+# that.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 features() { cargo tree --locked --prefix none -f '{p} [{f}]' "$@" | sed 's/ (\*)$//' | sort -u; }
