@@ -19,6 +19,9 @@ pub struct Vitals {
     pub summed_feature_norm: f64,
     /// Value loss.
     pub value_loss: f64,
+    /// The share of the returns' variance the value estimates account for, `1 − Var(R − V) / Var(R)`.
+    #[serde(default)]
+    pub explained_variance: f64,
     /// Staleness of the update's gradients, in versions, their mean.
     pub staleness: f64,
     /// The learning rate it was applied with.

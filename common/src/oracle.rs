@@ -190,6 +190,47 @@ impl Oracle {
     }
 }
 
+impl Oracle {
+    /// The object each sensor heads for after the last [`Policy::act`], by sensor; `None` where it holds
+    /// nothing.
+    pub(crate) fn targets(&self) -> &[Option<usize>] {
+        self.scratch.targets()
+    }
+}
+
+/// A privileged teacher that mixes the two planners: each sensor takes the [`Oracle`]'s action where the oracle
+/// sends it to an object still to enter (waiting for an arrival, what no present-only rule can know), and the
+/// present-only [`crate::planner::Planner`]'s action otherwise (the same assignment over what a camera sees, so
+/// a policy can follow it exactly). `mixed` as `imitation_teacher`; a training-time teacher only, like the
+/// oracle.
+#[derive(Debug, Clone, Default)]
+pub struct MixedTeacher {
+    oracle: Oracle,
+    planner: crate::planner::Planner,
+    planned: Vec<Action>,
+}
+
+impl Policy for MixedTeacher {
+    fn begin_episode(&mut self, episode: &Episode, seed: u64) {
+        self.oracle.begin_episode(episode, seed);
+        self.planner.begin_episode(episode, seed);
+    }
+
+    fn act(&mut self, episode: &Episode, actions: &mut [Action]) {
+        self.oracle.act(episode, actions);
+        self.planned.clear();
+        self.planned.resize(actions.len(), Action::Stay);
+        self.planner.act(episode, &mut self.planned);
+        let objects = episode.objects();
+        for (sensor, target) in self.oracle.targets().iter().enumerate() {
+            let arrival = target.is_some_and(|id| !objects[id].is_visible());
+            if !arrival {
+                actions[sensor] = self.planned[sensor];
+            }
+        }
+    }
+}
+
 impl Policy for Oracle {
     fn begin_episode(&mut self, episode: &Episode, _seed: u64) {
         self.future = Future::read(episode);
@@ -216,6 +257,9 @@ pub(crate) struct Assignment {
     pairs: Vec<(usize, usize, usize, usize, Action)>,
     sensor_taken: Vec<bool>,
     object_taken: Vec<bool>,
+    /// The object each sensor heads for after the last [`Assignment::assign`]; `None` for a sensor that stays
+    /// because it can hold nothing.
+    targets: Vec<Option<usize>>,
 }
 
 impl Assignment {
@@ -251,19 +295,28 @@ impl Assignment {
         self.sensor_taken.resize(sensors.len(), false);
         self.object_taken.clear();
         self.object_taken.resize(objects, false);
+        self.targets.clear();
+        self.targets.resize(sensors.len(), None);
         for &(_, _, sensor, id, action) in &self.pairs {
             if !self.sensor_taken[sensor] && !self.object_taken[id] {
                 self.sensor_taken[sensor] = true;
                 self.object_taken[id] = true;
                 actions[sensor] = action;
+                self.targets[sensor] = Some(id);
             }
         }
-        for &(_, _, sensor, _, action) in &self.pairs {
+        for &(_, _, sensor, id, action) in &self.pairs {
             if !self.sensor_taken[sensor] {
                 self.sensor_taken[sensor] = true;
                 actions[sensor] = action;
+                self.targets[sensor] = Some(id);
             }
         }
+    }
+
+    /// The object each sensor heads for after the last assignment, by sensor; `None` where it holds nothing.
+    pub(crate) fn targets(&self) -> &[Option<usize>] {
+        &self.targets
     }
 }
 
@@ -351,6 +404,53 @@ mod tests {
             let promised = axis_moves(at, target, speed, range).map(|(moves, _)| moves).filter(|&m| m <= limit);
             proptest::prop_assert_eq!(promised, searched(at, target, speed, width, limit));
         }
+    }
+
+    #[test]
+    fn the_mixed_teacher_waits_for_arrivals_as_the_oracle_and_chases_the_present_as_the_planner() {
+        use crate::planner::Planner;
+        use crate::sim::{EpisodeLayout, ObjectDynamics, ObjectPlan};
+        let still = |x: f64, entry_tick: u64| ObjectPlan {
+            bbox: Aabb::centred(x, 0.0, 0.05, 0.05),
+            entry_tick,
+            heading: 0.0,
+            speed: 0.0,
+            moving: false,
+        };
+        let episode = |objects: Vec<ObjectPlan>| {
+            let sensor = |x: f64| Sensor { view: Aabb::centred(x, 0.0, 0.2, 0.2), speed: 0.1 };
+            Episode::from_layout(
+                EpisodeLayout {
+                    sensors: vec![sensor(0.0), sensor(-0.3)],
+                    objects,
+                    agent_steps: 100,
+                    ticks_per_step: 1,
+                    required_fraction: 1.0,
+                    dynamics: ObjectDynamics::FROZEN,
+                },
+                0,
+            )
+        };
+        let first = |policy: &mut dyn Policy, episode: &Episode| {
+            policy.begin_episode(episode, 0);
+            let mut actions = vec![Action::Stay; 2];
+            policy.act(episode, &mut actions);
+            actions
+        };
+        // Sensor 0 at the centre, sensor 1 on the left already holding a present object, and one object about
+        // to enter on the right of sensor 0: the oracle sends sensor 0 to the arrival, the planner (which knows
+        // only the present one) sends it left.
+        let scene = episode(vec![still(-0.3, 0), still(0.3, 2)]);
+        let oracle = first(&mut Oracle::default(), &scene);
+        let planner = first(&mut Planner::default(), &scene);
+        let mixed = first(&mut MixedTeacher::default(), &scene);
+        assert_eq!(oracle[0], Action::Right, "the test's premise: the oracle waits for the arrival");
+        assert_ne!(planner[0], Action::Right, "the test's premise: the planner knows nothing of it");
+        assert_eq!(mixed[0], oracle[0], "an arrival-bound sensor follows the oracle");
+        assert_eq!(mixed[1], planner[1], "a sensor bound to a present object follows the planner");
+        // With no arrivals the mixed teacher is the planner.
+        let present = episode(vec![still(-0.3, 0), still(0.5, 0)]);
+        assert_eq!(first(&mut MixedTeacher::default(), &present), first(&mut Planner::default(), &present));
     }
 
     #[test]

@@ -68,6 +68,7 @@ macro_rules! rollout_stats {
             live_g_fraction: $from.live_g_fraction,
             summed_feature_norm: $from.summed_feature_norm,
             value_loss: $from.value_loss,
+            explained_variance: $from.explained_variance,
         }
     };
 }
@@ -111,6 +112,7 @@ mod tests {
             live_g_fraction: 0.25,
             summed_feature_norm: 7.0,
             value_loss: 0.125,
+            explained_variance: -0.5,
         };
         assert_eq!(RolloutStats::from(v1::RolloutStats::from(&stats)), stats);
     }

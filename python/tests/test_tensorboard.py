@@ -30,6 +30,7 @@ SCALARS = {
     "charts/learning_rate": "learning_rate",
     "losses/entropy": "entropy",
     "losses/value_loss": "value_loss",
+    "losses/explained_variance": "explained_variance",
     "losses/grad_norm": "grad_norm",
     "vitals/live_g_fraction": "live_g_fraction",
     "vitals/summed_feature_norm": "summed_feature_norm",

@@ -56,6 +56,9 @@ pub struct RolloutStats {
     pub summed_feature_norm: f64,
     /// Mean squared error of the value estimates.
     pub value_loss: f64,
+    /// `1 − Var(R − V) / Var(R)` over the trained transitions: the share of the returns' variance the value
+    /// estimates account for (1 at best, 0 no better than the returns' mean, below 0 worse).
+    pub explained_variance: f64,
 }
 
 /// A gradient and what it was computed from.

@@ -26,6 +26,44 @@ mod rollouts {
         assert_eq!(result.stats.agent_steps, 18);
         assert!(result.stats.entropy > 1.0 && result.stats.entropy <= (5f64).ln() + 1e-6, "{:?}", result.stats);
         assert!(result.stats.live_g_fraction > 0.0);
+        let explained = result.stats.explained_variance;
+        assert!(explained.is_finite() && explained <= 1.0, "{:?}", result.stats);
+    }
+
+    #[test]
+    fn advantages_standardise_and_explained_variance_scores_the_values() {
+        let returns = [1.0f32, 2.0, 3.0, 6.0];
+        let standardised = standardised_advantages(&returns, &[0.5; 4]);
+        let (mean, variance) = mean_and_variance(standardised.iter().map(|&a| f64::from(a)));
+        assert!(mean.abs() < 1e-6 && (variance - 1.0).abs() < 1e-5, "{standardised:?}");
+        assert!(standardised.windows(2).all(|w| w[0] < w[1]), "the order is kept: {standardised:?}");
+        assert_eq!(standardised_advantages(&[2.0; 3], &[1.0; 3]), [0.0; 3], "equal advantages: all 0");
+        assert_eq!(explained_variance(&returns, &returns), 1.0);
+        assert_eq!(explained_variance(&returns, &[3.0; 4]), 0.0, "the returns' mean explains nothing");
+        assert!(explained_variance(&returns, &[6.0, 3.0, 2.0, 1.0]) < 0.0, "worse than the mean");
+        assert_eq!(explained_variance(&[1.0; 4], &[0.0; 4]), 0.0, "returns that do not vary");
+    }
+
+    #[test]
+    fn normalising_the_advantages_changes_the_gradient_of_the_same_rollout() {
+        // The policy term alone, so the two gradients differ only by the advantages they weight.
+        let training = TrainingConfig {
+            envs_per_actor: 3,
+            t_max: 6,
+            entropy_beta: 0.0,
+            value_coef: 0.0,
+            loss_dropout: 0.0,
+            ..TrainingConfig::default()
+        };
+        let mut worker = A3cWorker::new(small_scenario(), training, 31);
+        worker.act(&mut RolloutStats::default(), crate::config::LossPhase::Reinforcement);
+        let returns = worker.returns();
+        let plain = worker.gradient(&returns, &mut RolloutStats::default());
+        worker.training.normalise_advantages = true;
+        let normalised = worker.gradient(&returns, &mut RolloutStats::default());
+        assert!(normalised.iter().all(|g| g.is_finite()));
+        assert!(normalised.iter().any(|&g| g != 0.0));
+        assert_ne!(plain, normalised);
     }
 
     #[test]
@@ -96,7 +134,8 @@ mod update_tests {
         /// The update as it was before activations were kept: g run again on the stored rows under autodiff.
         fn gradient_by_rerun(&mut self, returns: &[f32]) -> Vec<f32> {
             let (logits, values) = self.model.heads(self.rerun_sums());
-            let (loss, _, _) = self.loss(logits, values, returns);
+            let estimates = values.clone().inner().try_into_vec_as::<f32>().unwrap();
+            let (loss, _, _) = self.loss(logits, values, &estimates, returns);
             self.model.flat_gradients(&loss.backward())
         }
 
@@ -118,13 +157,14 @@ mod update_tests {
         scenario.objects.count = Span::new(0, 10);
         scenario.episode.agent_steps = Span::new(4, 9);
         let phases = [
-            (false, LossPhase::Reinforcement),
-            (true, LossPhase::Reinforcement),
-            (false, LossPhase::Imitation),
-            (false, LossPhase::Kickstart(0.5)),
-            (true, LossPhase::Kickstart(0.5)),
+            (false, LossPhase::Reinforcement, false),
+            (true, LossPhase::Reinforcement, false),
+            (false, LossPhase::Reinforcement, true),
+            (false, LossPhase::Imitation, false),
+            (false, LossPhase::Kickstart(0.5), false),
+            (true, LossPhase::Kickstart(0.5), true),
         ];
-        for (train_all_sensors, phase) in phases {
+        for (train_all_sensors, phase, normalise_advantages) in phases {
             // The second kickstarting case weights by agreement.
             let kickstart_weighting =
                 if train_all_sensors { KickstartWeighting::Agreement } else { KickstartWeighting::Uniform };
@@ -133,6 +173,7 @@ mod update_tests {
                 t_max: 6,
                 train_all_sensors,
                 kickstart_weighting,
+                normalise_advantages,
                 ..TrainingConfig::default()
             };
             let mut worker = A3cWorker::new(scenario.clone(), training, 17);
@@ -231,30 +272,34 @@ mod update_tests {
     }
 
     #[test]
-    fn the_planner_teacher_labels_a_step_with_what_the_planner_does_in_that_state() {
+    fn the_planner_and_mixed_teachers_label_a_step_with_what_they_do_in_that_state() {
+        use crate::config::Teacher;
+        use crate::oracle::MixedTeacher;
         use crate::planner::Planner;
         let mut scenario = ScenarioConfig::default();
         scenario.episode.agent_steps = Span::new(10, 20);
-        let training = TrainingConfig {
-            envs_per_actor: 3,
-            imitation_updates: 10,
-            imitation_teacher: crate::config::Teacher::Planner,
-            ..TrainingConfig::default()
-        };
-        let mut worker = A3cWorker::new(scenario, training, 13);
-        let expected: Vec<i32> = worker
-            .envs
-            .iter()
-            .map(|env| {
-                let mut planner = Planner::default();
-                planner.begin_episode(&env.episode, 0);
-                let mut actions = vec![Action::Stay; env.episode.sensors().len()];
-                planner.act(&env.episode, &mut actions);
-                actions[env.main].index() as i32
-            })
-            .collect();
-        worker.act(&mut RolloutStats::default(), LossPhase::Imitation);
-        assert_eq!(&worker.rollout.labels[..expected.len()], &expected[..]);
+        let teachers: [(Teacher, fn() -> Box<dyn Policy>); 2] = [
+            (Teacher::Planner, || Box::new(Planner::default())),
+            (Teacher::Mixed, || Box::new(MixedTeacher::default())),
+        ];
+        for (imitation_teacher, make) in teachers {
+            let training =
+                TrainingConfig { envs_per_actor: 3, imitation_updates: 10, imitation_teacher, ..TrainingConfig::default() };
+            let mut worker = A3cWorker::new(scenario.clone(), training, 13);
+            let expected: Vec<i32> = worker
+                .envs
+                .iter()
+                .map(|env| {
+                    let mut teacher = make();
+                    teacher.begin_episode(&env.episode, 0);
+                    let mut actions = vec![Action::Stay; env.episode.sensors().len()];
+                    teacher.act(&env.episode, &mut actions);
+                    actions[env.main].index() as i32
+                })
+                .collect();
+            worker.act(&mut RolloutStats::default(), LossPhase::Imitation);
+            assert_eq!(&worker.rollout.labels[..expected.len()], &expected[..], "{imitation_teacher:?}");
+        }
     }
 
     #[test]
@@ -314,7 +359,26 @@ mod update_tests {
         let mut worker = A3cWorker::new(ScenarioConfig::default(), training, 5);
         worker.rollout_for(15);
         assert_eq!(worker.rollout.phase, LossPhase::Kickstart(0.4 * 0.75));
+        assert_eq!(worker.rollout.entropy_beta, 0.01, "no entropy schedule by default");
         assert_eq!(worker.rollout.labels.len(), worker.rollout.len(), "kickstarting needs the teacher's labels");
+    }
+}
+
+#[test]
+fn a_rollout_takes_the_entropy_weight_of_its_gradient_count() {
+    let training = TrainingConfig {
+        envs_per_actor: 1,
+        t_max: 2,
+        imitation_updates: 10,
+        entropy_beta: 0.02,
+        entropy_beta_final: Some(0.0),
+        entropy_anneal_updates: 100,
+        ..TrainingConfig::default()
+    };
+    let mut worker = A3cWorker::new(ScenarioConfig::default(), training, 7);
+    for (gradients, beta) in [(5, 0.02), (60, 0.01), (500, 0.0)] {
+        worker.rollout_for(gradients);
+        assert!((worker.rollout.entropy_beta - beta).abs() < 1e-12, "after {gradients}: {}", worker.rollout.entropy_beta);
     }
 }
 

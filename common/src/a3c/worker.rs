@@ -11,7 +11,7 @@ use crate::config::{Credit, KickstartWeighting, LossPhase, Teacher, TrainingConf
 use crate::kernel::{self, BackwardScratch, RelationActivations, RelationWeights};
 use crate::model::{RELATION_FEATURES, RELATION_PARAMETER_COUNT, RelationalNet};
 use crate::observe::{ObservationHistory, RelationBatch};
-use crate::oracle::Oracle;
+use crate::oracle::{MixedTeacher, Oracle};
 use crate::planner::Planner;
 use crate::policy::{Greedy, Policy};
 use crate::sim::{Action, Episode};
@@ -51,6 +51,8 @@ struct Rollout {
     labels: Vec<i32>,
     /// This rollout's policy loss (see `TrainingConfig::loss_phase`).
     phase: LossPhase,
+    /// This rollout's entropy weight β (see `TrainingConfig::entropy_beta_at`).
+    entropy_beta: f64,
 }
 
 impl Default for Rollout {
@@ -63,6 +65,7 @@ impl Default for Rollout {
             keys: Vec::new(),
             labels: Vec::new(),
             phase: LossPhase::Reinforcement,
+            entropy_beta: 0.0,
         }
     }
 }
@@ -185,6 +188,7 @@ impl A3cWorker {
     pub fn rollout_for(&mut self, gradients: u64) -> RolloutGradient {
         let mut stats = RolloutStats::default();
         self.act(&mut stats, self.training.loss_phase(gradients));
+        self.rollout.entropy_beta = self.training.entropy_beta_at(gradients);
         let returns = self.returns();
         let gradient = self.gradient(&returns, &mut stats);
         RolloutGradient { gradient, stats }
@@ -258,6 +262,7 @@ impl A3cWorker {
                             Teacher::Greedy => Box::new(Greedy::default()),
                             Teacher::Oracle => Box::new(Oracle::default()),
                             Teacher::Planner => Box::new(Planner::default()),
+                            Teacher::Mixed => Box::new(MixedTeacher::default()),
                         };
                         policy.begin_episode(episode, 0);
                         policy
@@ -330,10 +335,18 @@ impl A3cWorker {
         running
     }
 
-    /// The A3C loss of the stored transitions from their action logits and values, `[n, 5]` and `[n]`: the loss,
-    /// the mean entropy and the mean squared value error. While imitating, the policy term is the cross-entropy
-    /// to the teacher's actions instead; while kickstarting, that cross-entropy with its weight is added to it.
-    fn loss(&self, logits: Tensor<2>, values: Tensor<1>, returns: &[f32]) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
+    /// The A3C loss of the stored transitions from their action logits and values, `[n, 5]` and `[n]`, and the
+    /// values read back: the loss, the mean entropy and the mean squared value error. While imitating, the policy
+    /// term is the cross-entropy to the teacher's actions instead; while kickstarting, that cross-entropy with its
+    /// weight is added to it. With `normalise_advantages` the policy gradient takes the rollout's advantages
+    /// standardised.
+    fn loss(
+        &self,
+        logits: Tensor<2>,
+        values: Tensor<1>,
+        estimates: &[f32],
+        returns: &[f32],
+    ) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
         let n = self.rollout.len();
         let log_probs = log_softmax(logits, 1);
         let probs = log_probs.clone().exp();
@@ -342,8 +355,12 @@ impl A3cWorker {
             log_probs.clone().gather(1, indices.unsqueeze_dim::<2>(1)).squeeze_dim::<1>(1)
         };
         let entropy = (probs * log_probs.clone()).sum_dim(1).squeeze_dim::<1>(1).neg();
+        let standardised = self.training.normalise_advantages.then(|| standardised_advantages(returns, estimates));
         let returns = Tensor::<1>::from_data(TensorData::new(returns.to_vec(), [n]), &self.device);
-        let advantage = (returns.clone() - values.clone()).detach();
+        let advantage = match standardised {
+            Some(advantages) => Tensor::<1>::from_data(TensorData::new(advantages, [n]), &self.device),
+            None => (returns.clone() - values.clone()).detach(),
+        };
         let value_error = (returns - values).powf_scalar(2.0).mean();
         // Per transition: −log π(a) · advantage and −log π(teacher's a).
         let policy_gradient = || (log_prob_of(&self.rollout.actions) * advantage.clone()).neg();
@@ -362,7 +379,7 @@ impl A3cWorker {
             (LossPhase::Reinforcement, _) => policy_gradient().mean(),
         };
         let entropy_mean = entropy.mean();
-        let loss = policy_loss - entropy_mean.clone().mul_scalar(self.training.entropy_beta)
+        let loss = policy_loss - entropy_mean.clone().mul_scalar(self.rollout.entropy_beta)
             + value_error.clone().mul_scalar(self.training.value_coef);
         (loss, entropy_mean, value_error)
     }
@@ -383,7 +400,9 @@ impl A3cWorker {
         let summed_leaf =
             Tensor::<2>::from_data(TensorData::new(summed, [n, RELATION_FEATURES]), &self.device).require_grad();
         let (logits, values) = self.model.heads(summed_leaf.clone());
-        let (loss, entropy_mean, value_error) = self.loss(logits, values, returns);
+        let estimates = values.clone().inner().try_into_vec_as::<f32>().expect("values read back as f32");
+        stats.explained_variance = explained_variance(returns, &estimates);
+        let (loss, entropy_mean, value_error) = self.loss(logits, values, &estimates, returns);
         let gradients = loss.backward();
         let mut flat = self.model.flat_gradients(&gradients);
         let d_summed = summed_leaf
@@ -414,6 +433,33 @@ impl A3cWorker {
         stats.live_g_fraction = live.iter().filter(|&&l| l).count() as f64 / RELATION_FEATURES as f64;
         flat
     }
+}
+
+/// The mean and the (population) variance of `values`, in f64.
+fn mean_and_variance(values: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+    let n = values.clone().count().max(1) as f64;
+    let mean = values.clone().sum::<f64>() / n;
+    (mean, values.map(|v| (v - mean).powi(2)).sum::<f64>() / n)
+}
+
+/// The advantages `R − V` of a rollout, standardised: their mean subtracted, divided by their standard deviation
+/// (all 0 when they are all equal).
+fn standardised_advantages(returns: &[f32], estimates: &[f32]) -> Vec<f32> {
+    let advantages = returns.iter().zip(estimates).map(|(&r, &v)| f64::from(r) - f64::from(v));
+    let (mean, variance) = mean_and_variance(advantages.clone());
+    let scale = if variance > 0.0 { variance.sqrt() } else { 1.0 };
+    advantages.map(|a| ((a - mean) / scale) as f32).collect()
+}
+
+/// `1 − Var(R − V) / Var(R)` over a rollout's transitions: 1 when the values predict the returns, 0 when they
+/// do no better than the returns' mean, below 0 when worse; 0 when the returns do not vary.
+fn explained_variance(returns: &[f32], estimates: &[f32]) -> f64 {
+    let (_, of_returns) = mean_and_variance(returns.iter().map(|&r| f64::from(r)));
+    if of_returns == 0.0 {
+        return 0.0;
+    }
+    let errors = returns.iter().zip(estimates).map(|(&r, &v)| f64::from(r) - f64::from(v));
+    1.0 - mean_and_variance(errors).1 / of_returns
 }
 
 #[cfg(test)]

@@ -77,6 +77,9 @@ pub enum Teacher {
     /// The planner that sees only the present (`planner::Planner`): the oracle's assignment over tracks predicted
     /// from the boxes a camera sees, a policy the cameras could run themselves.
     Planner,
+    /// Both (`oracle::MixedTeacher`): the oracle's action for a sensor the oracle sends to an object still to
+    /// enter, the present-only planner's for every other sensor; privileged, training time only.
+    Mixed,
 }
 
 /// How the Kickstarting cross-entropy is weighted across a rollout's transitions.
@@ -127,8 +130,18 @@ pub struct TrainingConfig {
     /// Gradients used over which that growth is reached, linearly from no growth (a warm-up after Goyal et al.);
     /// 0 for none.
     pub batch_lr_warmup: u64,
-    /// Entropy regularisation weight β.
+    /// Entropy regularisation weight β (while imitating, and where the schedule starts).
     pub entropy_beta: f64,
+    /// The entropy weight reached `entropy_anneal_updates` gradients after imitation ends, linearly from
+    /// `entropy_beta`, and kept after: an entropy schedule after the warm start. `None` (the default) keeps
+    /// `entropy_beta` all run.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub entropy_beta_final: Option<f64>,
+    /// Gradients after `imitation_updates` over which β anneals to `entropy_beta_final`; 0 for a step to it.
+    pub entropy_anneal_updates: u64,
+    /// Standardise each rollout's advantages (subtract their mean, divide by their standard deviation) before
+    /// the policy gradient, so its scale no longer follows the returns' (beyond the paper; off by default).
+    pub normalise_advantages: bool,
     /// Reward discount γ; 0.95 by default (with sensor credit), the paper tuned it per run.
     pub gamma: f64,
     /// Agent steps per rollout.
@@ -196,6 +209,9 @@ impl Default for TrainingConfig {
             batch_lr_scaling: BatchLrScaling::Sqrt,
             batch_lr_warmup: 1_000,
             entropy_beta: 0.01,
+            entropy_beta_final: None,
+            entropy_anneal_updates: 20_000,
+            normalise_advantages: false,
             gamma: 0.95,
             t_max: 20,
             value_coef: 0.5,
@@ -251,6 +267,11 @@ impl TrainingConfig {
                 return Err(err(field, value, "a finite value of at least 0"));
             }
         }
+        if let Some(value) = self.entropy_beta_final
+            && !(value >= 0.0 && value.is_finite())
+        {
+            return Err(err("entropy_beta_final", value, "a finite value of at least 0"));
+        }
         let unit = [
             ("gamma", self.gamma),
             ("rmsprop_alpha", self.rmsprop_alpha),
@@ -288,6 +309,21 @@ impl TrainingConfig {
             return LossPhase::Kickstart(self.kickstart_weight * left);
         }
         LossPhase::Reinforcement
+    }
+
+    /// The entropy weight β of a rollout from weights made after `gradients` used ones: `entropy_beta` while
+    /// imitating, then annealed linearly to `entropy_beta_final` over `entropy_anneal_updates` gradients where
+    /// one is set.
+    pub fn entropy_beta_at(&self, gradients: u64) -> f64 {
+        let Some(last) = self.entropy_beta_final else { return self.entropy_beta };
+        if gradients < self.imitation_updates {
+            return self.entropy_beta;
+        }
+        if self.entropy_anneal_updates == 0 {
+            return last;
+        }
+        let progress = ((gradients - self.imitation_updates) as f64 / self.entropy_anneal_updates as f64).min(1.0);
+        self.entropy_beta + (last - self.entropy_beta) * progress
     }
 
     /// The learning rate of an update that averages `batch` gradients after `gradients` used ones: the annealed
@@ -342,6 +378,28 @@ mod tests {
         assert_eq!(sum.lr_for_batch(0, 16), 16.0 * sum.lr, "as 16 steps at once");
         assert!(sum.batch_lr_scaling.single_gradient_statistics());
         assert!(!TrainingConfig::default().batch_lr_scaling.single_gradient_statistics(), "the default: sqrt");
+    }
+
+    #[test]
+    fn the_entropy_weight_anneals_after_imitation_only_when_asked() {
+        let constant = TrainingConfig { entropy_beta: 0.01, imitation_updates: 100, ..TrainingConfig::default() };
+        assert_eq!(constant.entropy_beta_at(0), 0.01);
+        assert_eq!(constant.entropy_beta_at(u64::MAX), 0.01, "no final weight: no schedule");
+        let annealed =
+            TrainingConfig { entropy_beta_final: Some(0.0), entropy_anneal_updates: 1_000, ..constant.clone() };
+        assert_eq!(annealed.entropy_beta_at(99), 0.01, "imitation keeps β");
+        assert_eq!(annealed.entropy_beta_at(100), 0.01);
+        assert!((annealed.entropy_beta_at(600) - 0.005).abs() < 1e-15, "half way");
+        assert_eq!(annealed.entropy_beta_at(1_100), 0.0);
+        assert_eq!(annealed.entropy_beta_at(u64::MAX), 0.0);
+        let step = TrainingConfig { entropy_anneal_updates: 0, ..annealed };
+        assert_eq!(step.entropy_beta_at(100), 0.0);
+        let text = toml::to_string(&constant).expect("serialises");
+        assert!(!text.contains("entropy_beta_final"), "None is left out of the TOML: {text}");
+        let round = TrainingConfig::from_toml_str(&toml::to_string(&step).expect("serialises")).expect("parses");
+        assert_eq!(round, step);
+        let message = TrainingConfig::from_toml_str("entropy_beta_final = -1.0\n").unwrap_err().to_string();
+        assert!(message.contains("training.entropy_beta_final: -1"), "{message}");
     }
 
     #[test]

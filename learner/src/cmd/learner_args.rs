@@ -53,6 +53,16 @@ pub struct TrainingOverrides {
     /// Entropy regularisation β.
     #[arg(long)]
     pub entropy_beta: Option<f64>,
+    /// The entropy weight reached `--entropy-anneal-updates` gradients after imitation, linearly from β (none:
+    /// β all run).
+    #[arg(long)]
+    pub entropy_beta_final: Option<f64>,
+    /// Gradients after imitation over which β anneals to `--entropy-beta-final`.
+    #[arg(long)]
+    pub entropy_anneal_updates: Option<u64>,
+    /// Standardise each rollout's advantages before the policy gradient.
+    #[arg(long)]
+    pub normalise_advantages: Option<bool>,
     /// Discount γ.
     #[arg(long)]
     pub gamma: Option<f64>,
@@ -127,6 +137,8 @@ pub enum TeacherArg {
     Oracle,
     /// The planner that sees only the present.
     Planner,
+    /// The oracle's action for a sensor bound to an arrival, the planner's for the others.
+    Mixed,
 }
 
 impl From<TeacherArg> for Teacher {
@@ -135,6 +147,7 @@ impl From<TeacherArg> for Teacher {
             TeacherArg::Greedy => Teacher::Greedy,
             TeacherArg::Oracle => Teacher::Oracle,
             TeacherArg::Planner => Teacher::Planner,
+            TeacherArg::Mixed => Teacher::Mixed,
         }
     }
 }
@@ -190,7 +203,10 @@ impl TrainingOverrides {
         }
         set!(lr, lr_final, lr_anneal_updates, entropy_beta, gamma, t_max, value_coef, max_grad_norm);
         set!(envs_per_actor, train_all_sensors, loss_dropout, imitation_updates, batch_lr_warmup);
-        set!(kickstart_weight, kickstart_updates);
+        set!(kickstart_weight, kickstart_updates, entropy_anneal_updates, normalise_advantages);
+        if let Some(last) = self.entropy_beta_final {
+            training.entropy_beta_final = Some(last);
+        }
         if let Some(scaling) = self.batch_lr_scaling {
             training.batch_lr_scaling = scaling.into();
         }
@@ -390,4 +406,42 @@ fn minutes(text: &str) -> Result<f64, String> {
 /// The interval of `minutes`; none for 0.
 fn interval(minutes: f64) -> Option<std::time::Duration> {
     (minutes > 0.0).then(|| std::time::Duration::from_secs_f64(minutes * 60.0))
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Debug, Parser)]
+    struct Overrides {
+        #[command(flatten)]
+        training: TrainingOverrides,
+    }
+
+    fn applied(args: &[&str]) -> TrainingConfig {
+        let overrides = Overrides::try_parse_from([&["test"], args].concat()).expect("parses").training;
+        let mut config = RunConfig::default();
+        overrides.apply(&mut config);
+        config.training
+    }
+
+    #[test]
+    fn the_schedule_and_advantage_flags_reach_the_training_config() {
+        let defaults = applied(&[]);
+        assert_eq!(defaults, TrainingConfig::default());
+        let set = applied(&[
+            "--entropy-beta-final",
+            "0.002",
+            "--entropy-anneal-updates",
+            "500",
+            "--normalise-advantages",
+            "true",
+        ]);
+        assert_eq!(set.entropy_beta_final, Some(0.002));
+        assert_eq!(set.entropy_anneal_updates, 500);
+        assert!(set.normalise_advantages);
+        assert_eq!(TrainingConfig { entropy_beta_final: None, entropy_anneal_updates: 20_000, normalise_advantages: false, ..set }, defaults);
+    }
 }

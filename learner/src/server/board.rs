@@ -115,6 +115,7 @@ pub(super) fn scalars(record: &MetricsRecord, previous: Option<RatePoint>) -> Ve
         ("charts/learning_rate".to_owned(), vitals.learning_rate),
         ("losses/entropy".to_owned(), vitals.entropy),
         ("losses/value_loss".to_owned(), vitals.value_loss),
+        ("losses/explained_variance".to_owned(), vitals.explained_variance),
         ("losses/grad_norm".to_owned(), vitals.grad_norm),
         ("vitals/live_g_fraction".to_owned(), vitals.live_g_fraction),
         ("vitals/summed_feature_norm".to_owned(), vitals.summed_feature_norm),

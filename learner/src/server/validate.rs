@@ -245,6 +245,7 @@ impl StatsBounds {
             ("live_g_fraction", stats.live_g_fraction, 0.0, 1.0),
             ("summed_feature_norm", stats.summed_feature_norm, 0.0, f64::MAX),
             ("value_loss", stats.value_loss, 0.0, f64::MAX),
+            ("explained_variance", stats.explained_variance, f64::MIN, 1.0),
         ];
         for (name, value, low, high) in floats {
             if !(value.is_finite() && (low..=high).contains(&value)) {
@@ -385,6 +386,7 @@ mod tests {
             live_g_fraction: 0.5,
             summed_feature_norm: 4.0,
             value_loss: 0.1,
+            explained_variance: 0.25,
         };
         let with = |stats: WireStats| GradientPush { stats: Some(stats), ..push(&good, 0) };
         assert!(validate(with(base), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).is_ok());
@@ -402,6 +404,8 @@ mod tests {
             (WireStats { live_g_fraction: 1.5, ..base }, "live_g_fraction"),
             (WireStats { value_loss: f64::INFINITY, ..base }, "value_loss"),
             (WireStats { summed_feature_norm: -1.0, ..base }, "summed_feature_norm"),
+            (WireStats { explained_variance: 1.5, ..base }, "explained_variance"),
+            (WireStats { explained_variance: f64::NEG_INFINITY, ..base }, "explained_variance"),
         ];
         for (stats, what) in lies {
             let refusal = validate(with(stats), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).unwrap_err();

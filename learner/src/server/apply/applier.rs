@@ -207,6 +207,7 @@ impl Applier {
             vitals.live_g_fraction += s.live_g_fraction * mean;
             vitals.summed_feature_norm += s.summed_feature_norm * mean;
             vitals.value_loss += s.value_loss * mean;
+            vitals.explained_variance += s.explained_variance * mean;
             vitals.grad_norm += member.item.norm * mean;
             vitals.staleness += member.staleness as f64 * mean;
         }
