@@ -278,13 +278,18 @@ mod update_tests {
         use crate::planner::Planner;
         let mut scenario = ScenarioConfig::default();
         scenario.episode.agent_steps = Span::new(10, 20);
-        let teachers: [(Teacher, fn() -> Box<dyn Policy>); 2] = [
+        type Make = fn() -> Box<dyn Policy>;
+        let teachers: [(Teacher, Make); 2] = [
             (Teacher::Planner, || Box::new(Planner::default())),
             (Teacher::Mixed, || Box::new(MixedTeacher::default())),
         ];
         for (imitation_teacher, make) in teachers {
-            let training =
-                TrainingConfig { envs_per_actor: 3, imitation_updates: 10, imitation_teacher, ..TrainingConfig::default() };
+            let training = TrainingConfig {
+                envs_per_actor: 3,
+                imitation_updates: 10,
+                imitation_teacher,
+                ..TrainingConfig::default()
+            };
             let mut worker = A3cWorker::new(scenario.clone(), training, 13);
             let expected: Vec<i32> = worker
                 .envs
@@ -378,7 +383,11 @@ fn a_rollout_takes_the_entropy_weight_of_its_gradient_count() {
     let mut worker = A3cWorker::new(ScenarioConfig::default(), training, 7);
     for (gradients, beta) in [(5, 0.02), (60, 0.01), (500, 0.0)] {
         worker.rollout_for(gradients);
-        assert!((worker.rollout.entropy_beta - beta).abs() < 1e-12, "after {gradients}: {}", worker.rollout.entropy_beta);
+        assert!(
+            (worker.rollout.entropy_beta - beta).abs() < 1e-12,
+            "after {gradients}: {}",
+            worker.rollout.entropy_beta
+        );
     }
 }
 

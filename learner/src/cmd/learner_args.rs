@@ -442,6 +442,14 @@ mod tests {
         assert_eq!(set.entropy_beta_final, Some(0.002));
         assert_eq!(set.entropy_anneal_updates, 500);
         assert!(set.normalise_advantages);
-        assert_eq!(TrainingConfig { entropy_beta_final: None, entropy_anneal_updates: 20_000, normalise_advantages: false, ..set }, defaults);
+        assert_eq!(
+            TrainingConfig {
+                entropy_beta_final: None,
+                entropy_anneal_updates: 20_000,
+                normalise_advantages: false,
+                ..set
+            },
+            defaults
+        );
     }
 }
