@@ -210,6 +210,11 @@ pub struct MixedTeacher {
     planned: Vec<Action>,
 }
 
+impl MixedTeacher {
+    /// The name tables give it, saying it is not a real policy.
+    pub const LABEL: &'static str = "mixed (sees the future)";
+}
+
 impl Policy for MixedTeacher {
     fn begin_episode(&mut self, episode: &Episode, seed: u64) {
         self.oracle.begin_episode(episode, seed);

@@ -16,7 +16,7 @@ use crate::ScenarioConfig;
 use crate::a3c::NetworkPolicy;
 use crate::eval::{NamedPolicy, PolicyFactory, PolicySummary, evaluate};
 use crate::model::LayoutMismatch;
-use crate::oracle::Oracle;
+use crate::oracle::{MixedTeacher, Oracle};
 use crate::planner::Planner;
 use crate::policy::Baseline;
 
@@ -35,6 +35,9 @@ pub enum PolicyName {
     /// The oracle's assignment over tracks predicted from the present alone ([`crate::planner`]): a hand-made
     /// policy a camera network could run.
     Planner,
+    /// The mixed teacher ([`crate::oracle::MixedTeacher`]): the oracle's action where it waits for an arrival,
+    /// the planner's elsewhere; sees the future, so a reference like the oracle (what its labels are worth).
+    Mixed,
 }
 
 impl PolicyName {
@@ -56,6 +59,7 @@ impl PolicyName {
             PolicyName::RlStochastic => "rl-stochastic",
             PolicyName::Oracle => "oracle",
             PolicyName::Planner => "planner",
+            PolicyName::Mixed => "mixed",
         }
     }
 
@@ -81,8 +85,14 @@ pub struct UnknownPolicy {
 
 /// Every policy name, the baselines first.
 fn known_names() -> String {
-    let others = [PolicyName::Planner, PolicyName::RlDeterministic, PolicyName::RlStochastic, PolicyName::Oracle]
-        .map(PolicyName::as_str);
+    let others = [
+        PolicyName::Planner,
+        PolicyName::RlDeterministic,
+        PolicyName::RlStochastic,
+        PolicyName::Oracle,
+        PolicyName::Mixed,
+    ]
+    .map(PolicyName::as_str);
     Baseline::ALL.map(Baseline::name).iter().chain(&others).copied().collect::<Vec<_>>().join(", ")
 }
 
@@ -96,6 +106,7 @@ impl FromStr for PolicyName {
             "rl-stochastic" => Ok(PolicyName::RlStochastic),
             "oracle" => Ok(PolicyName::Oracle),
             "planner" => Ok(PolicyName::Planner),
+            "mixed" => Ok(PolicyName::Mixed),
             _ => Baseline::from_name(name).map(PolicyName::Baseline).ok_or(UnknownPolicy { name: name.to_owned() }),
         }
     }
@@ -147,6 +158,10 @@ pub fn resolve_policies(
                 Box::new(|| Box::new(Oracle::default()))
             }
             PolicyName::Planner => Box::new(|| Box::new(Planner::default())),
+            PolicyName::Mixed => {
+                label = MixedTeacher::LABEL;
+                Box::new(|| Box::new(MixedTeacher::default()))
+            }
             PolicyName::RlDeterministic | PolicyName::RlStochastic => {
                 let Some(weights) = weights.clone() else {
                     return Err(RegistryError::NeedsWeights(name.as_str()));
@@ -195,12 +210,14 @@ mod tests {
 
     #[test]
     fn names_round_trip_and_unknown_ones_list_the_known() {
-        for name in PolicyName::TABLE_1 {
+        for name in PolicyName::TABLE_1.into_iter().chain([PolicyName::Oracle, PolicyName::Planner, PolicyName::Mixed])
+        {
             assert_eq!(name.as_str().parse::<PolicyName>(), Ok(name));
         }
         assert_eq!(" greedy ".parse(), Ok(PolicyName::Baseline(Baseline::Greedy)));
         let message = "wizard".parse::<PolicyName>().unwrap_err().to_string();
         assert!(message.contains("unknown policy \"wizard\"") && message.contains("lawn-mower"), "{message}");
+        assert!(message.contains("mixed"), "{message}");
     }
 
     #[test]
