@@ -188,9 +188,7 @@ impl Oracle {
     pub fn with_foresight(foresight: Foresight) -> Self {
         Self { foresight, ..Self::default() }
     }
-}
 
-impl Oracle {
     /// The object each sensor heads for after the last [`Policy::act`], by sensor; `None` where it holds
     /// nothing.
     pub(crate) fn targets(&self) -> &[Option<usize>] {

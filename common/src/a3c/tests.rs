@@ -3,6 +3,19 @@
 use super::*;
 use crate::observe::EntityVector;
 
+/// 3 environments, 6 steps, and a loss of the policy terms alone: no entropy or value term, no dropout, so the
+/// policy that acted is the one differentiated.
+fn policy_terms_alone() -> TrainingConfig {
+    TrainingConfig {
+        envs_per_actor: 3,
+        t_max: 6,
+        entropy_beta: 0.0,
+        value_coef: 0.0,
+        loss_dropout: 0.0,
+        ..TrainingConfig::default()
+    }
+}
+
 mod rollouts {
     use super::*;
     use crate::config::Span;
@@ -47,15 +60,7 @@ mod rollouts {
     #[test]
     fn normalising_the_advantages_changes_the_gradient_of_the_same_rollout() {
         // The policy term alone, so the two gradients differ only by the advantages they weight.
-        let training = TrainingConfig {
-            envs_per_actor: 3,
-            t_max: 6,
-            entropy_beta: 0.0,
-            value_coef: 0.0,
-            loss_dropout: 0.0,
-            ..TrainingConfig::default()
-        };
-        let mut worker = A3cWorker::new(small_scenario(), training, 31);
+        let mut worker = A3cWorker::new(small_scenario(), policy_terms_alone(), 31);
         worker.act(&mut RolloutStats::default(), crate::config::LossPhase::Reinforcement);
         let returns = worker.returns();
         let plain = worker.gradient(&returns, &mut RolloutStats::default());
@@ -179,6 +184,8 @@ mod update_tests {
             let mut worker = A3cWorker::new(scenario.clone(), training, 17);
             let mut stats = RolloutStats::default();
             worker.act(&mut stats, phase);
+            // The entropy weight `rollout_for` gives a run without an entropy schedule.
+            worker.rollout.entropy_beta = worker.training.entropy_beta;
             let returns = worker.returns();
             // Dropout off in both: its generator is shared by every thread of the test binary, so seeding it
             // would not give both the same mask.
@@ -312,15 +319,7 @@ mod update_tests {
         let mut scenario = ScenarioConfig::default();
         scenario.episode.agent_steps = Span::new(10, 20);
         // The policy terms alone, and the policy that acted is the one differentiated.
-        let training = TrainingConfig {
-            envs_per_actor: 3,
-            t_max: 6,
-            entropy_beta: 0.0,
-            value_coef: 0.0,
-            loss_dropout: 0.0,
-            ..TrainingConfig::default()
-        };
-        let mut worker = A3cWorker::new(scenario, training, 29);
+        let mut worker = A3cWorker::new(scenario, policy_terms_alone(), 29);
         worker.act(&mut RolloutStats::default(), LossPhase::Kickstart(0.3));
         let returns = worker.returns();
         let mut gradient_in = |phase| {

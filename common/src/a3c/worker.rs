@@ -355,12 +355,14 @@ impl A3cWorker {
             log_probs.clone().gather(1, indices.unsqueeze_dim::<2>(1)).squeeze_dim::<1>(1)
         };
         let entropy = (probs * log_probs.clone()).sum_dim(1).squeeze_dim::<1>(1).neg();
-        let standardised = self.training.normalise_advantages.then(|| standardised_advantages(returns, estimates));
-        let returns = Tensor::<1>::from_data(TensorData::new(returns.to_vec(), [n]), &self.device);
-        let advantage = match standardised {
-            Some(advantages) => Tensor::<1>::from_data(TensorData::new(advantages, [n]), &self.device),
-            None => (returns.clone() - values.clone()).detach(),
+        // `R − V` from the values read back, a constant in the gradient.
+        let advantages = if self.training.normalise_advantages {
+            standardised_advantages(returns, estimates)
+        } else {
+            returns.iter().zip(estimates).map(|(r, v)| r - v).collect()
         };
+        let advantage = Tensor::<1>::from_data(TensorData::new(advantages, [n]), &self.device);
+        let returns = Tensor::<1>::from_data(TensorData::new(returns.to_vec(), [n]), &self.device);
         let value_error = (returns - values).powf_scalar(2.0).mean();
         // Per transition: −log π(a) · advantage and −log π(teacher's a).
         let policy_gradient = || (log_prob_of(&self.rollout.actions) * advantage.clone()).neg();
