@@ -48,8 +48,12 @@ pub struct CaptureMark {
 /// One line of `metrics.jsonl`: the counters at `elapsed_s` and the latest vital signs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MetricsRecord {
-    /// Seconds since the learner started serving.
+    /// Seconds since the learner started serving; in an emulated cluster's run (`learner emulate`), virtual
+    /// seconds of the emulated machines' clocks.
     pub elapsed_s: f64,
+    /// In an emulated run, the wall seconds the emulation had taken (absent from a real run's records).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wall_s: Option<f64>,
     /// Weight version.
     pub version: u64,
     /// Updates (optimizer steps) taken in this start.
@@ -77,8 +81,12 @@ pub struct MetricsRecord {
     /// Messages refused, by reason label (`rate`, `not_finite`, …); reasons never met are left out.
     #[serde(default)]
     pub rejected_by_reason: BTreeMap<String, u64>,
-    /// Open weight streams.
+    /// Presence streams open: the actors registered (observers' full streams are not counted).
     pub actors_connected: usize,
+    /// Actors whose pushes keep arriving, which the batch size and the shares follow (absent from the records
+    /// of earlier builds).
+    #[serde(default)]
+    pub actors_pushing: usize,
     /// Weight messages sent so far, by every path.
     #[serde(default)]
     pub weight_messages_sent: u64,

@@ -26,6 +26,9 @@ pub enum Command {
     Train(cmd::train::TrainArgs),
     /// Serves the global parameters to actors over gRPC.
     Serve(cmd::serve::ServeArgs),
+    /// Trains as N machines would, in virtual time, on this machine: every gradient computed, the learner's own
+    /// batch rule and optimizer, rollout, link and learner times from a cluster model.
+    Emulate(cmd::emulate::EmulateArgs),
     /// Runs policies on the same episode seeds and prints the paper's Table 1 layout.
     Eval(cmd::eval::EvalArgs),
     /// Relation contributions of a learned policy at chosen steps of an episode (the paper's Fig. 4, as numbers).
@@ -52,6 +55,7 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Train(args) => cmd::train::run(&args, &mut stdout).map(|_| ()),
         Command::Serve(args) => cmd::serve::run(&args),
+        Command::Emulate(args) => cmd::emulate::run(&args, &mut stdout),
         Command::Eval(args) => cmd::eval::run(&args, &mut stdout),
         Command::Explain(args) => cmd::explain::run(&args, &mut stdout),
         Command::Sweep(args) => cmd::sweep::run(&args, &mut stdout).map(|_| ()),

@@ -7,14 +7,15 @@
 //! helper says so.
 //!
 //! This file holds the process helpers (binaries, waits, signals, skips); `learner` the learner and actor
-//! processes and the gRPC helpers; `proxy` the cutting and delaying proxies; `netns` the namespace hosts; `fuzz`
-//! the fuzz targets' bodies.
+//! processes and the gRPC helpers; `proxy` the cutting and delaying proxies; `netns` the namespace hosts;
+//! `hostile` the clients that hold idle streams or flood beside real actors; `fuzz` the fuzz targets' bodies.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output};
 use std::time::{Duration, Instant};
 
 pub mod fuzz;
+pub mod hostile;
 mod learner;
 pub mod netns;
 mod proxy;

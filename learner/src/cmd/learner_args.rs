@@ -243,10 +243,14 @@ pub struct LearnerArgs {
     /// Scenario config (TOML) replacing the run config's scenario.
     #[arg(long)]
     pub scenario: Option<PathBuf>,
-    /// The staleness, in versions, that updates aim at: each update averages ⌈2N / (this + 1)⌉ pushes for N
-    /// connected actors (one push at 2 actors).
+    /// The staleness, in versions, that updates aim at: each update averages ⌈2N / (this + 1)⌉ pushes for the N
+    /// actors whose pushes keep arriving (one push at 2 actors); weight streams held open do not count.
     #[arg(long, default_value_t = AggregationRule::default().target_staleness)]
     pub target_staleness: u64,
+    /// Pushes every update aims at, whatever the actors (a quorum: the deadline still applies what arrived);
+    /// unset, the batch follows the actors that push (--target-staleness).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=4096))]
+    pub batch_size: Option<u64>,
     /// Gradients up to this many versions old count fully in their update; older ones are weighted by this
     /// number over their staleness.
     #[arg(long, default_value_t = AggregationRule::default().staleness_tolerance)]
@@ -361,6 +365,7 @@ impl LearnerArgs {
                 staleness_tolerance: self.staleness_tolerance,
                 max_staleness: self.max_staleness,
                 quorum_wait: None,
+                fixed_batch: self.batch_size.map(|b| b as usize),
             },
             checkpoint_every: self.checkpoint_every,
             keep_checkpoints: self.keep_checkpoints,

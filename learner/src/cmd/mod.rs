@@ -2,6 +2,7 @@
 //!
 //! - [`train`]: the main job; a learner and actor processes on loopback, then the evaluation.
 //! - [`serve`]: the learner alone, for actors on any host.
+//! - [`emulate`]: training as N machines would, in virtual time, on this machine.
 //! - [`eval`]: the Table 1 evaluation of baselines and learned policies on shared seeds.
 //! - [`explain`]: relation contributions of a learned policy (Fig. 4).
 //! - [`sweep`]: the hyperparameter search of the paper's section 5.
@@ -13,6 +14,7 @@
 //! - [`learner_args`]: the learner options `serve`, `train` and `sweep` share.
 //! - [`tables`]: what the commands that print policy tables share: `--versus`, seed ranges, the output.
 
+pub mod emulate;
 pub mod eval;
 pub mod explain;
 pub mod health;

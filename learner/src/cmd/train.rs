@@ -355,7 +355,7 @@ fn final_evaluation(scenario: &ScenarioConfig, trained: Checkpoint, args: &Train
 }
 
 /// Writes `value` as pretty JSON to `path`.
-fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+pub(super) fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
     std::fs::write(path, serde_json::to_string_pretty(value)?)
         .with_context(|| format!("cannot write {}", path.display()))
 }

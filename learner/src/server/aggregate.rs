@@ -1,14 +1,16 @@
 //! How gradients become updates: the rule that gathers the pushes arriving for one update into a batch whose
 //! staleness-weighted mean is one optimizer step.
 //!
-//! - **Batch size from the actors.** With one push in flight an actor's gradient comes from the weights answered
-//!   to its push before last, so with N actors pushing at one rate a gradient is about 2N/B − 1 versions old
-//!   when updates average B pushes. [`AggregationRule::batch_size`] picks B = ⌈2N / (s + 1)⌉ for the target
-//!   staleness s (3 by default), so staleness stays near s whatever N is; at 2 actors B is 1, the learner of
-//!   earlier builds.
+//! - **Batch size from the actors that push.** With one push in flight an actor's gradient comes from the weights
+//!   answered to its push before last, so with N actors pushing at one rate a gradient is about 2N/B − 1 versions
+//!   old when updates average B pushes. [`AggregationRule::batch_size`] picks B = ⌈2N / (s + 1)⌉ for the target
+//!   staleness s (3 by default) and the N actors whose pushes keep arriving (`pushers`; never the weight streams
+//!   held open), so staleness stays near s whatever N is; at 2 actors B is 1, the learner of earlier builds.
 //! - **A quorum, not a barrier.** A batch is applied once it holds B pushes, or once its first push has waited
 //!   [`BatchClock::deadline`] (twice the time B pushes take to arrive at the recent rate), so an update never
-//!   waits for stragglers or for actors that went away without closing their presence stream.
+//!   waits for stragglers or for actors that went away. The rate is of pushes arriving freely: the time a batch
+//!   held its pushes until its deadline is not counted as a gap ([`BatchClock::held`]), so a deadline never
+//!   lengthens the next one.
 //! - **Fairness.** A batch takes at most one push per actor id; a second push of an id already in the batch waits
 //!   for the next one (at most [`MAX_DEFERRED_PER_ACTOR`] wait per id; beyond, a push is not used), so no actor,
 //!   however fast, can fill an update with its own pushes.
@@ -33,17 +35,23 @@ pub struct AggregationRule {
     pub max_staleness: u64,
     /// How long a batch waits for its quorum; from the push rate ([`BatchClock::deadline`]) when `None`.
     pub quorum_wait: Option<Duration>,
+    /// Pushes every update aims at whatever the actors (`--batch-size`); from the actors pushing when `None`.
+    pub fixed_batch: Option<usize>,
 }
 
 impl Default for AggregationRule {
     fn default() -> Self {
-        Self { target_staleness: 3, staleness_tolerance: 8, max_staleness: 64, quorum_wait: None }
+        Self { target_staleness: 3, staleness_tolerance: 8, max_staleness: 64, quorum_wait: None, fixed_batch: None }
     }
 }
 
 impl AggregationRule {
-    /// Pushes one update averages when `actors` are connected: ⌈2·actors / (target + 1)⌉, at least 1.
+    /// Pushes one update averages when `actors` push: ⌈2·actors / (target + 1)⌉, at least 1; the fixed size
+    /// when one is set.
     pub fn batch_size(&self, actors: usize) -> usize {
+        if let Some(fixed) = self.fixed_batch {
+            return fixed.max(1);
+        }
         let per = self.target_staleness as usize + 1;
         (2 * actors).div_ceil(per).max(1)
     }
@@ -129,8 +137,13 @@ impl<T> Batch<T> {
     }
 
     /// Adds `gradient` with `weight` (the sum is accumulated in the order of joining, so the same joins give the
-    /// same bits).
+    /// same bits), now.
     pub fn add(&mut self, member: Member<T>, gradient: &[f32]) {
+        self.add_at(member, gradient, Instant::now());
+    }
+
+    /// [`Batch::add`] at the instant `now` (a virtual one, in an emulated run), which opens an empty batch.
+    pub fn add_at(&mut self, member: Member<T>, gradient: &[f32], now: Instant) {
         let weight = member.weight;
         if self.members.is_empty() {
             self.sum.clear();
@@ -139,7 +152,7 @@ impl<T> Batch<T> {
                 squares.clear();
                 squares.extend(self.sum.iter().map(|&s| s * s));
             }
-            self.opened = Some(Instant::now());
+            self.opened = Some(now);
         } else {
             assert_eq!(self.sum.len(), gradient.len(), "gradient length");
             match &mut self.squares {
@@ -269,6 +282,16 @@ impl BatchClock {
         self.last = Some(now);
     }
 
+    /// Notes that a batch was applied at its deadline at `now`: its pushes' actors waited for it (with a push in
+    /// flight an actor's next push waits for the answer), so the gap up to the next push is measured from `now`,
+    /// not from the last push before the wait. Without this, a batch that waits lengthens the gaps, which
+    /// lengthens the next deadline, up to [`MAX_WAIT`].
+    pub fn held(&mut self, now: Instant) {
+        if self.last.is_some() {
+            self.last = Some(now);
+        }
+    }
+
     /// When a batch opened at `opened` and aiming at `batch` pushes is applied however many it holds: twice the
     /// time `batch` pushes take to arrive at the recent rate, within [5 ms, 10 s].
     pub fn deadline(&self, opened: Instant, batch: usize) -> Instant {
@@ -307,6 +330,8 @@ mod tests {
         }
         let tight = AggregationRule { target_staleness: 0, ..rule };
         assert_eq!(tight.batch_size(8), 16, "staleness 0 asks for every push twice over");
+        let fixed = AggregationRule { fixed_batch: Some(6), ..rule };
+        assert_eq!([fixed.batch_size(0), fixed.batch_size(256)], [6, 6]);
     }
 
     #[test]
@@ -380,6 +405,24 @@ mod tests {
             fast.arrived(start + Duration::from_micros(10 * n));
         }
         assert_eq!(fast.deadline(start, 1) - start, MIN_WAIT);
+    }
+
+    #[test]
+    fn a_batch_held_to_its_deadline_does_not_lengthen_the_next_deadline() {
+        let (mut clock, start) = (BatchClock::default(), Instant::now());
+        for n in 0..200 {
+            clock.arrived(start + Duration::from_millis(20 * n));
+        }
+        let before = clock.deadline(start, 10) - start;
+        // Every actor's push waits in a batch that reaches its deadline 2 s later; then pushes resume at their pace.
+        let last = start + Duration::from_millis(20 * 199);
+        let applied = last + Duration::from_secs(2);
+        clock.held(applied);
+        for n in 1..=5 {
+            clock.arrived(applied + Duration::from_millis(20 * n));
+        }
+        let after = clock.deadline(start, 10) - start;
+        assert!((after.as_secs_f64() - before.as_secs_f64()).abs() < 0.005, "{before:?} then {after:?}");
     }
 
     proptest! {

@@ -124,6 +124,7 @@ pub(super) fn scalars(record: &MetricsRecord, previous: Option<RatePoint>) -> Ve
         ("system/updates_per_s".to_owned(), record.updates.saturating_sub(since_updates) as f64 / span),
         ("system/env_steps_per_s".to_owned(), record.agent_steps.saturating_sub(since_steps) as f64 / span),
         ("system/actors_connected".to_owned(), record.actors_connected as f64),
+        ("system/actors_pushing".to_owned(), record.actors_pushing as f64),
         ("system/stale_dropped".to_owned(), record.stale_dropped as f64),
         ("system/pushes_received".to_owned(), record.pushes_received as f64),
         ("system/pushes_applied".to_owned(), record.pushes_applied as f64),

@@ -35,8 +35,19 @@ pub struct Counters {
     pub over_share: AtomicU64,
     /// Messages refused, all reasons.
     pub rejected: AtomicU64,
-    /// Open weight streams.
-    pub subscribers: AtomicUsize,
+    /// Presence streams open: the actors registered with the learner (each holds one while it runs). Informative
+    /// only: the batch size and the shares follow the actors that push (`actors_pushing`).
+    pub presence_streams: AtomicUsize,
+    /// Full weight streams open (observers following training).
+    pub full_streams: AtomicUsize,
+    /// Actors (client, actor id) whose pushes keep arriving (`pushers`), as the apply thread last counted them.
+    pub actors_pushing: AtomicUsize,
+    /// The pushes an update aims at now, from `actors_pushing` (the reproducible mode's rounds aside).
+    pub batch_target: AtomicUsize,
+    /// Batches applied at their deadline, before they held their target.
+    pub batches_at_deadline: AtomicU64,
+    /// The staleness of every gradient used, summed, in versions.
+    pub staleness_total: AtomicU64,
     /// Agent steps of the gradients used (learned from).
     pub agent_steps: AtomicU64,
     /// Agent steps of the run's earlier starts (a resumed run's), so that `total_agent_steps` goes on.
@@ -180,6 +191,7 @@ impl Counters {
         self.episodes.fetch_add(stats.episodes, Ordering::Relaxed);
         let captured = self.captured.fetch_add(stats.captured, Ordering::Relaxed) + stats.captured;
         let appeared = self.appeared.fetch_add(stats.appeared, Ordering::Relaxed) + stats.appeared;
+        self.staleness_total.fetch_add((vitals.staleness * pushes as f64).round() as u64, Ordering::Relaxed);
         *self.vitals.lock().expect("vitals lock") = vitals;
         export_update(stats, &vitals, pushes, version, captured, appeared);
     }
@@ -195,6 +207,7 @@ impl Counters {
         let agent_steps = self.agent_steps.load(Ordering::Relaxed);
         MetricsRecord {
             elapsed_s,
+            wall_s: None,
             version: self.version.load(Ordering::Relaxed),
             updates: self.updates_applied.load(Ordering::Relaxed),
             pushes_applied: self.pushes_applied.load(Ordering::Relaxed),
@@ -211,7 +224,8 @@ impl Counters {
                 .iter()
                 .map(|(reason, count)| (reason.as_str().to_owned(), *count))
                 .collect(),
-            actors_connected: self.subscribers.load(Ordering::Relaxed),
+            actors_connected: self.presence_streams.load(Ordering::Relaxed),
+            actors_pushing: self.actors_pushing.load(Ordering::Relaxed),
             weight_messages_sent: self.weight_messages_sent.load(Ordering::Relaxed),
             weight_bytes_sent: self.weight_bytes_sent.load(Ordering::Relaxed),
             checkpoint_failures: self.checkpoint_failures.load(Ordering::Relaxed),
@@ -232,6 +246,28 @@ impl Counters {
 }
 
 impl Counters {
+    /// Notes the batch rule's inputs and target: the actors pushing and the pushes an update aims at. Exported
+    /// when they change.
+    pub fn batch_rule(&self, pushing: usize, target: usize) {
+        if self.actors_pushing.swap(pushing, Ordering::Relaxed) != pushing {
+            metrics::gauge!("vsn_learner_actors_pushing").set(pushing as f64);
+        }
+        if self.batch_target.swap(target, Ordering::Relaxed) != target {
+            metrics::gauge!("vsn_learner_batch_target").set(target as f64);
+        }
+    }
+
+    /// Notes a batch applied at its deadline rather than at its target.
+    pub fn batch_at_deadline(&self) {
+        self.batches_at_deadline.fetch_add(1, Ordering::Relaxed);
+        metrics::counter!("vsn_learner_batches_at_deadline_total").increment(1);
+    }
+
+    /// The staleness of the gradients used so far, summed, in versions.
+    pub fn staleness_sum(&self) -> f64 {
+        self.staleness_total.load(Ordering::Relaxed) as f64
+    }
+
     /// Gradients not used so far, by reason label; reasons never met are left out.
     pub fn dropped_by_reason(&self) -> BTreeMap<String, u64> {
         [

@@ -8,9 +8,12 @@
 //! - [`validate`]: the checks of one push, from a `GradientPush` to an accepted gradient or a refusal.
 //! - [`rate`]: the push and weight rate limits, per actor and per client, and the weight streams a client may
 //!   hold.
+//! - [`pushers`]: the actors whose pushes keep arriving, which the batch size and the shares follow.
 //! - [`share`]: each client's share of the gradients used, so that no client can churn the version.
-//! - [`aggregate`]: how gradients become updates (batch size from the actors, staleness weights, fairness).
+//! - [`aggregate`]: how gradients become updates (batch size from the pushing actors, the quorum deadline,
+//!   staleness weights, fairness).
 //! - `apply`: the apply thread (duplicates, batches, clip, optimizer, version, checkpoints).
+//! - [`emulate`]: a cluster of N machines in virtual time, on the apply thread's own code.
 //! - [`dedup`]: the outcomes of recent pushes by identity, so that a push sent again is applied at most once.
 //! - [`order`]: the reproducible mode's slots and round-robin order of pushes.
 //! - `weights`: weight snapshots, encoded once per version, and their delivery to subscribers.
@@ -33,10 +36,12 @@ mod auth;
 pub mod board;
 pub mod counters;
 pub mod dedup;
+pub mod emulate;
 pub mod live_eval;
 mod metrics_task;
 pub mod noise;
 pub mod order;
+pub mod pushers;
 pub mod rate;
 mod service;
 pub mod share;
@@ -182,7 +187,6 @@ pub fn prepare(options: ServeOptions) -> Result<Learner> {
         checkpoint_every: options.checkpoint_every,
         lineage: lineage.clone(),
         reproducible: options.reproducible,
-        streams: streams.clone(),
         stall_limit: options.apply_stall_limit,
     };
     let apply = ApplyThread::spawn(initial, settings, (apply_tx, apply_rx), publish, counters.clone())

@@ -78,8 +78,13 @@ pub(super) fn subscribe(
     // the watch channel instead of queueing.
     let (tx, rx) = mpsc::channel(1);
     tokio::spawn(async move {
-        let connected = counters.subscribers.fetch_add(1, Ordering::Relaxed) + 1;
-        metrics::gauge!("vsn_learner_actors_connected").set(connected as f64);
+        // Actors hold presence streams; full ones are observers'. Neither sizes a batch or weighs a client.
+        let (open, gauge) = match presence_only {
+            true => (&counters.presence_streams, "vsn_learner_actors_connected"),
+            false => (&counters.full_streams, "vsn_learner_observers_connected"),
+        };
+        let connected = open.fetch_add(1, Ordering::Relaxed) + 1;
+        metrics::gauge!(gauge).set(connected as f64);
         if presence_only {
             tokio::select! {
                 _ = tx.closed() => {}
@@ -88,15 +93,22 @@ pub(super) fn subscribe(
         } else {
             forward(&mut weights, codec, &tx, &counters, &mut shutdown).await;
         }
-        let connected = counters.subscribers.fetch_sub(1, Ordering::Relaxed) - 1;
-        metrics::gauge!("vsn_learner_actors_connected").set(connected as f64);
+        let open = if presence_only { &counters.presence_streams } else { &counters.full_streams };
+        let connected = open.fetch_sub(1, Ordering::Relaxed) - 1;
+        metrics::gauge!(gauge).set(connected as f64);
         tracing::debug!(actor = %actor_id, "weight stream ended");
         drop(slot);
     });
     Box::pin(ReceiverStream::new(rx))
 }
 
-/// Sends the newest weights now and after every update until the subscriber goes or the learner shuts down.
+/// The shortest time between two messages of one full stream: an observer gets the newest version at most this
+/// often, so that full streams cost the learner a bounded share of its time and network card whatever the update
+/// rate (actors take their weights from push replies, not from streams).
+pub(super) const FULL_STREAM_INTERVAL: std::time::Duration = std::time::Duration::from_millis(100);
+
+/// Sends the newest weights now and after every update, at most one message every [`FULL_STREAM_INTERVAL`]
+/// (versions made meanwhile are skipped), until the subscriber goes or the learner shuts down.
 async fn forward(
     weights: &mut watch::Receiver<Arc<WeightSnapshot>>,
     codec: Codec,
@@ -116,6 +128,11 @@ async fn forward(
                         Ok(()) => counters.weights_sent(bytes),
                         Err(_) => break,
                     },
+                    _ = stopped(shutdown) => break,
+                }
+                tokio::select! {
+                    () = tokio::time::sleep(FULL_STREAM_INTERVAL) => {}
+                    () = tx.closed() => break,
                     _ = stopped(shutdown) => break,
                 }
             }

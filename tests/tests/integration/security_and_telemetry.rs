@@ -126,6 +126,8 @@ fn learner_and_actor_export_prometheus_metrics_with_real_histogram_buckets() {
         "vsn_learner_episodes_total",
         "vsn_learner_capture_ratio",
         "vsn_learner_actors_connected",
+        "vsn_learner_actors_pushing",
+        "vsn_learner_batch_target",
         "vsn_learner_staleness_bucket{le=\"1\"}",
         "vsn_learner_grad_norm_bucket{le=\"40\"}",
         "vsn_learner_staleness_count",

@@ -12,10 +12,11 @@ use vsn_common::a3c::RolloutStats;
 use vsn_common::optim::{clip_to_norm, clipped_norm};
 use vsn_proto::v1::PushReply;
 
-use super::super::aggregate::{Batch, Deferred, MAX_DEFERRED_PER_ACTOR, Member, Taken, Waiting};
+use super::super::aggregate::{Batch, BatchClock, Deferred, MAX_DEFERRED_PER_ACTOR, Member, Taken, Waiting};
 use super::super::counters::{Counters, Dropped, Vitals};
 use super::super::dedup::{PushId, Settled, SettledPushes};
 use super::super::noise::NoiseScale;
+use super::super::pushers::Pushers;
 use super::super::share::{ClientShares, MAX_SHARE_WAIT};
 use super::super::validate::Accepted;
 use super::super::weights::WeightSnapshot;
@@ -33,7 +34,7 @@ pub(super) struct Joined {
 }
 
 /// The global state and what applies to it.
-pub(super) struct Applier {
+pub(crate) struct Applier {
     pub(super) state: Checkpoint,
     pub(super) settings: ApplySettings,
     /// Outcomes of recent pushes by identity: in this thread, so that checking and applying are one step.
@@ -48,13 +49,103 @@ pub(super) struct Applier {
     pub(super) deferred: Deferred<(Accepted, ReplyTo)>,
     /// Each client's share of the recent gradients used.
     pub(super) shares: ClientShares,
+    /// The actors whose pushes keep arriving: what the batch size and the shares follow.
+    pub(super) pushers: Pushers,
+    /// The recent rate of pushes, for the open batch's deadline.
+    pub(super) clock: BatchClock,
     /// A checkpoint interval was met while the writer was busy: the newest state goes to it once it is free.
     pub(super) checkpoint_due: bool,
     /// The gradient noise scale of the pushes, estimated from the updates.
     pub(super) noise: NoiseScale,
 }
 
+/// Why the apply thread wakes without a message, in the order of arrival: the open batch's deadline, or the
+/// longest a push over its client's share may wait.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Due {
+    /// The open batch's deadline.
+    Batch,
+    /// A push waiting over its client's share has waited its longest.
+    Deferred,
+}
+
 impl Applier {
+    /// The state and settings of a fresh apply thread (no push seen yet).
+    pub(crate) fn new(
+        state: Checkpoint,
+        settings: ApplySettings,
+        publish: watch::Sender<Arc<WeightSnapshot>>,
+        counters: Arc<Counters>,
+    ) -> Self {
+        // Squares of each push only when the rule's statistics take them.
+        let keep_squares = settings.training.batch_lr_scaling.single_gradient_statistics();
+        Self {
+            last_tried: state.version,
+            state,
+            settings,
+            settled: SettledPushes::default(),
+            publish,
+            counters,
+            batch: Batch::new(keep_squares),
+            deferred: Deferred::default(),
+            shares: ClientShares::default(),
+            pushers: Pushers::default(),
+            clock: BatchClock::default(),
+            checkpoint_due: false,
+            noise: NoiseScale::default(),
+        }
+    }
+
+    /// Takes a push arriving at `now`, in order of arrival (not the reproducible mode's): counted, noted in the
+    /// push rate, its client's activity and the actors pushing, answered at once when it was settled before, else
+    /// offered to the open batch. The batch may be full after it: see [`Applier::target`].
+    pub(crate) fn arrive(&mut self, push: Accepted, reply: ReplyTo, now: Instant) {
+        self.note_arrival(&push, now);
+        let Some(reply) = self.reply_unless_settled(&push, reply) else { return };
+        self.offer(push, reply, now, now);
+    }
+
+    /// What every arrival is noted in, in either mode.
+    pub(super) fn note_arrival(&mut self, push: &Accepted, now: Instant) {
+        self.clock.arrived(now);
+        self.counters.received(&push.stats);
+        self.shares.arrived(&push.client, now);
+        self.pushers.arrived(&push.client, &push.actor_id, now);
+    }
+
+    /// The pushes the open batch aims at, at `now`: from the actors pushing, never the streams held open (the
+    /// counts are exported as they change).
+    pub(crate) fn target(&mut self, now: Instant) -> usize {
+        let pushing = self.pushers.count(now);
+        let target = self.settings.aggregation.batch_size(pushing);
+        self.counters.batch_rule(pushing, target);
+        target
+    }
+
+    /// When the apply thread must act without a message, and why: the open batch's deadline (a batch waits for
+    /// its quorum no longer, so stragglers never hold an update), or, with no batch open, the moment the push
+    /// waiting longest over its client's share may wait no more (`MAX_SHARE_WAIT`).
+    pub(crate) fn due(&self, target: usize) -> Option<(Instant, Due)> {
+        match self.batch.opened() {
+            Some(opened) => Some((self.settings.aggregation.deadline(&self.clock, opened, target), Due::Batch)),
+            None => self.deferred.oldest().map(|since| (since + MAX_SHARE_WAIT, Due::Deferred)),
+        }
+    }
+
+    /// Acts on what [`Applier::due`] said, at `now`.
+    pub(crate) fn act_on(&mut self, due: Due, now: Instant) -> Result<(), ApplyError> {
+        match due {
+            Due::Batch => {
+                self.counters.batch_at_deadline();
+                self.apply_batch(now)?;
+                // The time the batch's pushes waited for it is no gap between pushes.
+                self.clock.held(now);
+            }
+            Due::Deferred => self.retry_deferred(now),
+        }
+        Ok(())
+    }
+
     /// Versions between `push`'s base and the current weights.
     pub(super) fn staleness(&self, push: &Accepted) -> u64 {
         self.state.version - push.base_version.min(self.state.version)
@@ -73,10 +164,10 @@ impl Applier {
         None
     }
 
-    /// Takes a push in order of arrival (it first arrived at `since`): dropped when too stale, kept for a later
-    /// batch when its actor has one in the open batch or its client is over its share (the latter at most
-    /// `MAX_SHARE_WAIT` since it arrived), else joined to the open batch.
-    pub(super) fn offer(&mut self, push: Accepted, reply: ReplyTo, since: Instant) {
+    /// Takes a push in order of arrival (it first arrived at `since`; it is `now`): dropped when too stale, kept
+    /// for a later batch when its actor has one in the open batch or its client is over its share (the latter at
+    /// most `MAX_SHARE_WAIT` since it arrived), else joined to the open batch.
+    pub(super) fn offer(&mut self, push: Accepted, reply: ReplyTo, since: Instant, now: Instant) {
         let staleness = self.staleness(&push);
         let rule = self.settings.aggregation;
         if staleness > rule.max_staleness {
@@ -85,18 +176,16 @@ impl Applier {
             self.not_applied(push, reply, Dropped::Stale);
             return;
         }
-        let now = Instant::now();
-        // The streams are looked up only where another client is active: never on a single host's path.
+        // The clients' actors are counted only where another client is active: never on a single host's path.
         let over_share = now.saturating_duration_since(since) < MAX_SHARE_WAIT
             && self.shares.others_active(&push.client, now)
-            && self.shares.over_share(&push.client, &self.settings.streams.connected(), now);
+            && self.shares.over_share(&push.client, &self.pushers.by_client(now), now);
         if !over_share && !self.batch.has(&push.actor_id) {
-            self.join(push, reply, staleness);
+            self.join(push, reply, staleness, now);
             return;
         }
-        // A client may keep a few pushes waiting for each actor it has connected.
-        let connected = self.settings.streams.connected();
-        let actors = connected.iter().find(|(client, _)| *client == push.client).map_or(1, |(_, n)| (*n).max(1));
+        // A client may keep a few pushes waiting for each of its actors that push.
+        let actors = self.pushers.of_client(&push.client, now).max(1);
         let waiting =
             Waiting { actor_id: push.actor_id.clone(), client: push.client.clone(), since, item: (push, reply) };
         if let Err((push, reply)) = self.deferred.defer(waiting, MAX_DEFERRED_PER_ACTOR * actors) {
@@ -105,17 +194,17 @@ impl Applier {
         }
     }
 
-    /// Offers again every push waiting for a later batch.
-    pub(super) fn retry_deferred(&mut self) {
+    /// Offers again every push waiting for a later batch, at `now`.
+    pub(super) fn retry_deferred(&mut self, now: Instant) {
         for waiting in self.deferred.take_all() {
             let (push, reply) = waiting.item;
             let Some(reply) = self.reply_unless_settled(&push, reply) else { continue };
-            self.offer(push, reply, waiting.since);
+            self.offer(push, reply, waiting.since, now);
         }
     }
 
-    /// Clips `push` and adds it to the open batch with its staleness weight.
-    pub(super) fn join(&mut self, mut push: Accepted, reply: ReplyTo, staleness: u64) {
+    /// Clips `push` and adds it to the open batch with its staleness weight, at `now`.
+    pub(super) fn join(&mut self, mut push: Accepted, reply: ReplyTo, staleness: u64, now: Instant) {
         clip_to_norm(&mut push.gradient, push.norm, self.settings.training.max_grad_norm);
         let weight = self.settings.aggregation.weight(staleness);
         if weight < 1.0 {
@@ -125,7 +214,7 @@ impl Applier {
         // Counted in its client's share as it joins, so that pushes joining one batch together see each other.
         self.shares.used(&push.client);
         let joined = Joined { stats: push.stats, norm: push.norm, id: push.id.take(), reply };
-        self.batch.add(Member { actor_id: push.actor_id, staleness, weight, item: joined }, &push.gradient);
+        self.batch.add_at(Member { actor_id: push.actor_id, staleness, weight, item: joined }, &push.gradient, now);
     }
 
     /// Settles `push` without applying it (for `why`): counted, remembered by identity, answered with the current
@@ -160,8 +249,9 @@ impl Applier {
     }
 
     /// Applies the open batch's mean as one optimizer step (nothing when it is empty), publishes the new version,
-    /// answers its pushes, checkpoints when one is due, and opens the next batch with the pushes that waited.
-    pub(super) fn apply_batch(&mut self) -> Result<(), ApplyError> {
+    /// answers its pushes, checkpoints when one is due, and opens the next batch, at `now`, with the pushes that
+    /// waited.
+    pub(crate) fn apply_batch(&mut self, now: Instant) -> Result<(), ApplyError> {
         if self.batch.is_empty() {
             return Ok(());
         }
@@ -225,7 +315,7 @@ impl Applier {
         for waiting in self.deferred.take_one_each() {
             let (push, reply) = waiting.item;
             let Some(reply) = self.reply_unless_settled(&push, reply) else { continue };
-            self.offer(push, reply, waiting.since);
+            self.offer(push, reply, waiting.since, now);
         }
         Ok(())
     }
@@ -268,8 +358,30 @@ impl Applier {
         }
     }
 
+    /// Pushes in the open batch.
+    pub(crate) fn batch_len(&self) -> usize {
+        self.batch.len()
+    }
+
+    /// Applies what is gathered, and every push still waiting for a later batch, as at a stop (nothing waits for
+    /// its share any longer), at `now`.
+    pub(crate) fn drain(&mut self, now: Instant) -> Result<(), ApplyError> {
+        while !self.batch.is_empty() || !self.deferred.is_empty() {
+            if self.batch.is_empty() {
+                let waited = now.checked_sub(MAX_SHARE_WAIT).unwrap_or(now);
+                for waiting in self.deferred.take_all() {
+                    let (push, reply) = waiting.item;
+                    let Some(reply) = self.reply_unless_settled(&push, reply) else { continue };
+                    self.offer(push, reply, waited, now);
+                }
+            }
+            self.apply_batch(now)?;
+        }
+        Ok(())
+    }
+
     /// The final checkpoint (not optional: its failure is the thread's), after the write in flight, and the state.
-    pub(super) fn finish(self) -> Result<Checkpoint, ApplyError> {
+    pub(crate) fn finish(self) -> Result<Checkpoint, ApplyError> {
         let version = self.state.version;
         match self.settings.writer.write_final(&self.state)? {
             Some(path) => tracing::info!(path = %path.display(), version, "final checkpoint written"),

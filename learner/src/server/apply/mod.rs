@@ -25,17 +25,13 @@ use vsn_common::config::TrainingConfig;
 use vsn_proto::v1::PushReply;
 
 use super::Reproducible;
-use super::aggregate::{AggregationRule, Batch, BatchClock, Deferred};
+use super::aggregate::AggregationRule;
 use super::counters::Counters;
-use super::dedup::SettledPushes;
-use super::noise::NoiseScale;
 use super::order::TurnOrder;
-use super::rate::StreamSlots;
-use super::share::{ClientShares, MAX_SHARE_WAIT};
 use super::validate::Accepted;
 use super::weights::WeightSnapshot;
 use super::writer::CheckpointWriter;
-use applier::Applier;
+pub(crate) use applier::{Applier, Due};
 use reproducible::InOrder;
 use vsn_artifacts::checkpoint::{Checkpoint, CheckpointError};
 
@@ -84,7 +80,7 @@ pub enum ApplyError {
 pub(super) type ReplyTo = oneshot::Sender<Result<Outcome, Status>>;
 
 /// What the apply thread receives: gradients, then one stop.
-pub(super) enum ApplyMessage {
+pub(crate) enum ApplyMessage {
     /// An accepted push and where its outcome goes.
     Gradient(Accepted, ReplyTo),
     /// Everything queued before this is applied; then the final checkpoint.
@@ -117,8 +113,6 @@ pub(super) struct ApplySettings {
     pub(super) lineage: bytes::Bytes,
     /// The reproducible mode's slots and gradient budget; pushes in order of arrival when `None`.
     pub(super) reproducible: Option<Reproducible>,
-    /// The weight streams each client holds open: its weight in the clients' shares.
-    pub(super) streams: Arc<StreamSlots>,
     /// How long a reproducible round may wait for a slot's push before the slots it waits for are said.
     pub(super) stall_limit: std::time::Duration,
 }
@@ -129,10 +123,8 @@ const SLOT_CHECK: std::time::Duration = std::time::Duration::from_secs(1);
 /// Why the apply thread woke without a message.
 #[derive(Clone, Copy)]
 enum Wake {
-    /// The open batch's deadline.
-    Batch,
-    /// A push waiting over its client's share has waited its longest.
-    Deferred,
+    /// The open batch's deadline, or a push over its client's share that has waited its longest.
+    Due(Due),
     /// Time to look at a reproducible round's slots.
     Slots,
     /// Time to see whether the writer is free for a postponed checkpoint.
@@ -224,40 +216,22 @@ fn apply_loop(
         progress: (0, Instant::now()),
         said_missing: false,
     });
-    // Squares of each push only when the rule's statistics take them.
-    let keep_squares = settings.training.batch_lr_scaling.single_gradient_statistics();
-    let mut applier = Applier {
-        last_tried: state.version,
-        state,
-        settings,
-        settled: SettledPushes::default(),
-        publish,
-        counters,
-        batch: Batch::new(keep_squares),
-        deferred: Deferred::default(),
-        shares: ClientShares::default(),
-        checkpoint_due: false,
-        noise: NoiseScale::default(),
-    };
-    let mut clock = BatchClock::default();
+    let mut applier = Applier::new(state, settings, publish, counters);
     // Connection tasks may outlive the server and keep senders alive, so the loop ends on `Stop`, not on the
     // channel closing.
     loop {
         let target = match order {
             Some(_) => usize::MAX,
-            None => applier.settings.aggregation.batch_size(applier.counters.subscribers.load(Ordering::Relaxed)),
+            None => applier.target(Instant::now()),
         };
         if applier.batch.len() >= target {
-            applier.apply_batch()?;
+            applier.apply_batch(Instant::now())?;
             continue;
         }
-        // A batch waits for its quorum no longer than the deadline, so stragglers never hold an update; with no
-        // batch open, a push waiting over its client's share waits no longer than `MAX_SHARE_WAIT`.
         // A reproducible round is looked at every second, so that the slots it waits for are said.
-        let wake = match (applier.batch.opened(), &order) {
-            (Some(opened), None) => Some((applier.settings.aggregation.deadline(&clock, opened, target), Wake::Batch)),
-            (None, None) => applier.deferred.oldest().map(|since| (since + MAX_SHARE_WAIT, Wake::Deferred)),
-            (_, Some(_)) => Some((Instant::now() + SLOT_CHECK, Wake::Slots)),
+        let wake = match &order {
+            None => applier.due(target).map(|(at, due)| (at, Wake::Due(due))),
+            Some(_) => Some((Instant::now() + SLOT_CHECK, Wake::Slots)),
         };
         applier.catch_up();
         let wake = match wake {
@@ -271,12 +245,8 @@ fn apply_loop(
                 // The timer is made inside the runtime, which owns the clock.
                 match (timer.block_on(async { tokio::time::timeout_at(at, requests.recv()).await }), why) {
                     (Ok(message), _) => message,
-                    (Err(_elapsed), Wake::Batch) => {
-                        applier.apply_batch()?;
-                        continue;
-                    }
-                    (Err(_elapsed), Wake::Deferred) => {
-                        applier.retry_deferred();
+                    (Err(_elapsed), Wake::Due(due)) => {
+                        applier.act_on(due, Instant::now())?;
                         continue;
                     }
                     (Err(_elapsed), Wake::Checkpoint) => continue,
@@ -296,16 +266,14 @@ fn apply_loop(
             Some(ApplyMessage::Failed(error)) => return Err(error),
         };
         let now = Instant::now();
-        clock.arrived(now);
-        applier.counters.received(&push.stats);
-        applier.shares.arrived(&push.client, now);
-        let Some(reply) = applier.reply_unless_settled(&push, reply) else { continue };
         match &mut order {
             Some(order) => {
+                applier.note_arrival(&push, now);
+                let Some(reply) = applier.reply_unless_settled(&push, reply) else { continue };
                 order.arrive(&mut applier, push, reply)?;
                 order.watch_slots(&applier.counters, applier.settings.stall_limit);
             }
-            None => applier.offer(push, reply, now),
+            None => applier.arrive(push, reply, now),
         }
     }
     // A reproducible run's round cut short by the stop is not applied: which slots had their turn depends on
@@ -314,17 +282,6 @@ fn apply_loop(
         applier.abandon_batch();
     }
     // What is gathered, and every push still waiting for a later batch, is applied before the final checkpoint.
-    while !applier.batch.is_empty() || !applier.deferred.is_empty() {
-        if applier.batch.is_empty() {
-            // Nothing waits for its share any longer: the run is ending.
-            let waited = Instant::now().checked_sub(MAX_SHARE_WAIT).unwrap_or_else(Instant::now);
-            for waiting in applier.deferred.take_all() {
-                let (push, reply) = waiting.item;
-                let Some(reply) = applier.reply_unless_settled(&push, reply) else { continue };
-                applier.offer(push, reply, waited);
-            }
-        }
-        applier.apply_batch()?;
-    }
+    applier.drain(Instant::now())?;
     applier.finish()
 }

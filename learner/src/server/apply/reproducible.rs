@@ -90,10 +90,10 @@ impl InOrder {
                 self.unapplied.push((push, reply));
             } else {
                 let staleness = applier.staleness(&push);
-                applier.join(push, reply, staleness);
+                applier.join(push, reply, staleness, Instant::now());
             }
             if self.turns.done() {
-                applier.apply_batch()?;
+                applier.apply_batch(Instant::now())?;
                 for (push, reply) in self.unapplied.drain(..) {
                     applier.settle_unapplied(push, reply);
                 }

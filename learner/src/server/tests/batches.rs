@@ -5,10 +5,14 @@ use super::*;
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pushes_for_one_update_are_averaged_with_one_push_per_actor_and_stale_ones_down_weighted() {
     let dir = tempfile::tempdir().unwrap();
-    // No deadline within the test: an update happens when its quorum is in, whatever the machine's speed.
-    let aggregation = AggregationRule { quorum_wait: Some(Duration::from_secs(3600)), ..AggregationRule::default() };
-    // Eight connected actors: an update averages ⌈2·8 / 4⌉ = 4 pushes.
-    let (client, counters, stop, server, mut presence) = learner_with_actors(dir.path(), aggregation, 8).await;
+    // No deadline within the test: an update happens when its quorum is in, whatever the machine's speed. Four
+    // pushes an update, fixed (a batch from the actors that push is the next test's).
+    let aggregation = AggregationRule {
+        quorum_wait: Some(Duration::from_secs(3600)),
+        fixed_batch: Some(4),
+        ..AggregationRule::default()
+    };
+    let (client, counters, stop, server, presence) = learner_with_actors(dir.path(), aggregation, 0).await;
     let initial = client.clone().get_weights(vsn_proto::v1::GetWeightsRequest::default()).await.unwrap();
     let initial = initial.into_inner().weights.unwrap();
     let initial = codec::decode(&initial.parameters, initial.codec, PARAMETER_COUNT).unwrap();
@@ -56,33 +60,51 @@ async fn pushes_for_one_update_are_averaged_with_one_push_per_actor_and_stale_on
     assert_eq!((record.updates, record.pushes_applied, record.pushes_received), (2, 8, 8));
     assert_eq!((record.agent_steps_computed, record.agent_steps, record.vitals.batch_size), (1280, 1280, 4));
 
-    // One actor left: one push an update. A gradient older than the tolerance (8 versions) is used with less
-    // weight, not dropped.
-    presence.truncate(1);
-    eventually("one actor connected", || counters.subscribers.load(Ordering::Relaxed) == 1).await;
-    for version in 2..12 {
-        let reply = send(&client, push_of("actor-1", version, 0.01)).await.unwrap().unwrap().into_inner();
-        assert_eq!(reply.version, version + 1);
-    }
-    let old = send(&client, push_of("actor-2", 1, 0.01)).await.unwrap().unwrap().into_inner();
-    assert!(old.applied, "11 versions old is within --max-staleness");
-    assert_eq!((counters.downweighted.load(Ordering::Relaxed), counters.gradients_dropped()), (1, 0));
-
     drop((presence, client));
     let _ = stop.send(());
     let last = server.await.unwrap().unwrap();
-    assert_eq!((last.version, last.updates), (13, 19), "13 updates used 19 gradients");
+    assert_eq!((last.version, last.updates), (2, 8), "2 updates used 8 gradients");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_presence_streams_raise_no_batch_and_stale_gradients_are_down_weighted() {
+    let dir = tempfile::tempdir().unwrap();
+    // No deadline within the test: a batch waiting for pushes that never come would hold its push an hour.
+    let aggregation = AggregationRule { quorum_wait: Some(Duration::from_secs(3600)), ..AggregationRule::default() };
+    // Eight presence streams open, and one actor pushes: an update is its push alone.
+    let (client, counters, stop, server, presence) = learner_with_actors(dir.path(), aggregation, 8).await;
+    let reply = |push| {
+        let sent = send(&client, push);
+        async move {
+            let answered = tokio::time::timeout(Duration::from_secs(60), sent).await;
+            answered.expect("answered: the batch waits for no stream").unwrap().unwrap().into_inner()
+        }
+    };
+    for version in 0..10 {
+        assert_eq!(reply(push_of("actor-1", version, 0.01)).await.version, version + 1);
+    }
+    assert_eq!(counters.actors_pushing.load(Ordering::Relaxed), 1, "8 streams, 1 actor pushing");
+    assert_eq!(counters.batch_target.load(Ordering::Relaxed), 1);
+    // A gradient older than the tolerance (8 versions) is used with less weight, not dropped.
+    let old = reply(push_of("actor-2", 1, 0.01)).await;
+    assert!(old.applied, "9 versions old is within --max-staleness");
+    assert_eq!((counters.downweighted.load(Ordering::Relaxed), counters.gradients_dropped()), (1, 0));
+    drop((presence, client));
+    let _ = stop.send(());
+    let last = server.await.unwrap().unwrap();
+    assert_eq!((last.version, last.updates), (11, 11), "11 updates of one gradient each");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_push_without_its_quorum_is_applied_at_the_deadline() {
     let dir = tempfile::tempdir().unwrap();
-    // The deadline from the push rate, as served: eight actors ask for 4 pushes an update, and one comes.
-    let (client, counters, stop, server, presence) =
-        learner_with_actors(dir.path(), AggregationRule::default(), 8).await;
+    // The deadline from the push rate, as served: updates of 4 pushes, and one comes.
+    let aggregation = AggregationRule { fixed_batch: Some(4), ..AggregationRule::default() };
+    let (client, counters, stop, server, presence) = learner_with_actors(dir.path(), aggregation, 0).await;
     let reply = send(&client, push_of("actor-0", 0, 0.01)).await.unwrap().unwrap().into_inner();
     assert_eq!((reply.applied, reply.version), (true, 1));
     assert_eq!(counters.record(1.0, &mut CaptureMark::default()).vitals.batch_size, 1);
+    assert_eq!(counters.batches_at_deadline.load(Ordering::Relaxed), 1);
     drop((presence, client));
     let _ = stop.send(());
     server.await.unwrap().unwrap();

@@ -103,7 +103,7 @@ pub(super) async fn learner_with_actors(
             SubscribeRequest { actor_id: format!("actor-{n}"), codec: Codec::F32Le as i32, presence_only: true };
         presence.push(client.clone().subscribe_weights(request).await.unwrap().into_inner());
     }
-    eventually("the actors connected", || counters.subscribers.load(Ordering::Relaxed) == actors).await;
+    eventually("the actors connected", || counters.presence_streams.load(Ordering::Relaxed) == actors).await;
     (client, counters, stop, server, presence)
 }
 

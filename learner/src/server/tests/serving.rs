@@ -45,7 +45,11 @@ async fn a_learner_on_port_0_registers_applies_streams_drops_stale_and_checkpoin
 
     let status = client.status(StatusRequest {}).await.unwrap().into_inner();
     assert_eq!((status.version, status.updates_applied, status.stale_dropped), (2, 2, 1));
-    assert_eq!((status.rejected, status.actors_connected), (2, 1), "the missing token and the future version");
+    assert_eq!(
+        (status.rejected, status.actors_connected),
+        (2, 0),
+        "the missing token and the future version; an observer's full stream is no actor"
+    );
 
     // Connections still open would hold the graceful shutdown for its grace period.
     drop((stream, client, anonymous));

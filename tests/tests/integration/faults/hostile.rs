@@ -299,3 +299,61 @@ fn a_flood_of_cheap_pushes_from_another_client_neither_starves_the_actors_nor_fi
     assert!((flood_used as f64) <= bound, "flood {flood_used} of {used} used in {seconds:.1} s: more than {bound:.0}");
     assert!(flood_used > 0, "a client beside others still gets its share");
 }
+
+#[test]
+fn the_batch_follows_the_actors_that_push_whatever_streams_or_ids_another_client_holds() {
+    use vsn_tests::hostile::{Behaviour, Hostile};
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_run_config(dir.path());
+    let args = ["--config", config.as_str(), "--metrics", "127.0.0.1:0", "--max-push-rate", "0"];
+    let learner = LearnerProcess::start(&dir.path().join("run"), &args);
+    let mut actors: Vec<_> = (0..4)
+        .map(|n| start_actor(&learner.uri(), &["--id", &format!("real-{n}"), "--seed", "3", "--envs", "2"]))
+        .collect();
+    // Four actors push: an update aims at ⌈2·4 / 4⌉ = 2 pushes.
+    learner.wait_for("four actors pushing", MINUTE, |s| s.actors_pushing == 4 && s.batch_target == 2);
+    let other: std::net::IpAddr = "127.0.0.2".parse().unwrap();
+    // The real actors' gradients used a second over a few seconds beside `hostile` (the flood's own taken off),
+    // and the batch rule's inputs at the end: never raised by the other client.
+    let phase = |hostile: Option<&Hostile>| {
+        const SECONDS: f64 = 3.0;
+        let (before, flood_before) = (learner.status(), hostile.map_or(0, Hostile::used));
+        std::thread::sleep(Duration::from_secs_f64(SECONDS));
+        let (after, flood_after) = (learner.status(), hostile.map_or(0, Hostile::used));
+        assert!(after.actors_pushing <= 4 && after.batch_target <= 2, "raised by the other client: {after:?}");
+        let real = (after.pushes_applied - before.pushes_applied) - (flood_after - flood_before);
+        real as f64 / SECONDS
+    };
+    let mut rates = vec![("alone", phase(None))];
+    for (name, behaviour) in [
+        ("5 idle presence streams", Behaviour::IdlePresence(5)),
+        ("200 idle presence streams", Behaviour::IdlePresence(200)),
+        ("8 observers' full streams", Behaviour::Observers(8)),
+        ("zero gradients from rotating ids, 50/s", Behaviour::ZeroFlood(50.0)),
+    ] {
+        let hostile = Hostile::start(&learner.uri(), other, behaviour);
+        if let Behaviour::IdlePresence(n) | Behaviour::Observers(n) = behaviour {
+            wait_until("the other client's streams open", MINUTE, || hostile.streams_open() == n as u64);
+        }
+        rates.push((name, phase(Some(&hostile))));
+        learner.wait_for("the batch rule on the real actors", MINUTE, |s| s.actors_pushing == 4 && s.batch_target == 2);
+        let flood_used = hostile.stop();
+        if let Behaviour::ZeroFlood(_) = behaviour {
+            assert!(flood_used > 0, "a client beside others still gets its share");
+        }
+        // A client that stopped competes for the updates a few of its gaps longer (share::MIN_ACTIVE).
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    rates.push(("alone again", phase(None)));
+    eprintln!("real actors' gradients used a second: {rates:?}");
+    let alone = (rates[0].1 + rates[rates.len() - 1].1) / 2.0;
+    for &(name, rate) in &rates {
+        assert!(rate >= 0.9 * alone, "{name}: {rate:.1}/s against {alone:.1}/s alone ({rates:?})");
+    }
+    let status = learner.status();
+    assert_eq!(status.actors_connected, 4, "the real actors' presence streams, after the others closed");
+    for actor in &mut actors {
+        signal(actor, Signal::SIGTERM);
+        assert!(wait_with_timeout(actor, MINUTE).expect("the actors stop on SIGTERM").success());
+    }
+}

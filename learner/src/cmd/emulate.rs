@@ -1,0 +1,163 @@
+//! `learner emulate`: trains as N machines would, in virtual time, on this machine (`server::emulate`), then
+//! evaluates the final policy as `learner train` does.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Result, bail};
+use clap::Args;
+use vsn_common::ScenarioConfig;
+use vsn_common::a3c::A3cWorker;
+use vsn_common::config::TrainingConfig;
+
+use super::learner_args::LearnerArgs;
+use super::tables::{PolicyName, evaluate_on_pool, resolve_policies, seed_range, write_summaries};
+use crate::server::emulate::{self, ClusterModel, EmulateOptions};
+
+/// Options of `learner emulate`.
+#[derive(Debug, Args)]
+pub struct EmulateArgs {
+    /// Run dir for the config, checkpoints, metrics (virtual seconds), `emulation.json` and the evaluation; its
+    /// earlier checkpoints and metrics are replaced.
+    #[arg(long, default_value = "runs/emulated")]
+    pub run_dir: PathBuf,
+    /// Machines, each one actor with a core of its own.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    pub machines: u32,
+    /// Virtual minutes to train for.
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Gradients to use (pushes applied), whichever of this and --minutes comes first.
+    #[arg(long)]
+    pub updates: Option<u64>,
+    /// Environments each machine's actor runs (the run config's envs_per_actor by default).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=vsn_common::config::MAX_ENVS_PER_ACTOR as i64))]
+    pub envs: Option<u32>,
+    /// Pushes a machine keeps unanswered while its next rollout runs (the actor's --pushes-in-flight).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(0..=8))]
+    pub pushes_in_flight: u32,
+    /// Milliseconds one agent step of a rollout takes on a machine of speed 1, the gradient included;
+    /// measured on this machine's core before the run when not given (give it for a run that depends only on
+    /// its seed).
+    #[arg(long)]
+    pub agent_step_ms: Option<f64>,
+    /// Each machine's speed against the core of the calibration (0.5: two actors sharing a core).
+    #[arg(long, default_value_t = 1.0)]
+    pub machine_speed: f64,
+    /// The spread of rollout times: each is multiplied by exp(σ·z), z standard normal, seeded per machine.
+    #[arg(long, default_value_t = 0.1)]
+    pub jitter: f64,
+    /// One-way latency of each machine's link to the learner, in milliseconds.
+    #[arg(long, default_value_t = 1.0)]
+    pub link_latency_ms: f64,
+    /// Each link's bandwidth, Gbit/s each way.
+    #[arg(long, default_value_t = 10.0)]
+    pub link_gbit: f64,
+    /// The learner's time to take one push (receive, decode, check), in milliseconds.
+    #[arg(long, default_value_t = 0.75)]
+    pub learner_push_ms: f64,
+    /// The learner's time to apply one update (optimizer step and weight snapshot), in milliseconds.
+    #[arg(long, default_value_t = 1.0)]
+    pub learner_update_ms: f64,
+    #[allow(missing_docs)] // a flattened option group: its own fields' docs are the help
+    #[command(flatten)]
+    pub learner: LearnerArgs,
+    /// Episodes of the final evaluation, on seeds from --eval-seed (0: none).
+    #[arg(long, default_value_t = 100)]
+    pub eval_episodes: u64,
+    /// First seed of the final evaluation.
+    #[arg(long, default_value_t = 1)]
+    pub eval_seed: u64,
+    /// Prints the summary and the final evaluation as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `learner emulate`.
+pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
+    if args.minutes.is_none() && args.updates.is_none() {
+        bail!("give --minutes (virtual) or --updates");
+    }
+    if args.minutes.is_some_and(|m| !(m > 0.0 && m.is_finite())) {
+        bail!("--minutes must be a positive number");
+    }
+    if args.learner.reproducible {
+        bail!("--reproducible does not apply: an emulated run is reproducible for its seed (give --agent-step-ms)");
+    }
+    let config = args.learner.run_config(&args.run_dir)?;
+    let mut training = config.training.clone();
+    if let Some(envs) = args.envs {
+        training.envs_per_actor = envs;
+    }
+    let agent_step_s = match args.agent_step_ms {
+        Some(ms) => ms / 1e3,
+        None => {
+            let measured = calibrate(&config.scenario, &training, args.learner.seed);
+            eprintln!("calibrated: {:.4} ms an agent step on this machine's core", measured * 1e3);
+            measured
+        }
+    };
+    let cluster = ClusterModel {
+        agent_step_s,
+        machine_speed: args.machine_speed,
+        jitter_sigma: args.jitter,
+        link_latency_s: args.link_latency_ms / 1e3,
+        link_bytes_per_s: args.link_gbit * 1e9 / 8.0,
+        learner_push_s: args.learner_push_ms / 1e3,
+        learner_update_s: args.learner_update_ms / 1e3,
+    };
+    let serve = args.learner.serve_options(&args.run_dir, config.clone(), None);
+    let options = EmulateOptions {
+        run_dir: args.run_dir.clone(),
+        config: config.clone(),
+        aggregation: serve.aggregation,
+        seed: args.learner.seed,
+        machines: args.machines as usize,
+        envs: args.envs,
+        pushes_in_flight: args.pushes_in_flight as usize,
+        cluster,
+        virtual_seconds: args.minutes.map(|m| m * 60.0),
+        gradients: args.updates,
+        checkpoint_every: args.learner.checkpoint_every,
+        keep_checkpoints: args.learner.keep_checkpoints,
+        record_every_s: 2.0,
+    };
+    let (trained, summary) = emulate::run(&options)?;
+    eprintln!(
+        "emulated {} machines for {:.1} virtual s in {:.1} wall s: {} gradients in {} updates (mean batch {:.2}, \
+         mean staleness {:.2}, {} at the deadline)",
+        summary.machines,
+        summary.virtual_s,
+        summary.wall_s,
+        summary.gradients,
+        summary.updates,
+        summary.mean_batch,
+        summary.mean_staleness,
+        summary.batches_at_deadline
+    );
+    if args.eval_episodes == 0 {
+        return Ok(());
+    }
+    let policies = resolve_policies(&PolicyName::TABLE_1, Some(Arc::new(trained.params)))?;
+    let seeds = seed_range(args.eval_seed, args.eval_episodes, "--eval-seed + --eval-episodes")?;
+    let summaries = evaluate_on_pool(&config.scenario, &policies, &seeds, None, None)?;
+    super::train::write_json(&args.run_dir.join("eval.json"), &summaries)?;
+    write_summaries(out, &summaries, args.json)?;
+    Ok(())
+}
+
+/// Seconds one agent step of a rollout takes on one core here: a worker's rollouts timed after two to warm up.
+fn calibrate(scenario: &ScenarioConfig, training: &TrainingConfig, seed: u64) -> f64 {
+    let mut worker = A3cWorker::new(scenario.clone(), training.clone(), seed);
+    let steps = u64::from(training.envs_per_actor) * u64::from(training.t_max);
+    for _ in 0..2 {
+        worker.rollout();
+    }
+    let started = Instant::now();
+    let rollouts = 20;
+    for _ in 0..rollouts {
+        worker.rollout();
+    }
+    started.elapsed().as_secs_f64() / (rollouts * steps) as f64
+}

@@ -1,0 +1,428 @@
+//! A cluster in virtual time: N machines, each one actor with a virtual clock of its own, training one learner as
+//! N real machines would, on this machine.
+//!
+//! Every gradient is really computed (each machine has its own `A3cWorker`, seeded from the run's seed); only time
+//! is emulated, by the [`ClusterModel`]: a rollout costs what a machine of the stated speed takes for its agent
+//! steps (with seeded jitter), a push and its reply cross a link of stated latency and bandwidth, and the learner
+//! takes pushes one at a time and applies updates at its own stated costs, so a learner that cannot keep up is a
+//! queue here as it is on a network. Each machine follows the actor's protocol: it pushes each gradient with the
+//! newest weights it has, keeps at most `pushes_in_flight` pushes unanswered while its next rollout runs, and
+//! takes the weights of every reply.
+//!
+//! **Architecture invariant:** the learner side is [`Applier`], the apply thread's own state and code (the batch
+//! rule from the actors that push, the deadline, the one-push-per-actor rule, the clients' shares, staleness
+//! weights, the optimizer, checkpoints), driven at virtual instants instead of the wall clock: no copy of the
+//! rule exists here, so each gradient has the staleness and the batch that N machines would give it.
+//!
+//! What it does not model: the learner's own CPU shared with anything (it is a single server of fixed costs), the
+//! network's congestion beyond each link's own bandwidth (every machine has its own link to the learner, and the
+//! learner's card is not shared among them), losses and reconnections, and how a real machine's speed varies with
+//! what else runs on it beyond the jitter. Rollouts are computed one at a time, in the order their virtual time
+//! ends (burn's random draws, the loss's dropout, come from one generator per process), so a run's results depend
+//! only on its seed and settings.
+
+mod model;
+
+use std::collections::{BinaryHeap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use tokio::sync::{mpsc, oneshot, watch};
+use vsn_common::a3c::{A3cWorker, RolloutGradient};
+use vsn_common::config::RunConfig;
+use vsn_common::optim::global_norm;
+
+pub use model::{ClusterModel, ModelError, machine_rng};
+
+use super::aggregate::AggregationRule;
+use super::apply::{Applier, ApplySettings, Due, Outcome};
+use super::counters::{CaptureMark, Counters, MetricsRecord};
+use super::validate::Accepted;
+use super::weights::WeightSnapshot;
+use super::{METRICS_FILE, writer};
+use vsn_artifacts::checkpoint::{self, Checkpoint};
+use vsn_artifacts::run_dir;
+
+/// What an emulated run is: the run, the cluster and when it ends.
+#[derive(Debug, Clone)]
+pub struct EmulateOptions {
+    /// The run dir: config, checkpoints, `metrics.jsonl`, `emulation.json`.
+    pub run_dir: PathBuf,
+    /// The scenario and training settings.
+    pub config: RunConfig,
+    /// How pushes become updates: the learner's own rule.
+    pub aggregation: AggregationRule,
+    /// Seed of the initial weights and of every machine's episodes, draws and jitter.
+    pub seed: u64,
+    /// Machines, one actor each.
+    pub machines: usize,
+    /// Environments each machine's actor runs (the run config's `envs_per_actor` when `None`).
+    pub envs: Option<u32>,
+    /// Pushes a machine keeps unanswered while its next rollout runs (the actor's default is 1).
+    pub pushes_in_flight: usize,
+    /// The time costs.
+    pub cluster: ClusterModel,
+    /// Virtual seconds to train for.
+    pub virtual_seconds: Option<f64>,
+    /// Gradients to use (pushes applied), whichever of the two comes first.
+    pub gradients: Option<u64>,
+    /// Versions between checkpoints.
+    pub checkpoint_every: u64,
+    /// Checkpoints kept.
+    pub keep_checkpoints: usize,
+    /// Virtual seconds between two lines of `metrics.jsonl`.
+    pub record_every_s: f64,
+}
+
+/// What an emulated run did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EmulateSummary {
+    /// Machines.
+    pub machines: usize,
+    /// Virtual seconds trained.
+    pub virtual_s: f64,
+    /// Wall seconds the emulation took.
+    pub wall_s: f64,
+    /// Gradients used.
+    pub gradients: u64,
+    /// Updates (optimizer steps).
+    pub updates: u64,
+    /// Pushes that reached the learner.
+    pub pushes: u64,
+    /// Mean staleness of the gradients used, in versions.
+    pub mean_staleness: f64,
+    /// Mean pushes an update.
+    pub mean_batch: f64,
+    /// Updates applied at their deadline.
+    pub batches_at_deadline: u64,
+    /// The cluster model.
+    pub cluster: ClusterModel,
+}
+
+/// Virtual time, in nanoseconds from the start.
+type Nanos = u64;
+
+fn nanos(duration: Duration) -> Nanos {
+    duration.as_nanos().min(u128::from(u64::MAX)) as u64
+}
+
+/// What happens at a virtual instant.
+enum Event {
+    /// A machine's rollout is done: it pushes.
+    RolloutDone(usize),
+    /// A push reaches the learner's queue.
+    PushArrives(Box<Accepted>, usize),
+    /// The learner has taken a push off its queue.
+    LearnerTakes(Box<Accepted>, usize),
+    /// The apply thread's due time (deadline or share wait), if still the one it had.
+    Due(Nanos, Due),
+    /// A reply reaches its machine.
+    ReplyArrives(usize, Arc<WeightSnapshot>),
+}
+
+/// One emulated machine: its actor's worker and protocol state.
+struct Machine {
+    worker: A3cWorker,
+    actor_id: String,
+    client: String,
+    rng: rand_pcg::Pcg64Mcg,
+    /// The newest weights it has.
+    weights: Arc<WeightSnapshot>,
+    loaded: Option<u64>,
+    /// Pushes sent and not answered.
+    in_flight: usize,
+    /// Waiting for an answer before its next rollout (at most `pushes_in_flight` unanswered).
+    waiting: bool,
+    /// The rollout under way: the weights it started from, and its gradient once computed.
+    rollout: Option<(Arc<WeightSnapshot>, Option<RolloutGradient>)>,
+}
+
+impl Machine {
+    /// Computes the rollout under way, if not yet.
+    fn compute(&mut self) {
+        let Some((weights, result @ None)) = &mut self.rollout else { return };
+        if self.loaded != Some(weights.version) {
+            self.worker.set_weights(&weights.params()).expect("the learner's weights have the model's length");
+            self.loaded = Some(weights.version);
+        }
+        *result = Some(self.worker.rollout_for(weights.gradients_used));
+    }
+}
+
+/// The event queue: earliest first, ties in order of scheduling.
+#[derive(Default)]
+struct Schedule {
+    heap: BinaryHeap<std::cmp::Reverse<(Nanos, u64)>>,
+    events: HashMap<u64, Event>,
+    next: u64,
+}
+
+impl Schedule {
+    fn at(&mut self, time: Nanos, event: Event) {
+        self.heap.push(std::cmp::Reverse((time, self.next)));
+        self.events.insert(self.next, event);
+        self.next += 1;
+    }
+
+    fn pop(&mut self) -> Option<(Nanos, Event)> {
+        let std::cmp::Reverse((time, key)) = self.heap.pop()?;
+        Some((time, self.events.remove(&key).expect("every key has its event")))
+    }
+
+    fn peek_time(&self) -> Option<Nanos> {
+        self.heap.peek().map(|std::cmp::Reverse((time, _))| *time)
+    }
+}
+
+/// Trains as `options.machines` machines would, in virtual time; writes the run dir and returns the final state.
+pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
+    options.cluster.check()?;
+    if options.machines == 0 {
+        bail!("an emulated cluster needs at least one machine");
+    }
+    if options.virtual_seconds.is_none() && options.gradients.is_none() {
+        bail!("give the virtual time or the gradients to train for");
+    }
+    if !(options.record_every_s > 0.0 && options.record_every_s.is_finite()) {
+        bail!("the virtual seconds between metric lines must be positive, not {}", options.record_every_s);
+    }
+    let wall = Instant::now();
+    let dir = &options.run_dir;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create run dir {}", dir.display()))?;
+    let config_text = options.config.to_toml_string();
+    run_dir::write_atomic(&dir.join("config.toml"), config_text.as_bytes())
+        .with_context(|| format!("cannot write {}", dir.join("config.toml").display()))?;
+    let checkpoints = dir.join("checkpoints");
+    if checkpoints.exists() {
+        std::fs::remove_dir_all(&checkpoints)
+            .with_context(|| format!("cannot clear the earlier checkpoints in {}", checkpoints.display()))?;
+    }
+    let initial = checkpoint::resume(&checkpoints, true, options.seed, options.config.training.optimizer)?;
+    let counters = Arc::new(Counters::default());
+    let lineage = bytes::Bytes::from_static(b"emulated");
+    let first = Arc::new(WeightSnapshot::new(initial.version, initial.updates, &initial.params, lineage.clone()));
+    let (publish, _weights) = watch::channel(first.clone());
+    // The writer reports failures to the apply thread's queue: here, a queue read after every update.
+    let (failures, mut failed) = mpsc::channel(4);
+    let reporting = writer::Reporting { counters: counters.clone(), max_failures: 10, apply: failures };
+    let writer = writer::CheckpointWriter::spawn(checkpoints, options.keep_checkpoints, reporting)
+        .context("cannot start the checkpoint writer thread")?;
+    let settings = ApplySettings {
+        training: options.config.training.clone(),
+        aggregation: options.aggregation,
+        writer,
+        checkpoint_every: options.checkpoint_every,
+        lineage,
+        reproducible: None,
+        stall_limit: Duration::from_secs(30),
+    };
+    let mut applier = Applier::new(initial, settings, publish, counters.clone());
+
+    let mut training = options.config.training.clone();
+    if let Some(envs) = options.envs {
+        training.envs_per_actor = envs;
+    }
+    let agent_steps = u64::from(training.envs_per_actor) * u64::from(training.t_max);
+    let mut machines: Vec<Machine> = (0..options.machines)
+        .map(|m| Machine {
+            worker: A3cWorker::new(options.config.scenario.clone(), training.clone(), actor_seed(options.seed, m)),
+            actor_id: format!("machine-{m}"),
+            // Every machine is a host of its own, as on a real network.
+            client: format!("emulated host {m}"),
+            rng: machine_rng(options.seed, m),
+            weights: first.clone(),
+            loaded: None,
+            in_flight: 0,
+            waiting: false,
+            rollout: None,
+        })
+        .collect();
+
+    let base = Instant::now();
+    let at = |time: Nanos| base + Duration::from_nanos(time);
+    let push_bytes = 4 * vsn_common::model::PARAMETER_COUNT;
+    let reply_bytes = push_bytes;
+    let cluster = options.cluster;
+    let mut schedule = Schedule::default();
+    for (m, machine) in machines.iter_mut().enumerate() {
+        start_rollout(machine, m, 0, agent_steps, &cluster, &mut schedule);
+    }
+    let mut learner_free: Nanos = 0;
+    let mut answers: Vec<(usize, oneshot::Receiver<Result<Outcome, tonic::Status>>)> = Vec::new();
+    let mut due: Option<(Nanos, Due)> = None;
+    let mut metrics = MetricsFile::create(&dir.join(METRICS_FILE))?;
+    let mut next_record = options.record_every_s;
+    let end = options.virtual_seconds.map(|s| nanos(Duration::from_secs_f64(s)));
+    let mut now: Nanos = 0;
+
+    while let Some(next) = schedule.peek_time() {
+        if end.is_some_and(|end| next > end) {
+            now = end.expect("checked");
+            break;
+        }
+        if options.gradients.is_some_and(|g| counters.pushes_applied.load(Ordering::Relaxed) >= g) {
+            break;
+        }
+        while next as f64 / 1e9 >= next_record {
+            metrics.write(&counters, next_record, wall.elapsed().as_secs_f64())?;
+            next_record += options.record_every_s;
+        }
+        let (time, event) = schedule.pop().expect("peeked");
+        now = time;
+        match event {
+            Event::RolloutDone(m) => {
+                let machine = &mut machines[m];
+                // From the weights it started with; in the order rollouts end, so that burn's draws are too.
+                machine.compute();
+                let (weights, result) = machine.rollout.take().expect("a rollout was under way");
+                let result = result.expect("computed");
+                let norm = global_norm(&result.gradient);
+                let push = Accepted {
+                    actor_id: machine.actor_id.clone(),
+                    client: machine.client.clone(),
+                    gradient: result.gradient,
+                    norm,
+                    base_version: weights.version,
+                    stats: result.stats,
+                    id: None,
+                    slot: None,
+                };
+                machine.in_flight += 1;
+                schedule.at(time + nanos(cluster.transfer(push_bytes)), Event::PushArrives(Box::new(push), m));
+                if machine.in_flight > options.pushes_in_flight {
+                    machine.waiting = true;
+                } else {
+                    start_rollout(machine, m, time, agent_steps, &cluster, &mut schedule);
+                }
+            }
+            Event::PushArrives(push, m) => {
+                // The learner takes pushes one at a time.
+                learner_free = learner_free.max(time) + nanos(Duration::from_secs_f64(cluster.learner_push_s));
+                schedule.at(learner_free, Event::LearnerTakes(push, m));
+            }
+            Event::LearnerTakes(push, m) => {
+                let (reply, answer) = oneshot::channel();
+                answers.push((m, answer));
+                let before = counters.updates_applied.load(Ordering::Relaxed);
+                applier.arrive(*push, reply, at(time));
+                while applier.batch_len() >= applier.target(at(time)) && applier.batch_len() > 0 {
+                    applier.apply_batch(at(time))?;
+                }
+                learner_free = charge_updates(&counters, before, time.max(learner_free), &cluster);
+            }
+            Event::Due(when, why) => {
+                if due != Some((when, why)) {
+                    continue;
+                }
+                let before = counters.updates_applied.load(Ordering::Relaxed);
+                applier.act_on(why, at(time))?;
+                learner_free = charge_updates(&counters, before, time.max(learner_free), &cluster);
+            }
+            Event::ReplyArrives(m, weights) => {
+                let machine = &mut machines[m];
+                machine.in_flight -= 1;
+                if weights.version > machine.weights.version {
+                    machine.weights = weights;
+                }
+                if machine.waiting && machine.in_flight <= options.pushes_in_flight {
+                    machine.waiting = false;
+                    start_rollout(machine, m, time, agent_steps, &cluster, &mut schedule);
+                }
+            }
+        }
+        if let Ok(super::apply::ApplyMessage::Failed(error)) = failed.try_recv() {
+            return Err(error.into());
+        }
+        // Answers leave when the learner is done with the update that made them.
+        answers.retain_mut(|(m, answer)| match answer.try_recv() {
+            Ok(Ok(outcome)) => {
+                let arrives = learner_free.max(time) + nanos(cluster.transfer(reply_bytes));
+                schedule.at(arrives, Event::ReplyArrives(*m, outcome.snapshot));
+                false
+            }
+            Ok(Err(status)) => panic!("the emulated learner refused a push: {status}"),
+            Err(oneshot::error::TryRecvError::Empty) => true,
+            Err(oneshot::error::TryRecvError::Closed) => panic!("a push was dropped unanswered"),
+        });
+        // The apply thread's next due time, as its loop would wait for it.
+        let target = applier.target(at(time));
+        let wanted = applier.due(target).map(|(instant, why)| (nanos(instant.saturating_duration_since(base)), why));
+        if wanted != due {
+            due = wanted;
+            if let Some((when, why)) = due {
+                schedule.at(when.max(time), Event::Due(when, why));
+            }
+        }
+    }
+    let virtual_s = now as f64 / 1e9;
+    metrics.write(&counters, virtual_s, wall.elapsed().as_secs_f64())?;
+    // What is gathered is applied before the final checkpoint, as at a learner's stop.
+    applier.drain(at(now))?;
+    let state = applier.finish()?;
+    let record = counters.record(virtual_s, &mut CaptureMark::default());
+    let updates = record.updates.max(1);
+    let summary = EmulateSummary {
+        machines: options.machines,
+        virtual_s,
+        wall_s: wall.elapsed().as_secs_f64(),
+        gradients: record.pushes_applied,
+        updates: record.updates,
+        pushes: record.pushes_received,
+        mean_staleness: counters.staleness_sum() / record.pushes_applied.max(1) as f64,
+        mean_batch: record.pushes_applied as f64 / updates as f64,
+        batches_at_deadline: counters.batches_at_deadline.load(Ordering::Relaxed),
+        cluster,
+    };
+    let json = serde_json::to_string_pretty(&summary)?;
+    run_dir::write_atomic(&dir.join("emulation.json"), json.as_bytes())
+        .with_context(|| format!("cannot write {}", dir.join("emulation.json").display()))?;
+    Ok((state, summary))
+}
+
+/// The seed of machine `m`'s actor, as `learner train` seeds its actors from the run's seed.
+fn actor_seed(seed: u64, m: usize) -> u64 {
+    seed.wrapping_mul(1_000_003).wrapping_add(m as u64 + 1)
+}
+
+/// Starts `machine`'s next rollout at `time` from the newest weights it has; its gradient is computed when needed.
+fn start_rollout(
+    machine: &mut Machine,
+    m: usize,
+    time: Nanos,
+    agent_steps: u64,
+    cluster: &ClusterModel,
+    schedule: &mut Schedule,
+) {
+    machine.rollout = Some((machine.weights.clone(), None));
+    schedule.at(time + nanos(cluster.rollout(agent_steps, &mut machine.rng)), Event::RolloutDone(m));
+}
+
+/// The learner's time after the updates applied since `before` (counted in `counters`), starting at `from`.
+fn charge_updates(counters: &Counters, before: u64, from: Nanos, cluster: &ClusterModel) -> Nanos {
+    let applied = counters.updates_applied.load(Ordering::Relaxed) - before;
+    from + nanos(Duration::from_secs_f64(cluster.learner_update_s * applied as f64))
+}
+
+/// `metrics.jsonl` of an emulated run: the learner's records at virtual seconds, with the wall seconds beside.
+struct MetricsFile {
+    file: std::io::BufWriter<std::fs::File>,
+    mark: CaptureMark,
+}
+
+impl MetricsFile {
+    fn create(path: &Path) -> Result<Self> {
+        let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+        Ok(Self { file: std::io::BufWriter::new(file), mark: CaptureMark::default() })
+    }
+
+    fn write(&mut self, counters: &Counters, virtual_s: f64, wall_s: f64) -> Result<()> {
+        use std::io::Write;
+        let record = MetricsRecord { wall_s: Some(wall_s), ..counters.record(virtual_s, &mut self.mark) };
+        writeln!(self.file, "{}", serde_json::to_string(&record)?)?;
+        self.file.flush()?;
+        Ok(())
+    }
+}

@@ -1,0 +1,138 @@
+//! What an emulated cluster's time is made of: the cost of a rollout on a machine of a stated speed (with a
+//! seeded straggler jitter), the link between a machine and the learner, and the learner's own cost per push and
+//! per update. Only time is modelled; every gradient is computed for real.
+
+use std::time::Duration;
+
+use rand::RngExt;
+use rand_distr::{Distribution, StandardNormal};
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// A cluster model's setting out of range.
+#[derive(Debug, Error, PartialEq)]
+#[error("emulated cluster: {what} must be {expected}, not {value}")]
+pub struct ModelError {
+    /// The setting.
+    pub what: &'static str,
+    /// What it must be.
+    pub expected: &'static str,
+    /// What it was.
+    pub value: f64,
+}
+
+/// The time costs of an emulated cluster.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ClusterModel {
+    /// Seconds one agent step of a rollout takes on a machine of speed 1 (one core of the machine it was
+    /// calibrated on), the gradient's computation included.
+    pub agent_step_s: f64,
+    /// Each machine's speed against the calibration machine's core (0.5: a core shared by two actors).
+    pub machine_speed: f64,
+    /// The spread of a rollout's time: it is multiplied by exp(σ·z) for a standard normal z drawn from the
+    /// machine's own seeded generator.
+    pub jitter_sigma: f64,
+    /// One-way latency of the link between a machine and the learner.
+    pub link_latency_s: f64,
+    /// The link's bandwidth, bytes a second, each way.
+    pub link_bytes_per_s: f64,
+    /// The learner's time to take one push (receive, decode, check, norm), pushes taken one at a time.
+    pub learner_push_s: f64,
+    /// The learner's time to apply one update (the optimizer step, the snapshot of the new weights).
+    pub learner_update_s: f64,
+}
+
+impl ClusterModel {
+    /// Checks every setting: times finite and not negative, speed and bandwidth positive.
+    pub fn check(&self) -> Result<(), ModelError> {
+        let positive = [("the agent step's time", self.agent_step_s), ("the machine speed", self.machine_speed)];
+        for (what, value) in positive.into_iter().chain([("the link bandwidth", self.link_bytes_per_s)]) {
+            if !(value > 0.0 && value.is_finite()) {
+                return Err(ModelError { what, expected: "positive and finite", value });
+            }
+        }
+        for (what, value) in [
+            ("the jitter σ", self.jitter_sigma),
+            ("the link latency", self.link_latency_s),
+            ("the learner's time a push", self.learner_push_s),
+            ("the learner's time an update", self.learner_update_s),
+        ] {
+            if !(value >= 0.0 && value.is_finite()) {
+                return Err(ModelError { what, expected: "zero or more, and finite", value });
+            }
+        }
+        Ok(())
+    }
+
+    /// The virtual time a rollout of `agent_steps` takes on a machine whose jitter draws come from `rng`.
+    pub fn rollout(&self, agent_steps: u64, rng: &mut Pcg64Mcg) -> Duration {
+        let z: f64 = StandardNormal.sample(rng);
+        let jitter = if self.jitter_sigma > 0.0 { (self.jitter_sigma * z).exp() } else { 1.0 };
+        Duration::from_secs_f64(agent_steps as f64 * self.agent_step_s / self.machine_speed * jitter)
+    }
+
+    /// The time `bytes` take over the link, latency included.
+    pub fn transfer(&self, bytes: usize) -> Duration {
+        Duration::from_secs_f64(self.link_latency_s + bytes as f64 / self.link_bytes_per_s)
+    }
+}
+
+/// A machine's jitter generator, from the run's seed and the machine's index.
+pub fn machine_rng(seed: u64, machine: usize) -> Pcg64Mcg {
+    use rand::SeedableRng;
+    let mut seeder = Pcg64Mcg::seed_from_u64(seed ^ 0x6a09_e667_f3bc_c908);
+    let offset: u64 = seeder.random();
+    Pcg64Mcg::seed_from_u64(offset.wrapping_add(machine as u64))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model() -> ClusterModel {
+        ClusterModel {
+            agent_step_s: 1e-4,
+            machine_speed: 1.0,
+            jitter_sigma: 0.0,
+            link_latency_s: 0.001,
+            link_bytes_per_s: 1.25e9,
+            learner_push_s: 0.0008,
+            learner_update_s: 0.001,
+        }
+    }
+
+    #[test]
+    fn a_rollout_costs_its_steps_at_the_machines_speed_and_the_link_its_latency_and_bytes() {
+        let mut rng = machine_rng(1, 0);
+        assert_eq!(model().rollout(160, &mut rng), Duration::from_secs_f64(0.016));
+        let half = ClusterModel { machine_speed: 0.5, ..model() };
+        assert_eq!(half.rollout(160, &mut rng), Duration::from_secs_f64(0.032));
+        let transfer = model().transfer(1_250_000).as_secs_f64();
+        assert!((transfer - 0.002).abs() < 1e-12, "1 ms and 1 ms of bytes: {transfer}");
+    }
+
+    #[test]
+    fn jitter_is_seeded_and_spreads_about_the_mean() {
+        let jittery = ClusterModel { jitter_sigma: 0.2, ..model() };
+        let draw = |seed, machine| {
+            let mut rng = machine_rng(seed, machine);
+            (0..2000).map(|_| jittery.rollout(100, &mut rng).as_secs_f64()).collect::<Vec<_>>()
+        };
+        assert_eq!(draw(3, 5), draw(3, 5), "the same seed and machine, the same times");
+        assert_ne!(draw(3, 5), draw(3, 6), "machines have their own draws");
+        let times = draw(3, 5);
+        let log_mean = times.iter().map(|t| (t / 0.01).ln()).sum::<f64>() / times.len() as f64;
+        let log_sd = (times.iter().map(|t| ((t / 0.01).ln() - log_mean).powi(2)).sum::<f64>() / 2000.0).sqrt();
+        assert!(log_mean.abs() < 0.02 && (log_sd - 0.2).abs() < 0.02, "{log_mean} {log_sd}");
+    }
+
+    #[test]
+    fn settings_out_of_range_are_named() {
+        let error = ClusterModel { machine_speed: 0.0, ..model() }.check().unwrap_err();
+        assert_eq!(error.to_string(), "emulated cluster: the machine speed must be positive and finite, not 0");
+        let error = ClusterModel { link_latency_s: -1.0, ..model() }.check().unwrap_err();
+        assert!(error.to_string().contains("the link latency must be zero or more"), "{error}");
+        assert!(model().check().is_ok());
+    }
+}
