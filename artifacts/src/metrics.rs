@@ -83,6 +83,10 @@ pub struct MetricsRecord {
     pub rejected_by_reason: BTreeMap<String, u64>,
     /// Presence streams open: the actors registered (observers' full streams are not counted).
     pub actors_connected: usize,
+    /// The staleness of every gradient used in this start, summed, in versions (over `pushes_applied`: the mean;
+    /// absent from the records of earlier builds).
+    #[serde(default)]
+    pub staleness_total: u64,
     /// Actors whose pushes keep arriving, which the batch size and the shares follow (absent from the records
     /// of earlier builds).
     #[serde(default)]

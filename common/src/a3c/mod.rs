@@ -32,7 +32,7 @@ mod network;
 mod worker;
 
 pub use network::NetworkPolicy;
-pub use worker::A3cWorker;
+pub use worker::{A3cWorker, Acted};
 
 /// Training episodes draw seeds with the top bit set, so they never meet evaluation seeds (small numbers).
 pub const TRAINING_SEED_BIT: u64 = 1 << 63;

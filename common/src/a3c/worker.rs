@@ -119,6 +119,13 @@ pub struct A3cWorker {
     teacher_actions: Vec<Action>,
 }
 
+/// A rollout acted, its returns taken and its gradient still to compute ([`A3cWorker::finish`]).
+#[derive(Debug)]
+pub struct Acted {
+    stats: RolloutStats,
+    returns: Vec<f32>,
+}
+
 impl A3cWorker {
     /// A worker with `training.envs_per_actor` environments; `seed` drives its episodes, its action draws and
     /// dropout. The weights are random until [`A3cWorker::set_weights`].
@@ -186,10 +193,24 @@ impl A3cWorker {
     /// `training.imitation_updates` the loss imitates the teacher instead of following the policy gradient, and
     /// the Kickstarting weight follows (`TrainingConfig::loss_phase`).
     pub fn rollout_for(&mut self, gradients: u64) -> RolloutGradient {
+        let acted = self.act_for(gradients);
+        self.finish(acted)
+    }
+
+    /// The first part of [`Self::rollout_for`]: the steps acted and their returns, which draw only from this
+    /// worker's own generator (so workers may act in parallel threads and stay reproducible); the gradient,
+    /// whose dropout draws from burn's generator of the process, is [`Self::finish`]'s.
+    pub fn act_for(&mut self, gradients: u64) -> Acted {
         let mut stats = RolloutStats::default();
         self.act(&mut stats, self.training.loss_phase(gradients));
         self.rollout.entropy_beta = self.training.entropy_beta_at(gradients);
         let returns = self.returns();
+        Acted { stats, returns }
+    }
+
+    /// The gradient of the rollout [`Self::act_for`] acted, the last this worker acted.
+    pub fn finish(&mut self, acted: Acted) -> RolloutGradient {
+        let Acted { mut stats, returns } = acted;
         let gradient = self.gradient(&returns, &mut stats);
         RolloutGradient { gradient, stats }
     }

@@ -122,6 +122,7 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
         checkpoint_every: args.learner.checkpoint_every,
         keep_checkpoints: args.learner.keep_checkpoints,
         record_every_s: 2.0,
+        tensorboard: !args.learner.no_tensorboard,
     };
     let (trained, summary) = emulate::run(&options)?;
     eprintln!(
@@ -139,10 +140,16 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
     if args.eval_episodes == 0 {
         return Ok(());
     }
+    let version = trained.version;
     let policies = resolve_policies(&PolicyName::TABLE_1, Some(Arc::new(trained.params)))?;
     let seeds = seed_range(args.eval_seed, args.eval_episodes, "--eval-seed + --eval-episodes")?;
     let summaries = evaluate_on_pool(&config.scenario, &policies, &seeds, None, None)?;
     super::train::write_json(&args.run_dir.join("eval.json"), &summaries)?;
+    if !args.learner.no_tensorboard
+        && let Err(error) = crate::server::board::write_final_evaluation(&args.run_dir, version, &summaries)
+    {
+        tracing::warn!(%error, "cannot write the final evaluation to TensorBoard");
+    }
     write_summaries(out, &summaries, args.json)?;
     Ok(())
 }

@@ -226,6 +226,7 @@ impl Counters {
                 .collect(),
             actors_connected: self.presence_streams.load(Ordering::Relaxed),
             actors_pushing: self.actors_pushing.load(Ordering::Relaxed),
+            staleness_total: self.staleness_total.load(Ordering::Relaxed),
             weight_messages_sent: self.weight_messages_sent.load(Ordering::Relaxed),
             weight_bytes_sent: self.weight_bytes_sent.load(Ordering::Relaxed),
             checkpoint_failures: self.checkpoint_failures.load(Ordering::Relaxed),

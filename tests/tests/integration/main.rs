@@ -3,6 +3,7 @@
 //! HTTP and files; the support code they share is the `vsn_tests` library (`tests/src/lib.rs`).
 
 mod architecture;
+mod emulate_cli;
 mod eval_cli;
 mod explain_cli;
 mod faults;

@@ -17,9 +17,10 @@
 //! What it does not model: the learner's own CPU shared with anything (it is a single server of fixed costs), the
 //! network's congestion beyond each link's own bandwidth (every machine has its own link to the learner, and the
 //! learner's card is not shared among them), losses and reconnections, and how a real machine's speed varies with
-//! what else runs on it beyond the jitter. Rollouts are computed one at a time, in the order their virtual time
-//! ends (burn's random draws, the loss's dropout, come from one generator per process), so a run's results depend
-//! only on its seed and settings.
+//! what else runs on it beyond the jitter. The rollouts under way are acted in parallel on this machine's cores
+//! (each worker draws from its own generator) and their gradients computed one at a time, in the order their
+//! virtual time ends (the loss's dropout draws from burn's one generator of the process), so a run's results
+//! depend only on its seed and settings.
 
 mod model;
 
@@ -30,8 +31,9 @@ use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use rayon::prelude::*;
 use tokio::sync::{mpsc, oneshot, watch};
-use vsn_common::a3c::{A3cWorker, RolloutGradient};
+use vsn_common::a3c::{A3cWorker, Acted, RolloutGradient};
 use vsn_common::config::RunConfig;
 use vsn_common::optim::global_norm;
 
@@ -75,6 +77,8 @@ pub struct EmulateOptions {
     pub keep_checkpoints: usize,
     /// Virtual seconds between two lines of `metrics.jsonl`.
     pub record_every_s: f64,
+    /// Whether the records go to a TensorBoard event file too, as `learner serve`'s do.
+    pub tensorboard: bool,
 }
 
 /// What an emulated run did.
@@ -136,19 +140,36 @@ struct Machine {
     in_flight: usize,
     /// Waiting for an answer before its next rollout (at most `pushes_in_flight` unanswered).
     waiting: bool,
-    /// The rollout under way: the weights it started from, and its gradient once computed.
-    rollout: Option<(Arc<WeightSnapshot>, Option<RolloutGradient>)>,
+    /// The rollout under way: the weights it started from, and how far it is computed.
+    rollout: Option<(Arc<WeightSnapshot>, Stage)>,
+}
+
+/// How far a rollout under way is computed.
+enum Stage {
+    /// Not at all.
+    Started,
+    /// Acted, its gradient still to compute.
+    Acted(Acted),
 }
 
 impl Machine {
-    /// Computes the rollout under way, if not yet.
-    fn compute(&mut self) {
-        let Some((weights, result @ None)) = &mut self.rollout else { return };
+    /// Acts the rollout under way, if not yet.
+    fn act(&mut self) {
+        let Some((weights, stage @ Stage::Started)) = &mut self.rollout else { return };
         if self.loaded != Some(weights.version) {
             self.worker.set_weights(&weights.params()).expect("the learner's weights have the model's length");
             self.loaded = Some(weights.version);
         }
-        *result = Some(self.worker.rollout_for(weights.gradients_used));
+        *stage = Stage::Acted(self.worker.act_for(weights.gradients_used));
+    }
+
+    /// The rollout under way, acted and its gradient computed, and the weights it started from.
+    fn finish(&mut self) -> (Arc<WeightSnapshot>, RolloutGradient) {
+        if matches!(self.rollout, Some((_, Stage::Started))) {
+            self.act();
+        }
+        let Some((weights, Stage::Acted(acted))) = self.rollout.take() else { panic!("a rollout was under way") };
+        (weights, self.worker.finish(acted))
     }
 }
 
@@ -253,7 +274,13 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
     let mut learner_free: Nanos = 0;
     let mut answers: Vec<(usize, oneshot::Receiver<Result<Outcome, tonic::Status>>)> = Vec::new();
     let mut due: Option<(Nanos, Due)> = None;
-    let mut metrics = MetricsFile::create(&dir.join(METRICS_FILE))?;
+    let board = options.tensorboard.then(|| {
+        let _ = super::run_files::set_aside_events(&dir.join(super::TENSORBOARD_DIR));
+        super::board::StartEvents::create(dir, 0, &config_text)
+            .map_err(|error| tracing::warn!(%error, "cannot write TensorBoard events; the emulation goes on without"))
+            .ok()
+    });
+    let mut metrics = MetricsFile::create(&dir.join(METRICS_FILE), board.flatten())?;
     let mut next_record = options.record_every_s;
     let end = options.virtual_seconds.map(|s| nanos(Duration::from_secs_f64(s)));
     let mut now: Nanos = 0;
@@ -274,11 +301,13 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
         now = time;
         match event {
             Event::RolloutDone(m) => {
+                if matches!(machines[m].rollout, Some((_, Stage::Started))) {
+                    // Every rollout under way is acted now, in parallel: each machine's inputs are fixed.
+                    machines.par_iter_mut().for_each(Machine::act);
+                }
                 let machine = &mut machines[m];
-                // From the weights it started with; in the order rollouts end, so that burn's draws are too.
-                machine.compute();
-                let (weights, result) = machine.rollout.take().expect("a rollout was under way");
-                let result = result.expect("computed");
+                // Gradients in the order rollouts end, so that burn's draws are too.
+                let (weights, result) = machine.finish();
                 let norm = global_norm(&result.gradient);
                 let push = Accepted {
                     actor_id: machine.actor_id.clone(),
@@ -396,7 +425,7 @@ fn start_rollout(
     cluster: &ClusterModel,
     schedule: &mut Schedule,
 ) {
-    machine.rollout = Some((machine.weights.clone(), None));
+    machine.rollout = Some((machine.weights.clone(), Stage::Started));
     schedule.at(time + nanos(cluster.rollout(agent_steps, &mut machine.rng)), Event::RolloutDone(m));
 }
 
@@ -406,16 +435,18 @@ fn charge_updates(counters: &Counters, before: u64, from: Nanos, cluster: &Clust
     from + nanos(Duration::from_secs_f64(cluster.learner_update_s * applied as f64))
 }
 
-/// `metrics.jsonl` of an emulated run: the learner's records at virtual seconds, with the wall seconds beside.
+/// `metrics.jsonl` of an emulated run: the learner's records at virtual seconds, with the wall seconds beside;
+/// and the same records in a TensorBoard event file, when one is open.
 struct MetricsFile {
     file: std::io::BufWriter<std::fs::File>,
     mark: CaptureMark,
+    board: Option<super::board::StartEvents>,
 }
 
 impl MetricsFile {
-    fn create(path: &Path) -> Result<Self> {
+    fn create(path: &Path, board: Option<super::board::StartEvents>) -> Result<Self> {
         let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-        Ok(Self { file: std::io::BufWriter::new(file), mark: CaptureMark::default() })
+        Ok(Self { file: std::io::BufWriter::new(file), mark: CaptureMark::default(), board })
     }
 
     fn write(&mut self, counters: &Counters, virtual_s: f64, wall_s: f64) -> Result<()> {
@@ -423,6 +454,12 @@ impl MetricsFile {
         let record = MetricsRecord { wall_s: Some(wall_s), ..counters.record(virtual_s, &mut self.mark) };
         writeln!(self.file, "{}", serde_json::to_string(&record)?)?;
         self.file.flush()?;
+        if let Some(board) = &mut self.board
+            && let Err(error) = board.record(&record)
+        {
+            tracing::warn!(%error, "cannot write TensorBoard events; the emulation goes on without");
+            self.board = None;
+        }
         Ok(())
     }
 }
