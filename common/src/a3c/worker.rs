@@ -117,6 +117,8 @@ pub struct A3cWorker {
     actions: Vec<Action>,
     /// The teacher's actions for one environment's step, the labels of imitation.
     teacher_actions: Vec<Action>,
+    /// Relation rows run through g while acting, every rollout so far.
+    relation_rows: u64,
 }
 
 /// A rollout acted, its returns taken and its gradient still to compute ([`A3cWorker::finish`]).
@@ -158,6 +160,7 @@ impl A3cWorker {
             rollout: Rollout::default(),
             actions: Vec::new(),
             teacher_actions: Vec::new(),
+            relation_rows: 0,
         }
     }
 
@@ -176,6 +179,12 @@ impl A3cWorker {
         self.inference = self.model.valid();
         self.weights = RelationWeights::from_flat(flat);
         Ok(())
+    }
+
+    /// Relation rows this worker has run through g while acting, every rollout so far: the work a rollout's
+    /// time follows (a scene's rows fall as its objects are captured and leave the observation).
+    pub fn relation_rows(&self) -> u64 {
+        self.relation_rows
     }
 
     /// The local weights, flat.
@@ -241,6 +250,7 @@ impl A3cWorker {
                     )
                 });
             }
+            self.relation_rows += (self.batch.rows() + self.acting.rows()) as u64;
             let mut step = self.step_pool.pop().unwrap_or_default();
             step.features.clear();
             step.features.extend_from_slice(self.batch.features());

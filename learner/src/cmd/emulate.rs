@@ -37,11 +37,11 @@ pub struct EmulateArgs {
     /// Pushes a machine keeps unanswered while its next rollout runs (the actor's --pushes-in-flight).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(0..=8))]
     pub pushes_in_flight: u32,
-    /// Milliseconds one agent step of a rollout takes on a machine of speed 1, the gradient included;
-    /// measured on this machine's core before the run when not given (give it for a run that depends only on
-    /// its seed).
+    /// Microseconds a rollout takes for each relation row it runs through g, on a machine of speed 1, the rest
+    /// of the rollout and its gradient included; measured on this machine's core before the run when not given
+    /// (give it for a run that depends only on its seed).
     #[arg(long)]
-    pub agent_step_ms: Option<f64>,
+    pub row_us: Option<f64>,
     /// Each machine's speed against the core of the calibration (0.5: two actors sharing a core).
     #[arg(long, default_value_t = 1.0)]
     pub machine_speed: f64,
@@ -60,6 +60,9 @@ pub struct EmulateArgs {
     /// The learner's time to apply one update (optimizer step and weight snapshot), in milliseconds.
     #[arg(long, default_value_t = 1.0)]
     pub learner_update_ms: f64,
+    /// Virtual seconds between two lines of metrics.jsonl.
+    #[arg(long, default_value_t = 2.0)]
+    pub record_every: f64,
     #[allow(missing_docs)] // a flattened option group: its own fields' docs are the help
     #[command(flatten)]
     pub learner: LearnerArgs,
@@ -83,23 +86,23 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
         bail!("--minutes must be a positive number");
     }
     if args.learner.reproducible {
-        bail!("--reproducible does not apply: an emulated run is reproducible for its seed (give --agent-step-ms)");
+        bail!("--reproducible does not apply: an emulated run is reproducible for its seed (give --row-us)");
     }
     let config = args.learner.run_config(&args.run_dir)?;
     let mut training = config.training.clone();
     if let Some(envs) = args.envs {
         training.envs_per_actor = envs;
     }
-    let agent_step_s = match args.agent_step_ms {
-        Some(ms) => ms / 1e3,
+    let row_s = match args.row_us {
+        Some(us) => us / 1e6,
         None => {
             let measured = calibrate(&config.scenario, &training, args.learner.seed);
-            eprintln!("calibrated: {:.4} ms an agent step on this machine's core", measured * 1e3);
+            eprintln!("calibrated: {:.4} µs a relation row on this machine's core (--row-us)", measured * 1e6);
             measured
         }
     };
     let cluster = ClusterModel {
-        agent_step_s,
+        row_s,
         machine_speed: args.machine_speed,
         jitter_sigma: args.jitter,
         link_latency_s: args.link_latency_ms / 1e3,
@@ -121,7 +124,7 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
         gradients: args.updates,
         checkpoint_every: args.learner.checkpoint_every,
         keep_checkpoints: args.learner.keep_checkpoints,
-        record_every_s: 2.0,
+        record_every_s: args.record_every,
         tensorboard: !args.learner.no_tensorboard,
     };
     let (trained, summary) = emulate::run(&options)?;
@@ -154,17 +157,16 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
     Ok(())
 }
 
-/// Seconds one agent step of a rollout takes on one core here: a worker's rollouts timed after two to warm up.
+/// Seconds a rollout takes for each relation row on one core here: a worker's rollouts (imitating, as a run's
+/// first are) timed after two to warm up, over the rows they ran.
 fn calibrate(scenario: &ScenarioConfig, training: &TrainingConfig, seed: u64) -> f64 {
     let mut worker = A3cWorker::new(scenario.clone(), training.clone(), seed);
-    let steps = u64::from(training.envs_per_actor) * u64::from(training.t_max);
     for _ in 0..2 {
-        worker.rollout();
+        worker.rollout_for(0);
     }
-    let started = Instant::now();
-    let rollouts = 20;
-    for _ in 0..rollouts {
-        worker.rollout();
+    let (started, rows) = (Instant::now(), worker.relation_rows());
+    for _ in 0..20 {
+        worker.rollout_for(0);
     }
-    started.elapsed().as_secs_f64() / (rollouts * steps) as f64
+    started.elapsed().as_secs_f64() / (worker.relation_rows() - rows).max(1) as f64
 }

@@ -2,8 +2,9 @@
 //! N real machines would, on this machine.
 //!
 //! Every gradient is really computed (each machine has its own `A3cWorker`, seeded from the run's seed); only time
-//! is emulated, by the [`ClusterModel`]: a rollout costs what a machine of the stated speed takes for its agent
-//! steps (with seeded jitter), a push and its reply cross a link of stated latency and bandwidth, and the learner
+//! is emulated, by the [`ClusterModel`]: a rollout costs what a machine of the stated speed takes for the relation
+//! rows it runs through g (its machine's previous rollout's rows: a rollout's time is known when it starts, its
+//! rows once it is acted; the first rollout's own), with seeded jitter, a push and its reply cross a link of stated latency and bandwidth, and the learner
 //! takes pushes one at a time and applies updates at its own stated costs, so a learner that cannot keep up is a
 //! queue here as it is on a network. Each machine follows the actor's protocol: it pushes each gradient with the
 //! newest weights it has, keeps at most `pushes_in_flight` pushes unanswered while its next rollout runs, and
@@ -142,6 +143,8 @@ struct Machine {
     waiting: bool,
     /// The rollout under way: the weights it started from, and how far it is computed.
     rollout: Option<(Arc<WeightSnapshot>, Stage)>,
+    /// Relation rows of the last rollout acted: what the next one's time follows.
+    last_rows: u64,
 }
 
 /// How far a rollout under way is computed.
@@ -160,7 +163,9 @@ impl Machine {
             self.worker.set_weights(&weights.params()).expect("the learner's weights have the model's length");
             self.loaded = Some(weights.version);
         }
+        let before = self.worker.relation_rows();
         *stage = Stage::Acted(self.worker.act_for(weights.gradients_used));
+        self.last_rows = self.worker.relation_rows() - before;
     }
 
     /// The rollout under way, acted and its gradient computed, and the weights it started from.
@@ -259,6 +264,7 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
             in_flight: 0,
             waiting: false,
             rollout: None,
+            last_rows: 0,
         })
         .collect();
 
@@ -268,8 +274,14 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
     let reply_bytes = push_bytes;
     let cluster = options.cluster;
     let mut schedule = Schedule::default();
+    // The first rollouts are acted before they are timed: their rows are their own.
+    for machine in &mut machines {
+        machine.rollout = Some((first.clone(), Stage::Started));
+    }
+    machines.par_iter_mut().for_each(Machine::act);
     for (m, machine) in machines.iter_mut().enumerate() {
-        start_rollout(machine, m, 0, agent_steps, &cluster, &mut schedule);
+        let rows = machine.last_rows.max(agent_steps);
+        schedule.at(nanos(cluster.rollout(rows, &mut machine.rng)), Event::RolloutDone(m));
     }
     let mut learner_free: Nanos = 0;
     let mut answers: Vec<(usize, oneshot::Receiver<Result<Outcome, tonic::Status>>)> = Vec::new();
@@ -416,7 +428,8 @@ fn actor_seed(seed: u64, m: usize) -> u64 {
     seed.wrapping_mul(1_000_003).wrapping_add(m as u64 + 1)
 }
 
-/// Starts `machine`'s next rollout at `time` from the newest weights it has; its gradient is computed when needed.
+/// Starts `machine`'s next rollout at `time` from the newest weights it has; its gradient is computed when needed,
+/// its time is its previous rollout's rows' (at least one row an agent step).
 fn start_rollout(
     machine: &mut Machine,
     m: usize,
@@ -426,7 +439,8 @@ fn start_rollout(
     schedule: &mut Schedule,
 ) {
     machine.rollout = Some((machine.weights.clone(), Stage::Started));
-    schedule.at(time + nanos(cluster.rollout(agent_steps, &mut machine.rng)), Event::RolloutDone(m));
+    let rows = machine.last_rows.max(agent_steps);
+    schedule.at(time + nanos(cluster.rollout(rows, &mut machine.rng)), Event::RolloutDone(m));
 }
 
 /// The learner's time after the updates applied since `before` (counted in `counters`), starting at `from`.

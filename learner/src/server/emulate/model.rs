@@ -25,9 +25,10 @@ pub struct ModelError {
 /// The time costs of an emulated cluster.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ClusterModel {
-    /// Seconds one agent step of a rollout takes on a machine of speed 1 (one core of the machine it was
-    /// calibrated on), the gradient's computation included.
-    pub agent_step_s: f64,
+    /// Seconds a rollout takes for each relation row it runs through g while acting, on a machine of speed 1 (one
+    /// core of the machine it was calibrated on), the rest of the rollout and its gradient included: a scene's
+    /// rows, and with them a rollout's time, fall as its objects are captured and leave the observation.
+    pub row_s: f64,
     /// Each machine's speed against the calibration machine's core (0.5: a core shared by two actors).
     pub machine_speed: f64,
     /// The spread of a rollout's time: it is multiplied by exp(σ·z) for a standard normal z drawn from the
@@ -46,7 +47,7 @@ pub struct ClusterModel {
 impl ClusterModel {
     /// Checks every setting: times finite and not negative, speed and bandwidth positive.
     pub fn check(&self) -> Result<(), ModelError> {
-        let positive = [("the agent step's time", self.agent_step_s), ("the machine speed", self.machine_speed)];
+        let positive = [("the time a relation row", self.row_s), ("the machine speed", self.machine_speed)];
         for (what, value) in positive.into_iter().chain([("the link bandwidth", self.link_bytes_per_s)]) {
             if !(value > 0.0 && value.is_finite()) {
                 return Err(ModelError { what, expected: "positive and finite", value });
@@ -65,11 +66,11 @@ impl ClusterModel {
         Ok(())
     }
 
-    /// The virtual time a rollout of `agent_steps` takes on a machine whose jitter draws come from `rng`.
-    pub fn rollout(&self, agent_steps: u64, rng: &mut Pcg64Mcg) -> Duration {
+    /// The virtual time a rollout of `rows` relation rows takes on a machine whose jitter draws come from `rng`.
+    pub fn rollout(&self, rows: u64, rng: &mut Pcg64Mcg) -> Duration {
         let z: f64 = StandardNormal.sample(rng);
         let jitter = if self.jitter_sigma > 0.0 { (self.jitter_sigma * z).exp() } else { 1.0 };
-        Duration::from_secs_f64(agent_steps as f64 * self.agent_step_s / self.machine_speed * jitter)
+        Duration::from_secs_f64(rows as f64 * self.row_s / self.machine_speed * jitter)
     }
 
     /// The time `bytes` take over the link, latency included.
@@ -92,7 +93,7 @@ mod tests {
 
     fn model() -> ClusterModel {
         ClusterModel {
-            agent_step_s: 1e-4,
+            row_s: 1e-4,
             machine_speed: 1.0,
             jitter_sigma: 0.0,
             link_latency_s: 0.001,
@@ -103,7 +104,7 @@ mod tests {
     }
 
     #[test]
-    fn a_rollout_costs_its_steps_at_the_machines_speed_and_the_link_its_latency_and_bytes() {
+    fn a_rollout_costs_its_rows_at_the_machines_speed_and_the_link_its_latency_and_bytes() {
         let mut rng = machine_rng(1, 0);
         assert_eq!(model().rollout(160, &mut rng), Duration::from_secs_f64(0.016));
         let half = ClusterModel { machine_speed: 0.5, ..model() };
