@@ -313,18 +313,27 @@ fn the_batch_follows_the_actors_that_push_whatever_streams_or_ids_another_client
     // Four actors push: an update aims at ⌈2·4 / 4⌉ = 2 pushes.
     learner.wait_for("four actors pushing", MINUTE, |s| s.actors_pushing == 4 && s.batch_target == 2);
     let other: std::net::IpAddr = "127.0.0.2".parse().unwrap();
-    // The real actors' gradients used a second over a few seconds beside `hostile` (the flood's own taken off),
-    // and the batch rule's inputs at the end: never raised by the other client.
+    // Over a few seconds beside `hostile`: the real actors' gradients used a second (the flood's own taken off)
+    // and the share of updates applied at their deadline rather than their quorum; the batch rule's inputs at
+    // the end, never raised by the other client.
     let phase = |hostile: Option<&Hostile>| {
         const SECONDS: f64 = 3.0;
-        let (before, flood_before) = (learner.status(), hostile.map_or(0, Hostile::used));
+        let deadlines = || metric(&learner.scrape(), "vsn_learner_batches_at_deadline_total").unwrap_or(0.0);
+        let (before, flood_before, cut_before) = (learner.status(), hostile.map_or(0, Hostile::used), deadlines());
         std::thread::sleep(Duration::from_secs_f64(SECONDS));
-        let (after, flood_after) = (learner.status(), hostile.map_or(0, Hostile::used));
+        let (after, flood_after, cut_after) = (learner.status(), hostile.map_or(0, Hostile::used), deadlines());
         assert!(after.actors_pushing <= 4 && after.batch_target <= 2, "raised by the other client: {after:?}");
         let real = (after.pushes_applied - before.pushes_applied) - (flood_after - flood_before);
-        real as f64 / SECONDS
+        let updates = (after.updates_applied - before.updates_applied).max(1) as f64;
+        (real as f64 / SECONDS, (cut_after - cut_before) / updates)
     };
-    let mut rates = vec![("alone", phase(None))];
+    // The rate moves with the machine's load and as the policy learns, so each phase beside the other client is
+    // compared with the phases alone just before and after it. The drill of the same name in
+    // `examples/presence_drill.rs` measures the 10% of the issue on a quiet machine (BENCHMARKS.md); here the
+    // bounds are what the old rule broke by far: it cut the rate 25- to 80-fold, applied nearly every update at its
+    // deadline, and held the actors at their share for 10 s after a flood stopped.
+    let mut alone = phase(None);
+    let mut phases = vec![("alone", alone)];
     for (name, behaviour) in [
         ("5 idle presence streams", Behaviour::IdlePresence(5)),
         ("200 idle presence streams", Behaviour::IdlePresence(200)),
@@ -335,7 +344,7 @@ fn the_batch_follows_the_actors_that_push_whatever_streams_or_ids_another_client
         if let Behaviour::IdlePresence(n) | Behaviour::Observers(n) = behaviour {
             wait_until("the other client's streams open", MINUTE, || hostile.streams_open() == n as u64);
         }
-        rates.push((name, phase(Some(&hostile))));
+        let beside = phase(Some(&hostile));
         learner.wait_for("the batch rule on the real actors", MINUTE, |s| s.actors_pushing == 4 && s.batch_target == 2);
         let flood_used = hostile.stop();
         if let Behaviour::ZeroFlood(_) = behaviour {
@@ -343,13 +352,19 @@ fn the_batch_follows_the_actors_that_push_whatever_streams_or_ids_another_client
         }
         // A client that stopped competes for the updates a few of its gaps longer (share::MIN_ACTIVE).
         std::thread::sleep(Duration::from_millis(500));
+        let after = phase(None);
+        phases.extend([(name, beside), ("alone", after)]);
+        let neighbours = (alone.0 + after.0) / 2.0;
+        assert!(beside.0 >= 0.5 * neighbours, "beside {name}: {beside:?} against {neighbours:.1}/s alone ({phases:?})");
+        assert!(
+            beside.1 <= 0.5,
+            "beside {name}: {:.0}% of the updates at their deadline ({phases:?})",
+            100.0 * beside.1
+        );
+        assert!(after.0 >= 0.5 * alone.0, "after {name} stopped: {after:?} against {alone:?} before ({phases:?})");
+        alone = after;
     }
-    rates.push(("alone again", phase(None)));
-    eprintln!("real actors' gradients used a second: {rates:?}");
-    let alone = (rates[0].1 + rates[rates.len() - 1].1) / 2.0;
-    for &(name, rate) in &rates {
-        assert!(rate >= 0.9 * alone, "{name}: {rate:.1}/s against {alone:.1}/s alone ({rates:?})");
-    }
+    eprintln!("(real actors' gradients used a second, share of updates at the deadline): {phases:?}");
     let status = learner.status();
     assert_eq!(status.actors_connected, 4, "the real actors' presence streams, after the others closed");
     for actor in &mut actors {
