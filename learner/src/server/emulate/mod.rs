@@ -60,7 +60,7 @@ pub struct EmulateOptions {
     pub aggregation: AggregationRule,
     /// Seed of the initial weights and of every machine's episodes, draws and jitter.
     pub seed: u64,
-    /// Machines, one actor each.
+    /// Machines to emulate, one actor and one link to the learner each.
     pub machines: usize,
     /// Environments each machine's actor runs (the run config's `envs_per_actor` when `None`).
     pub envs: Option<u32>,
@@ -85,7 +85,7 @@ pub struct EmulateOptions {
 /// What an emulated run did.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct EmulateSummary {
-    /// Machines.
+    /// Machines emulated, one actor each.
     pub machines: usize,
     /// Virtual seconds trained.
     pub virtual_s: f64,

@@ -14,11 +14,11 @@ use thiserror::Error;
 #[derive(Debug, Error, PartialEq)]
 #[error("emulated cluster: {what} must be {expected}, not {value}")]
 pub struct ModelError {
-    /// The setting.
+    /// The setting, in words ("the machine speed").
     pub what: &'static str,
-    /// What it must be.
+    /// The range it must be in, in words.
     pub expected: &'static str,
-    /// What it was.
+    /// The value given.
     pub value: f64,
 }
 
