@@ -2,7 +2,6 @@
 //! evaluates the final policy as `learner train` does.
 
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Result, bail};
@@ -12,7 +11,7 @@ use vsn_common::a3c::A3cWorker;
 use vsn_common::config::TrainingConfig;
 
 use super::learner_args::LearnerArgs;
-use super::tables::{PolicyName, evaluate_on_pool, resolve_policies, seed_range, write_summaries};
+use super::tables::write_summaries;
 use crate::server::emulate::{self, ClusterModel, EmulateOptions};
 
 /// Options of `learner emulate`.
@@ -143,16 +142,8 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
     if args.eval_episodes == 0 {
         return Ok(());
     }
-    let version = trained.version;
-    let policies = resolve_policies(&PolicyName::TABLE_1, Some(Arc::new(trained.params)))?;
-    let seeds = seed_range(args.eval_seed, args.eval_episodes, "--eval-seed + --eval-episodes")?;
-    let summaries = evaluate_on_pool(&config.scenario, &policies, &seeds, None, None)?;
-    super::train::write_json(&args.run_dir.join("eval.json"), &summaries)?;
-    if !args.learner.no_tensorboard
-        && let Err(error) = crate::server::board::write_final_evaluation(&args.run_dir, version, &summaries)
-    {
-        tracing::warn!(%error, "cannot write the final evaluation to TensorBoard");
-    }
+    let held_out = super::train::HeldOut { run_dir: &args.run_dir, seed: args.eval_seed, episodes: args.eval_episodes };
+    let summaries = super::train::final_evaluation(&config.scenario, trained, held_out, !args.learner.no_tensorboard)?;
     write_summaries(out, &summaries, args.json)?;
     Ok(())
 }

@@ -146,13 +146,8 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
         );
         anyhow::Ok(checkpoint)
     })?;
-    let version = trained.version;
-    let summaries = final_evaluation(&config.scenario, trained, args)?;
-    if !args.learner.no_tensorboard
-        && let Err(error) = server::board::write_final_evaluation(&args.run_dir, version, &summaries)
-    {
-        tracing::warn!(%error, "cannot write the final evaluation to TensorBoard");
-    }
+    let held_out = HeldOut { run_dir: &args.run_dir, seed: args.eval_seed, episodes: args.eval_episodes };
+    let summaries = final_evaluation(&config.scenario, trained, held_out, !args.learner.no_tensorboard)?;
     write_summaries(out, &summaries, args.json)?;
     Ok(summaries)
 }
@@ -345,17 +340,37 @@ fn progress_line(counters: &Counters, elapsed_s: f64, mark: &mut CaptureMark) ->
     )
 }
 
-/// The final policy against the baselines on the held-out seeds, written to `RUN_DIR/eval.json`.
-fn final_evaluation(scenario: &ScenarioConfig, trained: Checkpoint, args: &TrainArgs) -> Result<Vec<PolicySummary>> {
+/// Where a run's final evaluation goes and on which held-out seeds (`--eval-seed`, `--eval-episodes`).
+pub(super) struct HeldOut<'a> {
+    /// The run dir, for `eval.json` and the TensorBoard table.
+    pub(super) run_dir: &'a Path,
+    /// The first seed.
+    pub(super) seed: u64,
+    /// Episodes, one a seed.
+    pub(super) episodes: u64,
+}
+
+/// The final policy against the baselines on the held-out seeds, written to `RUN_DIR/eval.json` and, with
+/// `tensorboard`, as the final table in TensorBoard (a failure there is said and training's result kept).
+pub(super) fn final_evaluation(
+    scenario: &ScenarioConfig,
+    trained: Checkpoint,
+    held_out: HeldOut<'_>,
+    tensorboard: bool,
+) -> Result<Vec<PolicySummary>> {
+    let version = trained.version;
     let policies = resolve_policies(&PolicyName::TABLE_1, Some(Arc::new(trained.params)))?;
-    let seeds = seed_range(args.eval_seed, args.eval_episodes, "--eval-seed + --eval-episodes")?;
+    let seeds = seed_range(held_out.seed, held_out.episodes, "--eval-seed + --eval-episodes")?;
     let summaries = evaluate_on_pool(scenario, &policies, &seeds, None, None)?;
-    write_json(&args.run_dir.join("eval.json"), &summaries)?;
+    write_json(&held_out.run_dir.join("eval.json"), &summaries)?;
+    if tensorboard && let Err(error) = server::board::write_final_evaluation(held_out.run_dir, version, &summaries) {
+        tracing::warn!(%error, "cannot write the final evaluation to TensorBoard");
+    }
     Ok(summaries)
 }
 
 /// Writes `value` as pretty JSON to `path`.
-pub(super) fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
     std::fs::write(path, serde_json::to_string_pretty(value)?)
         .with_context(|| format!("cannot write {}", path.display()))
 }
