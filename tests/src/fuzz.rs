@@ -189,7 +189,8 @@ pub fn seeds() -> Vec<(&'static str, Vec<u8>)> {
     let params: Vec<f32> = (0..layout.count()).map(|i| (i as f32 * 0.37).sin()).collect();
     for kind in [vsn_common::config::OptimizerKind::Rmsprop, vsn_common::config::OptimizerKind::Adam] {
         let optimizer = vsn_common::optim::OptimizerState::new(kind, layout.count());
-        let state = checkpoint::Checkpoint { version: 12, updates: 40, params: params.clone(), optimizer };
+        let state =
+            checkpoint::Checkpoint { version: 12, updates: 40, schedule: 40.0, params: params.clone(), optimizer };
         seeds.push(("checkpoint", checkpoint::encode_with(&state, &layout)));
     }
     seeds

@@ -99,7 +99,7 @@ pub fn encode_with(checkpoint: &Checkpoint, layout: &Layout) -> Vec<u8> {
     // The CRC covers the tensors in name order, the order safetensors lays them out in.
     let mut sorted: Vec<&NamedTensor> = tensors.iter().collect();
     sorted.sort_by(|a, b| a.name.cmp(&b.name));
-    let metadata = HashMap::from([
+    let mut metadata = HashMap::from([
         ("format".to_owned(), FORMAT.to_owned()),
         ("architecture".to_owned(), layout.architecture.clone()),
         ("version".to_owned(), checkpoint.version.to_string()),
@@ -108,6 +108,10 @@ pub fn encode_with(checkpoint: &Checkpoint, layout: &Layout) -> Vec<u8> {
         ("adam_steps".to_owned(), adam_steps.to_string()),
         ("crc32".to_owned(), checksum(sorted.iter().map(|t| t.bytes.as_slice()))),
     ]);
+    // Only where it differs from the gradients used (AdaScale): every other run's files stay as they were.
+    if checkpoint.schedule != checkpoint.updates as f64 {
+        metadata.insert("schedule".to_owned(), checkpoint.schedule.to_string());
+    }
     let views: Vec<(String, TensorView<'_>)> = tensors
         .iter()
         .map(|t| {
@@ -197,5 +201,13 @@ pub fn decode_with(bytes: &[u8], path: &Path, layout: &Layout) -> Result<Checkpo
     if let Some(index) = params.iter().position(|v| !v.is_finite()) {
         return Err(content_err(format!("parameter {index} is not finite")));
     }
-    Ok(Checkpoint { version: number("version")?, updates: number("updates")?, params, optimizer })
+    let updates = number("updates")?;
+    let schedule = match meta.get("schedule") {
+        None => updates as f64,
+        Some(text) => match text.parse::<f64>() {
+            Ok(schedule) if schedule.is_finite() && schedule >= 0.0 => schedule,
+            _ => return Err(content_err(format!("metadata \"schedule\" is not a number at or above 0: {text:?}"))),
+        },
+    };
+    Ok(Checkpoint { version: number("version")?, updates, schedule, params, optimizer })
 }

@@ -30,8 +30,11 @@ const FORMAT: &str = "vsn-checkpoint-v1";
 pub struct Checkpoint {
     /// The weight version: updates applied since the run began, across resumes.
     pub version: u64,
-    /// Updates applied so far (the learning rate schedule follows it).
+    /// Gradients used so far (the actors' loss and entropy schedules follow it).
     pub updates: u64,
+    /// Where the learning-rate schedule is, in single gradients: `updates` under every batch rule but AdaScale,
+    /// which advances it by its gain per update (stored only where it differs).
+    pub schedule: f64,
     /// The global parameters, flat, in the model's `LAYERS` order.
     pub params: Vec<f32>,
     /// The optimizer's running statistics, so that a resumed run steps as the interrupted one would.
@@ -167,6 +170,7 @@ impl Checkpoint {
         Checkpoint {
             version: 0,
             updates: 0,
+            schedule: 0.0,
             params: RelationalNet::new(&device).to_flat(),
             optimizer: OptimizerState::new(kind, PARAMETER_COUNT),
         }

@@ -6,7 +6,7 @@ fn sample(version: u64) -> Checkpoint {
     if let OptimizerState::Rmsprop { square_avg } = &mut optimizer {
         square_avg[7] = 0.5;
     }
-    Checkpoint { version, updates: version * 2, params, optimizer }
+    Checkpoint { version, updates: version * 2, schedule: (version * 2) as f64, params, optimizer }
 }
 
 #[test]
@@ -41,6 +41,21 @@ fn the_same_checkpoint_encodes_to_the_same_bytes_and_decodes_back() {
         assert!(encode(&checkpoint) == first, "an encoding differs from the first");
     }
     assert_eq!(decode(&first, Path::new("mem")).unwrap(), checkpoint);
+}
+
+#[test]
+fn an_adascale_schedule_round_trips_and_a_bad_one_is_refused_naming_it() {
+    // Under AdaScale the schedule lags the gradients used; it must come back exactly (a resumed run anneals from
+    // where it was), and files of every other rule carry no key for it.
+    let checkpoint = Checkpoint { schedule: 7.123_456_789_012_345, ..sample(12) };
+    assert_eq!(decode(&encode(&checkpoint), Path::new("mem")).unwrap(), checkpoint);
+    let plain = encode(&sample(12));
+    assert!(!String::from_utf8_lossy(&plain[..200]).contains("schedule"), "no key where it equals the updates");
+    assert_eq!(decode(&plain, Path::new("mem")).unwrap().schedule, 24.0, "absent: the gradients used");
+    for bad in [f64::NAN, -1.0, f64::INFINITY] {
+        let error = decode(&encode(&Checkpoint { schedule: bad, ..sample(12) }), Path::new("mem")).unwrap_err();
+        assert!(error.to_string().contains("\"schedule\""), "{error}");
+    }
 }
 
 #[test]

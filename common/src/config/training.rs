@@ -33,24 +33,53 @@ pub enum BatchLrScaling {
     Linear,
     /// The same rate whatever n.
     None,
+    /// AdaScale (Johnson et al. 2020): the rate times the gain r = (1 + φ)/(1 + φ/n), where φ is the learner's
+    /// measured gradient noise scale in single gradients, so the rate grows as n while the gradients are mostly
+    /// noise and stays while they agree; the learning-rate schedule advances by r per update (scale-invariant
+    /// iterations) instead of by n, and the statistics are those of single gradients, as with `sum`. No warm-up:
+    /// the gain is 1 until the noise scale is measured.
+    #[serde(rename = "adascale")]
+    AdaScale,
 }
 
 impl BatchLrScaling {
-    /// The factor for a batch of `n` gradients.
-    pub fn factor(self, n: usize) -> f64 {
+    /// The factor for a batch of `n` gradients when the measured noise scale is `noise_scale` (in single
+    /// gradients; `None` before it is measured, when AdaScale's gain is 1).
+    pub fn factor(self, n: usize, noise_scale: Option<f64>) -> f64 {
         let n = n.max(1) as f64;
         match self {
             BatchLrScaling::Sqrt => n.sqrt(),
             BatchLrScaling::Sum | BatchLrScaling::Linear => n,
             BatchLrScaling::None => 1.0,
+            BatchLrScaling::AdaScale => noise_scale.map_or(1.0, |phi| adascale_gain(phi, n)),
         }
     }
 
     /// Whether the optimizer's statistics take the batch's mean square (the scale of single gradients) rather
     /// than the square of its mean.
     pub fn single_gradient_statistics(self) -> bool {
-        self == BatchLrScaling::Sum
+        matches!(self, BatchLrScaling::Sum | BatchLrScaling::AdaScale)
     }
+}
+
+/// AdaScale's gain for `n` gradients averaged at noise scale `phi`: (1 + φ)/(1 + φ/n), between 1 (φ = 0: the
+/// gradients agree, averaging them buys nothing) and n (φ → ∞: pure noise, the mean is worth n steps). A noise
+/// scale that is not a finite number at or above 0 gives 1.
+pub fn adascale_gain(phi: f64, n: f64) -> f64 {
+    let n = n.max(1.0);
+    if !(phi.is_finite() && phi >= 0.0) {
+        return 1.0;
+    }
+    (1.0 + phi) / (1.0 + phi / n)
+}
+
+/// One update's learning rate and how far it advances the learning-rate schedule (in single gradients).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BatchStep {
+    /// The rate of this update.
+    pub lr: f64,
+    /// What the schedule's position moves by: the batch's gradients, or AdaScale's gain.
+    pub advance: f64,
 }
 
 /// Who is credited with a capture in the trained transitions.
@@ -327,20 +356,32 @@ impl TrainingConfig {
     }
 
     /// The learning rate of an update that averages `batch` gradients after `gradients` used ones: the annealed
-    /// rate times the batch's factor, reached over the warm-up.
+    /// rate times the batch's factor, reached over the warm-up. Every rule but AdaScale (which needs the
+    /// schedule's position and the noise scale: [`TrainingConfig::batch_step`]).
     pub fn lr_for_batch(&self, gradients: u64, batch: usize) -> f64 {
-        let full = self.batch_lr_scaling.factor(batch);
-        let reached =
-            if self.batch_lr_warmup == 0 { 1.0 } else { (gradients as f64 / self.batch_lr_warmup as f64).min(1.0) };
-        self.lr_at(gradients) * (1.0 + (full - 1.0) * reached)
+        self.batch_step(gradients as f64, gradients, batch, None).lr
     }
 
-    /// The learning rate for one gradient after `updates` used ones (the anneal alone).
-    pub fn lr_at(&self, updates: u64) -> f64 {
+    /// The step of an update that averages `batch` gradients, with the schedule at `schedule` (single gradients
+    /// it has advanced by), `gradients` used so far and the measured noise scale `noise_scale`. AdaScale: the
+    /// rate at the schedule's position times its gain, advancing the schedule by the gain. The others: the rate
+    /// at `gradients` times the batch's factor, reached over the warm-up, advancing the schedule by the batch.
+    pub fn batch_step(&self, schedule: f64, gradients: u64, batch: usize, noise_scale: Option<f64>) -> BatchStep {
+        let full = self.batch_lr_scaling.factor(batch, noise_scale);
+        if self.batch_lr_scaling == BatchLrScaling::AdaScale {
+            return BatchStep { lr: self.lr_at(schedule) * full, advance: full };
+        }
+        let reached =
+            if self.batch_lr_warmup == 0 { 1.0 } else { (gradients as f64 / self.batch_lr_warmup as f64).min(1.0) };
+        BatchStep { lr: self.lr_at(gradients as f64) * (1.0 + (full - 1.0) * reached), advance: batch.max(1) as f64 }
+    }
+
+    /// The learning rate for one gradient with the schedule at `schedule` single gradients (the anneal alone).
+    pub fn lr_at(&self, schedule: f64) -> f64 {
         if self.lr_anneal_updates == 0 {
             return self.lr;
         }
-        let progress = (updates as f64 / self.lr_anneal_updates as f64).min(1.0);
+        let progress = (schedule / self.lr_anneal_updates as f64).clamp(0.0, 1.0);
         self.lr + (self.lr_final - self.lr) * progress
     }
 }
@@ -352,9 +393,54 @@ mod tests {
     #[test]
     fn lr_anneals_linearly() {
         let config = TrainingConfig { lr: 1.0, lr_final: 0.0, lr_anneal_updates: 10, ..TrainingConfig::default() };
-        assert_eq!(config.lr_at(0), 1.0);
-        assert!((config.lr_at(5) - 0.5).abs() < 1e-12);
-        assert_eq!(config.lr_at(20), 0.0);
+        assert_eq!(config.lr_at(0.0), 1.0);
+        assert!((config.lr_at(5.0) - 0.5).abs() < 1e-12);
+        assert_eq!(config.lr_at(20.0), 0.0);
+    }
+
+    #[test]
+    fn adascale_gain_runs_from_one_for_agreeing_gradients_to_n_for_pure_noise() {
+        assert_eq!(adascale_gain(0.0, 16.0), 1.0, "no noise: averaging buys nothing");
+        assert!((adascale_gain(3.0, 16.0) - 4.0 / (1.0 + 3.0 / 16.0)).abs() < 1e-12);
+        assert!((adascale_gain(1e9, 16.0) - 16.0).abs() < 1e-6, "pure noise: the mean is worth n steps");
+        assert_eq!(adascale_gain(7.0, 1.0), 1.0, "one gradient is one gradient");
+        assert!((adascale_gain(4.0, 4.0) - 2.5).abs() < 1e-12, "n = φ: (1 + n)/2");
+        for bad in [f64::NAN, f64::INFINITY, -1.0] {
+            assert_eq!(adascale_gain(bad, 16.0), 1.0, "{bad}");
+        }
+        let scaling = BatchLrScaling::AdaScale;
+        assert_eq!(scaling.factor(16, None), 1.0, "no gain before the noise scale is measured");
+        assert!(scaling.single_gradient_statistics(), "normalised by single gradients' scale, as `sum`");
+    }
+
+    #[test]
+    fn adascale_advances_the_schedule_by_its_gain_and_the_others_by_the_batch() {
+        let config = TrainingConfig {
+            lr: 1.0,
+            lr_final: 0.0,
+            lr_anneal_updates: 1_000,
+            batch_lr_scaling: BatchLrScaling::AdaScale,
+            batch_lr_warmup: 500,
+            ..TrainingConfig::default()
+        };
+        // 100 updates of 8 at φ = 8: a gain of 9 / 2 = 4.5 each, so the schedule is at 450 single gradients after
+        // 800 were used, and each rate is the single-gradient rate there times the gain (no warm-up).
+        let (mut schedule, mut used) = (0.0, 0u64);
+        for _ in 0..100 {
+            let step = config.batch_step(schedule, used, 8, Some(8.0));
+            assert!((step.advance - 4.5).abs() < 1e-12);
+            assert!((step.lr - config.lr_at(schedule) * 4.5).abs() < 1e-12, "{step:?} at {schedule}");
+            schedule += step.advance;
+            used += 8;
+        }
+        assert!((schedule - 450.0).abs() < 1e-9);
+        assert!((config.lr_at(schedule) - 0.55).abs() < 1e-9, "annealed as 450 single gradients, not 800");
+        // Every other rule: the schedule follows the gradients used, the rate the warm-up.
+        let sqrt = TrainingConfig { batch_lr_scaling: BatchLrScaling::Sqrt, ..config };
+        let step = sqrt.batch_step(800.0, 800, 16, Some(8.0));
+        assert_eq!(step.advance, 16.0);
+        assert!((step.lr - sqrt.lr_at(800.0) * 4.0).abs() < 1e-12);
+        assert_eq!(sqrt.lr_for_batch(250, 16), sqrt.lr_at(250.0) * 2.5, "half way through the warm-up");
     }
 
     #[test]

@@ -163,6 +163,8 @@ pub enum BatchLrScalingArg {
     Linear,
     /// The same rate whatever n.
     None,
+    /// AdaScale: the rate times (1 + φ)/(1 + φ/n) from the measured noise scale φ, the schedule advanced by it.
+    Adascale,
 }
 
 impl From<BatchLrScalingArg> for BatchLrScaling {
@@ -172,6 +174,7 @@ impl From<BatchLrScalingArg> for BatchLrScaling {
             BatchLrScalingArg::Sqrt => BatchLrScaling::Sqrt,
             BatchLrScalingArg::Linear => BatchLrScaling::Linear,
             BatchLrScalingArg::None => BatchLrScaling::None,
+            BatchLrScalingArg::Adascale => BatchLrScaling::AdaScale,
         }
     }
 }
