@@ -47,11 +47,18 @@ groups:
             others that its waiting places are full; look for an actor on a faster or idle node, or two actors
             running with the same --id.
 
-      # Pushes come in but the weights do not move: the apply thread is stuck or has stopped, or every push is
-      # dropped. `or on() vector(0)` counts a learner that has not applied its first update yet as 0 updates.
+      # Pushes come in, or wait for the apply thread, but the weights do not move: the apply thread is stuck or has
+      # stopped, or every push is dropped. A stuck thread counts nothing itself (pushes_received_total is its count
+      # and stands still with it), so the rule also reads vsn_learner_pushes_waiting, what the handlers handed over
+      # and the thread has not taken, throughout the window. `or on() vector(0)` counts a learner that has not
+      # applied its first update yet as 0 updates.
       - alert: VsnNoUpdatesWhilePushesArrive
         expr: |
-          sum(rate(vsn_learner_pushes_received_total[2m])) > 0
+          (
+              sum(rate(vsn_learner_pushes_received_total[2m])) > 0
+            or on()
+              sum(min_over_time(vsn_learner_pushes_waiting[2m])) > 0
+          )
           and on()
           (sum(rate(vsn_learner_updates_applied_total[2m])) or on() vector(0)) == 0
         for: 2m
@@ -60,8 +67,11 @@ groups:
         annotations:
           summary: "The learner receives pushes but has applied no update for 2 minutes"
           description: >-
-            Actors push ({{ $value | humanize }} pushes/s reach the learner) but vsn_learner_updates_applied_total
-            has not moved for at least 2 minutes, so training has stopped. Look at the learner's log (`kubectl logs
+            Actors push (the apply thread takes {{ $value | humanize }} pushes/s, or that many wait for it) but
+            vsn_learner_updates_applied_total has not moved for at least 2 minutes, so training has stopped. If
+            vsn_learner_pushes_waiting stays above 0 while vsn_learner_pushes_received_total stands still, the apply
+            thread is stuck (a hung disk under a reproducible run or the final checkpoint, or a bug): its health
+            turns NOT_SERVING after --apply-stall-limit. Look at the learner's log (`kubectl logs
             statefulset/learner`) for an error from the apply thread or a failing checkpoint
             (vsn_learner_checkpoint_failures_total), and at `sum by (reason)
             (rate(vsn_learner_gradients_dropped_total[2m]))`: if every push is dropped as stale the actors are too

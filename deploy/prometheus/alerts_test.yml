@@ -123,14 +123,64 @@ tests:
             exp_annotations:
               summary: &no_updates_summary "The learner receives pushes but has applied no update for 2 minutes"
               description: &no_updates_1000 >-
-                Actors push (16.67 pushes/s reach the learner) but vsn_learner_updates_applied_total has not moved
-                for at least 2 minutes, so training has stopped. Look at the learner's log (`kubectl logs
+                Actors push (the apply thread takes 16.67 pushes/s, or that many wait for it) but
+                vsn_learner_updates_applied_total has not moved for at least 2 minutes, so training has stopped. If
+                vsn_learner_pushes_waiting stays above 0 while vsn_learner_pushes_received_total stands still, the
+                apply thread is stuck (a hung disk under a reproducible run or the final checkpoint, or a bug): its
+                health turns NOT_SERVING after --apply-stall-limit. Look at the learner's log (`kubectl logs
                 statefulset/learner`) for an error from the apply thread or a failing checkpoint
                 (vsn_learner_checkpoint_failures_total), and at `sum by (reason)
                 (rate(vsn_learner_gradients_dropped_total[2m]))`: if every push is dropped as stale the actors are
                 too far behind, as after_end the run has finished and the actors should be stopped. In reproducible
                 mode nothing is applied until every actor slot has pushed once: check that all the actors are
                 running.
+
+  # A stuck apply thread: from 10m it takes no push (pushes_received_total stands still, as it is the thread's own
+  # count) and applies nothing, while 8 pushes wait in its queue. The received rate is 0, so only the waiting gauge
+  # can see it: pending once the 2-minute windows hold only the stuck samples, firing 2 minutes later.
+  - name: the apply thread is stuck with pushes waiting
+    interval: 1m
+    input_series:
+      - series: 'vsn_learner_pushes_received_total{job="vsn-learner",instance="learner-0:9100"}'
+        values: '0+500x10 5000x20'
+      - series: 'vsn_learner_updates_applied_total{job="vsn-learner",instance="learner-0:9100"}'
+        values: '0+250x10 2500x20'
+      - series: 'vsn_learner_pushes_waiting{job="vsn-learner",instance="learner-0:9100"}'
+        values: '0x10 8x20'
+    alert_rule_test:
+      - {eval_time: 10m, alertname: VsnNoUpdatesWhilePushesArrive, exp_alerts: []}
+      - {eval_time: 12m, alertname: VsnNoUpdatesWhilePushesArrive, exp_alerts: []}
+      - eval_time: 16m
+        alertname: VsnNoUpdatesWhilePushesArrive
+        exp_alerts:
+          - exp_labels: {severity: critical}
+            exp_annotations:
+              summary: *no_updates_summary
+              description: >-
+                Actors push (the apply thread takes 8 pushes/s, or that many wait for it) but
+                vsn_learner_updates_applied_total has not moved for at least 2 minutes, so training has stopped. If
+                vsn_learner_pushes_waiting stays above 0 while vsn_learner_pushes_received_total stands still, the
+                apply thread is stuck (a hung disk under a reproducible run or the final checkpoint, or a bug): its
+                health turns NOT_SERVING after --apply-stall-limit. Look at the learner's log (`kubectl logs
+                statefulset/learner`) for an error from the apply thread or a failing checkpoint
+                (vsn_learner_checkpoint_failures_total), and at `sum by (reason)
+                (rate(vsn_learner_gradients_dropped_total[2m]))`: if every push is dropped as stale the actors are
+                too far behind, as after_end the run has finished and the actors should be stopped. In reproducible
+                mode nothing is applied until every actor slot has pushed once: check that all the actors are
+                running.
+
+  # An idle learner after its actors stopped: nothing waits, nothing is received or applied; quiet.
+  - name: idle learner, nothing waiting
+    interval: 1m
+    input_series:
+      - series: 'vsn_learner_pushes_received_total{job="vsn-learner",instance="learner-0:9100"}'
+        values: '5000x30'
+      - series: 'vsn_learner_updates_applied_total{job="vsn-learner",instance="learner-0:9100"}'
+        values: '2500x30'
+      - series: 'vsn_learner_pushes_waiting{job="vsn-learner",instance="learner-0:9100"}'
+        values: '0x30'
+    alert_rule_test:
+      - {eval_time: 25m, alertname: VsnNoUpdatesWhilePushesArrive, exp_alerts: []}
 
   # A learner that has not applied its first update exports no updates counter at all; pushes arriving for 2
   # minutes with none applied still fire.

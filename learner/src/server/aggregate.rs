@@ -458,11 +458,18 @@ mod tests {
             for (n, id) in ids.iter().enumerate() {
                 let _ = deferred.defer(waiting(&id.to_string(), "host", n), usize::MAX);
             }
+            let mut last_out: std::collections::HashMap<String, usize> = Default::default();
             while !deferred.is_empty() {
                 let taken = items(deferred.take_one_each());
                 let distinct: std::collections::HashSet<_> = taken.iter().map(|(id, _)| id.clone()).collect();
                 prop_assert_eq!(distinct.len(), taken.len());
-                // Each id's pushes come out in the order they went in.
+                // Each id's pushes come out in the order they went in, from one batch to the next.
+                for (id, n) in &taken {
+                    if let Some(before) = last_out.insert(id.clone(), *n) {
+                        prop_assert!(before < *n, "{}: push {} came out after {}", id, n, before);
+                    }
+                }
+                // And a batch holds them in order of arrival.
                 prop_assert!(taken.windows(2).all(|w| w[0].1 < w[1].1));
             }
         }

@@ -135,10 +135,22 @@ impl Counters {
         metrics::counter!("vsn_learner_metrics_write_failures_total").increment(1);
     }
 
-    /// Pushes handed to the apply thread that it has not taken yet.
+    /// Pushes handed to the apply thread that it has not taken yet (each push it took is counted received or
+    /// duplicate).
     pub fn pushes_waiting(&self) -> u64 {
         let queued = self.pushes_queued.load(Ordering::SeqCst);
-        queued.saturating_sub(self.pushes_received.load(Ordering::SeqCst))
+        queued.saturating_sub(self.pushes_taken())
+    }
+
+    /// Pushes the apply thread took from its queue: received, or copies of pushes it had (duplicates).
+    pub fn pushes_taken(&self) -> u64 {
+        self.pushes_received.load(Ordering::SeqCst) + self.duplicates.load(Ordering::SeqCst)
+    }
+
+    /// Counts one push sent again after its first copy: answered with that copy's outcome, never applied.
+    pub fn duplicate(&self) {
+        self.duplicates.fetch_add(1, Ordering::SeqCst);
+        metrics::counter!("vsn_learner_duplicate_pushes_total").increment(1);
     }
 
     /// Counts one weight message of `bytes` parameter bytes sent to an actor.
@@ -149,9 +161,10 @@ impl Counters {
         metrics::counter!("vsn_learner_weight_bytes_sent_total").increment(bytes as u64);
     }
 
-    /// Counts one push that reached the apply thread, with the agent steps its actor computed.
+    /// Counts one push that reached the apply thread (not a copy of one it had), with the agent steps its actor
+    /// computed.
     pub fn received(&self, stats: &RolloutStats) {
-        self.pushes_received.fetch_add(1, Ordering::Relaxed);
+        self.pushes_received.fetch_add(1, Ordering::SeqCst);
         self.agent_steps_computed.fetch_add(stats.agent_steps, Ordering::Relaxed);
         metrics::counter!("vsn_learner_pushes_received_total").increment(1);
         metrics::counter!("vsn_learner_env_steps_computed_total").increment(stats.agent_steps);
@@ -308,8 +321,9 @@ fn export_update(stats: &RolloutStats, vitals: &Vitals, pushes: u64, version: u6
         let efficiency = super::noise::batch_efficiency(noise, pushes as usize);
         metrics::gauge!("vsn_learner_batch_efficiency").set(efficiency);
     }
-    metrics::gauge!("vsn_learner_policy_entropy").set(stats.entropy);
-    metrics::gauge!("vsn_learner_live_g_fraction").set(stats.live_g_fraction);
+    // The batch's means are in the vitals; the summed stats hold counts only.
+    metrics::gauge!("vsn_learner_policy_entropy").set(vitals.entropy);
+    metrics::gauge!("vsn_learner_live_g_fraction").set(vitals.live_g_fraction);
 }
 
 #[cfg(test)]

@@ -24,7 +24,7 @@ pub const MAX_SESSIONS_PER_CLIENT: usize = MAX_SESSIONS / 4;
 pub const MAX_SESSION_BYTES: usize = 64;
 
 /// A push's identity.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct PushId {
     /// Who sent it (`Accepted::client`): sessions of one client are apart from another's. Empty when unknown.
     pub client: String,

@@ -175,7 +175,7 @@ pub fn prepare(options: ServeOptions) -> Result<Learner> {
     let reporting = writer::Reporting {
         counters: counters.clone(),
         max_failures: options.max_checkpoint_failures,
-        apply: apply_tx.clone(),
+        wake: apply::wake_on_writer_failure(apply_tx.clone()),
     };
     let writer = writer::CheckpointWriter::spawn(checkpoint_dir, options.keep_checkpoints, reporting)
         .context("cannot start the checkpoint writer thread")?;

@@ -134,6 +134,6 @@ mod tests {
         assert_eq!(batch_efficiency(3.0, 1), 1.0);
         assert!((batch_efficiency(3.0, 16) - 4.0 / 19.0).abs() < 1e-12);
         assert!(batch_efficiency(1_000.0, 16) > 0.98);
-        assert!(batch_efficiency(0.0, 16) - 1.0 / 16.0 < 1e-12);
+        assert!((batch_efficiency(0.0, 16) - 1.0 / 16.0).abs() < 1e-12, "no noise: one update is worth one push");
     }
 }

@@ -238,10 +238,7 @@ impl Learner for Service {
             id.client = accepted.client.clone();
         }
         let (reply, answer) = oneshot::channel();
-        // Counted before the hand-over, so that a push the apply thread took is never more than those handed.
-        self.counters.pushes_queued.fetch_add(1, Ordering::SeqCst);
-        self.apply
-            .send(ApplyMessage::Gradient(accepted, reply))
+        hand_over(&self.apply, &self.counters, ApplyMessage::Gradient(accepted, reply))
             .await
             .map_err(|_| apply_stopped(&self.apply_failed))?;
         let outcome = answer.await.map_err(|_| apply_stopped(&self.apply_failed))??;
@@ -328,11 +325,43 @@ impl Learner for Service {
     }
 }
 
+/// Hands `message` (a push) to the apply thread, counted in `pushes_queued` while it is handed or waits in the
+/// queue. The count is made before the send, so that the pushes the apply thread took are never more than those
+/// counted, and undone when the send does not complete: a handler cancelled while the queue is full (its
+/// client's deadline, a disconnect) drops the send with its message, which the apply thread never sees, so a
+/// count left behind would leave `pushes_waiting` above 0 for good and the watchdog would call an idle learner
+/// stalled.
+pub(super) async fn hand_over(
+    apply: &mpsc::Sender<ApplyMessage>,
+    counters: &Counters,
+    message: ApplyMessage,
+) -> Result<(), mpsc::error::SendError<ApplyMessage>> {
+    /// Undoes the count unless the send completed.
+    struct Handing<'a> {
+        queued: &'a std::sync::atomic::AtomicU64,
+        handed: bool,
+    }
+    impl Drop for Handing<'_> {
+        fn drop(&mut self) {
+            if !self.handed {
+                self.queued.fetch_sub(1, Ordering::SeqCst);
+            }
+        }
+    }
+    let mut handing = Handing { queued: &counters.pushes_queued, handed: false };
+    counters.pushes_queued.fetch_add(1, Ordering::SeqCst);
+    apply.send(message).await?;
+    handing.handed = true;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use std::sync::atomic::AtomicBool;
+    use std::time::Duration;
 
     use super::*;
+    use vsn_common::a3c::RolloutStats;
 
     #[test]
     fn ipv6_peers_are_one_client_per_64_network_and_ipv4_ones_per_address() {
@@ -352,5 +381,28 @@ mod tests {
         assert!(failed.message().contains("can no longer apply updates"), "{failed:?}");
         let stopping = apply_stopped(&AtomicBool::new(false));
         assert_eq!((stopping.code(), stopping.message()), (tonic::Code::Unavailable, "the learner is shutting down"));
+    }
+
+    #[tokio::test]
+    async fn handlers_cancelled_against_a_full_queue_leave_no_push_counted_as_waiting() {
+        let counters = Counters::default();
+        let (apply, mut queue) = mpsc::channel(1);
+        hand_over(&apply, &counters, ApplyMessage::Stop).await.unwrap();
+        assert_eq!(counters.pushes_waiting(), 1, "one in the queue");
+        // The queue is full and nothing takes from it, so each send waits until its handler is cancelled (a
+        // client's deadline): whatever the machine's speed, none of them completes.
+        for _ in 0..5 {
+            let send = hand_over(&apply, &counters, ApplyMessage::Stop);
+            assert!(tokio::time::timeout(Duration::from_millis(20), send).await.is_err(), "the queue is full");
+        }
+        assert_eq!(counters.pushes_waiting(), 1, "the cancelled hand-overs are not counted");
+        // The apply thread takes the one in the queue: nothing waits, so the watchdog sees an idle learner.
+        assert!(matches!(queue.recv().await, Some(ApplyMessage::Stop)));
+        counters.received(&RolloutStats::default());
+        assert_eq!(counters.pushes_waiting(), 0);
+        // A send to a thread that is gone is not counted either.
+        drop(queue);
+        assert!(hand_over(&apply, &counters, ApplyMessage::Stop).await.is_err());
+        assert_eq!(counters.pushes_waiting(), 0);
     }
 }

@@ -10,13 +10,15 @@ use super::*;
 /// Turns health NOT_SERVING while the apply thread takes no push for `limit` though pushes wait for it (a stall:
 /// liveness must see it, not only a dead thread), and SERVING again once it takes one.
 pub(super) async fn watchdog(counters: Arc<Counters>, health: tonic_health::server::HealthReporter, limit: Duration) {
-    let progress =
-        || (counters.pushes_received.load(Ordering::SeqCst), counters.updates_applied.load(Ordering::SeqCst));
+    let progress = || (counters.pushes_taken(), counters.updates_applied.load(Ordering::SeqCst));
     let mut ticker = tokio::time::interval(WATCHDOG_TICK);
     let mut watch = StallWatch::new(limit, progress(), std::time::Instant::now());
     loop {
         ticker.tick().await;
         let waiting = counters.pushes_waiting();
+        // What the handlers handed over and the apply thread has not taken: the alert on a stuck apply thread
+        // reads it, since a stuck thread counts nothing itself.
+        metrics::gauge!("vsn_learner_pushes_waiting").set(waiting as f64);
         let Some(stalled) = watch.observe(progress(), waiting, std::time::Instant::now()) else { continue };
         let status = if stalled {
             tracing::error!(

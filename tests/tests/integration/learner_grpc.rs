@@ -223,10 +223,18 @@ fn a_reproducible_learner_gives_each_actor_id_a_slot_and_applies_nothing_before_
         let mut other = learner.client().await;
         let second = gradient_push("b", 0, gradient.clone());
         let waiting = tokio::spawn(async move { other.push_gradients(second).await });
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        assert!(!waiting.is_finished(), "slot 1's push waits for slot 0's");
-        let status = client.status(StatusRequest {}).await.unwrap().into_inner();
+        // Once the learner has taken it (whatever the machine's speed), it is held for slot 0's.
+        let start = std::time::Instant::now();
+        let status = loop {
+            let status = client.status(StatusRequest {}).await.unwrap().into_inner();
+            if status.pushes_received == 1 {
+                break status;
+            }
+            assert!(start.elapsed() < Duration::from_secs(60), "slot 1's push reaches the learner: {status:?}");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        };
         assert_eq!(status.updates_applied, 0, "nothing is applied before every slot pushed");
+        assert!(!waiting.is_finished(), "slot 1's push waits for slot 0's");
         let first = client.push_gradients(gradient_push("a", 0, gradient.clone())).await.unwrap().into_inner();
         assert!(first.applied && first.version == 1, "{first:?}");
         let second = waiting.await.unwrap().unwrap().into_inner();

@@ -154,6 +154,57 @@ fn learner_and_actor_export_prometheus_metrics_with_real_histogram_buckets() {
 }
 
 #[test]
+fn every_exported_gauge_is_the_value_the_apply_thread_computed() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_run_config(dir.path());
+    let run_dir = dir.path().join("run");
+    let learner = LearnerProcess::start(&run_dir, &["--config", &config, "--metrics", "127.0.0.1:0"]);
+    let mut actor = Command::new(binary("actor"))
+        .args(["--learner", &learner.uri(), "--max-pushes", "60"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let exited = wait_with_timeout(&mut actor, 5 * MINUTE).expect("the actor ends after its 60 pushes");
+    assert!(exited.success());
+    // Nothing pushes any longer: the last update's values stand, and a metrics.jsonl line written after it holds
+    // what the apply thread computed for it.
+    let status = learner.status();
+    assert!(status.updates_applied > 0);
+    let line = loop {
+        let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default();
+        let last = text.lines().last().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap());
+        if let Some(last) = last.filter(|l| l["updates"].as_u64() == Some(status.updates_applied)) {
+            break last;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let text = learner.scrape();
+    let gauge = |name: &str| metric(&text, name).unwrap_or_else(|| panic!("no {name} in:\n{text}"));
+    let number = |key: &str| line[key].as_f64().unwrap_or_else(|| panic!("no {key} in {line}"));
+    let close = |name: &str, got: f64, want: f64| {
+        assert!((got - want).abs() <= 1e-9 * want.abs().max(1.0), "{name}: exported {got}, computed {want}");
+    };
+    close("vsn_learner_policy_entropy", gauge("vsn_learner_policy_entropy"), number("entropy"));
+    assert!(number("entropy") > 0.1, "a policy that still explores: {line}");
+    close("vsn_learner_live_g_fraction", gauge("vsn_learner_live_g_fraction"), number("live_g_fraction"));
+    assert!(number("live_g_fraction") > 0.0, "{line}");
+    close("vsn_learner_weight_version", gauge("vsn_learner_weight_version"), number("version"));
+    close("vsn_learner_capture_ratio", gauge("vsn_learner_capture_ratio"), number("captured") / number("appeared"));
+    if let Some(noise) = line["noise_scale"].as_f64() {
+        close("vsn_learner_gradient_noise_scale", gauge("vsn_learner_gradient_noise_scale"), noise);
+        let batch = number("batch_size");
+        let efficiency = (1.0 + noise) / (batch + noise);
+        close("vsn_learner_batch_efficiency", gauge("vsn_learner_batch_efficiency"), efficiency);
+    }
+    close("vsn_learner_actors_pushing", gauge("vsn_learner_actors_pushing"), number("actors_pushing"));
+    close("vsn_learner_batch_target", gauge("vsn_learner_batch_target"), f64::from(status.batch_target));
+    close("vsn_learner_actors_connected", gauge("vsn_learner_actors_connected"), 0.0);
+    close("vsn_learner_serving", gauge("vsn_learner_serving"), 1.0);
+    close("vsn_learner_pushes_waiting", gauge("vsn_learner_pushes_waiting"), 0.0);
+}
+
+#[test]
 fn logs_can_be_json_lines() {
     let dir = tempfile::tempdir().unwrap();
     let learner = LearnerProcess::start(dir.path(), &["--log-format", "json"]);

@@ -2,8 +2,8 @@
 //! copy with its first outcome, drop it when too stale, keep it for a later batch, or join it to the open batch;
 //! and what it does with a batch: one optimizer step, published, answered and checkpointed.
 
+use std::collections::HashMap;
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use tokio::sync::watch;
@@ -57,7 +57,14 @@ pub(crate) struct Applier {
     pub(super) checkpoint_due: bool,
     /// The gradient noise scale of the pushes, estimated from the updates.
     pub(super) noise: NoiseScale,
+    /// The identities of the pushes held (in the open batch, waiting for a later one, or for a reproducible
+    /// turn), each with the replies of copies sent again while it was held: answered with its outcome when it is
+    /// settled, never held as pushes of their own.
+    pub(super) in_flight: HashMap<PushId, Vec<ReplyTo>>,
 }
+
+/// Copies of one held push that wait for its outcome; more are refused.
+const MAX_COPIES_WAITING: usize = 4;
 
 /// Why the apply thread wakes without a message, in the order of arrival: the open batch's deadline, or the
 /// longest a push over its client's share may wait.
@@ -93,6 +100,7 @@ impl Applier {
             clock: BatchClock::default(),
             checkpoint_due: false,
             noise: NoiseScale::default(),
+            in_flight: HashMap::new(),
         }
     }
 
@@ -100,17 +108,53 @@ impl Applier {
     /// push rate, its client's activity and the actors pushing, answered at once when it was settled before, else
     /// offered to the open batch. The batch may be full after it: see [`Applier::target`].
     pub(crate) fn arrive(&mut self, push: Accepted, reply: ReplyTo, now: Instant) {
-        self.note_arrival(&push, now);
-        let Some(reply) = self.reply_unless_settled(&push, reply) else { return };
+        let Some(reply) = self.admit(&push, reply, now) else { return };
         self.offer(push, reply, now, now);
     }
 
-    /// What every arrival is noted in, in either mode.
-    pub(super) fn note_arrival(&mut self, push: &Accepted, now: Instant) {
+    /// What every arrival goes through, in either mode: noted in the push rate, its client's activity and the
+    /// actors pushing; then a copy of a push settled before is answered with its first outcome, and a copy of a
+    /// push still held waits for that push's outcome (both counted as duplicates, `None`); any other push is
+    /// counted received, its identity held, and its reply given back. So `received` counts each push once, and
+    /// every push received is used, dropped, or still held.
+    pub(super) fn admit(&mut self, push: &Accepted, reply: ReplyTo, now: Instant) -> Option<ReplyTo> {
         self.clock.arrived(now);
-        self.counters.received(&push.stats);
         self.shares.arrived(&push.client, now);
         self.pushers.arrived(&push.client, &push.actor_id, now);
+        let reply = self.reply_unless_settled(push, reply)?;
+        if let Some(id) = &push.id {
+            if let Some(copies) = self.in_flight.get_mut(id) {
+                self.counters.duplicate();
+                if copies.len() >= MAX_COPIES_WAITING {
+                    let refusal = "more copies of this push wait for its outcome than the learner keeps";
+                    let _ = reply.send(Err(Status::resource_exhausted(refusal)));
+                } else {
+                    copies.push(reply);
+                }
+                return None;
+            }
+            self.in_flight.insert(id.clone(), Vec::new());
+        }
+        self.counters.received(&push.stats);
+        Some(reply)
+    }
+
+    /// Remembers the outcome of the held push `id` and answers the copies that waited for it.
+    fn settle(&mut self, id: PushId, settled: Settled) {
+        let copies = self.in_flight.remove(&id).unwrap_or_default();
+        self.settled.record(id, settled);
+        for copy in copies {
+            let answer =
+                PushReply { applied: settled.applied, version: settled.version, weights: None, duplicate: true };
+            let _ = copy.send(Ok(Outcome { reply: answer, snapshot: self.publish.borrow().clone() }));
+        }
+    }
+
+    /// Lets go of the held push `id` without an outcome (refused by its turn's bound); nothing waited for it.
+    pub(super) fn release(&mut self, id: Option<&PushId>) {
+        if let Some(id) = id {
+            self.in_flight.remove(id);
+        }
     }
 
     /// The pushes the open batch aims at, at `now`: from the actors pushing, never the streams held open (the
@@ -155,8 +199,7 @@ impl Applier {
     /// gives `None`; gives `reply` back, still to be answered, when it was not.
     pub(super) fn reply_unless_settled(&mut self, push: &Accepted, reply: ReplyTo) -> Option<ReplyTo> {
         let Some(first) = push.id.as_ref().and_then(|id| self.settled.find(id)) else { return Some(reply) };
-        self.counters.duplicates.fetch_add(1, Ordering::Relaxed);
-        metrics::counter!("vsn_learner_duplicate_pushes_total").increment(1);
+        self.counters.duplicate();
         let sequence = push.id.as_ref().map_or(0, |id| id.sequence);
         tracing::info!(actor = %push.actor_id, sequence, applied = first.applied, version = first.version, "duplicate push answered with its first outcome");
         let answer = PushReply { applied: first.applied, version: first.version, weights: None, duplicate: true };
@@ -234,7 +277,7 @@ impl Applier {
     pub(super) fn answer_unapplied(&mut self, id: Option<PushId>, reply: ReplyTo) {
         let version = self.state.version;
         if let Some(id) = id {
-            self.settled.record(id, Settled { applied: false, version });
+            self.settle(id, Settled { applied: false, version });
         }
         let answer = PushReply { applied: false, version, ..PushReply::default() };
         let _ = reply.send(Ok(Outcome { reply: answer, snapshot: self.publish.borrow().clone() }));
@@ -259,7 +302,9 @@ impl Applier {
         let n = members.len();
         let training = &self.settings.training;
         let state = &mut self.state;
-        let lr = training.lr_for_batch(state.updates, n);
+        // The noise scale measured before this batch: AdaScale's gain is fixed before the step is taken.
+        let step = training.batch_step(state.schedule, state.updates, n, self.noise.estimate());
+        let lr = step.lr;
         state.optimizer.apply_mean(training, lr, &mut state.params, &mean, mean_square.as_deref(), n as u64);
         // Never published or saved: the batch's pushes are told why, and the newest checkpoint stays finite.
         let non_finite = if !state.params.iter().all(|p| p.is_finite()) {
@@ -277,6 +322,7 @@ impl Applier {
         }
         state.version += 1;
         state.updates += n as u64;
+        state.schedule += step.advance;
         let snapshot =
             Arc::new(WeightSnapshot::new(state.version, state.updates, &state.params, self.settings.lineage.clone()));
         self.publish.send_replace(snapshot.clone());
@@ -306,7 +352,7 @@ impl Applier {
         for member in members {
             let Joined { id, reply, .. } = member.item;
             if let Some(id) = id {
-                self.settled.record(id, Settled { applied: true, version });
+                self.settle(id, Settled { applied: true, version });
             }
             let answer = PushReply { applied: true, version, ..PushReply::default() };
             let _ = reply.send(Ok(Outcome { reply: answer, snapshot: snapshot.clone() }));
@@ -356,6 +402,11 @@ impl Applier {
             self.checkpoint_due = false;
             tracing::info!(version = self.state.version, "postponed checkpoint handed to the writer");
         }
+    }
+
+    /// The failure the checkpoint writer left, once (see `CheckpointWriter::take_failure`).
+    pub(crate) fn writer_failure(&self) -> Option<ApplyError> {
+        self.settings.writer.take_failure().map(ApplyError::from)
     }
 
     /// Pushes in the open batch.

@@ -30,7 +30,7 @@ use super::counters::Counters;
 use super::order::TurnOrder;
 use super::validate::Accepted;
 use super::weights::WeightSnapshot;
-use super::writer::CheckpointWriter;
+use super::writer::{CheckpointWriter, WritesFailing};
 pub(crate) use applier::{Applier, Due};
 use reproducible::InOrder;
 use vsn_artifacts::checkpoint::{Checkpoint, CheckpointError};
@@ -56,20 +56,11 @@ pub enum ApplyError {
         /// "the parameters" or "the optimizer state".
         what: &'static str,
     },
-    /// Checkpoint writes failed this many times in a row: the learner stops rather than train on with nothing
-    /// saved (its newest checkpoint is on disk), so that an orchestrator restarts it and an operator sees it.
-    #[error(
-        "{failures} checkpoint writes in a row failed (the last, of version {version}: {last}); the learner stops \
-         rather than train on with nothing saved (--max-checkpoint-failures)"
-    )]
-    CheckpointsFailing {
-        /// Failures in a row.
-        failures: u32,
-        /// The version of the last write tried.
-        version: u64,
-        /// The last failure.
-        last: CheckpointError,
-    },
+    /// Checkpoint writes failed `--max-checkpoint-failures` times in a row: the learner stops rather than train on
+    /// with nothing saved (its newest checkpoint is on disk), so that an orchestrator restarts it and an operator
+    /// sees it.
+    #[error(transparent)]
+    CheckpointsFailing(#[from] WritesFailing),
     /// The final checkpoint could not be written.
     #[error("the final checkpoint: {0}")]
     FinalCheckpoint(#[from] CheckpointError),
@@ -80,14 +71,26 @@ pub enum ApplyError {
 pub(super) type ReplyTo = oneshot::Sender<Result<Outcome, Status>>;
 
 /// What the apply thread receives: gradients, then one stop.
+#[expect(
+    clippy::large_enum_variant,
+    reason = "nearly every message is a gradient: boxing it would only add an allocation a push"
+)]
 pub(crate) enum ApplyMessage {
     /// An accepted push and where its outcome goes.
     Gradient(Accepted, ReplyTo),
     /// Everything queued before this is applied; then the final checkpoint.
     Stop,
-    /// What training cannot go on from, found beside the apply thread (by the checkpoint writer): the thread
-    /// fails with it.
-    Failed(ApplyError),
+    /// The checkpoint writer left a failure (`CheckpointWriter::take_failure`): the thread fails with it. Only a
+    /// wake-up, sent without waiting; the thread looks for the failure before every message, so one that finds
+    /// the queue full is not lost.
+    WriterFailed,
+}
+
+/// The writer's wake-up for the apply thread behind `queue`: a `try_send`, which never blocks the writer.
+pub(super) fn wake_on_writer_failure(queue: mpsc::Sender<ApplyMessage>) -> Box<dyn Fn() + Send> {
+    Box::new(move || {
+        let _ = queue.try_send(ApplyMessage::WriterFailed);
+    })
 }
 
 /// What became of one gradient: the reply (applied or dropped, and the version after it) and the weights of that
@@ -220,6 +223,9 @@ fn apply_loop(
     // Connection tasks may outlive the server and keep senders alive, so the loop ends on `Stop`, not on the
     // channel closing.
     loop {
+        if let Some(failed) = applier.writer_failure() {
+            return Err(failed);
+        }
         let target = match order {
             Some(_) => usize::MAX,
             None => applier.target(Instant::now()),
@@ -263,13 +269,12 @@ fn apply_loop(
         let (push, reply) = match message {
             Some(ApplyMessage::Gradient(push, reply)) => (push, reply),
             Some(ApplyMessage::Stop) | None => break,
-            Some(ApplyMessage::Failed(error)) => return Err(error),
+            Some(ApplyMessage::WriterFailed) => continue,
         };
         let now = Instant::now();
         match &mut order {
             Some(order) => {
-                applier.note_arrival(&push, now);
-                let Some(reply) = applier.reply_unless_settled(&push, reply) else { continue };
+                let Some(reply) = applier.admit(&push, reply, now) else { continue };
                 order.arrive(&mut applier, push, reply)?;
                 order.watch_slots(&applier.counters, applier.settings.stall_limit);
             }

@@ -63,7 +63,8 @@ impl InOrder {
     /// per slot, in slot order) as one update.
     pub(super) fn arrive(&mut self, applier: &mut Applier, push: Accepted, reply: ReplyTo) -> Result<(), ApplyError> {
         let slot = push.slot.expect("the service gives every push of a reproducible run its slot");
-        if let Err(((_, reply), full)) = self.turns.wait(slot, (push, reply)) {
+        if let Err(((push, reply), full)) = self.turns.wait(slot, (push, reply)) {
+            applier.release(push.id.as_ref());
             let _ = reply.send(Err(Status::resource_exhausted(full.to_string())));
             return Ok(());
         }

@@ -33,7 +33,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use rayon::prelude::*;
-use tokio::sync::{mpsc, oneshot, watch};
+use tokio::sync::{oneshot, watch};
 use vsn_common::a3c::{A3cWorker, Acted, RolloutGradient};
 use vsn_common::config::RunConfig;
 use vsn_common::optim::global_norm;
@@ -231,9 +231,8 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
     let lineage = bytes::Bytes::from_static(b"emulated");
     let first = Arc::new(WeightSnapshot::new(initial.version, initial.updates, &initial.params, lineage.clone()));
     let (publish, _weights) = watch::channel(first.clone());
-    // The writer reports failures to the apply thread's queue: here, a queue read after every update.
-    let (failures, mut failed) = mpsc::channel(4);
-    let reporting = writer::Reporting { counters: counters.clone(), max_failures: 10, apply: failures };
+    // The writer leaves its failure for the apply thread: here, looked for after every event.
+    let reporting = writer::Reporting { counters: counters.clone(), max_failures: 10, wake: Box::new(|| ()) };
     let writer = writer::CheckpointWriter::spawn(checkpoints, options.keep_checkpoints, reporting)
         .context("cannot start the checkpoint writer thread")?;
     let settings = ApplySettings {
@@ -374,8 +373,8 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
                 }
             }
         }
-        if let Ok(super::apply::ApplyMessage::Failed(error)) = failed.try_recv() {
-            return Err(error.into());
+        if let Some(failed) = applier.writer_failure() {
+            return Err(failed.into());
         }
         // Answers leave when the learner is done with the update that made them.
         answers.retain_mut(|(m, answer)| match answer.try_recv() {

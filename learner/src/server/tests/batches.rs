@@ -109,3 +109,58 @@ async fn a_push_without_its_quorum_is_applied_at_the_deadline() {
     let _ = stop.send(());
     server.await.unwrap().unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_push_received_is_used_dropped_or_held_and_copies_are_counted_apart() {
+    let dir = tempfile::tempdir().unwrap();
+    // Two pushes an update, no deadline within the test, a gradient more than a version old dropped.
+    let aggregation = AggregationRule {
+        quorum_wait: Some(Duration::from_secs(3600)),
+        fixed_batch: Some(2),
+        max_staleness: 1,
+        ..AggregationRule::default()
+    };
+    let (client, counters, stop, server, presence) = learner_with_actors(dir.path(), aggregation, 0).await;
+    let with_id = |actor: &str, base: u64, sequence: u64| GradientPush {
+        id: Some(vsn_proto::v1::PushId { session: actor.as_bytes().to_vec().into(), sequence }),
+        ..push_of(actor, base, 0.01)
+    };
+    let taken = |n: u64| {
+        let counters = counters.clone();
+        move || counters.pushes_taken() == n
+    };
+    // actor-0's push waits in the open batch; a copy of it sent while it waits (its reply was lost) waits for its
+    // outcome; actor-0's next push waits for a later batch.
+    let first = send(&client, with_id("actor-0", 0, 1));
+    eventually("the first push", taken(1)).await;
+    let copy_while_held = send(&client, with_id("actor-0", 0, 1));
+    eventually("its copy", taken(2)).await;
+    let deferred = send(&client, with_id("actor-0", 0, 2));
+    eventually("actor-0's second push", taken(3)).await;
+    assert_eq!(counters.pushes_received.load(Ordering::SeqCst), 2, "the copy is not a push received");
+    // actor-1 completes the first batch; a copy of actor-0's first push sent after it was applied gets its outcome.
+    let second = send(&client, with_id("actor-1", 0, 1));
+    let applied = first.await.unwrap().unwrap().into_inner();
+    assert_eq!((applied.applied, applied.version, applied.duplicate), (true, 1, false));
+    let copy = copy_while_held.await.unwrap().unwrap().into_inner();
+    assert_eq!((copy.applied, copy.version, copy.duplicate), (true, 1, true), "the held push's outcome");
+    let late = send(&client, with_id("actor-0", 0, 1)).await.unwrap().unwrap().into_inner();
+    assert_eq!((late.applied, late.version, late.duplicate), (true, 1, true));
+    // actor-1's next push joins actor-0's deferred one; a push two versions old is dropped.
+    let fourth = send(&client, with_id("actor-1", 1, 2));
+    for reply in [second, deferred, fourth] {
+        assert!(reply.await.unwrap().unwrap().into_inner().applied);
+    }
+    let stale = send(&client, with_id("actor-2", 0, 1)).await.unwrap().unwrap().into_inner();
+    assert!(!stale.applied, "2 versions old");
+
+    let record = counters.record(1.0, &mut CaptureMark::default());
+    assert_eq!((record.pushes_received, record.duplicates), (5, 2), "5 pushes, 2 copies");
+    assert_eq!(record.pushes_received, record.pushes_applied + counters.gradients_dropped(), "nothing is held now");
+    assert_eq!((record.pushes_applied, record.stale_dropped, record.updates), (4, 1, 2));
+    assert_eq!(record.agent_steps_computed, 5 * 160, "a copy's rollout is counted once");
+    assert_eq!(counters.pushes_waiting(), 0);
+    drop((presence, client));
+    let _ = stop.send(());
+    server.await.unwrap().unwrap();
+}

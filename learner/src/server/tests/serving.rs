@@ -168,8 +168,9 @@ async fn weights_for_one_client_are_rate_limited_and_its_streams_bounded() {
     let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
     let mut client = LearnerClient::new(channel).max_decoding_message_size(vsn_proto::MAX_MESSAGE_BYTES);
     let ask = |known_version| GetWeightsRequest { actor_id: "w".into(), codec: Codec::F32Le as i32, known_version };
-    // A burst of 15 s at 2/s: 30 replies with parameters, then refusals.
-    let mut sent = 0;
+    // A burst of 15 s at 2/s: 30 replies with parameters, then refusals, and one more for each half second the
+    // 40 requests took (the bucket refills as they go: on a slow machine they take longer than 0.5 s).
+    let (mut sent, start) = (0, std::time::Instant::now());
     for _ in 0..40 {
         match client.get_weights(ask(None)).await {
             Ok(reply) => sent += usize::from(reply.into_inner().weights.is_some()),
@@ -179,8 +180,10 @@ async fn weights_for_one_client_are_rate_limited_and_its_streams_bounded() {
             }
         }
     }
-    assert_eq!(sent, 30);
-    assert_eq!(counters.rejected_by_reason.lock().unwrap().get(&validate::Reason::WeightsRate), Some(&10));
+    let refilled = (2.0 * start.elapsed().as_secs_f64()).ceil() as usize;
+    assert!((30..=30 + refilled).contains(&sent), "{sent} replies in {:?}", start.elapsed());
+    let refused = counters.rejected_by_reason.lock().unwrap().get(&validate::Reason::WeightsRate).copied();
+    assert_eq!(refused, Some(40 - sent as u64), "every request past the bucket is refused and counted");
     // Asking whether the held version is still the newest sends no parameters and is not limited.
     assert!(client.get_weights(ask(Some(0))).await.unwrap().into_inner().weights.is_none());
     // Full weight streams: 8 for one client, the 9th refused until one closes.
