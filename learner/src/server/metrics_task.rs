@@ -8,7 +8,7 @@ use tokio::sync::watch;
 
 use super::board::{EvalReport, StartEvents};
 use super::counters::{CaptureMark, Counters};
-use super::stopped;
+use super::shutdown::stopped;
 
 /// How often a line goes to `metrics.jsonl`.
 const METRICS_EVERY: Duration = Duration::from_secs(2);

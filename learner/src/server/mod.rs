@@ -27,6 +27,11 @@
 //! - `auth`: the token check and the layer that counts refusals tonic makes itself.
 //! - `service`: the RPC handlers.
 //!
+//! Architecture invariant: every arrow in `server/` points down. This file holds only the set-up and the listener
+//! and re-exports what the crate uses; no child module imports from it (each shared item lives in the file that
+//! owns it: the shutdown flag in `shutdown`, the metrics file's name in `run_files`, the service's name in
+//! `service`), and the checkpoint writer reports to the apply thread through a type of its own.
+//!
 //! This file holds the set-up and the listener: [`prepare`] the state, then [`Learner::serve`] on a listener
 //! until a shutdown future completes, or both at once with [`run`].
 
@@ -49,13 +54,16 @@ pub mod validate;
 
 mod options;
 mod run_files;
+mod shutdown;
 mod watchdog;
 mod weights;
 mod writer;
 
 pub use options::*;
-pub use run_files::{CPU_FILE, cpu_model};
+pub use run_files::{CPU_FILE, METRICS_FILE, cpu_model};
 use run_files::{open_events, record_config_change, record_cpu, set_aside_metrics};
+pub use service::LEARNER_SERVICE;
+use shutdown::stopped;
 use watchdog::watchdog;
 
 use std::future::Future;
@@ -69,10 +77,8 @@ use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic::service::interceptor::InterceptedService;
 use tonic_health::ServingStatus;
-use vsn_common::config::RunConfig;
 use vsn_proto::MAX_MESSAGE_BYTES;
 use vsn_proto::convert::fingerprint;
-use vsn_proto::v1::Codec;
 use vsn_proto::v1::learner_server::LearnerServer;
 
 pub use aggregate::AggregationRule;
@@ -88,12 +94,6 @@ use auth::{TokenCheck, codec_refusal};
 use service::{ConfigToml, Service};
 use weights::WeightSnapshot;
 
-/// The run dir's metrics file: one [`MetricsRecord`] a line.
-pub const METRICS_FILE: &str = "metrics.jsonl";
-
-/// The gRPC name of the learner service, as the health service reports it.
-pub const LEARNER_SERVICE: &str = "vsn.v1.Learner";
-
 /// How long connections may stay open after shutdown before they are cut.
 const SHUTDOWN_GRACE: Duration = Duration::from_secs(3);
 
@@ -102,14 +102,6 @@ const APPLY_FAILURE_NOTICE: Duration = Duration::from_secs(2);
 
 /// Accepted gradients that may wait for the apply thread; a full queue holds handlers back.
 const APPLY_QUEUE: usize = 64;
-
-/// How often the watchdog looks at the apply thread.
-const WATCHDOG_TICK: Duration = Duration::from_millis(250);
-
-/// Completes once the shutdown flag is set (or its sender is gone).
-async fn stopped(shutdown: &mut watch::Receiver<bool>) {
-    let _ = shutdown.wait_for(|&stop| stop).await;
-}
 
 /// A learner set up and ready to serve: its gRPC service, the apply thread that owns the parameters, and what
 /// reports on it. [`Learner::serve`] runs it to its final checkpoint.

@@ -3,7 +3,11 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use super::*;
+use vsn_common::config::RunConfig;
+use vsn_proto::v1::Codec;
+
+use super::aggregate::AggregationRule;
+use super::live_eval::LiveEval;
 
 /// How `learner serve` runs.
 #[derive(Debug, Clone)]

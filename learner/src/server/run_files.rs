@@ -6,7 +6,11 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use vsn_artifacts::run_dir;
 
-use super::*;
+use super::board::{self, TENSORBOARD_DIR};
+use super::options::ServeOptions;
+
+/// The run dir's metrics file: one [`MetricsRecord`](super::MetricsRecord) a line.
+pub const METRICS_FILE: &str = "metrics.jsonl";
 
 /// When the run dir records another run config than `new` (TOML), says which keys changed and keeps the
 /// recorded one as `config-previous-N.toml`, so that a changed scenario or setting is never swapped in silently.

@@ -12,9 +12,9 @@ use vsn_proto::v1::{
     RegisterRequest, StatusReply, StatusRequest, SubscribeRequest,
 };
 
-use super::PushLimits;
 use super::apply::ApplyMessage;
 use super::counters::Counters;
+use super::options::PushLimits;
 use super::order::SlotTable;
 use super::rate::{MAX_TRACKED_ACTORS, RateLimiter, RateRefusal};
 use super::validate::{Reason, Refusal, check_actor_id, validate};
@@ -53,6 +53,9 @@ pub(super) struct Service {
     pub(super) weights: watch::Receiver<Arc<WeightSnapshot>>,
     pub(super) shutdown: watch::Receiver<bool>,
 }
+
+/// The gRPC name of the learner service, as the health service reports it.
+pub const LEARNER_SERVICE: &str = "vsn.v1.Learner";
 
 /// What a push gets when the apply thread has stopped taking gradients: at a shutdown, or because it failed.
 fn apply_stopped(failed: &std::sync::atomic::AtomicBool) -> Status {

@@ -9,7 +9,7 @@ use vsn_proto::codec::{self, DecodeError};
 use vsn_proto::convert::FingerprintMismatch;
 use vsn_proto::v1::{GradientPush, ModelFingerprint};
 
-use super::PushLimits;
+use super::options::PushLimits;
 
 /// Why a message was refused, as the `reason` label of `vsn_learner_rejected_total` and the refusal counts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]

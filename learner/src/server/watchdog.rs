@@ -5,7 +5,13 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use super::*;
+use tonic_health::ServingStatus;
+
+use super::counters::Counters;
+use super::service::LEARNER_SERVICE;
+
+/// How often the watchdog looks at the apply thread.
+pub(super) const WATCHDOG_TICK: Duration = Duration::from_millis(250);
 
 /// Turns health NOT_SERVING while the apply thread takes no push for `limit` though pushes wait for it (a stall:
 /// liveness must see it, not only a dead thread), and SERVING again once it takes one.

@@ -13,7 +13,7 @@ use vsn_proto::codec;
 use vsn_proto::v1::{Codec, Weights};
 
 use super::counters::Counters;
-use super::stopped;
+use super::shutdown::stopped;
 
 /// The weights of one version, encoded once and shared by every subscriber.
 pub(super) struct WeightSnapshot {

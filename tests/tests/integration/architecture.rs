@@ -51,3 +51,39 @@ fn every_arrow_points_down_no_library_links_what_its_invariant_rules_out() {
         assert!(learner.contains(expected), "vsn-learner links {expected}");
     }
 }
+
+/// The `use super::…` lines of a file's code outside its tests, each as the path after `super::`.
+fn imports_from_parent(text: &str) -> Vec<String> {
+    let code = text.split("#[cfg(test)]").next().unwrap_or_default();
+    code.lines().filter_map(|line| line.trim().strip_prefix("use super::")).map(str::to_owned).collect()
+}
+
+#[test]
+fn inside_the_learners_server_every_arrow_points_down() {
+    // Each child of `server/` imports from a sibling module (`super::aggregate::…`), never an item of
+    // `server/mod.rs` itself (`super::*`, `super::stopped`), which is the top that sets the children up.
+    let server = Path::new(env!("CARGO_MANIFEST_DIR")).join("../learner/src/server");
+    let modules: BTreeSet<String> = std::fs::read_dir(&server)
+        .expect("learner/src/server")
+        .map(|entry| entry.unwrap().path())
+        .filter(|path| path.file_name().is_some_and(|name| name != "mod.rs"))
+        .map(|path| path.file_stem().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert!(modules.contains("writer") && modules.contains("apply"), "{modules:?}");
+    let mut upward = Vec::new();
+    for module in &modules {
+        let path = server.join(format!("{module}.rs"));
+        let Ok(text) = std::fs::read_to_string(&path) else { continue };
+        for import in imports_from_parent(&text) {
+            let first = import.split([':', ';', '{', ' ']).next().unwrap_or_default();
+            let sibling = modules.contains(first) || first == "super";
+            if !sibling {
+                upward.push(format!("{module}.rs: use super::{import}"));
+            }
+        }
+    }
+    assert!(upward.is_empty(), "imports from server/mod.rs: {upward:#?}");
+    // The writer reports through a type of its own: it imports nothing of the apply thread, which owns it.
+    let writer = std::fs::read_to_string(server.join("writer.rs")).unwrap();
+    assert!(!imports_from_parent(&writer).iter().any(|import| import.starts_with("apply")), "writer imports apply");
+}

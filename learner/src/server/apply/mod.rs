@@ -24,9 +24,9 @@ use tonic::Status;
 use vsn_common::config::TrainingConfig;
 use vsn_proto::v1::PushReply;
 
-use super::Reproducible;
 use super::aggregate::AggregationRule;
 use super::counters::Counters;
+use super::options::Reproducible;
 use super::order::TurnOrder;
 use super::validate::Accepted;
 use super::weights::WeightSnapshot;

@@ -43,9 +43,10 @@ pub use model::{ClusterModel, ModelError, machine_rng};
 use super::aggregate::AggregationRule;
 use super::apply::{Applier, ApplySettings, Due, Outcome};
 use super::counters::{CaptureMark, Counters, MetricsRecord};
+use super::run_files::METRICS_FILE;
 use super::validate::Accepted;
 use super::weights::WeightSnapshot;
-use super::{METRICS_FILE, writer};
+use super::writer;
 use vsn_artifacts::checkpoint::{self, Checkpoint};
 use vsn_artifacts::run_dir;
 

@@ -4,8 +4,10 @@
 
 use tokio::sync::oneshot;
 use tonic::transport::Endpoint;
+use vsn_common::config::RunConfig;
 use vsn_common::model::PARAMETER_COUNT;
 use vsn_proto::codec;
+use vsn_proto::v1::Codec;
 use vsn_proto::v1::learner_client::LearnerClient;
 use vsn_proto::v1::{GradientPush, RegisterRequest, StatusRequest, SubscribeRequest};
 
