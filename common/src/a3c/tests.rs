@@ -315,6 +315,53 @@ mod update_tests {
     }
 
     #[test]
+    fn agreement_weights_the_policy_gradient_by_one_minus_p_and_the_imitation_by_p_with_p_held_constant() {
+        let mut scenario = ScenarioConfig::default();
+        scenario.episode.agent_steps = Span::new(10, 20);
+        let training = TrainingConfig { kickstart_weighting: KickstartWeighting::Agreement, ..policy_terms_alone() };
+        let mut worker = A3cWorker::new(scenario, training, 31);
+        worker.act(&mut RolloutStats::default(), LossPhase::Kickstart(0.4));
+        worker.rollout.entropy_beta = 0.0;
+        let returns = worker.returns();
+        let n = worker.rollout.len();
+        assert!(n > 4);
+        // Logits of the test's own, a leaf of the loss, varied so that p differs from one transition to the next;
+        // the values are constants (the value term's weight is 0).
+        let raw: Vec<f32> = (0..n * 5).map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.3).collect();
+        let logits = Tensor::<2>::from_data(TensorData::new(raw.clone(), [n, 5]), &worker.device).require_grad();
+        let estimates: Vec<f32> = (0..n).map(|i| 0.05 * i as f32).collect();
+        let values = Tensor::<1>::from_data(TensorData::new(estimates.clone(), [n]), &worker.device);
+        let (loss, _, _) = worker.loss(logits.clone(), values, &estimates, &returns);
+        let value = f64::from(loss.clone().into_scalar::<f32>());
+        let gradients = loss.backward();
+        let got = logits.grad(&gradients).unwrap().try_into_vec_as::<f32>().unwrap();
+        // By hand, per transition with softmax σ, action a, teacher's action l, p = σ_l and advantage A:
+        // loss (1 − p)·(−ln σ_a)·A + w·p·(−ln σ_l), and with p held, d/dz_k = (1 − p)·A·(σ_k − [k = a]) +
+        // w·p·(σ_k − [k = l]); all over n.
+        let w = 0.4;
+        let (mut expected_value, mut expected) = (0.0f64, vec![0.0f64; n * 5]);
+        for i in 0..n {
+            let row: Vec<f64> = raw[i * 5..(i + 1) * 5].iter().map(|&z| f64::from(z)).collect();
+            let top = row.iter().copied().fold(f64::MIN, f64::max);
+            let total: f64 = row.iter().map(|z| (z - top).exp()).sum();
+            let sigma: Vec<f64> = row.iter().map(|z| (z - top).exp() / total).collect();
+            let (a, l) = (worker.rollout.actions[i] as usize, worker.rollout.labels[i] as usize);
+            let advantage = f64::from(returns[i] - estimates[i]);
+            let p = sigma[l];
+            expected_value += ((1.0 - p) * -sigma[a].ln() * advantage + w * p * -sigma[l].ln()) / n as f64;
+            for k in 0..5 {
+                let reinforce = (1.0 - p) * advantage * (sigma[k] - f64::from(u8::from(k == a)));
+                let imitate = w * p * (sigma[k] - f64::from(u8::from(k == l)));
+                expected[i * 5 + k] = (reinforce + imitate) / n as f64;
+            }
+        }
+        assert!((value - expected_value).abs() <= 1e-5 * expected_value.abs().max(1e-3), "{value} vs {expected_value}");
+        let scale = expected.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+        let worst = expected.iter().zip(&got).map(|(e, &g)| (e - f64::from(g)).abs()).fold(0.0f64, f64::max);
+        assert!(scale > 0.0 && worst <= 1e-4 * scale, "largest difference {worst} against largest entry {scale}");
+    }
+
+    #[test]
     fn the_kickstarting_gradient_is_the_policy_gradient_plus_the_weighted_imitation_gradient() {
         let mut scenario = ScenarioConfig::default();
         scenario.episode.agent_steps = Span::new(10, 20);
