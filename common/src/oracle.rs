@@ -454,6 +454,15 @@ mod tests {
         // With no arrivals the mixed teacher is the planner.
         let present = episode(vec![still(-0.3, 0), still(0.5, 0)]);
         assert_eq!(first(&mut MixedTeacher::default(), &present), first(&mut Planner::default(), &present));
+        // A present object where the oracle and the planner differ: it is right of sensor 0 and coming its way
+        // fast. The oracle, which sees it come, stays; the planner, which has seen it at one place only, goes to
+        // it; the mixed teacher follows the planner there, since the object is present.
+        let coming = ObjectPlan { heading: std::f64::consts::PI, speed: 0.2, moving: true, ..still(0.25, 0) };
+        let approach = episode(vec![still(-0.3, 0), coming]);
+        let oracle = first(&mut Oracle::default(), &approach);
+        let planner = first(&mut Planner::default(), &approach);
+        assert_ne!(oracle[0], planner[0], "the test's premise: foresight of a present object's track differs");
+        assert_eq!(first(&mut MixedTeacher::default(), &approach)[0], planner[0], "a present object: the planner");
     }
 
     #[test]

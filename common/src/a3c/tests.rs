@@ -279,6 +279,64 @@ mod update_tests {
     }
 
     #[test]
+    fn each_teachers_labels_are_its_own_where_the_teachers_disagree() {
+        use crate::config::Teacher;
+        use crate::oracle::{MixedTeacher, Oracle};
+        use crate::planner::Planner;
+        let mut scenario = ScenarioConfig::default();
+        scenario.episode.agent_steps = Span::new(10, 20);
+        // The first step's labels of each worker seed under each teacher, beside what the three teachers do in
+        // those states: the worker's labels must be its teacher's wherever the teachers disagree, and the seeds
+        // must hold states where they do (else the test could not tell them apart).
+        let first_actions = |make: &dyn Fn() -> Box<dyn Policy>, worker: &A3cWorker| -> Vec<i32> {
+            worker
+                .envs
+                .iter()
+                .map(|env| {
+                    let mut teacher = make();
+                    teacher.begin_episode(&env.episode, 0);
+                    let mut actions = vec![Action::Stay; env.episode.sensors().len()];
+                    teacher.act(&env.episode, &mut actions);
+                    actions[env.main].index() as i32
+                })
+                .collect()
+        };
+        let (mut mixed_not_oracle, mut mixed_not_planner, mut planner_not_oracle) = (0, 0, 0);
+        for seed in 1..=16 {
+            let mut labels = Vec::new();
+            let mut truth = Vec::new();
+            for teacher in [Teacher::Oracle, Teacher::Planner, Teacher::Mixed] {
+                let training = TrainingConfig {
+                    envs_per_actor: 3,
+                    imitation_updates: 10,
+                    imitation_teacher: teacher,
+                    ..TrainingConfig::default()
+                };
+                let mut worker = A3cWorker::new(scenario.clone(), training, seed);
+                if truth.is_empty() {
+                    truth = vec![
+                        first_actions(&|| Box::new(Oracle::default()), &worker),
+                        first_actions(&|| Box::new(Planner::default()), &worker),
+                        first_actions(&|| Box::new(MixedTeacher::default()), &worker),
+                    ];
+                }
+                worker.act(&mut RolloutStats::default(), LossPhase::Imitation);
+                labels.push(worker.rollout.labels[..truth[0].len()].to_vec());
+            }
+            let [oracle, planner, mixed] = [&truth[0], &truth[1], &truth[2]];
+            assert_eq!((&labels[0], &labels[1], &labels[2]), (oracle, planner, mixed), "seed {seed}");
+            for e in 0..oracle.len() {
+                mixed_not_oracle += usize::from(mixed[e] != oracle[e]);
+                mixed_not_planner += usize::from(mixed[e] != planner[e]);
+                planner_not_oracle += usize::from(planner[e] != oracle[e]);
+            }
+        }
+        assert!(mixed_not_oracle > 0, "no state where the mixed teacher and the oracle differ");
+        assert!(mixed_not_planner > 0, "no state where the mixed teacher and the planner differ");
+        assert!(planner_not_oracle > 0, "no state where the planner and the oracle differ");
+    }
+
+    #[test]
     fn the_planner_and_mixed_teachers_label_a_step_with_what_they_do_in_that_state() {
         use crate::config::Teacher;
         use crate::oracle::MixedTeacher;
