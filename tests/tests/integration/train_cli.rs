@@ -1,7 +1,8 @@
 //! `learner train` end to end: a learner and two real actor processes on loopback, a bounded number of gradients
 //! on an easy scenario (one sensor, a few objects) with the paper's reward rule and the policy gradient alone (no
-//! imitation warm start), then the evaluation. The learned policy must beat random by 10 points; this test fails
-//! when learning breaks. Then sixteen actors on the machine's cores: their gradients are aggregated, not wasted.
+//! imitation warm start), then the evaluation. Reproducible, the learned policy must beat random by 10 points;
+//! asynchronous, by the bound its measured spread allows; both fail when learning breaks. Then sixteen actors on
+//! the machine's cores: their gradients are aggregated, not wasted.
 
 use serde_json::Value;
 use vsn_tests::{run, stderr, stdout};
@@ -30,16 +31,17 @@ fn train(run_dir: &std::path::Path, config: &std::path::Path, extra: &[&str]) ->
     run("learner", &[&["train"][..], &paths, extra, &["--json"]].concat())
 }
 
-#[test]
-fn short_training_on_an_easy_scenario_beats_random() {
+/// Trains the easy run with the policy gradient itself for 2,000 gradients (`extra` added), checks its run dir and
+/// metrics, and gives its held-out rl-deterministic and random capture %.
+fn learn_easy(extra: &[&str]) -> (f64, f64) {
     let dir = tempfile::tempdir().unwrap();
     let config = dir.path().join("easy.toml");
     std::fs::write(&config, EASY_RUN).unwrap();
     let run_dir = dir.path().join("run");
-    // The policy gradient itself: with the default warm start these 2,000 gradients would all imitate, and
-    // without imitation the default kickstarting would start at the first one.
+    // With the default warm start these 2,000 gradients would all imitate, and without imitation the default
+    // kickstarting would start at the first one.
     let args = ["--updates", "2000", "--actors", "2", "--imitation-updates", "0", "--kickstart-weight", "0"];
-    let output = train(&run_dir, &config, &args);
+    let output = train(&run_dir, &config, &[&args[..], extra].concat());
     assert!(output.status.success(), "learner train failed: {}", stderr(&output));
     let rows: Vec<Value> = serde_json::from_str(&stdout(&output)).unwrap();
     let pct = |name: &str| {
@@ -47,9 +49,7 @@ fn short_training_on_an_easy_scenario_beats_random() {
             .as_f64()
             .unwrap()
     };
-    let (learned, random) = (pct("rl-deterministic"), pct("random"));
-    assert!(learned > random + 10.0, "rl-deterministic {learned:.1}% does not beat random {random:.1}%");
-    assert!(pct("rl-stochastic") > random, "{rows:?}");
+    assert!(pct("rl-stochastic") > pct("random"), "{rows:?}");
     for file in ["config.toml", "metrics.jsonl", "eval.json", "actor-0.log", "actor-1.log"] {
         assert!(run_dir.join(file).is_file(), "run dir lacks {file}");
     }
@@ -59,6 +59,25 @@ fn short_training_on_an_easy_scenario_beats_random() {
     for key in ["entropy", "grad_norm", "live_g_fraction", "summed_feature_norm"] {
         assert!(last[key].as_f64().is_some(), "metrics lack {key}: {last}");
     }
+    (pct("rl-deterministic"), pct("random"))
+}
+
+#[test]
+fn short_training_on_an_easy_scenario_beats_random() {
+    // Reproducible: the 2,000 gradients are applied in the same order whatever the machine's load, so the
+    // outcome is one number, not a draw (34.6 points over random, BENCHMARKS.md "The learning tests' spread").
+    let (learned, random) = learn_easy(&["--reproducible", "--seed", "1"]);
+    assert!(learned > random + 10.0, "rl-deterministic {learned:.1}% does not beat random {random:.1}%");
+}
+
+#[test]
+fn short_asynchronous_training_on_an_easy_scenario_learns() {
+    // Asynchronous, as training runs: the order of pushes is the machine's, and so is the outcome. Over 20 runs
+    // beside a busy loop the learned policy beat random by 7.5 to 40.2 points (two runs in 20 under 12), and a
+    // policy that learns nothing (a rate of 1e-12) is 13.5 to 13.9 points below it (BENCHMARKS.md "The learning
+    // tests' spread"): beating random at all holds over the spread and still tells learning from none.
+    let (learned, random) = learn_easy(&[]);
+    assert!(learned > random, "rl-deterministic {learned:.1}% does not beat random {random:.1}%");
 }
 
 #[test]
