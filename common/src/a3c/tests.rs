@@ -16,6 +16,22 @@ fn policy_terms_alone() -> TrainingConfig {
     }
 }
 
+/// What a fresh teacher from `make` does for each environment's main sensor in the state before the worker's next
+/// rollout: that rollout's first-step labels when `make` gives the worker's teacher.
+fn first_step_labels(worker: &A3cWorker, make: impl Fn() -> Box<dyn Policy>) -> Vec<i32> {
+    worker
+        .envs
+        .iter()
+        .map(|env| {
+            let mut teacher = make();
+            teacher.begin_episode(&env.episode, 0);
+            let mut actions = vec![Action::Stay; env.episode.sensors().len()];
+            teacher.act(&env.episode, &mut actions);
+            actions[env.main].index() as i32
+        })
+        .collect()
+}
+
 mod rollouts {
     use super::*;
     use crate::config::Span;
@@ -288,19 +304,6 @@ mod update_tests {
         // The first step's labels of each worker seed under each teacher, beside what the three teachers do in
         // those states: the worker's labels must be its teacher's wherever the teachers disagree, and the seeds
         // must hold states where they do (else the test could not tell them apart).
-        let first_actions = |make: &dyn Fn() -> Box<dyn Policy>, worker: &A3cWorker| -> Vec<i32> {
-            worker
-                .envs
-                .iter()
-                .map(|env| {
-                    let mut teacher = make();
-                    teacher.begin_episode(&env.episode, 0);
-                    let mut actions = vec![Action::Stay; env.episode.sensors().len()];
-                    teacher.act(&env.episode, &mut actions);
-                    actions[env.main].index() as i32
-                })
-                .collect()
-        };
         let (mut mixed_not_oracle, mut mixed_not_planner, mut planner_not_oracle) = (0, 0, 0);
         for seed in 1..=16 {
             let mut labels = Vec::new();
@@ -315,9 +318,9 @@ mod update_tests {
                 let mut worker = A3cWorker::new(scenario.clone(), training, seed);
                 if truth.is_empty() {
                     truth = vec![
-                        first_actions(&|| Box::new(Oracle::default()), &worker),
-                        first_actions(&|| Box::new(Planner::default()), &worker),
-                        first_actions(&|| Box::new(MixedTeacher::default()), &worker),
+                        first_step_labels(&worker, || Box::new(Oracle::default())),
+                        first_step_labels(&worker, || Box::new(Planner::default())),
+                        first_step_labels(&worker, || Box::new(MixedTeacher::default())),
                     ];
                 }
                 worker.act(&mut RolloutStats::default(), LossPhase::Imitation);
@@ -356,17 +359,7 @@ mod update_tests {
                 ..TrainingConfig::default()
             };
             let mut worker = A3cWorker::new(scenario.clone(), training, 13);
-            let expected: Vec<i32> = worker
-                .envs
-                .iter()
-                .map(|env| {
-                    let mut teacher = make();
-                    teacher.begin_episode(&env.episode, 0);
-                    let mut actions = vec![Action::Stay; env.episode.sensors().len()];
-                    teacher.act(&env.episode, &mut actions);
-                    actions[env.main].index() as i32
-                })
-                .collect();
+            let expected = first_step_labels(&worker, make);
             worker.act(&mut RolloutStats::default(), LossPhase::Imitation);
             assert_eq!(&worker.rollout.labels[..expected.len()], &expected[..], "{imitation_teacher:?}");
         }
