@@ -54,9 +54,10 @@ pub(crate) fn is_transient(status: &tonic::Status) -> bool {
 pub(crate) struct VersionedWeights {
     /// The learner's version of them: the base version of the gradient computed from them.
     pub(crate) version: u64,
-    /// Gradients the learner had used when it made them: what the imitation phase counts (a learner of an
-    /// earlier build, which applied one push a version, does not say it, and then it is the version).
-    pub(crate) gradients_used: u64,
+    /// The learner's schedule position when it made them (the experience it had used, in pushes of its run
+    /// config's size): what the imitation, Kickstarting and entropy schedules follow. A learner of an earlier
+    /// build does not say it: then its gradients used, and before those were sent, the version.
+    pub(crate) schedule: f64,
     /// Flat, in the model's parameter order.
     pub(crate) params: Vec<f32>,
     /// The learner start that made them: a gradient computed from them names it.
@@ -69,7 +70,7 @@ pub(crate) fn decode_weights(weights: &Weights) -> Result<Arc<VersionedWeights>>
         .with_context(|| format!("the learner sent weights of version {} that do not decode", weights.version))?;
     Ok(Arc::new(VersionedWeights {
         version: weights.version,
-        gradients_used: weights.gradients_used.unwrap_or(weights.version),
+        schedule: weights.schedule.unwrap_or(weights.gradients_used.unwrap_or(weights.version) as f64),
         params,
         lineage: weights.lineage.clone(),
     }))

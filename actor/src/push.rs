@@ -260,7 +260,7 @@ pub(crate) async fn push_loop(
         }
         let weights = connection.weights.clone();
         let mut worker = worker_slot.take().expect("the worker exists");
-        let (version, gradients_used) = (weights.version, weights.gradients_used);
+        let (version, schedule) = (weights.version, weights.schedule);
         let weights_lineage = weights.lineage.clone();
         let started = std::time::Instant::now();
         // The rollout is CPU work: run it off the async threads, while the pushes in flight travel.
@@ -268,7 +268,7 @@ pub(crate) async fn push_loop(
             if loaded_version != Some(version) {
                 worker.set_weights(&weights.params).expect("decoded weights have the model's length");
             }
-            let result = worker.rollout_for(gradients_used);
+            let result = worker.rollout_for(schedule);
             (worker, result)
         })
         .await

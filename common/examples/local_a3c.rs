@@ -51,13 +51,13 @@ fn main() {
     // over a print interval; B_noise = tr Σ / |G|².
     let (mut noise_trace, mut noise_signal) = (0.0f64, 0.0f64);
     while start.elapsed().as_secs_f64() < seconds && updates < budget {
-        let mut result = worker.rollout_for(updates);
+        let mut result = worker.rollout_for(updates as f64);
         let mut norm = clip_global_norm(&mut result.gradient, training.max_grad_norm);
         let mut single_squares = vsn_common::optim::clipped_norm(norm, training.max_grad_norm).powi(2);
         mean.copy_from_slice(&result.gradient);
         squares.iter_mut().zip(&result.gradient).for_each(|(q, g)| *q = g * g);
         for _ in 1..batch {
-            let mut more = worker.rollout_for(updates);
+            let mut more = worker.rollout_for(updates as f64);
             norm = clip_global_norm(&mut more.gradient, training.max_grad_norm);
             single_squares += vsn_common::optim::clipped_norm(norm, training.max_grad_norm).powi(2);
             mean.iter_mut().zip(&more.gradient).for_each(|(m, g)| *m += g);
@@ -75,7 +75,7 @@ fn main() {
             noise_signal += (b * m - s) / (b - 1.0);
             noise_trace += b * (s - m) / (b - 1.0);
         }
-        let lr = training.lr_for_batch(updates, batch);
+        let lr = training.lr_for_batch(updates as f64, batch);
         let single = training.batch_lr_scaling.single_gradient_statistics().then_some(squares.as_slice());
         optimizer.apply_mean(&training, lr, &mut params, &mean, single, batch as u64);
         history.push_back(params.clone());

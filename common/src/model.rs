@@ -189,16 +189,20 @@ impl RelationalNet {
     /// f and the two heads on summed relation features `[segments, 256]`: the action logits `[segments, 5]` and
     /// the values `[segments]`.
     pub fn heads(&self, summed: Tensor<2>) -> (Tensor<2>, Tensor<1>) {
-        let hidden = self.dropout.forward(relu(self.f.forward(summed)));
+        self.heads_masked(summed, None)
+    }
+
+    /// [`Self::heads`] with f's output also multiplied by `mask` (`[segments, 256]`, a dropout mask drawn by the
+    /// caller from a generator of its own, so that passes on several threads draw independently of each other
+    /// and of their order), after the module's own dropout.
+    pub fn heads_masked(&self, summed: Tensor<2>, mask: Option<Tensor<2>>) -> (Tensor<2>, Tensor<1>) {
+        let mut hidden = self.dropout.forward(relu(self.f.forward(summed)));
+        if let Some(mask) = mask {
+            hidden = hidden * mask;
+        }
         let logits = self.policy.forward(hidden.clone());
         let values = self.value.forward(hidden).squeeze_dim::<1>(1);
         (logits, values)
-    }
-
-    /// This network with dropout off, in training mode too: for comparing gradients computed two ways.
-    #[cfg(test)]
-    pub(crate) fn without_dropout(self) -> Self {
-        self.with_dropout(0.0)
     }
 
     /// This network with another dropout probability on f's output (it acts only where autodiff is on: a

@@ -108,7 +108,8 @@ pub fn encode_with(checkpoint: &Checkpoint, layout: &Layout) -> Vec<u8> {
         ("adam_steps".to_owned(), adam_steps.to_string()),
         ("crc32".to_owned(), checksum(sorted.iter().map(|t| t.bytes.as_slice()))),
     ]);
-    // Only where it differs from the gradients used (AdaScale): every other run's files stay as they were.
+    // Only where it differs from the gradients used (AdaScale, smaller pushes): every other run's files stay as
+    // they were.
     if checkpoint.schedule != checkpoint.updates as f64 {
         metadata.insert("schedule".to_owned(), checkpoint.schedule.to_string());
     }

@@ -30,10 +30,11 @@ const FORMAT: &str = "vsn-checkpoint-v1";
 pub struct Checkpoint {
     /// The weight version: updates applied since the run began, across resumes.
     pub version: u64,
-    /// Gradients used so far (the actors' loss and entropy schedules follow it).
+    /// Gradients used so far.
     pub updates: u64,
-    /// Where the learning-rate schedule is, in single gradients: `updates` under every batch rule but AdaScale,
-    /// which advances it by its gain per update (stored only where it differs).
+    /// Where the training schedules are (the learning rate's, and the actors' loss and entropy schedules): the
+    /// experience used, in pushes of the run config's size, so `updates` while every push is of that size; under
+    /// AdaScale advanced by its gain per update instead. Stored only where it differs from `updates`.
     pub schedule: f64,
     /// The global parameters, flat, in the model's `LAYERS` order.
     pub params: Vec<f32>,

@@ -154,7 +154,8 @@ mod update_tests {
 
         /// The update as it was before activations were kept: g run again on the stored rows under autodiff.
         fn gradient_by_rerun(&mut self, returns: &[f32]) -> Vec<f32> {
-            let (logits, values) = self.model.heads(self.rerun_sums());
+            let mask = self.dropout_mask(self.rollout.len());
+            let (logits, values) = self.model.heads_masked(self.rerun_sums(), mask);
             let estimates = values.clone().inner().try_into_vec_as::<f32>().unwrap();
             let (loss, _, _) = self.loss(logits, values, &estimates, returns);
             self.model.flat_gradients(&loss.backward())
@@ -203,11 +204,10 @@ mod update_tests {
             // The entropy weight `rollout_for` gives a run without an entropy schedule.
             worker.rollout.entropy_beta = worker.training.entropy_beta;
             let returns = worker.returns();
-            // Dropout off in both: its generator is shared by every thread of the test binary, so seeding it
-            // would not give both the same mask.
-            let model = std::mem::replace(&mut worker.model, RelationalNet::new(&worker.device));
-            worker.model = model.without_dropout();
+            // The same dropout mask in both: the worker's generator drawn from the same state again.
+            let drawn = worker.dropout.1.clone();
             let got = worker.gradient(&returns, &mut stats);
+            worker.dropout.1 = drawn;
             let expected = worker.gradient_by_rerun(&returns);
             let scale = expected.iter().fold(0.0f32, |m, g| m.max(g.abs()));
             assert!(scale > 0.0);
@@ -236,7 +236,7 @@ mod update_tests {
             ..TrainingConfig::default()
         };
         let mut worker = A3cWorker::new(scenario, training, 23);
-        let gradient = worker.rollout_for(9).gradient;
+        let gradient = worker.rollout_for(9.0).gradient;
         assert_eq!(worker.rollout.phase, LossPhase::Imitation);
         assert_eq!(worker.rollout.labels.len(), worker.rollout.len());
         assert!(worker.rollout.labels.iter().all(|l| (0..Action::COUNT as i32).contains(l)));
@@ -251,7 +251,7 @@ mod update_tests {
         let after = worker.imitation_nll();
         assert!(after < before, "the greedy rule's actions got no likelier: {before} → {after}");
 
-        worker.rollout_for(10);
+        worker.rollout_for(10.0);
         assert_eq!(worker.rollout.phase, LossPhase::Reinforcement, "version 10 is past the 10 imitation updates");
         assert!(worker.rollout.labels.is_empty());
     }
@@ -454,12 +454,12 @@ mod update_tests {
             kickstart_updates: 20,
             ..TrainingConfig::default()
         };
-        assert_eq!(training.loss_phase(9), LossPhase::Imitation);
-        assert_eq!(training.loss_phase(10), LossPhase::Kickstart(0.4));
-        assert_eq!(training.loss_phase(20), LossPhase::Kickstart(0.2));
-        assert_eq!(training.loss_phase(30), LossPhase::Reinforcement);
+        assert_eq!(training.loss_phase(9.0), LossPhase::Imitation);
+        assert_eq!(training.loss_phase(10.0), LossPhase::Kickstart(0.4));
+        assert_eq!(training.loss_phase(20.0), LossPhase::Kickstart(0.2));
+        assert_eq!(training.loss_phase(30.0), LossPhase::Reinforcement);
         let mut worker = A3cWorker::new(ScenarioConfig::default(), training, 5);
-        worker.rollout_for(15);
+        worker.rollout_for(15.0);
         assert_eq!(worker.rollout.phase, LossPhase::Kickstart(0.4 * 0.75));
         assert_eq!(worker.rollout.entropy_beta, 0.01, "no entropy schedule by default");
         assert_eq!(worker.rollout.labels.len(), worker.rollout.len(), "kickstarting needs the teacher's labels");
@@ -479,7 +479,7 @@ fn a_rollout_takes_the_entropy_weight_of_its_gradient_count() {
     };
     let mut worker = A3cWorker::new(ScenarioConfig::default(), training, 7);
     for (gradients, beta) in [(5, 0.02), (60, 0.01), (500, 0.0)] {
-        worker.rollout_for(gradients);
+        worker.rollout_for(gradients as f64);
         assert!(
             (worker.rollout.entropy_beta - beta).abs() < 1e-12,
             "after {gradients}: {}",
@@ -506,4 +506,30 @@ mod weight_tests {
             offset += n;
         }
     }
+}
+
+#[test]
+fn a_workers_gradient_depends_on_its_own_seed_alone_whatever_computes_beside_it() {
+    // Dropout on (the default): workers of one seed computing side by side on threads of their own give the
+    // gradient one of them gives alone, and a worker of another seed gives another.
+    let training = TrainingConfig { envs_per_actor: 2, t_max: 5, ..TrainingConfig::default() };
+    let weights = A3cWorker::new(ScenarioConfig::default(), training.clone(), 0).weights();
+    let gradient = |seed: u64| {
+        let mut worker = A3cWorker::new(ScenarioConfig::default(), training.clone(), seed);
+        worker.set_weights(&weights).unwrap();
+        worker.rollout_for(f64::MAX).gradient
+    };
+    let alone = gradient(3);
+    let side_by_side: Vec<Vec<f32>> = std::thread::scope(|scope| {
+        let running: Vec<_> = [3, 3, 3, 4].into_iter().map(|seed| scope.spawn(move || gradient(seed))).collect();
+        running.into_iter().map(|thread| thread.join().unwrap()).collect()
+    });
+    for (n, beside) in side_by_side[..3].iter().enumerate() {
+        assert!(beside == &alone, "thread {n}: another gradient for the same seed");
+    }
+    assert!(side_by_side[3] != alone, "seed 4 gives seed 3's gradient");
+    let undropped = TrainingConfig { loss_dropout: 0.0, ..training.clone() };
+    let mut worker = A3cWorker::new(ScenarioConfig::default(), undropped, 3);
+    worker.set_weights(&weights).unwrap();
+    assert!(worker.rollout_for(f64::MAX).gradient != alone, "the loss's dropout changes the gradient");
 }

@@ -119,7 +119,14 @@ pub struct A3cWorker {
     teacher_actions: Vec<Action>,
     /// Relation rows run through g while acting, every rollout so far.
     relation_rows: u64,
+    /// The loss's dropout on f's output: the probability of keeping a unit, and the worker's own generator of
+    /// the masks (not burn's one generator of the process), so that workers compute gradients in parallel
+    /// threads and stay reproducible.
+    dropout: (f64, Pcg64Mcg),
 }
+
+/// The stream of a worker's dropout generator, apart from its episodes' and actions'.
+const DROPOUT_STREAM: u64 = 0x6d61_736b_2d64_726f;
 
 /// A rollout acted, its returns taken and its gradient still to compute ([`A3cWorker::finish`]).
 #[derive(Debug)]
@@ -135,7 +142,9 @@ impl A3cWorker {
         let device = Device::flex().autodiff();
         device.seed(seed);
         let inference_device = Device::flex();
-        let model = RelationalNet::new(&device).with_dropout(training.loss_dropout);
+        // The loss's dropout is the worker's own (`dropout`), not the module's.
+        let model = RelationalNet::new(&device).with_dropout(0.0);
+        let dropout = (1.0 - training.loss_dropout, Pcg64Mcg::seed_from_u64(seed ^ DROPOUT_STREAM));
         let inference = model.valid();
         let weights = RelationWeights::from_flat(&model.to_flat());
         let mut rng = Pcg64Mcg::seed_from_u64(seed);
@@ -152,6 +161,7 @@ impl A3cWorker {
             envs,
             max_sensors,
             rng,
+            dropout,
             batch: RelationBatch::new(),
             acting: RelationBatch::new(),
             acting_scratch: Default::default(),
@@ -195,24 +205,25 @@ impl A3cWorker {
     /// Runs `t_max` steps in every environment and returns the gradient of the A3C loss on the trained
     /// transitions, never imitating.
     pub fn rollout(&mut self) -> RolloutGradient {
-        self.rollout_for(u64::MAX)
+        self.rollout_for(f64::MAX)
     }
 
-    /// [`Self::rollout`] from weights the learner made after using `gradients` gradients: below
-    /// `training.imitation_updates` the loss imitates the teacher instead of following the policy gradient, and
-    /// the Kickstarting weight follows (`TrainingConfig::loss_phase`).
-    pub fn rollout_for(&mut self, gradients: u64) -> RolloutGradient {
-        let acted = self.act_for(gradients);
+    /// [`Self::rollout`] from weights the learner made at schedule position `position` (the experience it had
+    /// used, in pushes of the run config's size): below `training.imitation_updates` the loss imitates the teacher
+    /// instead of following the policy gradient, and the Kickstarting and entropy weights follow
+    /// (`TrainingConfig::loss_phase`).
+    pub fn rollout_for(&mut self, position: f64) -> RolloutGradient {
+        let acted = self.act_for(position);
         self.finish(acted)
     }
 
-    /// The first part of [`Self::rollout_for`]: the steps acted and their returns, which draw only from this
-    /// worker's own generator (so workers may act in parallel threads and stay reproducible); the gradient,
-    /// whose dropout draws from burn's generator of the process, is [`Self::finish`]'s.
-    pub fn act_for(&mut self, gradients: u64) -> Acted {
+    /// The first part of [`Self::rollout_for`]: the steps acted and their returns; the gradient is
+    /// [`Self::finish`]'s. Both draw only from this worker's own generators, so workers may act and compute
+    /// gradients in parallel threads and stay reproducible.
+    pub fn act_for(&mut self, position: f64) -> Acted {
         let mut stats = RolloutStats::default();
-        self.act(&mut stats, self.training.loss_phase(gradients));
-        self.rollout.entropy_beta = self.training.entropy_beta_at(gradients);
+        self.act(&mut stats, self.training.loss_phase(position));
+        self.rollout.entropy_beta = self.training.entropy_beta_at(position);
         let returns = self.returns();
         Acted { stats, returns }
     }
@@ -417,8 +428,22 @@ impl A3cWorker {
         (loss, entropy_mean, value_error)
     }
 
+    /// A dropout mask for `n` segments' f outputs from the worker's generator: each unit kept with the
+    /// configured probability and scaled by its inverse, as burn's `Dropout` does; `None` without dropout.
+    fn dropout_mask(&mut self, n: usize) -> Option<Tensor<2>> {
+        let (keep, rng) = &mut self.dropout;
+        if *keep >= 1.0 || n == 0 {
+            return None;
+        }
+        let scale = (1.0 / *keep) as f32;
+        let mask: Vec<f32> =
+            (0..n * RELATION_FEATURES).map(|_| if rng.random::<f64>() < *keep { scale } else { 0.0 }).collect();
+        Some(Tensor::<2>::from_data(TensorData::new(mask, [n, RELATION_FEATURES]), &self.device))
+    }
+
     fn gradient(&mut self, returns: &[f32], stats: &mut RolloutStats) -> Vec<f32> {
         let n = self.rollout.len();
+        let mask = self.dropout_mask(n);
         let steps = &self.rollout.steps;
         let mut summed = Vec::with_capacity(n * RELATION_FEATURES);
         for step in steps {
@@ -432,7 +457,7 @@ impl A3cWorker {
         // The segment sums are where autodiff starts: burn differentiates f and the heads, the kernel g.
         let summed_leaf =
             Tensor::<2>::from_data(TensorData::new(summed, [n, RELATION_FEATURES]), &self.device).require_grad();
-        let (logits, values) = self.model.heads(summed_leaf.clone());
+        let (logits, values) = self.model.heads_masked(summed_leaf.clone(), mask);
         let estimates = values.clone().inner().try_into_vec_as::<f32>().expect("values read back as f32");
         stats.explained_variance = explained_variance(returns, &estimates);
         let (loss, entropy_mean, value_error) = self.loss(logits, values, &estimates, returns);

@@ -150,23 +150,24 @@ pub struct TrainingConfig {
     /// By default a tenth of `lr`: a constant rate diverged late in a long run where the annealed one did not
     /// (BENCHMARKS.md has the runs).
     pub lr_final: f64,
-    /// Gradients used (pushes applied, whatever the batches they were applied in) over which the learning rate
-    /// anneals; 0 for none. Counted in gradients, not optimizer steps, so that it means the same experience
-    /// whatever the batch size.
+    /// Experience over which the learning rate anneals, in pushes of this config's size (`envs_per_actor ×
+    /// t_max` agent steps; a push of fewer environments counts its share, whatever the batches it was applied
+    /// in); 0 for none. Every schedule counts experience so, not optimizer steps, so that it means the same
+    /// whatever the batch size and the actors' `--envs`.
     pub lr_anneal_updates: u64,
     /// How the rate of one update grows with the gradients it averages.
     pub batch_lr_scaling: BatchLrScaling,
-    /// Gradients used over which that growth is reached, linearly from no growth (a warm-up after Goyal et al.);
-    /// 0 for none.
+    /// Experience (in pushes of this config's size) over which that growth is reached, linearly from no growth
+    /// (a warm-up after Goyal et al.); 0 for none.
     pub batch_lr_warmup: u64,
     /// Entropy regularisation weight β (while imitating, and where the schedule starts).
     pub entropy_beta: f64,
-    /// The entropy weight reached `entropy_anneal_updates` gradients after imitation ends, linearly from
+    /// The entropy weight reached `entropy_anneal_updates` pushes' experience after imitation ends, linearly from
     /// `entropy_beta`, and kept after: an entropy schedule after the warm start. `None` (the default) keeps
     /// `entropy_beta` all run.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub entropy_beta_final: Option<f64>,
-    /// Gradients after `imitation_updates` over which β anneals to `entropy_beta_final`; 0 for a step to it.
+    /// Experience (in pushes of this config's size) after `imitation_updates` over which β anneals to `entropy_beta_final`; 0 for a step to it.
     pub entropy_anneal_updates: u64,
     /// Standardise each rollout's advantages (subtract their mean, divide by their standard deviation) before
     /// the policy gradient, so its scale no longer follows the returns' (beyond the paper; off by default).
@@ -198,13 +199,14 @@ pub struct TrainingConfig {
     /// Reward credit of the trained transitions. The default is `sensor` (beyond the paper), which learns far
     /// faster than the paper's `team` rule (BENCHMARKS.md).
     pub credit: Credit,
-    /// Environments simulated by each actor.
+    /// Environments simulated by each actor (an actor's `--envs` may differ); with `t_max`, the size of the
+    /// push every schedule counts experience in.
     pub envs_per_actor: u32,
     /// Dropout probability on f's output in the loss's forward pass; acting never drops. The model's
     /// [`crate::model::DROPOUT`] by default; 0 makes the policy that is differentiated the one that acted.
     pub loss_dropout: f64,
-    /// Gradients at the start of a run (while the learner has used fewer than this many; counted in gradients,
-    /// not optimizer steps, like `lr_anneal_updates`) that imitate the greedy rule
+    /// Experience at the start of a run, in pushes of this config's size (while the learner has used less;
+    /// counted like `lr_anneal_updates`), whose rollouts imitate the greedy rule
     /// instead of following the policy gradient: the policy acts, and its trained transitions are scored by the
     /// cross-entropy to the greedy rule's action in the same state (DAgger-style behaviour cloning) with the
     /// value loss as usual; 0 for none. 2,000 by default (beyond the paper): the same policy gradient after it
@@ -213,11 +215,12 @@ pub struct TrainingConfig {
     /// The teacher of the imitation phase; the greedy rule by default.
     pub imitation_teacher: Teacher,
     /// Weight of the cross-entropy to the teacher added to the policy gradient when imitation ends (Kickstarting),
-    /// annealed linearly to 0 over `kickstart_updates` gradients; 0 for none (imitation, then the policy gradient
+    /// annealed linearly to 0 over `kickstart_updates`; 0 for none (imitation, then the policy gradient
     /// alone). 1 by default (beyond the paper): the policy reaches the teacher's level several times sooner and
     /// ends where imitation alone does (BENCHMARKS.md, "Kickstarting").
     pub kickstart_weight: f64,
-    /// Gradients after `imitation_updates` over which `kickstart_weight` anneals to 0; 20,000 by default. With
+    /// Experience (in pushes of this config's size) after `imitation_updates` over which `kickstart_weight`
+    /// anneals to 0; 20,000 by default. With
     /// `imitation_updates = 0` kickstarting starts at the first gradient (set `kickstart_weight = 0` for the
     /// policy gradient alone).
     pub kickstart_updates: u64,
@@ -326,57 +329,71 @@ impl TrainingConfig {
         Ok(())
     }
 
-    /// The policy loss of a rollout from weights made after `gradients` used ones: imitation below
-    /// `imitation_updates`, then the policy gradient with the annealed Kickstarting weight while it is above 0.
-    pub fn loss_phase(&self, gradients: u64) -> LossPhase {
-        if gradients < self.imitation_updates {
+    /// Agent steps of one push of this config's size (`envs_per_actor × t_max`): the unit in which every
+    /// schedule counts experience.
+    pub fn push_agent_steps(&self) -> u64 {
+        u64::from(self.envs_per_actor) * u64::from(self.t_max)
+    }
+
+    /// The experience of pushes that ran `agent_steps` agent steps, in pushes of this config's size: what they
+    /// advance the schedules by. A push of the configured size is 1, a push of a quarter the environments ¼.
+    pub fn experience(&self, agent_steps: u64) -> f64 {
+        agent_steps as f64 / self.push_agent_steps().max(1) as f64
+    }
+
+    /// The policy loss of a rollout from weights made at schedule position `position` (the experience the learner
+    /// had used, in pushes of the configured size): imitation below `imitation_updates`, then the policy gradient
+    /// with the annealed Kickstarting weight while it is above 0.
+    pub fn loss_phase(&self, position: f64) -> LossPhase {
+        let imitation = self.imitation_updates as f64;
+        if position < imitation {
             return LossPhase::Imitation;
         }
-        let after = gradients - self.imitation_updates;
-        if self.kickstart_weight > 0.0 && after < self.kickstart_updates {
-            let left = 1.0 - after as f64 / self.kickstart_updates as f64;
+        let after = position - imitation;
+        if self.kickstart_weight > 0.0 && after < self.kickstart_updates as f64 {
+            let left = 1.0 - after / self.kickstart_updates as f64;
             return LossPhase::Kickstart(self.kickstart_weight * left);
         }
         LossPhase::Reinforcement
     }
 
-    /// The entropy weight β of a rollout from weights made after `gradients` used ones: `entropy_beta` while
-    /// imitating, then annealed linearly to `entropy_beta_final` over `entropy_anneal_updates` gradients where
-    /// one is set.
-    pub fn entropy_beta_at(&self, gradients: u64) -> f64 {
+    /// The entropy weight β of a rollout from weights made at schedule position `position`: `entropy_beta` while
+    /// imitating, then annealed linearly to `entropy_beta_final` over `entropy_anneal_updates` where one is set.
+    pub fn entropy_beta_at(&self, position: f64) -> f64 {
         let Some(last) = self.entropy_beta_final else { return self.entropy_beta };
-        if gradients < self.imitation_updates {
+        let imitation = self.imitation_updates as f64;
+        if position < imitation {
             return self.entropy_beta;
         }
         if self.entropy_anneal_updates == 0 {
             return last;
         }
-        let progress = ((gradients - self.imitation_updates) as f64 / self.entropy_anneal_updates as f64).min(1.0);
+        let progress = ((position - imitation) / self.entropy_anneal_updates as f64).min(1.0);
         self.entropy_beta + (last - self.entropy_beta) * progress
     }
 
-    /// The learning rate of an update that averages `batch` gradients after `gradients` used ones: the annealed
-    /// rate times the batch's factor, reached over the warm-up. Every rule but AdaScale (which needs the
-    /// schedule's position and the noise scale: [`TrainingConfig::batch_step`]).
-    pub fn lr_for_batch(&self, gradients: u64, batch: usize) -> f64 {
-        self.batch_step(gradients as f64, gradients, batch, None).lr
+    /// The learning rate of an update that averages `batch` pushes of the configured size at schedule position
+    /// `position`: the annealed rate times the batch's factor, reached over the warm-up. Every rule but AdaScale
+    /// (which needs the noise scale: [`TrainingConfig::batch_step`]).
+    pub fn lr_for_batch(&self, position: f64, batch: usize) -> f64 {
+        self.batch_step(position, batch, batch as f64, None).lr
     }
 
-    /// The step of an update that averages `batch` gradients, with the schedule at `schedule` (single gradients
-    /// it has advanced by), `gradients` used so far and the measured noise scale `noise_scale`. AdaScale: the
-    /// rate at the schedule's position times its gain, advancing the schedule by the gain. The others: the rate
-    /// at `gradients` times the batch's factor, reached over the warm-up, advancing the schedule by the batch.
-    pub fn batch_step(&self, schedule: f64, gradients: u64, batch: usize, noise_scale: Option<f64>) -> BatchStep {
+    /// The step of an update that averages `batch` gradients holding `experience` (in pushes of the configured
+    /// size, [`TrainingConfig::experience`]), with the schedule at `schedule` and the measured noise scale
+    /// `noise_scale`. AdaScale: the rate at the schedule's position times its gain, advancing the schedule by the
+    /// gain times the batch's mean experience a gradient. The others: the rate at the position times the batch's
+    /// factor, reached over the warm-up, advancing the schedule by the batch's experience.
+    pub fn batch_step(&self, schedule: f64, batch: usize, experience: f64, noise_scale: Option<f64>) -> BatchStep {
         let full = self.batch_lr_scaling.factor(batch, noise_scale);
         if self.batch_lr_scaling == BatchLrScaling::AdaScale {
-            return BatchStep { lr: self.lr_at(schedule) * full, advance: full };
+            return BatchStep { lr: self.lr_at(schedule) * full, advance: full * experience / batch.max(1) as f64 };
         }
-        let reached =
-            if self.batch_lr_warmup == 0 { 1.0 } else { (gradients as f64 / self.batch_lr_warmup as f64).min(1.0) };
-        BatchStep { lr: self.lr_at(gradients as f64) * (1.0 + (full - 1.0) * reached), advance: batch.max(1) as f64 }
+        let reached = if self.batch_lr_warmup == 0 { 1.0 } else { (schedule / self.batch_lr_warmup as f64).min(1.0) };
+        BatchStep { lr: self.lr_at(schedule) * (1.0 + (full - 1.0) * reached), advance: experience }
     }
 
-    /// The learning rate for one gradient with the schedule at `schedule` single gradients (the anneal alone).
+    /// The learning rate for one gradient with the schedule at `schedule` (the anneal alone).
     pub fn lr_at(&self, schedule: f64) -> f64 {
         if self.lr_anneal_updates == 0 {
             return self.lr;
@@ -425,22 +442,24 @@ mod tests {
         };
         // 100 updates of 8 at φ = 8: a gain of 9 / 2 = 4.5 each, so the schedule is at 450 single gradients after
         // 800 were used, and each rate is the single-gradient rate there times the gain (no warm-up).
-        let (mut schedule, mut used) = (0.0, 0u64);
+        let mut schedule = 0.0;
         for _ in 0..100 {
-            let step = config.batch_step(schedule, used, 8, Some(8.0));
+            let step = config.batch_step(schedule, 8, 8.0, Some(8.0));
             assert!((step.advance - 4.5).abs() < 1e-12);
             assert!((step.lr - config.lr_at(schedule) * 4.5).abs() < 1e-12, "{step:?} at {schedule}");
             schedule += step.advance;
-            used += 8;
         }
         assert!((schedule - 450.0).abs() < 1e-9);
         assert!((config.lr_at(schedule) - 0.55).abs() < 1e-9, "annealed as 450 single gradients, not 800");
-        // Every other rule: the schedule follows the gradients used, the rate the warm-up.
+        // Pushes of half the configured size: the gain's advance is in their experience.
+        assert!((config.batch_step(0.0, 8, 4.0, Some(8.0)).advance - 2.25).abs() < 1e-12);
+        // Every other rule: the schedule follows the experience used, the rate the warm-up.
         let sqrt = TrainingConfig { batch_lr_scaling: BatchLrScaling::Sqrt, ..config };
-        let step = sqrt.batch_step(800.0, 800, 16, Some(8.0));
+        let step = sqrt.batch_step(800.0, 16, 16.0, Some(8.0));
         assert_eq!(step.advance, 16.0);
         assert!((step.lr - sqrt.lr_at(800.0) * 4.0).abs() < 1e-12);
-        assert_eq!(sqrt.lr_for_batch(250, 16), sqrt.lr_at(250.0) * 2.5, "half way through the warm-up");
+        assert_eq!(sqrt.batch_step(800.0, 16, 4.0, None).advance, 4.0, "16 pushes of a quarter the size");
+        assert_eq!(sqrt.lr_for_batch(250.0, 16), sqrt.lr_at(250.0) * 2.5, "half way through the warm-up");
     }
 
     #[test]
@@ -452,16 +471,16 @@ mod tests {
             batch_lr_warmup: 100,
             ..TrainingConfig::default()
         };
-        assert_eq!(config.lr_for_batch(0, 16), 1.0, "no growth at the start of the warm-up");
-        assert!((config.lr_for_batch(50, 16) - 2.5).abs() < 1e-12, "half way: 1 + (4 - 1) / 2");
-        assert_eq!(config.lr_for_batch(500, 16), 4.0);
-        assert_eq!(config.lr_for_batch(500, 1), 1.0, "one gradient is one gradient");
+        assert_eq!(config.lr_for_batch(0.0, 16), 1.0, "no growth at the start of the warm-up");
+        assert!((config.lr_for_batch(50.0, 16) - 2.5).abs() < 1e-12, "half way: 1 + (4 - 1) / 2");
+        assert_eq!(config.lr_for_batch(500.0, 16), 4.0);
+        assert_eq!(config.lr_for_batch(500.0, 1), 1.0, "one gradient is one gradient");
         let linear = TrainingConfig { batch_lr_scaling: BatchLrScaling::Linear, batch_lr_warmup: 0, ..config.clone() };
-        assert_eq!(linear.lr_for_batch(0, 16), 16.0);
+        assert_eq!(linear.lr_for_batch(0.0, 16), 16.0);
         let none = TrainingConfig { batch_lr_scaling: BatchLrScaling::None, ..config };
-        assert_eq!(none.lr_for_batch(500, 16), 1.0);
+        assert_eq!(none.lr_for_batch(500.0, 16), 1.0);
         let sum = TrainingConfig { batch_lr_scaling: BatchLrScaling::Sum, batch_lr_warmup: 0, ..Default::default() };
-        assert_eq!(sum.lr_for_batch(0, 16), 16.0 * sum.lr, "as 16 steps at once");
+        assert_eq!(sum.lr_for_batch(0.0, 16), 16.0 * sum.lr, "as 16 steps at once");
         assert!(sum.batch_lr_scaling.single_gradient_statistics());
         assert!(!TrainingConfig::default().batch_lr_scaling.single_gradient_statistics(), "the default: sqrt");
     }
@@ -469,17 +488,17 @@ mod tests {
     #[test]
     fn the_entropy_weight_anneals_after_imitation_only_when_asked() {
         let constant = TrainingConfig { entropy_beta: 0.01, imitation_updates: 100, ..TrainingConfig::default() };
-        assert_eq!(constant.entropy_beta_at(0), 0.01);
-        assert_eq!(constant.entropy_beta_at(u64::MAX), 0.01, "no final weight: no schedule");
+        assert_eq!(constant.entropy_beta_at(0.0), 0.01);
+        assert_eq!(constant.entropy_beta_at(f64::MAX), 0.01, "no final weight: no schedule");
         let annealed =
             TrainingConfig { entropy_beta_final: Some(0.0), entropy_anneal_updates: 1_000, ..constant.clone() };
-        assert_eq!(annealed.entropy_beta_at(99), 0.01, "imitation keeps β");
-        assert_eq!(annealed.entropy_beta_at(100), 0.01);
-        assert!((annealed.entropy_beta_at(600) - 0.005).abs() < 1e-15, "half way");
-        assert_eq!(annealed.entropy_beta_at(1_100), 0.0);
-        assert_eq!(annealed.entropy_beta_at(u64::MAX), 0.0);
+        assert_eq!(annealed.entropy_beta_at(99.0), 0.01, "imitation keeps β");
+        assert_eq!(annealed.entropy_beta_at(100.0), 0.01);
+        assert!((annealed.entropy_beta_at(600.0) - 0.005).abs() < 1e-15, "half way");
+        assert_eq!(annealed.entropy_beta_at(1_100.0), 0.0);
+        assert_eq!(annealed.entropy_beta_at(f64::MAX), 0.0);
         let step = TrainingConfig { entropy_anneal_updates: 0, ..annealed };
-        assert_eq!(step.entropy_beta_at(100), 0.0);
+        assert_eq!(step.entropy_beta_at(100.0), 0.0);
         let text = toml::to_string(&constant).expect("serialises");
         assert!(!text.contains("entropy_beta_final"), "None is left out of the TOML: {text}");
         let round = TrainingConfig::from_toml_str(&toml::to_string(&step).expect("serialises")).expect("parses");

@@ -153,11 +153,11 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
 fn calibrate(scenario: &ScenarioConfig, training: &TrainingConfig, seed: u64) -> f64 {
     let mut worker = A3cWorker::new(scenario.clone(), training.clone(), seed);
     for _ in 0..2 {
-        worker.rollout_for(0);
+        worker.rollout_for(0.0);
     }
     let (started, rows) = (Instant::now(), worker.relation_rows());
     for _ in 0..20 {
-        worker.rollout_for(0);
+        worker.rollout_for(0.0);
     }
     started.elapsed().as_secs_f64() / (worker.relation_rows() - rows).max(1) as f64
 }

@@ -146,7 +146,7 @@ pub fn prepare(options: ServeOptions) -> Result<Learner> {
     let board = options.tensorboard.then(|| open_events(&options, initial.version, &config_text)).flatten();
     // Unique to this start, so that weights, and gradients computed from them, name the start they come from.
     let lineage = bytes::Bytes::from(vsn_common::unique_bytes());
-    let initial_snapshot = WeightSnapshot::new(initial.version, initial.updates, &initial.params, lineage.clone());
+    let initial_snapshot = WeightSnapshot::new(&initial, lineage.clone());
     let (publish, weights) = watch::channel(Arc::new(initial_snapshot));
     let (live_stop, evals) = if options.live_eval.is_on() {
         let (reports, evals) = std::sync::mpsc::channel();

@@ -9,6 +9,7 @@ use bytes::Bytes;
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Status;
+use vsn_artifacts::checkpoint::Checkpoint;
 use vsn_proto::codec;
 use vsn_proto::v1::{Codec, Weights};
 
@@ -19,8 +20,11 @@ use super::shutdown::stopped;
 pub(super) struct WeightSnapshot {
     /// The weight version.
     pub(super) version: u64,
-    /// Gradients used when these weights were made (what the schedules count).
+    /// Gradients used when these weights were made.
     pub(super) gradients_used: u64,
+    /// The schedules' position when these weights were made: the experience used, in pushes of the run config's
+    /// size (`Checkpoint::schedule`); what the actors' loss and entropy schedules follow.
+    pub(super) schedule: f64,
     /// The learner start's lineage.
     lineage: Bytes,
     f32_bytes: Bytes,
@@ -30,9 +34,10 @@ pub(super) struct WeightSnapshot {
 
 impl WeightSnapshot {
     /// Encodes straight from the parameters: the apply thread's hot path copies them once, into the bytes.
-    pub(super) fn new(version: u64, gradients_used: u64, params: &[f32], lineage: Bytes) -> Self {
-        let f32_bytes = Bytes::from(codec::encode(params, Codec::F32Le));
-        Self { version, gradients_used, lineage, f32_bytes, bf16_bytes: OnceLock::new() }
+    pub(super) fn new(state: &Checkpoint, lineage: Bytes) -> Self {
+        let f32_bytes = Bytes::from(codec::encode(&state.params, Codec::F32Le));
+        let (version, gradients_used, schedule) = (state.version, state.updates, state.schedule);
+        Self { version, gradients_used, schedule, lineage, f32_bytes, bf16_bytes: OnceLock::new() }
     }
 
     /// The parameters, decoded from the snapshot's f32 bytes.
@@ -55,6 +60,7 @@ impl WeightSnapshot {
             parameters,
             lineage: self.lineage.clone(),
             gradients_used: Some(self.gradients_used),
+            schedule: Some(self.schedule),
         }
     }
 }

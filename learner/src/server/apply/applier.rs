@@ -303,7 +303,9 @@ impl Applier {
         let training = &self.settings.training;
         let state = &mut self.state;
         // The noise scale measured before this batch: AdaScale's gain is fixed before the step is taken.
-        let step = training.batch_step(state.schedule, state.updates, n, self.noise.estimate());
+        // Each push advances the schedules by its experience: a push of fewer environments by its share.
+        let experience = training.experience(members.iter().map(|m| m.item.stats.agent_steps).sum());
+        let step = training.batch_step(state.schedule, n, experience, self.noise.estimate());
         let lr = step.lr;
         state.optimizer.apply_mean(training, lr, &mut state.params, &mean, mean_square.as_deref(), n as u64);
         // Never published or saved: the batch's pushes are told why, and the newest checkpoint stays finite.
@@ -323,8 +325,7 @@ impl Applier {
         state.version += 1;
         state.updates += n as u64;
         state.schedule += step.advance;
-        let snapshot =
-            Arc::new(WeightSnapshot::new(state.version, state.updates, &state.params, self.settings.lineage.clone()));
+        let snapshot = Arc::new(WeightSnapshot::new(state, self.settings.lineage.clone()));
         self.publish.send_replace(snapshot.clone());
 
         let mut stats = RolloutStats::default();

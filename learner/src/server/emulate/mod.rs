@@ -18,10 +18,9 @@
 //! What it does not model: the learner's own CPU shared with anything (it is a single server of fixed costs), the
 //! network's congestion beyond each link's own bandwidth (every machine has its own link to the learner, and the
 //! learner's card is not shared among them), losses and reconnections, and how a real machine's speed varies with
-//! what else runs on it beyond the jitter. The rollouts under way are acted in parallel on this machine's cores
-//! (each worker draws from its own generator) and their gradients computed one at a time, in the order their
-//! virtual time ends (the loss's dropout draws from burn's one generator of the process), so a run's results
-//! depend only on its seed and settings.
+//! what else runs on it beyond the jitter. The rollouts under way are acted and their gradients computed in
+//! parallel on this machine's cores, whenever one is needed (each worker draws its episodes, actions and
+//! dropout masks from generators of its own), so a run's results depend only on its seed and settings.
 
 mod model;
 
@@ -154,6 +153,8 @@ enum Stage {
     Started,
     /// Acted, its gradient still to compute.
     Acted(Acted),
+    /// Acted and its gradient computed.
+    Computed(RolloutGradient),
 }
 
 impl Machine {
@@ -165,17 +166,23 @@ impl Machine {
             self.loaded = Some(weights.version);
         }
         let before = self.worker.relation_rows();
-        *stage = Stage::Acted(self.worker.act_for(weights.gradients_used));
+        *stage = Stage::Acted(self.worker.act_for(weights.schedule));
         self.last_rows = self.worker.relation_rows() - before;
+    }
+
+    /// Acts the rollout under way and computes its gradient, if not yet.
+    fn compute(&mut self) {
+        self.act();
+        let Some((_, stage @ Stage::Acted(_))) = &mut self.rollout else { return };
+        let Stage::Acted(acted) = std::mem::replace(stage, Stage::Started) else { unreachable!("matched") };
+        *stage = Stage::Computed(self.worker.finish(acted));
     }
 
     /// The rollout under way, acted and its gradient computed, and the weights it started from.
     fn finish(&mut self) -> (Arc<WeightSnapshot>, RolloutGradient) {
-        if matches!(self.rollout, Some((_, Stage::Started))) {
-            self.act();
-        }
-        let Some((weights, Stage::Acted(acted))) = self.rollout.take() else { panic!("a rollout was under way") };
-        (weights, self.worker.finish(acted))
+        self.compute();
+        let Some((weights, Stage::Computed(result))) = self.rollout.take() else { panic!("a rollout was under way") };
+        (weights, result)
     }
 }
 
@@ -230,7 +237,7 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
     let initial = checkpoint::resume(&checkpoints, true, options.seed, options.config.training.optimizer)?;
     let counters = Arc::new(Counters::default());
     let lineage = bytes::Bytes::from_static(b"emulated");
-    let first = Arc::new(WeightSnapshot::new(initial.version, initial.updates, &initial.params, lineage.clone()));
+    let first = Arc::new(WeightSnapshot::new(&initial, lineage.clone()));
     let (publish, _weights) = watch::channel(first.clone());
     // The writer leaves its failure for the apply thread: here, looked for after every event.
     let reporting = writer::Reporting { counters: counters.clone(), max_failures: 10, wake: Box::new(|| ()) };
@@ -313,12 +320,12 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
         now = time;
         match event {
             Event::RolloutDone(m) => {
-                if matches!(machines[m].rollout, Some((_, Stage::Started))) {
-                    // Every rollout under way is acted now, in parallel: each machine's inputs are fixed.
-                    machines.par_iter_mut().for_each(Machine::act);
+                if !matches!(machines[m].rollout, Some((_, Stage::Computed(_)))) {
+                    // Every rollout under way is acted and its gradient computed now, in parallel: each
+                    // machine's inputs are fixed when its rollout starts, and each draws from its own generators.
+                    machines.par_iter_mut().for_each(Machine::compute);
                 }
                 let machine = &mut machines[m];
-                // Gradients in the order rollouts end, so that burn's draws are too.
                 let (weights, result) = machine.finish();
                 let norm = global_norm(&result.gradient);
                 let push = Accepted {

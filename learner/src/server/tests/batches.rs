@@ -51,7 +51,7 @@ async fn pushes_for_one_update_are_averaged_with_one_push_per_actor_and_stale_on
     let after = codec::decode(&after.parameters, after.codec, PARAMETER_COUNT).unwrap();
     let training = vsn_common::config::TrainingConfig::default();
     let mean = 0.025f64;
-    let lr = training.lr_for_batch(0, 4);
+    let lr = training.lr_for_batch(0.0, 4);
     let decay = 1.0 - training.rmsprop_alpha.powi(4);
     let step = lr * mean / (decay * mean * mean + training.rmsprop_eps).sqrt();
     let moved = f64::from(initial[7] - after[7]);
@@ -163,4 +163,33 @@ async fn every_push_received_is_used_dropped_or_held_and_copies_are_counted_apar
     drop((presence, client));
     let _ = stop.send(());
     server.await.unwrap().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_schedule_counts_a_pushes_experience_in_pushes_of_the_configured_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let aggregation = AggregationRule { quorum_wait: Some(Duration::from_secs(3600)), ..AggregationRule::default() };
+    let (client, _counters, stop, server, presence) = learner_with_actors(dir.path(), aggregation, 0).await;
+    // The default config's push is 8 environments × 20 steps = 160 agent steps: pushes of 2, 8 and 16
+    // environments advance the schedules by ¼, 1 and 2.
+    let with_steps = |version, agent_steps| GradientPush {
+        stats: Some(vsn_proto::v1::RolloutStats { agent_steps, ..Default::default() }),
+        ..push_of("actor-0", version, 0.01)
+    };
+    let mut schedules = Vec::new();
+    for (version, agent_steps) in [(0, 40), (1, 40), (2, 160), (3, 320)] {
+        let reply = send(&client, with_steps(version, agent_steps)).await.unwrap().unwrap().into_inner();
+        assert_eq!((reply.applied, reply.version), (true, version + 1));
+        let weights = reply.weights.expect("the reply carries the weights");
+        assert_eq!(weights.gradients_used, Some(version + 1), "gradients are counted one a push");
+        schedules.push(weights.schedule.expect("the weights say the schedules' position"));
+    }
+    assert_eq!(schedules, [0.25, 0.5, 1.5, 3.5]);
+    drop((presence, client));
+    let _ = stop.send(());
+    let last = server.await.unwrap().unwrap();
+    assert_eq!((last.updates, last.schedule), (4, 3.5), "the final checkpoint keeps the position");
+    let kind = vsn_common::config::OptimizerKind::Rmsprop;
+    let saved = vsn_artifacts::checkpoint::resume(&dir.path().join("checkpoints"), false, 0, kind).unwrap();
+    assert_eq!(saved.schedule, 3.5, "and a resumed run starts from it");
 }
