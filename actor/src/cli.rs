@@ -18,7 +18,9 @@ pub struct Args {
     /// The learner's address, e.g. http://127.0.0.1:50051.
     #[arg(long)]
     pub learner: String,
-    /// Environments to simulate (the learner's envs_per_actor by default).
+    /// Environments to simulate (the learner's envs_per_actor by default). Fewer make smaller, more frequent
+    /// pushes (for many machines: BENCHMARKS.md "Time to target by machines"); the learner's schedules count
+    /// each push's share of envs_per_actor.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=i64::from(vsn_common::config::MAX_ENVS_PER_ACTOR)))]
     pub envs: Option<u32>,
     /// This actor's name in the learner's logs; host name and process id by default.

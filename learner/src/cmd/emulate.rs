@@ -30,7 +30,8 @@ pub struct EmulateArgs {
     /// Gradients to use (pushes applied), whichever of this and --minutes comes first.
     #[arg(long)]
     pub updates: Option<u64>,
-    /// Environments each machine's actor runs (the run config's envs_per_actor by default).
+    /// Environments each machine's actor runs (the run config's envs_per_actor by default); the schedules count
+    /// each push's share of envs_per_actor, as `learner serve`'s do.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=vsn_common::config::MAX_ENVS_PER_ACTOR as i64))]
     pub envs: Option<u32>,
     /// Pushes a machine keeps unanswered while its next rollout runs (the actor's --pushes-in-flight).
