@@ -157,3 +157,25 @@ pub(crate) async fn fetch_weights(
         (None, _) => bail!("the learner sent no weights for version {}", reply.version),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_schedules_follow_the_learners_position_then_its_gradients_then_its_version() {
+        let message = |gradients_used, schedule| Weights {
+            version: 9,
+            codec: Codec::F32Le as i32,
+            parameters: codec::encode(&vec![0.5; PARAMETER_COUNT], Codec::F32Le).into(),
+            lineage: Default::default(),
+            gradients_used,
+            schedule,
+        };
+        // A learner of this build says where its schedules are (pushes of a quarter the size: 4 gradients, 1).
+        assert_eq!(decode_weights(&message(Some(4), Some(1.0))).unwrap().schedule, 1.0);
+        // Earlier builds: the schedules counted gradients, and before that versions.
+        assert_eq!(decode_weights(&message(Some(4), None)).unwrap().schedule, 4.0);
+        assert_eq!(decode_weights(&message(None, None)).unwrap().schedule, 9.0);
+    }
+}
