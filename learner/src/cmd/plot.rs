@@ -93,7 +93,8 @@ fn read_baselines(dir: &Path) -> Vec<(String, f64)> {
         .collect()
 }
 
-const RUN_COLOURS: [Rgb888; 4] = [draw::BLUE, draw::GREEN, draw::RED, draw::CYAN];
+/// One colour a run, so that five runs (say, a cluster at five sizes) read apart.
+const RUN_COLOURS: [Rgb888; 5] = [draw::BLUE, draw::GREEN, draw::RED, draw::CYAN, draw::BLACK];
 const PANEL: (i32, i32) = (380, 300);
 const MARGIN: (i32, i32) = (40, 30);
 
