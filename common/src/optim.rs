@@ -5,7 +5,7 @@
 //! statistics is `g ← α·g + (1−α)·Δ²; θ ← θ − lr·Δ/√(g + ε)`, with ε inside the root and no momentum, which is
 //! not what burn's `RmsProp` computes (momentum 0.9 by default, ε added outside the root).
 
-use crate::config::{OptimizerKind, TrainingConfig};
+use crate::config::{MomentHorizon, OptimizerKind, TrainingConfig};
 
 /// The optimizer state for the flat global parameters.
 #[derive(Debug, Clone, PartialEq)]
@@ -59,7 +59,8 @@ impl OptimizerState {
 
     /// Applies the mean of `gradients` gradients in place as one step. The running means decay once per gradient
     /// averaged (RMSProp's α and Adam's β₁, β₂ to the power `gradients`, Adam's step count by `gradients`), so
-    /// that their horizon is the same number of gradients whatever the batch. The squared statistics take
+    /// that their horizon is the same number of gradients whatever the batch; with `moment_horizon = "updates"`
+    /// once per update (the power and the count 1), so that it is the same number of updates. The squared statistics take
     /// `mean_square` (the gradients' mean square, element by element: the scale of single gradients) when given,
     /// else the square of the mean. The learning rate is the caller's (`TrainingConfig::lr_for_batch`). One
     /// gradient is `apply`.
@@ -78,7 +79,11 @@ impl OptimizerState {
         }
         let square = |i: usize, d: f32| mean_square.map_or(d * d, |squares| squares[i]);
         let lr = lr as f32;
-        let power = i32::try_from(gradients.max(1)).unwrap_or(i32::MAX);
+        let decays = match config.moment_horizon {
+            MomentHorizon::Gradients => gradients.max(1),
+            MomentHorizon::Updates => 1,
+        };
+        let power = i32::try_from(decays).unwrap_or(i32::MAX);
         match self {
             OptimizerState::Rmsprop { square_avg } => {
                 let alpha = (config.rmsprop_alpha as f32).powi(power);
@@ -89,7 +94,7 @@ impl OptimizerState {
                 }
             }
             OptimizerState::Adam { m, v, steps } => {
-                *steps += gradients.max(1);
+                *steps += decays;
                 let (b1, b2) = ((config.adam_beta1 as f32).powi(power), (config.adam_beta2 as f32).powi(power));
                 let eps = config.adam_eps as f32;
                 let total = i32::try_from(*steps).unwrap_or(i32::MAX);
@@ -186,6 +191,26 @@ mod tests {
         let mut state = OptimizerState::new(OptimizerKind::Adam, 1);
         state.apply_mean(&adam, 0.01, &mut params, &[1.0], None, 16);
         assert!(matches!(state, OptimizerState::Adam { steps: 16, .. }), "{state:?}");
+    }
+
+    #[test]
+    fn with_an_update_horizon_the_running_means_decay_once_per_update_whatever_its_batch() {
+        let config = TrainingConfig {
+            rmsprop_alpha: 0.5,
+            rmsprop_eps: 1e-12,
+            moment_horizon: MomentHorizon::Updates,
+            ..TrainingConfig::default()
+        };
+        let mut state = OptimizerState::new(OptimizerKind::Rmsprop, 1);
+        let mut params = vec![0.0f32];
+        state.apply_mean(&config, 0.1, &mut params, &[2.0], None, 4);
+        // g = (1 − 0.5) · 4 = 2: one decay for the update of 4, not four.
+        let OptimizerState::Rmsprop { square_avg } = &state else { unreachable!() };
+        assert!((square_avg[0] - 2.0).abs() < 1e-6, "{square_avg:?}");
+        let adam = TrainingConfig { optimizer: OptimizerKind::Adam, ..config };
+        let mut state = OptimizerState::new(OptimizerKind::Adam, 1);
+        state.apply_mean(&adam, 0.01, &mut params, &[1.0], None, 16);
+        assert!(matches!(state, OptimizerState::Adam { steps: 1, .. }), "one update, one step: {state:?}");
     }
 
     #[test]

@@ -19,8 +19,8 @@ use thiserror::Error;
 pub use run::RunConfig;
 pub use scenario::{CaptureConfig, EpisodeConfig, ObjectConfig, ScenarioConfig, SensorConfig, Span};
 pub use training::{
-    BatchLrScaling, BatchStep, Credit, KickstartWeighting, LossPhase, MAX_ENVS_PER_ACTOR, OptimizerKind, Teacher,
-    TrainingConfig, adascale_gain,
+    BatchLrScaling, BatchStep, Credit, KickstartWeighting, LossPhase, MAX_ENVS_PER_ACTOR, MomentHorizon, OptimizerKind,
+    Teacher, TrainingConfig, adascale_gain,
 };
 
 /// Why a config was refused. Each variant names the file or the field at fault by its TOML path.

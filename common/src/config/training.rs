@@ -82,6 +82,27 @@ pub struct BatchStep {
     pub advance: f64,
 }
 
+/// How far back the optimizer's running means (RMSProp's mean square, Adam's moments) remember, when an update
+/// averages several gradients.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MomentHorizon {
+    /// They decay once per gradient an update averages (α^n for n of them): a horizon of about 1/(1 − α)
+    /// gradients whatever the batch, so about 100/n updates at α = 0.99.
+    #[default]
+    Gradients,
+    /// They decay once per update (α whatever n): a horizon of about 1/(1 − α) updates, n times the gradients,
+    /// so that a large batch's statistics still average many updates.
+    Updates,
+}
+
+impl MomentHorizon {
+    /// Whether this is the default, per gradient.
+    fn is_gradients(&self) -> bool {
+        *self == MomentHorizon::Gradients
+    }
+}
+
 /// Who is credited with a capture in the trained transitions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -167,7 +188,8 @@ pub struct TrainingConfig {
     /// `entropy_beta` all run.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub entropy_beta_final: Option<f64>,
-    /// Experience (in pushes of this config's size) after `imitation_updates` over which β anneals to `entropy_beta_final`; 0 for a step to it.
+    /// Experience (in pushes of this config's size) after `imitation_updates` over which β anneals to
+    /// `entropy_beta_final`; 0 for a step to it.
     pub entropy_anneal_updates: u64,
     /// Standardise each rollout's advantages (subtract their mean, divide by their standard deviation) before
     /// the policy gradient, so its scale no longer follows the returns' (beyond the paper; off by default).
@@ -182,6 +204,11 @@ pub struct TrainingConfig {
     pub max_grad_norm: f64,
     /// The optimizer the learner applies gradients with; its state is checkpointed with the weights.
     pub optimizer: OptimizerKind,
+    /// How far back the optimizer's running means remember when an update averages several gradients: per
+    /// gradient (the default) or per update. Written only where it is not the default, so that the training
+    /// settings a learner sends stay readable by actors of earlier builds.
+    #[serde(skip_serializing_if = "MomentHorizon::is_gradients")]
+    pub moment_horizon: MomentHorizon,
     /// RMSProp decay α.
     pub rmsprop_alpha: f64,
     /// RMSProp ε, inside the square root. Small: the loss is a mean over transitions, so gradient entries are
@@ -249,6 +276,7 @@ impl Default for TrainingConfig {
             value_coef: 0.5,
             max_grad_norm: 40.0,
             optimizer: OptimizerKind::Rmsprop,
+            moment_horizon: MomentHorizon::Gradients,
             rmsprop_alpha: 0.99,
             rmsprop_eps: 1e-5,
             adam_beta1: 0.9,
@@ -505,6 +533,16 @@ mod tests {
         assert_eq!(round, step);
         let message = TrainingConfig::from_toml_str("entropy_beta_final = -1.0\n").unwrap_err().to_string();
         assert!(message.contains("training.entropy_beta_final: -1"), "{message}");
+    }
+
+    #[test]
+    fn the_moment_horizon_is_written_only_where_it_is_not_the_default() {
+        let table = |config: &TrainingConfig| toml::to_string(config).unwrap();
+        assert!(!table(&TrainingConfig::default()).contains("moment_horizon"), "actors of earlier builds read it");
+        let updates = TrainingConfig { moment_horizon: MomentHorizon::Updates, ..TrainingConfig::default() };
+        let text = table(&updates);
+        assert!(text.contains("moment_horizon = \"updates\""), "{text}");
+        assert_eq!(TrainingConfig::from_toml_str(&text).unwrap(), updates);
     }
 
     #[test]

@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use vsn_common::ScenarioConfig;
 use vsn_common::config::{
-    BatchLrScaling, Credit, KickstartWeighting, OptimizerKind, RunConfig, Teacher, TrainingConfig,
+    BatchLrScaling, Credit, KickstartWeighting, MomentHorizon, OptimizerKind, RunConfig, Teacher, TrainingConfig,
 };
 use vsn_runtime::cli::{CodecOption, MetricsOption};
 
@@ -31,6 +31,24 @@ impl From<OptimizerArg> for OptimizerKind {
     }
 }
 
+/// How far back the optimizer's running means remember, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MomentHorizonArg {
+    /// They decay once per gradient an update averages.
+    Gradients,
+    /// They decay once per update, whatever its batch.
+    Updates,
+}
+
+impl From<MomentHorizonArg> for MomentHorizon {
+    fn from(value: MomentHorizonArg) -> Self {
+        match value {
+            MomentHorizonArg::Gradients => MomentHorizon::Gradients,
+            MomentHorizonArg::Updates => MomentHorizon::Updates,
+        }
+    }
+}
+
 /// Command-line overrides of the run config's A3C settings.
 #[derive(Debug, Clone, Default, Args)]
 pub struct TrainingOverrides {
@@ -40,24 +58,26 @@ pub struct TrainingOverrides {
     /// Learning rate at the end of annealing.
     #[arg(long)]
     pub lr_final: Option<f64>,
-    /// Gradients used (pushes applied) over which the learning rate anneals linearly to --lr-final.
+    /// Experience, in pushes of envs_per_actor × t_max agent steps (every schedule counts so: a push of fewer
+    /// environments counts its share), over which the learning rate anneals linearly to --lr-final.
     #[arg(long)]
     pub lr_anneal_updates: Option<u64>,
     /// How an update's step grows with the pushes it averages: sum (as n steps at once), sqrt (√n), linear (n)
     /// or none.
     #[arg(long, value_enum)]
     pub batch_lr_scaling: Option<BatchLrScalingArg>,
-    /// Gradients used over which that growth is reached, linearly (0: at once).
+    /// Experience (in pushes of the configured size) over which that growth is reached, linearly (0: at once).
     #[arg(long)]
     pub batch_lr_warmup: Option<u64>,
     /// Entropy regularisation β.
     #[arg(long)]
     pub entropy_beta: Option<f64>,
-    /// The entropy weight reached `--entropy-anneal-updates` gradients after imitation, linearly from β (none:
-    /// β all run).
+    /// The entropy weight reached `--entropy-anneal-updates` pushes' experience after imitation, linearly from β
+    /// (none: β all run).
     #[arg(long)]
     pub entropy_beta_final: Option<f64>,
-    /// Gradients after imitation over which β anneals to `--entropy-beta-final`.
+    /// Experience (in pushes of the configured size) after imitation over which β anneals to
+    /// `--entropy-beta-final`.
     #[arg(long)]
     pub entropy_anneal_updates: Option<u64>,
     /// Standardise each rollout's advantages before the policy gradient.
@@ -78,6 +98,10 @@ pub struct TrainingOverrides {
     /// The optimizer: rmsprop (A3C's shared RMSProp) or adam.
     #[arg(long, value_enum)]
     pub optimizer: Option<OptimizerArg>,
+    /// How far back the optimizer's running means remember when an update averages n gradients: gradients (they
+    /// decay α^n, a horizon of about 1/(1 − α) gradients) or updates (they decay α, 1/(1 − α) updates).
+    #[arg(long, value_enum)]
+    pub moment_horizon: Option<MomentHorizonArg>,
     /// Environments per actor.
     #[arg(long)]
     pub envs_per_actor: Option<u32>,
@@ -90,7 +114,8 @@ pub struct TrainingOverrides {
     /// Dropout on f's output in the loss (acting never drops; 0: the trained policy is the acting one).
     #[arg(long)]
     pub loss_dropout: Option<f64>,
-    /// Gradients used at the start that imitate the greedy rule (behaviour cloning on the policy's own states).
+    /// Experience at the start (in pushes of the configured size) whose rollouts imitate the teacher (behaviour
+    /// cloning on the policy's own states).
     #[arg(long)]
     pub imitation_updates: Option<u64>,
     /// Whose actions imitation trains towards: greedy (the rule), oracle (the planner that sees the future, run
@@ -98,10 +123,10 @@ pub struct TrainingOverrides {
     #[arg(long, value_enum)]
     pub imitation_teacher: Option<TeacherArg>,
     /// Weight of the cross-entropy to the teacher added to the policy gradient after imitation (Kickstarting),
-    /// annealed to 0 over --kickstart-updates gradients; 0 for none.
+    /// annealed to 0 over --kickstart-updates pushes' experience; 0 for none.
     #[arg(long)]
     pub kickstart_weight: Option<f64>,
-    /// Gradients after imitation over which --kickstart-weight anneals to 0.
+    /// Experience (in pushes of the configured size) after imitation over which --kickstart-weight anneals to 0.
     #[arg(long)]
     pub kickstart_updates: Option<u64>,
     /// How the Kickstarting cross-entropy is weighted: uniform, or agreement (ADVISOR-style: per state by the
@@ -224,6 +249,9 @@ impl TrainingOverrides {
         }
         if let Some(optimizer) = self.optimizer {
             training.optimizer = optimizer.into();
+        }
+        if let Some(horizon) = self.moment_horizon {
+            training.moment_horizon = horizon.into();
         }
         if self.lr.is_some() && self.lr_final.is_none() {
             // A new starting rate keeps the default schedule's shape: the same final fraction of it.
