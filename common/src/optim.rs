@@ -60,9 +60,9 @@ impl OptimizerState {
     /// Applies the mean of `gradients` gradients in place as one step. The running means decay once per gradient
     /// averaged (RMSProp's α and Adam's β₁, β₂ to the power `gradients`, Adam's step count by `gradients`), so
     /// that their horizon is the same number of gradients whatever the batch; with `moment_horizon = "updates"`
-    /// once per update (the power and the count 1), so that it is the same number of updates. The squared statistics take
-    /// `mean_square` (the gradients' mean square, element by element: the scale of single gradients) when given,
-    /// else the square of the mean. The learning rate is the caller's (`TrainingConfig::lr_for_batch`). One
+    /// once per update (the power and the count 1), so that it is the same number of updates. The squared
+    /// statistics take `mean_square` (the gradients' mean square, element by element: the scale of single
+    /// gradients) when given, else the square of the mean. The learning rate is the caller's (`TrainingConfig::lr_for_batch`). One
     /// gradient is `apply`.
     pub fn apply_mean(
         &mut self,

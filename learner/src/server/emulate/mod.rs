@@ -6,9 +6,9 @@
 //! rows it runs through g (its machine's previous rollout's rows: a rollout's time is known when it starts, its
 //! rows once it is acted; the first rollout's own), with seeded jitter, a push and its reply cross a link of
 //! stated latency and bandwidth, and the learner takes pushes one at a time and applies updates at its own stated
-//! costs, so a learner that cannot keep up is a queue here as it is on a network. Each machine follows the actor's protocol: it pushes each gradient with the
-//! newest weights it has, keeps at most `pushes_in_flight` pushes unanswered while its next rollout runs, and
-//! takes the weights of every reply.
+//! costs, so a learner that cannot keep up is a queue here as it is on a network. Each machine follows the
+//! actor's protocol: it pushes each gradient with the newest weights it has, keeps at most `pushes_in_flight`
+//! pushes unanswered while its next rollout runs, and takes the weights of every reply.
 //!
 //! **Architecture invariant:** the learner side is [`Applier`], the apply thread's own state and code (the batch
 //! rule from the actors that push, the deadline, the one-push-per-actor rule, the clients' shares, staleness
