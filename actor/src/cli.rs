@@ -15,7 +15,8 @@ use crate::{ActorOptions, ActorSummary, run};
 #[derive(Debug, Parser)]
 #[command(name = "actor", version, about)]
 pub struct Args {
-    /// The learner's address, e.g. http://127.0.0.1:50051.
+    /// The learner's address, e.g. http://127.0.0.1:50051; or its host's relay (`learner relay`) and, after a
+    /// comma, where to go while the relay is unreachable (another relay, or the learner itself).
     #[arg(long)]
     pub learner: String,
     /// Environments to simulate (the learner's envs_per_actor by default). Fewer make smaller, more frequent

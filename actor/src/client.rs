@@ -12,32 +12,9 @@ use tonic::transport::{Channel, Endpoint};
 use vsn_common::model::PARAMETER_COUNT;
 use vsn_proto::MAX_MESSAGE_BYTES;
 use vsn_proto::codec;
+use vsn_proto::transport::AuthToken;
 use vsn_proto::v1::learner_client::LearnerClient;
 use vsn_proto::v1::{Codec, GetWeightsRequest, SubscribeRequest, Weights};
-
-/// Adds the shared-secret token to every request.
-#[derive(Debug, Clone)]
-pub struct AuthToken(Option<tonic::metadata::AsciiMetadataValue>);
-
-impl AuthToken {
-    /// The interceptor for `token`; fails when the token cannot be a metadata value.
-    pub fn new(token: Option<&str>) -> Result<Self> {
-        let value = token
-            .map(|t| format!("Bearer {t}").parse())
-            .transpose()
-            .context("the token holds characters not allowed in gRPC metadata")?;
-        Ok(Self(value))
-    }
-}
-
-impl tonic::service::Interceptor for AuthToken {
-    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        if let Some(value) = &self.0 {
-            request.metadata_mut().insert("authorization", value.clone());
-        }
-        Ok(request)
-    }
-}
 
 /// The learner client with the token interceptor.
 pub type Client = LearnerClient<InterceptedService<Channel, AuthToken>>;
@@ -76,26 +53,32 @@ pub(crate) fn decode_weights(weights: &Weights) -> Result<Arc<VersionedWeights>>
     }))
 }
 
-pub(crate) async fn connect(endpoint: &Endpoint, auth: &AuthToken, stop: &AtomicBool) -> Option<Client> {
+/// Connects to the first of `endpoints` that answers (a relay, then what to use while it is away), trying them
+/// all again with a growing pause while none does; `None` once `stop` is set.
+pub(crate) async fn connect(endpoints: &[Endpoint], auth: &AuthToken, stop: &AtomicBool) -> Option<Client> {
     let mut delay = Duration::from_millis(100);
     loop {
-        if stop.load(Ordering::Relaxed) {
-            return None;
-        }
-        match endpoint.connect().await {
-            Ok(channel) => {
-                return Some(
-                    LearnerClient::with_interceptor(channel, auth.clone())
-                        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-                        .max_encoding_message_size(MAX_MESSAGE_BYTES),
-                );
+        for (index, endpoint) in endpoints.iter().enumerate() {
+            if stop.load(Ordering::Relaxed) {
+                return None;
             }
-            Err(error) => {
-                tracing::info!(%error, retry_in_ms = delay.as_millis() as u64, "learner unreachable");
-                tokio::time::sleep(delay).await;
-                delay = (delay * 2).min(Duration::from_secs(5));
+            match endpoint.connect().await {
+                Ok(channel) => {
+                    if index > 0 {
+                        tracing::info!(address = %endpoint.uri(), "connected to a fallback: the addresses before it are unreachable");
+                    }
+                    return Some(
+                        LearnerClient::with_interceptor(channel, auth.clone())
+                            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                            .max_encoding_message_size(MAX_MESSAGE_BYTES),
+                    );
+                }
+                Err(error) => tracing::info!(address = %endpoint.uri(), %error, "learner unreachable"),
             }
         }
+        tracing::info!(retry_in_ms = delay.as_millis() as u64, "no learner address answered");
+        tokio::time::sleep(delay).await;
+        delay = (delay * 2).min(Duration::from_secs(5));
     }
 }
 

@@ -27,14 +27,16 @@ pub mod cli;
 mod client;
 mod push;
 
-pub use client::{AuthToken, Client};
+pub use client::Client;
 use client::{VersionedWeights, connect, fetch_weights, hold_presence, is_transient};
 use push::{Connection, PushIdentity, PushOutcome, push_loop};
+pub use vsn_proto::transport::AuthToken;
 
 /// How an actor runs.
 #[derive(Debug, Clone)]
 pub struct ActorOptions {
-    /// The learner's URI, e.g. `http://127.0.0.1:50051`.
+    /// The learner's URI, e.g. `http://127.0.0.1:50051`, or several, comma-separated: a relay first, then
+    /// where to go while it is unreachable (another relay, the learner). Each connection tries them in order.
     pub learner: String,
     /// This actor's name in the learner's logs.
     pub actor_id: String,
@@ -78,22 +80,30 @@ pub struct ActorSummary {
 /// while the next rollout runs, which starts from the newest weights answered so far; on a stop every push sent
 /// is answered (or found undeliverable) before `run` returns.
 pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary> {
-    let endpoint = Endpoint::from_shared(options.learner.clone())
-        .with_context(|| format!("invalid learner address {:?}", options.learner))?
-        .connect_timeout(Duration::from_secs(2));
-    let endpoint = vsn_proto::transport::tune(endpoint);
-    let endpoint = match vsn_proto::transport::client_tls(&options.tls)? {
-        Some(tls) => endpoint.tls_config(tls).context("invalid TLS settings")?,
-        None => endpoint,
-    };
-    let auth = AuthToken::new(options.token.as_deref())?;
+    let tls = vsn_proto::transport::client_tls(&options.tls)?;
+    let mut endpoints = Vec::new();
+    for address in options.learner.split(',').map(str::trim).filter(|address| !address.is_empty()) {
+        let endpoint = Endpoint::from_shared(address.to_owned())
+            .with_context(|| format!("invalid learner address {address:?}"))?
+            .connect_timeout(Duration::from_secs(2));
+        let endpoint = vsn_proto::transport::tune(endpoint);
+        endpoints.push(match &tls {
+            Some(tls) => endpoint.tls_config(tls.clone()).context("invalid TLS settings")?,
+            None => endpoint,
+        });
+    }
+    if endpoints.is_empty() {
+        bail!("no learner address in {:?}", options.learner);
+    }
+    let auth =
+        AuthToken::new(options.token.as_deref()).context("the token holds characters not allowed in gRPC metadata")?;
     let mut identity = PushIdentity::new();
     let mut summary = ActorSummary::default();
     let mut worker: Option<A3cWorker> = None;
     let mut pending: Vec<GradientPush> = Vec::new();
     let mut held: Option<Arc<VersionedWeights>> = None;
     while !stop.load(Ordering::Relaxed) {
-        let Some(mut client) = connect(&endpoint, &auth, &stop).await else { break };
+        let Some(mut client) = connect(&endpoints, &auth, &stop).await else { break };
         let register =
             RegisterRequest { actor_id: options.actor_id.clone(), fingerprint: Some(fingerprint(options.codec)) };
         let reply = match client.register(register).await {

@@ -285,6 +285,7 @@ pub(crate) async fn push_loop(
             reply_with_weights: true,
             id: Some(identity.next()),
             lineage: weights_lineage,
+            relayed: None,
         };
         in_flight.settle_answered(connection, summary).await?;
         in_flight.send(connection, &who, push);

@@ -26,6 +26,9 @@ pub enum Command {
     Train(cmd::train::TrainArgs),
     /// Serves the global parameters to actors over gRPC.
     Serve(cmd::serve::ServeArgs),
+    /// Relays one host's actors to a learner: sums their gradients for each batch into one push and hands them
+    /// the weights of its reply.
+    Relay(cmd::relay::RelayArgs),
     /// Trains as N machines would, in virtual time, on this machine: every gradient computed, the learner's own
     /// batch rule and optimizer, rollout, link and learner times from a cluster model.
     Emulate(cmd::emulate::EmulateArgs),
@@ -55,6 +58,7 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Train(args) => cmd::train::run(&args, &mut stdout).map(|_| ()),
         Command::Serve(args) => cmd::serve::run(&args),
+        Command::Relay(args) => cmd::relay::run(&args),
         Command::Emulate(args) => cmd::emulate::run(&args, &mut stdout),
         Command::Eval(args) => cmd::eval::run(&args, &mut stdout),
         Command::Explain(args) => cmd::explain::run(&args, &mut stdout),

@@ -43,6 +43,27 @@ pub fn tune(endpoint: Endpoint) -> Endpoint {
         .tcp_nodelay(true)
 }
 
+/// Adds a shared-secret token to every request as `authorization: Bearer TOKEN` (what `learner serve
+/// --token-file` checks); adds nothing without one.
+#[derive(Debug, Clone)]
+pub struct AuthToken(Option<tonic::metadata::AsciiMetadataValue>);
+
+impl AuthToken {
+    /// The interceptor for `token`; fails when the token holds characters gRPC metadata cannot carry.
+    pub fn new(token: Option<&str>) -> Result<Self, tonic::metadata::errors::InvalidMetadataValue> {
+        Ok(Self(token.map(|t| format!("Bearer {t}").parse()).transpose()?))
+    }
+}
+
+impl tonic::service::Interceptor for AuthToken {
+    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.0 {
+            request.metadata_mut().insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
 /// PEM files of a TLS client: the CA that signed the learner's certificate and, for mutual TLS, the client's own
 /// certificate and key.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]

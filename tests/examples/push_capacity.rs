@@ -165,6 +165,7 @@ async fn measure(
                     reply_with_weights: delivery == Delivery::Reply,
                     id: None,
                     lineage: Default::default(),
+                    relayed: None,
                 };
                 let Ok(reply) = pusher.push_gradients(push).await else { break };
                 let reply = reply.into_inner();

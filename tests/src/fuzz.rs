@@ -70,7 +70,18 @@ pub fn push(data: &[u8]) -> bool {
     assert!(accepted.gradient.iter().all(|v| v.is_finite()));
     assert!(accepted.norm.is_finite() && accepted.norm <= limits.refuse_norm_above, "norm {}", accepted.norm);
     assert!(accepted.base_version <= current);
-    assert!(bounds.check(&accepted.stats).is_ok());
+    if accepted.relayed.is_empty() {
+        assert!(bounds.check(&accepted.stats).is_ok());
+    }
+    // A relay's sum: every member as an actor's own push would be, and no longer than their clipped norms.
+    assert!(accepted.relayed.len() <= vsn_learner::server::validate::MAX_RELAYED_GRADIENTS);
+    let mut clipped = 0.0;
+    for member in &accepted.relayed {
+        assert!(bounds.check(&member.stats).is_ok());
+        assert!(member.base_version <= current && member.norm <= limits.refuse_norm_above);
+        clipped += member.norm.min(bounds.max_grad_norm);
+    }
+    assert!(accepted.relayed.is_empty() || accepted.norm <= clipped * (1.0 + 1e-4) + 1e-6);
     true
 }
 
@@ -171,8 +182,26 @@ pub fn seeds() -> Vec<(&'static str, Vec<u8>)> {
             reply_with_weights: true,
             id: Some(vsn_proto::v1::PushId { session: b"session".to_vec().into(), sequence: 9 }),
             lineage: b"lineage".to_vec().into(),
+            relayed: None,
         };
         seeds.push(("push", push.encode_to_vec()));
+        // A relay's sum of two gradients, each of the norm it claims.
+        let member = |actor: &str, sequence| vsn_proto::v1::RelayedGradient {
+            actor_id: actor.into(),
+            base_version: 2,
+            stats: push.stats,
+            norm: 3.0,
+            id: Some(vsn_proto::v1::PushId { session: b"actor".to_vec().into(), sequence }),
+        };
+        // Values small enough that the whole vector the target makes of them is shorter than the members' norms.
+        let small = [1.0e-3f32, -1.0e-3, 2.0e-3];
+        let sum = GradientPush {
+            relayed: Some(vsn_proto::v1::RelayedSum { members: vec![member("actor-0", 1), member("actor-1", 2)] }),
+            stats: None,
+            gradient: codec::encode(&small, codec).into(),
+            ..push.clone()
+        };
+        seeds.push(("push", sum.encode_to_vec()));
     }
     seeds.push(("config", RunConfig::default().to_toml_string().into_bytes()));
     seeds.push(("config", b"[scenario.sensors]\ncount = [1, 2]\n[training]\nt_max = 5\n".to_vec()));

@@ -262,5 +262,6 @@ pub fn gradient_push(actor_id: &str, base_version: u64, gradient: Vec<u8>) -> vs
         reply_with_weights: false,
         id: None,
         lineage: Default::default(),
+        relayed: None,
     }
 }

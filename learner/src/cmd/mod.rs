@@ -2,6 +2,7 @@
 //!
 //! - [`train`]: the main job; a learner and actor processes on loopback, then the evaluation.
 //! - [`serve`]: the learner alone, for actors on any host.
+//! - [`relay`]: a relay for one host's actors, which sums their gradients for the learner.
 //! - [`emulate`]: training as N machines would, in virtual time, on this machine.
 //! - [`eval`]: the Table 1 evaluation of baselines and learned policies on shared seeds.
 //! - [`explain`]: relation contributions of a learned policy (Fig. 4).
@@ -20,6 +21,7 @@ pub mod explain;
 pub mod health;
 pub mod learner_args;
 pub mod plot;
+pub mod relay;
 pub mod render;
 pub mod replay;
 pub mod serve;

@@ -95,11 +95,13 @@ pub struct Batch<T> {
     /// `None` when the rule takes the square of the mean, so no push pays for the squares.
     squares: Option<Vec<f32>>,
     members: Vec<Member<T>>,
+    /// Gradients in the sum: one a push, a relay's members for its sum.
+    gradients: usize,
     opened: Option<Instant>,
 }
 
-/// What a batch comes to: the mean Σ wᵢ·gᵢ / n, the mean square Σ (wᵢ·gᵢ)² / n element by element (when kept),
-/// and the pushes.
+/// What a batch comes to: the mean Σ wᵢ·gᵢ / n over its n gradients, the mean square Σ (wᵢ·gᵢ)² / n element by
+/// element (when kept), and the pushes.
 #[derive(Debug)]
 pub struct Taken<T> {
     /// The update's gradient.
@@ -113,12 +115,12 @@ pub struct Taken<T> {
 impl<T> Batch<T> {
     /// An empty batch that keeps the sum of squares too when `squares`.
     pub fn new(squares: bool) -> Self {
-        Self { sum: Vec::new(), squares: squares.then(Vec::new), members: Vec::new(), opened: None }
+        Self { sum: Vec::new(), squares: squares.then(Vec::new), members: Vec::new(), gradients: 0, opened: None }
     }
 
-    /// Pushes gathered.
+    /// Gradients gathered: one a push, and a relayed sum's members (what the batch size counts).
     pub fn len(&self) -> usize {
-        self.members.len()
+        self.gradients
     }
 
     /// Whether no push is gathered.
@@ -144,6 +146,14 @@ impl<T> Batch<T> {
 
     /// [`Batch::add`] at the instant `now` (a virtual one, in an emulated run), which opens an empty batch.
     pub fn add_at(&mut self, member: Member<T>, gradient: &[f32], now: Instant) {
+        self.add_sum_at(member, gradient, 1, now);
+    }
+
+    /// Adds `sum`, the sum of `count` gradients (a relay's), with the member's weight, at `now`; the batch then
+    /// counts `count` gradients more. Never with squares: a sum does not carry its gradients' own.
+    pub fn add_sum_at(&mut self, member: Member<T>, gradient: &[f32], count: usize, now: Instant) {
+        assert!(count == 1 || self.squares.is_none(), "a sum of gradients carries no squares of its own");
+        self.gradients += count;
         let weight = member.weight;
         if self.members.is_empty() {
             self.sum.clear();
@@ -171,7 +181,7 @@ impl<T> Batch<T> {
 
     /// Ends the batch: its mean and mean square (in place of the sums, whose buffers it hands over) and its pushes.
     pub fn take(&mut self) -> Taken<T> {
-        let n = self.members.len().max(1) as f32;
+        let n = std::mem::take(&mut self.gradients).max(1) as f32;
         let mut mean = std::mem::take(&mut self.sum);
         let mut mean_square = self.squares.as_mut().map(std::mem::take);
         if n > 1.0 {

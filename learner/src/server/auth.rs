@@ -11,7 +11,7 @@ use super::validate::Reason;
 /// Requires `authorization: Bearer TOKEN` on every Learner RPC when a token is set; the health service stays open
 /// for probes.
 #[derive(Clone)]
-pub(super) struct TokenCheck {
+pub(crate) struct TokenCheck {
     /// `Bearer TOKEN`, the whole expected header value.
     expected: Option<Arc<[u8]>>,
     counters: Arc<Counters>,
@@ -19,7 +19,7 @@ pub(super) struct TokenCheck {
 
 impl TokenCheck {
     /// The check for `token` (none: every request passes), counting refusals in `counters`.
-    pub(super) fn new(token: Option<&str>, counters: Arc<Counters>) -> Self {
+    pub(crate) fn new(token: Option<&str>, counters: Arc<Counters>) -> Self {
         Self { expected: token.map(|t| Arc::from(format!("Bearer {t}").into_bytes())), counters }
     }
 }
@@ -44,7 +44,7 @@ impl tonic::service::Interceptor for TokenCheck {
 
 /// The refusal reason of a response tonic made before any handler saw the message: one above the decode limit
 /// (`oversized`) or bytes that are no protobuf message (`malformed`).
-pub(super) fn codec_refusal<B>(response: &http::Response<B>) -> Option<Reason> {
+pub(crate) fn codec_refusal<B>(response: &http::Response<B>) -> Option<Reason> {
     let headers = response.headers();
     let code = headers.get("grpc-status")?.as_bytes();
     // grpc-message is percent-encoded; spaces are all these messages need decoded.

@@ -73,7 +73,12 @@ pub struct Counters {
     pub metrics_write_failures: AtomicU64,
     /// Pushes the handlers handed to the apply thread; those beyond `pushes_received` wait in its queue.
     pub pushes_queued: AtomicU64,
-    /// Pushes sent again after their first outcome, answered with it and not applied.
+    /// Pushes the apply thread took from its queue (a relay's sum is one, however many gradients it holds).
+    pub pushes_taken: AtomicU64,
+    /// Gradient bytes of the pushes the handlers validated (a relay's sum once): what a learner's card takes in.
+    pub gradient_bytes_received: AtomicU64,
+    /// Pushes sent again after their first outcome, answered with it and not applied (for a relay's sum, each
+    /// member the learner had seen before).
     pub duplicates: AtomicU64,
     /// Pushes of a reproducible run computed from other weights than the order implies, not applied.
     pub out_of_step: AtomicU64,
@@ -142,9 +147,21 @@ impl Counters {
         queued.saturating_sub(self.pushes_taken())
     }
 
-    /// Pushes the apply thread took from its queue: received, or copies of pushes it had (duplicates).
+    /// Pushes the apply thread took from its queue: each is counted received (one a gradient), or a copy of a
+    /// push it had (a duplicate), or a relay's sum sent back to be summed again.
     pub fn pushes_taken(&self) -> u64 {
-        self.pushes_received.load(Ordering::SeqCst) + self.duplicates.load(Ordering::SeqCst)
+        self.pushes_taken.load(Ordering::SeqCst)
+    }
+
+    /// Counts one push taken from the queue by the apply thread.
+    pub fn taken(&self) {
+        self.pushes_taken.fetch_add(1, Ordering::SeqCst);
+    }
+
+    /// Counts the gradient bytes of one validated push (a relay's sum once, whatever it holds).
+    pub fn gradient_bytes(&self, bytes: usize) {
+        self.gradient_bytes_received.fetch_add(bytes as u64, Ordering::Relaxed);
+        metrics::counter!("vsn_learner_gradient_bytes_received_total").increment(bytes as u64);
     }
 
     /// Counts one push sent again after its first copy: answered with that copy's outcome, never applied.

@@ -34,6 +34,20 @@ pub struct PushId {
     pub sequence: u64,
 }
 
+/// The client name under which the gradients of relays' sums are remembered, whichever relay or client sent them:
+/// a push an actor sends again through another relay, or straight to the learner, is found under it. No
+/// address or certificate identity takes this form.
+pub const RELAYED: &str = "relayed gradient";
+
+impl PushId {
+    /// This identity as a relayed gradient's: under [`RELAYED`] instead of the sender's client, so that its
+    /// outcome is found whatever path the push takes next. (The relayed gradients of all relays share one
+    /// client's part of the table, [`MAX_SESSIONS_PER_CLIENT`] sessions.)
+    pub fn relayed(self) -> Self {
+        Self { client: RELAYED.to_owned(), ..self }
+    }
+}
+
 /// What became of a settled push.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Settled {

@@ -37,7 +37,7 @@
 
 pub mod aggregate;
 mod apply;
-mod auth;
+pub(crate) mod auth;
 pub mod board;
 pub mod counters;
 pub mod dedup;
@@ -48,7 +48,7 @@ pub mod noise;
 pub mod order;
 pub mod pushers;
 pub mod rate;
-mod service;
+pub(crate) mod service;
 pub mod share;
 pub mod validate;
 

@@ -73,7 +73,7 @@ fn apply_stopped(failed: &std::sync::atomic::AtomicBool) -> Status {
 /// client's share of the duplicate table. Under mutual TLS, the certificate's identity
 /// ([`certificate_identity`]); else the peer's address ([`address_identity`]). A shared token names no one: every
 /// actor of a run holds the same one.
-fn client_identity<T>(request: &Request<T>) -> Option<String> {
+pub(crate) fn client_identity<T>(request: &Request<T>) -> Option<String> {
     let certificate = request.peer_certs().and_then(|chain| chain.first().and_then(|leaf| certificate_identity(leaf)));
     certificate.or_else(|| request.remote_addr().map(|address| address_identity(address.ip())))
 }
@@ -232,9 +232,18 @@ impl Learner for Service {
                 None
             }
         };
+        if push.relayed.is_some() && self.slots.is_some() {
+            self.counters.reject(Reason::Relayed);
+            return Err(Status::failed_precondition(
+                "a reproducible run takes each slot's pushes in turn, not relayed sums: connect its actors straight \
+                 to the learner",
+            ));
+        }
         let current = self.weights.borrow().version;
+        let bytes = push.gradient.len();
         let mut accepted = validate(push, &self.fingerprint, &self.limits, &self.bounds, &self.lineage, current)
             .map_err(|refusal| self.refuse(&refusal))?;
+        self.counters.gradient_bytes(bytes);
         accepted.slot = slot;
         accepted.client = client.unwrap_or_default();
         if let Some(id) = &mut accepted.id {
@@ -401,6 +410,7 @@ mod tests {
         assert_eq!(counters.pushes_waiting(), 1, "the cancelled hand-overs are not counted");
         // The apply thread takes the one in the queue: nothing waits, so the watchdog sees an idle learner.
         assert!(matches!(queue.recv().await, Some(ApplyMessage::Stop)));
+        counters.taken();
         counters.received(&RolloutStats::default());
         assert_eq!(counters.pushes_waiting(), 0);
         // A send to a thread that is gone is not counted either.

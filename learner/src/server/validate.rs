@@ -50,6 +50,8 @@ pub enum Reason {
     WeightsRate,
     /// A weight stream beyond those one client may hold open.
     Streams,
+    /// A relay's sum that cannot be what its members add up to, or that this learner does not take.
+    Relayed,
 }
 
 impl Reason {
@@ -74,6 +76,7 @@ impl Reason {
             Reason::HostRate => "host_rate",
             Reason::WeightsRate => "weights_rate",
             Reason::Streams => "streams",
+            Reason::Relayed => "relayed",
         }
     }
 }
@@ -129,6 +132,9 @@ pub enum Refusal {
          register again"
     )]
     Lineage,
+    /// A relay's sum that its members cannot add up to, or one this learner does not take.
+    #[error("relayed sum refused: {0}")]
+    Relayed(String),
 }
 
 impl Refusal {
@@ -144,6 +150,7 @@ impl Refusal {
             Refusal::Stats(_) => Reason::Stats,
             Refusal::PushId(_) => Reason::PushId,
             Refusal::Lineage => Reason::Lineage,
+            Refusal::Relayed(_) => Reason::Relayed,
         }
     }
 
@@ -179,7 +186,35 @@ pub struct Accepted {
     pub id: Option<super::dedup::PushId>,
     /// The sender's slot in a reproducible run (set by the service from its registration).
     pub slot: Option<u32>,
+    /// The gradients a relay summed into `gradient` (each clipped to `max_grad_norm` before it was added); empty
+    /// for an actor's own push. The push's `stats` are then the members' totals and `norm` that of the sum.
+    pub relayed: Vec<RelayedMember>,
 }
+
+/// One actor's gradient in a relay's sum, as validated: what the apply thread would have known of its push.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RelayedMember {
+    /// The actor it came from.
+    pub actor_id: String,
+    /// The weight version it was computed from.
+    pub base_version: u64,
+    /// What its rollout saw.
+    pub stats: RolloutStats,
+    /// Its global norm before the relay clipped it.
+    pub norm: f64,
+    /// Its push identity, keyed as a relayed gradient's (`dedup::PushId::relayed`).
+    pub id: Option<super::dedup::PushId>,
+}
+
+impl Accepted {
+    /// Gradients the push holds: 1, or a relay's members.
+    pub fn gradients(&self) -> usize {
+        self.relayed.len().max(1)
+    }
+}
+
+/// Gradients one relayed sum may hold.
+pub const MAX_RELAYED_GRADIENTS: usize = 1024;
 
 /// Environments one push may report at most: the bound of `envs_per_actor` and of an actor's `--envs`.
 pub const MAX_ENVS_PER_PUSH: u64 = vsn_common::config::MAX_ENVS_PER_ACTOR as u64;
@@ -188,7 +223,7 @@ pub const MAX_ENVS_PER_PUSH: u64 = vsn_common::config::MAX_ENVS_PER_ACTOR as u64
 /// [`MAX_ENVS_PER_PUSH`] environments; episodes no shorter than the scenario's shortest (plus one each environment
 /// had under way); in each, no more objects than the scenario's most. The counters and metrics add what pushes
 /// claim, so a claim beyond this is refused.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StatsBounds {
     /// Agent steps one push may report: `t_max × MAX_ENVS_PER_PUSH`.
     pub max_agent_steps: u64,
@@ -198,6 +233,11 @@ pub struct StatsBounds {
     pub min_episode_steps: u64,
     /// The most objects an episode holds.
     pub max_objects: u64,
+    /// The run's clip (`max_grad_norm`, 0 for none): a relay's sum is no longer than its members' clipped norms.
+    pub max_grad_norm: f64,
+    /// Whether relayed sums are taken: not when the batch rule needs every gradient's own squares (`sum`,
+    /// `adascale`), which a sum does not carry.
+    pub relayed_sums: bool,
 }
 
 impl StatsBounds {
@@ -209,6 +249,8 @@ impl StatsBounds {
             t_max,
             min_episode_steps: u64::from(config.scenario.episode.agent_steps.min).max(1),
             max_objects: u64::from(config.scenario.objects.count.max),
+            max_grad_norm: config.training.max_grad_norm,
+            relayed_sums: !config.training.batch_lr_scaling.single_gradient_statistics(),
         }
     }
 
@@ -274,6 +316,30 @@ pub fn validate(
     }
     let gradient = codec::decode(&push.gradient, fingerprint.codec, PARAMETER_COUNT)?;
     let norm = global_norm(&gradient);
+    let id = push_id(push.id)?;
+    if let Some(sum) = push.relayed {
+        let relayed = validate_members(sum, norm, limits, bounds, current)?;
+        let base_version = relayed.iter().map(|m| m.base_version).min().unwrap_or(0);
+        let mut stats = RolloutStats::default();
+        for member in &relayed {
+            stats.agent_steps += member.stats.agent_steps;
+            stats.episodes += member.stats.episodes;
+            stats.captured += member.stats.captured;
+            stats.appeared += member.stats.appeared;
+        }
+        let actor_id = push.actor_id;
+        return Ok(Accepted {
+            actor_id,
+            client: String::new(),
+            gradient,
+            norm,
+            base_version,
+            stats,
+            id,
+            slot: None,
+            relayed,
+        });
+    }
     if limits.refuse_norm_above > 0.0 && norm > limits.refuse_norm_above {
         return Err(Refusal::Norm { norm, limit: limits.refuse_norm_above });
     }
@@ -282,15 +348,6 @@ pub fn validate(
     }
     let stats = RolloutStats::from(push.stats.unwrap_or_default());
     bounds.check(&stats)?;
-    let id = match push.id {
-        Some(id) if id.session.len() > super::dedup::MAX_SESSION_BYTES => {
-            return Err(Refusal::PushId(id.session.len()));
-        }
-        Some(id) if !id.session.is_empty() => {
-            Some(super::dedup::PushId { client: String::new(), session: id.session.to_vec(), sequence: id.sequence })
-        }
-        _ => None,
-    };
     let actor_id = push.actor_id;
     Ok(Accepted {
         actor_id,
@@ -301,7 +358,88 @@ pub fn validate(
         stats,
         id,
         slot: None,
+        relayed: Vec::new(),
     })
+}
+
+/// A push id as the apply thread keys it (the client is the service's to fill in); `None` for none or an empty
+/// session.
+fn push_id(id: Option<vsn_proto::v1::PushId>) -> Result<Option<super::dedup::PushId>, Refusal> {
+    match id {
+        Some(id) if id.session.len() > super::dedup::MAX_SESSION_BYTES => Err(Refusal::PushId(id.session.len())),
+        Some(id) if !id.session.is_empty() => Ok(Some(super::dedup::PushId {
+            client: String::new(),
+            session: id.session.to_vec(),
+            sequence: id.sequence,
+        })),
+        _ => Ok(None),
+    }
+}
+
+/// Checks a relay's members as their own pushes would be checked (actor id, norm limit, base version,
+/// statistics, identity), that no actor or identity is in the sum twice, and that the sum of norm `sum_norm` is
+/// no longer than the members' norms clipped to the run's `max_grad_norm` add up to (the triangle inequality, with
+/// f32 rounding's slack): a relay cannot claim gradients it did not add.
+fn validate_members(
+    sum: vsn_proto::v1::RelayedSum,
+    sum_norm: f64,
+    limits: &PushLimits,
+    bounds: &StatsBounds,
+    current: u64,
+) -> Result<Vec<RelayedMember>, Refusal> {
+    let refuse = |what: String| Err(Refusal::Relayed(what));
+    if !bounds.relayed_sums {
+        return refuse(
+            "this learner's batch_lr_scaling needs every gradient's own squares, which a relayed sum does not carry: \
+             connect the actors straight to the learner"
+                .into(),
+        );
+    }
+    if sum.members.is_empty() || sum.members.len() > MAX_RELAYED_GRADIENTS {
+        return refuse(format!("{} members, where a sum holds 1 to {MAX_RELAYED_GRADIENTS}", sum.members.len()));
+    }
+    let mut actors = std::collections::HashSet::new();
+    let mut ids = std::collections::HashSet::new();
+    let mut members = Vec::with_capacity(sum.members.len());
+    let mut bound = 0.0;
+    for member in sum.members {
+        if member.actor_id.len() > MAX_ACTOR_ID_BYTES {
+            return refuse(format!(
+                "a member's actor id of {} bytes, at most {MAX_ACTOR_ID_BYTES}",
+                member.actor_id.len()
+            ));
+        }
+        if !actors.insert(member.actor_id.clone()) {
+            return refuse(format!("actor {:?} twice in one sum", member.actor_id));
+        }
+        let norm = member.norm;
+        if !(norm.is_finite() && norm >= 0.0) {
+            return refuse(format!("actor {:?}'s norm {norm}", member.actor_id));
+        }
+        if limits.refuse_norm_above > 0.0 && norm > limits.refuse_norm_above {
+            return Err(Refusal::Norm { norm, limit: limits.refuse_norm_above });
+        }
+        if member.base_version > current {
+            return Err(Refusal::FutureVersion { base: member.base_version, current });
+        }
+        let stats = RolloutStats::from(member.stats.unwrap_or_default());
+        bounds.check(&stats)?;
+        let id = push_id(member.id)?.map(super::dedup::PushId::relayed);
+        if let Some(id) = &id
+            && !ids.insert((id.session.clone(), id.sequence))
+        {
+            return refuse(format!("push {} of one session twice in one sum", id.sequence));
+        }
+        bound += if bounds.max_grad_norm > 0.0 { norm.min(bounds.max_grad_norm) } else { norm };
+        members.push(RelayedMember { actor_id: member.actor_id, base_version: member.base_version, stats, norm, id });
+    }
+    if sum_norm > bound * (1.0 + 1e-4) + 1e-6 {
+        return refuse(format!(
+            "a sum of norm {sum_norm:.6e} from {} gradients whose clipped norms add up to {bound:.6e}",
+            members.len()
+        ));
+    }
+    Ok(members)
 }
 
 #[cfg(test)]
@@ -317,7 +455,14 @@ mod tests {
         max_host_push_rate: 0.0,
         max_host_weights_rate: 0.0,
     };
-    const BOUNDS: StatsBounds = StatsBounds { max_agent_steps: 160, t_max: 20, min_episode_steps: 10, max_objects: 50 };
+    const BOUNDS: StatsBounds = StatsBounds {
+        max_agent_steps: 160,
+        t_max: 20,
+        min_episode_steps: 10,
+        max_objects: 50,
+        max_grad_norm: 40.0,
+        relayed_sums: true,
+    };
 
     fn push(values: &[f32], base_version: u64) -> GradientPush {
         GradientPush {
@@ -329,11 +474,56 @@ mod tests {
             reply_with_weights: false,
             id: None,
             lineage: bytes::Bytes::new(),
+            relayed: None,
+        }
+    }
+
+    /// A relay's sum of `members` (actor id, base version, claimed norm) with every parameter `value`.
+    fn sum(value: f32, members: &[(&str, u64, f64)]) -> GradientPush {
+        let members = members
+            .iter()
+            .enumerate()
+            .map(|(index, &(actor, base_version, norm))| vsn_proto::v1::RelayedGradient {
+                actor_id: actor.into(),
+                base_version,
+                stats: push(&[], 0).stats,
+                norm,
+                id: Some(vsn_proto::v1::PushId { session: b"s".to_vec().into(), sequence: index as u64 }),
+            })
+            .collect();
+        GradientPush {
+            relayed: Some(vsn_proto::v1::RelayedSum { members }),
+            stats: None,
+            ..push(&vec![value; PARAMETER_COUNT], 0)
         }
     }
 
     fn reason(push: GradientPush) -> Reason {
         validate(push, &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).unwrap_err().reason()
+    }
+
+    #[test]
+    fn a_relayed_sum_is_accepted_as_its_members_and_refused_when_they_cannot_add_up_to_it() {
+        // Every parameter 1e-3: the sum's norm is √P·1e-3.
+        let norm = (PARAMETER_COUNT as f64).sqrt() * 1e-3;
+        let good = sum(1e-3, &[("a", 3, norm), ("b", 5, 2.0 * norm)]);
+        let accepted = validate(good, &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5).unwrap();
+        assert_eq!(accepted.gradients(), 2);
+        assert_eq!(accepted.base_version, 3, "the oldest member's");
+        assert_eq!(accepted.stats.agent_steps, 320, "the members' totals");
+        let ids: Vec<_> = accepted.relayed.iter().map(|m| m.id.clone().unwrap().client).collect();
+        assert_eq!(ids, [super::super::dedup::RELAYED; 2], "members are keyed as relayed gradients");
+        // Longer than the members' norms clipped (40 each) add up to: gradients the relay did not add.
+        let long = sum(1.0, &[("a", 3, 50.0), ("b", 3, 50.0)]);
+        assert_eq!(reason(long), Reason::Relayed);
+        assert_eq!(reason(sum(1e-3, &[("a", 3, norm), ("a", 4, norm)])), Reason::Relayed, "one actor twice");
+        assert_eq!(reason(sum(1e-3, &[("a", 6, norm)])), Reason::FutureVersion, "a member from the future");
+        assert_eq!(reason(sum(1e-3, &[("a", 3, 2000.0)])), Reason::Norm, "a member over the norm limit");
+        assert_eq!(reason(sum(1e-3, &[("a", 3, f64::NAN)])), Reason::Relayed);
+        assert_eq!(reason(sum(1e-3, &[])), Reason::Relayed, "an empty sum");
+        let squares = StatsBounds { relayed_sums: false, ..BOUNDS };
+        let refusal = validate(sum(1e-3, &[("a", 3, norm)]), &fingerprint(Codec::F32Le), &LIMITS, &squares, b"", 5);
+        assert_eq!(refusal.unwrap_err().reason(), Reason::Relayed, "a rule that needs each gradient's squares");
     }
 
     #[test]

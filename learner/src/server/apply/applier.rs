@@ -10,7 +10,7 @@ use tokio::sync::watch;
 use tonic::Status;
 use vsn_common::a3c::RolloutStats;
 use vsn_common::optim::{clip_to_norm, clipped_norm};
-use vsn_proto::v1::PushReply;
+use vsn_proto::v1::{MemberConflict, PushReply};
 
 use super::super::aggregate::{Batch, BatchClock, Deferred, MAX_DEFERRED_PER_ACTOR, Member, Taken, Waiting};
 use super::super::counters::{Counters, Dropped, Vitals};
@@ -26,11 +26,40 @@ use vsn_artifacts::checkpoint::Checkpoint;
 
 /// A push in the open batch: what its update needs besides the gradient (already in the batch's sum).
 pub(super) struct Joined {
+    /// Its rollout's (a relayed sum's: its members' totals).
     stats: RolloutStats,
     /// Its global norm before the clip.
     norm: f64,
     id: Option<PushId>,
     reply: ReplyTo,
+    /// A relay's members, each as the learner would have weighted it; empty for an actor's own push.
+    relayed: Vec<JoinedGradient>,
+}
+
+/// One gradient of a relayed sum in the open batch.
+pub(super) struct JoinedGradient {
+    stats: RolloutStats,
+    /// Its norm before the relay's clip.
+    norm: f64,
+    staleness: u64,
+    weight: f32,
+    id: Option<PushId>,
+}
+
+impl Joined {
+    /// Each gradient of the push as (weight, staleness, stats, norm before the clip): the push itself, or a
+    /// relay's members.
+    fn gradients(&self, weight: f32, staleness: u64) -> Vec<(f32, u64, &RolloutStats, f64)> {
+        if self.relayed.is_empty() {
+            return vec![(weight, staleness, &self.stats, self.norm)];
+        }
+        self.relayed.iter().map(|g| (g.weight, g.staleness, &g.stats, g.norm)).collect()
+    }
+
+    /// The identities to settle: the push's own and its members'.
+    fn ids(&mut self) -> Vec<PushId> {
+        self.id.take().into_iter().chain(self.relayed.iter_mut().filter_map(|g| g.id.take())).collect()
+    }
 }
 
 /// The global state and what applies to it.
@@ -118,12 +147,23 @@ impl Applier {
     /// counted received, its identity held, and its reply given back. So `received` counts each push once, and
     /// every push received is used, dropped, or still held.
     pub(super) fn admit(&mut self, push: &Accepted, reply: ReplyTo, now: Instant) -> Option<ReplyTo> {
-        self.clock.arrived(now);
+        self.counters.taken();
+        // A relay's sum is its members arriving together: the rate, the actors pushing and the counts are of
+        // gradients, whoever carried them.
+        for _ in 0..push.gradients() {
+            self.clock.arrived(now);
+        }
         self.shares.arrived(&push.client, now);
-        self.pushers.arrived(&push.client, &push.actor_id, now);
+        if push.relayed.is_empty() {
+            self.pushers.arrived(&push.client, &push.actor_id, now);
+        }
+        for member in &push.relayed {
+            self.pushers.arrived(&push.client, &member.actor_id, now);
+        }
         let reply = self.reply_unless_settled(push, reply)?;
         if let Some(id) = &push.id {
-            if let Some(copies) = self.in_flight.get_mut(id) {
+            let key = if self.in_flight.contains_key(id) { Some(id.clone()) } else { self.held_as_relayed(id) };
+            if let Some(copies) = key.and_then(|key| self.in_flight.get_mut(&key)) {
                 self.counters.duplicate();
                 if copies.len() >= MAX_COPIES_WAITING {
                     let refusal = "more copies of this push wait for its outcome than the learner keeps";
@@ -133,10 +173,56 @@ impl Applier {
                 }
                 return None;
             }
+        }
+        let conflicts = self.conflicts(push);
+        if !conflicts.is_empty() {
+            // Gradients sent again through another relay: none of the sum is applied, so that none is applied
+            // twice; the relay answers those members and sends the others again.
+            for _ in &conflicts {
+                self.counters.duplicate();
+            }
+            tracing::info!(relay = %push.actor_id, client = %push.client, conflicts = conflicts.len(), gradients = push.gradients(), "relayed sum holds gradients seen before: sent back to be summed again");
+            let answer = PushReply { applied: false, version: self.state.version, conflicts, ..PushReply::default() };
+            let _ = reply.send(Ok(Outcome { reply: answer, snapshot: self.publish.borrow().clone() }));
+            return None;
+        }
+        if let Some(id) = &push.id {
             self.in_flight.insert(id.clone(), Vec::new());
         }
-        self.counters.received(&push.stats);
+        for member in &push.relayed {
+            if let Some(id) = &member.id {
+                self.in_flight.insert(id.clone(), Vec::new());
+            }
+        }
+        if push.relayed.is_empty() {
+            self.counters.received(&push.stats);
+        }
+        for member in &push.relayed {
+            self.counters.received(&member.stats);
+        }
         Some(reply)
+    }
+
+    /// The key under which an actor's own push `id` is held as a relay's member (the actor sent it again
+    /// straight to the learner while a relay's sum holding it waits in a batch), if it is.
+    fn held_as_relayed(&self, id: &PushId) -> Option<PushId> {
+        let relayed = id.clone().relayed();
+        self.in_flight.contains_key(&relayed).then_some(relayed)
+    }
+
+    /// The members of a relayed sum that the learner settled before or holds now, with what it knows of them.
+    fn conflicts(&self, push: &Accepted) -> Vec<MemberConflict> {
+        let mut conflicts = Vec::new();
+        for (index, member) in push.relayed.iter().enumerate() {
+            let Some(id) = &member.id else { continue };
+            let member = index as u32;
+            if let Some(first) = self.settled.find(id) {
+                conflicts.push(MemberConflict { member, held: false, applied: first.applied, version: first.version });
+            } else if self.in_flight.contains_key(id) {
+                conflicts.push(MemberConflict { member, held: true, ..MemberConflict::default() });
+            }
+        }
+        conflicts
     }
 
     /// Remembers the outcome of the held push `id` and answers the copies that waited for it.
@@ -144,8 +230,13 @@ impl Applier {
         let copies = self.in_flight.remove(&id).unwrap_or_default();
         self.settled.record(id, settled);
         for copy in copies {
-            let answer =
-                PushReply { applied: settled.applied, version: settled.version, weights: None, duplicate: true };
+            let answer = PushReply {
+                applied: settled.applied,
+                version: settled.version,
+                weights: None,
+                duplicate: true,
+                conflicts: Vec::new(),
+            };
             let _ = copy.send(Ok(Outcome { reply: answer, snapshot: self.publish.borrow().clone() }));
         }
     }
@@ -195,14 +286,33 @@ impl Applier {
         self.state.version - push.base_version.min(self.state.version)
     }
 
+    /// A relayed sum's staleness for the bound beyond which gradients are dropped: its newest member's, so that
+    /// one late member never costs the others (an older member is down-weighted within the sum instead).
+    fn freshest_staleness(&self, push: &Accepted) -> u64 {
+        let base = push.relayed.iter().map(|m| m.base_version).max().unwrap_or(push.base_version);
+        self.state.version - base.min(self.state.version)
+    }
+
     /// Answers `push` with its first outcome when it was settled before (sent again after its reply was lost) and
     /// gives `None`; gives `reply` back, still to be answered, when it was not.
     pub(super) fn reply_unless_settled(&mut self, push: &Accepted, reply: ReplyTo) -> Option<ReplyTo> {
-        let Some(first) = push.id.as_ref().and_then(|id| self.settled.find(id)) else { return Some(reply) };
+        // An actor's push may have been settled as a relay's member (it went through a relay that died).
+        let find = |id: &PushId| {
+            self.settled
+                .find(id)
+                .or_else(|| push.relayed.is_empty().then(|| self.settled.find(&id.clone().relayed())).flatten())
+        };
+        let Some(first) = push.id.as_ref().and_then(find) else { return Some(reply) };
         self.counters.duplicate();
         let sequence = push.id.as_ref().map_or(0, |id| id.sequence);
         tracing::info!(actor = %push.actor_id, sequence, applied = first.applied, version = first.version, "duplicate push answered with its first outcome");
-        let answer = PushReply { applied: first.applied, version: first.version, weights: None, duplicate: true };
+        let answer = PushReply {
+            applied: first.applied,
+            version: first.version,
+            weights: None,
+            duplicate: true,
+            conflicts: Vec::new(),
+        };
         let _ = reply.send(Ok(Outcome { reply: answer, snapshot: self.publish.borrow().clone() }));
         None
     }
@@ -213,7 +323,7 @@ impl Applier {
     pub(super) fn offer(&mut self, push: Accepted, reply: ReplyTo, since: Instant, now: Instant) {
         let staleness = self.staleness(&push);
         let rule = self.settings.aggregation;
-        if staleness > rule.max_staleness {
+        if self.freshest_staleness(&push) > rule.max_staleness {
             let (base, max) = (push.base_version, rule.max_staleness);
             tracing::info!(actor = %push.actor_id, staleness, base, max, "stale gradient dropped");
             self.not_applied(push, reply, Dropped::Stale);
@@ -248,6 +358,10 @@ impl Applier {
 
     /// Clips `push` and adds it to the open batch with its staleness weight, at `now`.
     pub(super) fn join(&mut self, mut push: Accepted, reply: ReplyTo, staleness: u64, now: Instant) {
+        if !push.relayed.is_empty() {
+            self.join_sum(push, reply, staleness, now);
+            return;
+        }
         clip_to_norm(&mut push.gradient, push.norm, self.settings.training.max_grad_norm);
         let weight = self.settings.aggregation.weight(staleness);
         if weight < 1.0 {
@@ -256,27 +370,56 @@ impl Applier {
         metrics::histogram!("vsn_learner_staleness").record(staleness as f64);
         // Counted in its client's share as it joins, so that pushes joining one batch together see each other.
         self.shares.used(&push.client);
-        let joined = Joined { stats: push.stats, norm: push.norm, id: push.id.take(), reply };
+        let joined = Joined { stats: push.stats, norm: push.norm, id: push.id.take(), reply, relayed: Vec::new() };
         self.batch.add_at(Member { actor_id: push.actor_id, staleness, weight, item: joined }, &push.gradient, now);
+    }
+
+    /// Adds a relay's sum (its members clipped by the relay) to the open batch as its members' count of
+    /// gradients: each member weighted for its own staleness, the sum by their mean weight (the same whenever
+    /// every member is within the tolerance, as the pipeline keeps them), each counted in the client's share.
+    fn join_sum(&mut self, mut push: Accepted, reply: ReplyTo, staleness: u64, now: Instant) {
+        let rule = self.settings.aggregation;
+        let version = self.state.version;
+        let mut relayed = Vec::with_capacity(push.relayed.len());
+        for member in push.relayed.drain(..) {
+            let staleness = version - member.base_version.min(version);
+            let weight = rule.weight(staleness);
+            if weight < 1.0 {
+                self.counters.downweighted();
+            }
+            metrics::histogram!("vsn_learner_staleness").record(staleness as f64);
+            self.shares.used(&push.client);
+            relayed.push(JoinedGradient { stats: member.stats, norm: member.norm, staleness, weight, id: member.id });
+        }
+        let count = relayed.len();
+        let weight = relayed.iter().map(|g| g.weight).sum::<f32>() / count as f32;
+        let joined = Joined { stats: push.stats, norm: push.norm, id: push.id.take(), reply, relayed };
+        let member = Member { actor_id: push.actor_id, staleness, weight, item: joined };
+        self.batch.add_sum_at(member, &push.gradient, count, now);
     }
 
     /// Settles `push` without applying it (for `why`): counted, remembered by identity, answered with the current
     /// version and weights.
     pub(super) fn not_applied(&mut self, push: Accepted, reply: ReplyTo, why: Dropped) {
-        self.counters.dropped(why);
+        for _ in 0..push.gradients() {
+            self.counters.dropped(why);
+        }
         self.settle_unapplied(push, reply);
     }
 
-    /// Remembers `push` as not applied and answers it with the current version and weights (its count is the
-    /// caller's).
+    /// Remembers `push` (and a relay's members) as not applied and answers it with the current version and
+    /// weights (its count is the caller's).
     pub(super) fn settle_unapplied(&mut self, mut push: Accepted, reply: ReplyTo) {
-        self.answer_unapplied(push.id.take(), reply);
+        let members = push.relayed.iter_mut().filter_map(|m| m.id.take());
+        let ids: Vec<PushId> = push.id.take().into_iter().chain(members).collect();
+        self.answer_unapplied(ids, reply);
     }
 
-    /// Records the push of identity `id` as not applied and answers `reply` with the current version and weights.
-    pub(super) fn answer_unapplied(&mut self, id: Option<PushId>, reply: ReplyTo) {
+    /// Records the pushes of identities `ids` as not applied and answers `reply` with the current version and
+    /// weights.
+    pub(super) fn answer_unapplied(&mut self, ids: Vec<PushId>, reply: ReplyTo) {
         let version = self.state.version;
-        if let Some(id) = id {
+        for id in ids {
             self.settle(id, Settled { applied: false, version });
         }
         let answer = PushReply { applied: false, version, ..PushReply::default() };
@@ -285,9 +428,12 @@ impl Applier {
 
     /// Answers every push of the open batch "not applied" and empties it.
     pub(super) fn abandon_batch(&mut self) {
-        for member in self.batch.take().members {
-            self.counters.dropped(Dropped::AfterEnd);
-            self.answer_unapplied(member.item.id, member.item.reply);
+        for mut member in self.batch.take().members {
+            for _ in 0..member.item.relayed.len().max(1) {
+                self.counters.dropped(Dropped::AfterEnd);
+            }
+            let ids = member.item.ids();
+            self.answer_unapplied(ids, member.item.reply);
         }
     }
 
@@ -298,8 +444,9 @@ impl Applier {
         if self.batch.is_empty() {
             return Ok(());
         }
+        // Gradients, not pushes: a relay's sum counts its members.
+        let n = self.batch.len();
         let Taken { mean, mean_square, members } = self.batch.take();
-        let n = members.len();
         let training = &self.settings.training;
         let state = &mut self.state;
         // The noise scale measured before this batch: AdaScale's gain is fixed before the step is taken.
@@ -330,14 +477,16 @@ impl Applier {
 
         let mut stats = RolloutStats::default();
         let clip = training.max_grad_norm;
-        let squared_norms: Vec<f64> =
-            members.iter().map(|m| (f64::from(m.weight) * clipped_norm(m.item.norm, clip)).powi(2)).collect();
+        let gradients: Vec<_> = members.iter().flat_map(|m| m.item.gradients(m.weight, m.staleness)).collect();
+        let squared_norms: Vec<f64> = gradients
+            .iter()
+            .map(|&(weight, _, _, norm)| (f64::from(weight) * clipped_norm(norm, clip)).powi(2))
+            .collect();
         self.noise.observe(&mean, &squared_norms);
         let noise_scale = self.noise.estimate();
         let mut vitals = Vitals { batch_size: n as u64, learning_rate: lr, noise_scale, ..Vitals::default() };
         let mean = 1.0 / n as f64;
-        for member in &members {
-            let s = &member.item.stats;
+        for &(_, staleness, s, norm) in &gradients {
             (stats.agent_steps, stats.episodes) = (stats.agent_steps + s.agent_steps, stats.episodes + s.episodes);
             (stats.captured, stats.appeared) = (stats.captured + s.captured, stats.appeared + s.appeared);
             vitals.entropy += s.entropy * mean;
@@ -345,16 +494,18 @@ impl Applier {
             vitals.summed_feature_norm += s.summed_feature_norm * mean;
             vitals.value_loss += s.value_loss * mean;
             vitals.explained_variance += s.explained_variance * mean;
-            vitals.grad_norm += member.item.norm * mean;
-            vitals.staleness += member.staleness as f64 * mean;
+            vitals.grad_norm += norm * mean;
+            vitals.staleness += staleness as f64 * mean;
         }
+        drop(gradients);
         self.counters.updated(state.version, n as u64, &stats, vitals);
         let version = state.version;
         for member in members {
-            let Joined { id, reply, .. } = member.item;
-            if let Some(id) = id {
+            let mut joined = member.item;
+            for id in joined.ids() {
                 self.settle(id, Settled { applied: true, version });
             }
+            let reply = joined.reply;
             let answer = PushReply { applied: true, version, ..PushReply::default() };
             let _ = reply.send(Ok(Outcome { reply: answer, snapshot: snapshot.clone() }));
         }

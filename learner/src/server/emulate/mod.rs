@@ -337,6 +337,7 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
                     stats: result.stats,
                     id: None,
                     slot: None,
+                    relayed: Vec::new(),
                 };
                 machine.in_flight += 1;
                 schedule.at(time + nanos(cluster.transfer(push_bytes)), Event::PushArrives(Box::new(push), m));

@@ -55,6 +55,7 @@ pub(super) fn push_of(actor: &str, base_version: u64, value: f32) -> GradientPus
         reply_with_weights: false,
         id: None,
         lineage: Default::default(),
+        relayed: None,
     }
 }
 
