@@ -19,9 +19,11 @@ pub mod hostile;
 mod learner;
 pub mod netns;
 mod proxy;
+mod relay;
 
 pub use learner::*;
 pub use proxy::*;
+pub use relay::*;
 
 /// The path of one of the workspace's binaries, next to the running test's `deps` folder.
 ///

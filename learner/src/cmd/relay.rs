@@ -42,6 +42,10 @@ pub struct RelayArgs {
     /// The longest a sum's first gradient waits for the others, in milliseconds.
     #[arg(long, default_value_t = SumRule::default().max_wait.as_millis() as u64)]
     pub max_sum_wait_ms: u64,
+    /// Milliseconds every sum waits for its gradients (unless it reaches its target first), instead of the
+    /// deadline from the recent push rate.
+    #[arg(long)]
+    pub sum_wait_ms: Option<u64>,
     /// Pushes per second one actor id may make (0: no limit), as `learner serve`'s.
     #[arg(long, default_value_t = PushLimits::default().max_push_rate)]
     pub max_push_rate: f64,
@@ -97,7 +101,11 @@ pub fn run(args: &RelayArgs) -> Result<()> {
             max_host_push_rate: args.max_host_push_rate,
             max_host_weights_rate: args.max_host_weights_rate,
         },
-        sum: SumRule { target_staleness: args.target_staleness, max_wait: Duration::from_millis(args.max_sum_wait_ms) },
+        sum: SumRule {
+            target_staleness: args.target_staleness,
+            max_wait: Duration::from_millis(args.max_sum_wait_ms),
+            fixed_wait: args.sum_wait_ms.map(Duration::from_millis),
+        },
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     runtime.block_on(async {

@@ -30,13 +30,21 @@ pub struct SumRule {
     /// The staleness the learner's batches aim at (`learner serve --target-staleness`): a sum gathers
     /// ⌈2k / (s + 1)⌉ gradients for the k actors of this relay that push, its part of the learner's batch.
     pub target_staleness: u64,
-    /// The longest the first gradient of a sum waits for the others.
+    /// The longest the first gradient of a sum waits for the others (the wait is otherwise the learner's
+    /// deadline rule: twice the time the target's gradients take to arrive at the recent rate).
     pub max_wait: Duration,
+    /// A fixed wait instead of the rule's: a sum goes when it reaches the target or its first gradient has
+    /// waited this long.
+    pub fixed_wait: Option<Duration>,
 }
 
 impl Default for SumRule {
     fn default() -> Self {
-        Self { target_staleness: AggregationRule::default().target_staleness, max_wait: Duration::from_millis(50) }
+        Self {
+            target_staleness: AggregationRule::default().target_staleness,
+            max_wait: Duration::from_millis(50),
+            fixed_wait: None,
+        }
     }
 }
 
@@ -207,7 +215,10 @@ impl Summer {
     /// When the gathered sum goes whatever it holds; `None` while it holds nothing.
     fn deadline(&self, target: usize) -> Option<Instant> {
         let opened = self.pending.iter().map(|entry| entry.since).min()?;
-        Some(self.clock.deadline(opened, target).min(opened + self.rule.max_wait))
+        Some(match self.rule.fixed_wait {
+            Some(wait) => opened + wait,
+            None => self.clock.deadline(opened, target).min(opened + self.rule.max_wait),
+        })
     }
 
     fn held(&self) -> usize {

@@ -11,6 +11,7 @@ mod fuzz_corpus;
 mod learner_grpc;
 mod netns_cluster;
 mod plot_cli;
+mod relay;
 mod render_cli;
 mod replay_cli;
 mod security_and_telemetry;

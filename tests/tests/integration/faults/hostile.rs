@@ -6,12 +6,33 @@ use super::*;
 fn hostile_messages_are_refused_precisely_counted_and_change_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let learner = LearnerProcess::start(dir.path(), &["--metrics", "127.0.0.1:0", "--refuse-norm-above", "1000"]);
+    refused_and_counted(&learner, &learner.address, || learner.scrape());
+}
+
+#[test]
+fn hostile_messages_through_a_relay_are_refused_there_as_at_the_learner() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(&dir.path().join("run"), &["--metrics", "127.0.0.1:0"]);
+    let relay = vsn_tests::RelayProcess::start(dir.path(), &learner.uri(), &["--refuse-norm-above", "1000"]);
+    refused_and_counted(&learner, &relay.address, || relay.scrape());
+    // The relay refused them all: none reached the learner.
+    assert_eq!(learner.status().rejected, 0, "{}", learner.log_text());
+    assert_eq!(learner.status().pushes_received, 0);
+}
+
+/// Sends hostile pushes to the service at `address` (the learner itself, or a relay in front of it) and checks
+/// each refusal's status, that `scrape` (that service's metrics) counted each by reason, and that the learner's
+/// parameters did not change.
+fn refused_and_counted(learner: &LearnerProcess, address: &str, scrape: impl Fn() -> String) {
     // Forwards half a push's bytes (4 a parameter) of a connection, then cuts it: in the middle of the push.
-    let proxy = CutProxy::start_limited(&learner.address, Some(2 * PARAMETER_COUNT as u64));
+    let proxy = CutProxy::start_limited(address, Some(2 * PARAMETER_COUNT as u64));
+    let uri = format!("http://{address}");
     runtime().block_on(async {
-        let mut client = learner.client().await;
+        let mut weights = learner.client().await;
+        let CurrentWeights { version, digest: before, .. } = current_weights(&mut weights).await;
+        let channel = tonic::transport::Endpoint::from_shared(uri.clone()).unwrap().connect().await.unwrap();
+        let mut client = LearnerClient::new(channel).max_decoding_message_size(vsn_proto::MAX_MESSAGE_BYTES);
         let client = &mut client;
-        let CurrentWeights { version, digest: before, .. } = current_weights(client).await;
         let mut nan = vec![0.01f32; PARAMETER_COUNT];
         nan[7] = f32::NAN;
         let mut inf = vec![0.01f32; PARAMETER_COUNT];
@@ -49,7 +70,7 @@ fn hostile_messages_are_refused_precisely_counted_and_change_nothing() {
         }
         // Garbage that is not even a protobuf message.
         let garbage = tonic::Request::new(vec![0xffu8; 64]);
-        let raw = raw_push(&learner.uri(), garbage).await;
+        let raw = raw_push(&uri, garbage).await;
         assert!(matches!(raw, Code::Internal | Code::InvalidArgument), "{raw:?}");
         // A push whose connection is cut in the middle of the message.
         let endpoint = tonic::transport::Endpoint::from_shared(proxy.uri()).unwrap();
@@ -58,10 +79,10 @@ fn hostile_messages_are_refused_precisely_counted_and_change_nothing() {
         let cut = through.push_gradients(gradient_push("test", version, gradient)).await.unwrap_err();
         assert!(matches!(cut.code(), Code::Unavailable | Code::Unknown | Code::Internal), "{cut:?}");
 
-        let after = current_weights(client).await;
+        let after = current_weights(&mut weights).await;
         assert_eq!((after.version, after.digest), (version, before), "refused messages changed the parameters");
     });
-    let text = learner.scrape();
+    let text = scrape();
     for reason in ["fingerprint", "length", "not_finite", "norm", "oversized", "malformed"] {
         let count = metric(&text, &format!("vsn_learner_rejected_total{{reason=\"{reason}\"}}"));
         assert!(count.is_some_and(|c| c >= 1.0), "no {reason} refusal counted:\n{text}");

@@ -1,0 +1,100 @@
+//! `learner relay` as a process on a loopback port, killed when dropped.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use crate::*;
+
+/// A `learner relay` process in front of a learner, killed when dropped.
+pub struct RelayProcess {
+    /// The child process.
+    pub child: Child,
+    /// `127.0.0.1:PORT`, where its actors connect.
+    pub address: String,
+    /// The Prometheus endpoint's address (relays in tests always export one).
+    pub metrics_address: String,
+    /// Where its stderr goes.
+    pub log: PathBuf,
+}
+
+impl RelayProcess {
+    /// Starts `learner relay --learner LEARNER --listen 127.0.0.1:0 --metrics 127.0.0.1:0 EXTRA…`, its log in
+    /// `dir`, and waits until it registered with the learner and listens.
+    pub fn start(dir: &Path, learner: &str, extra: &[&str]) -> Self {
+        Self::start_on("127.0.0.1:0", dir, learner, extra)
+    }
+
+    /// The same on a fixed address (to start a relay again where its actors look for it).
+    pub fn start_on(listen: &str, dir: &Path, learner: &str, extra: &[&str]) -> Self {
+        std::fs::create_dir_all(dir).expect("relay dir");
+        let log = dir.join(format!("relay-{}.log", listen.replace([':', '.'], "-")));
+        let log_file = std::fs::OpenOptions::new().create(true).append(true).open(&log).expect("log file");
+        let mut child = Command::new(binary("learner"))
+            .args(["relay", "--learner", learner, "--listen", listen, "--metrics", "127.0.0.1:0"])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(log_file)
+            .spawn()
+            .expect("relay starts");
+        let mut lines = BufReader::new(child.stdout.take().expect("piped stdout")).lines();
+        let (mut metrics_address, mut address) = (None, None);
+        while address.is_none() || metrics_address.is_none() {
+            match lines.next() {
+                Some(Ok(line)) => {
+                    if let Some(found) = line.strip_prefix("metrics on ") {
+                        metrics_address = Some(found.to_owned());
+                    }
+                    if let Some(found) = line.strip_prefix("listening on ") {
+                        address = Some(found.to_owned());
+                    }
+                }
+                _ => panic!("relay exited before listening: {}", std::fs::read_to_string(&log).unwrap_or_default()),
+            }
+        }
+        let relay = Self { child, address: address.unwrap(), metrics_address: metrics_address.unwrap(), log };
+        // It listens once it has registered with the learner; its health says so.
+        relay.wait_for_log("its registration", std::time::Duration::from_secs(60), |text| {
+            text.contains("relay registered with the learner")
+        });
+        relay
+    }
+
+    /// `http://127.0.0.1:PORT`.
+    pub fn uri(&self) -> String {
+        format!("http://{}", self.address)
+    }
+
+    /// The Prometheus text of its metrics endpoint.
+    pub fn scrape(&self) -> String {
+        scrape(&self.metrics_address)
+    }
+
+    /// The relay's log so far.
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// Polls the log until `done` holds for its text, at most `timeout`.
+    ///
+    /// # Panics
+    /// On timeout, with the log.
+    pub fn wait_for_log(&self, what: &str, timeout: std::time::Duration, done: impl Fn(&str) -> bool) -> String {
+        let start = std::time::Instant::now();
+        loop {
+            let text = self.log_text();
+            if done(&text) {
+                return text;
+            }
+            assert!(start.elapsed() < timeout, "timed out waiting for {what} in the relay's log:\n{text}");
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for RelayProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
