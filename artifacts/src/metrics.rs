@@ -27,7 +27,7 @@ pub struct Vitals {
     /// The learning rate it was applied with.
     #[serde(default)]
     pub learning_rate: f64,
-    /// Pushes the update averaged.
+    /// Gradients the update averaged (a relay's sum counts its members).
     #[serde(default)]
     pub batch_size: u64,
     /// The gradient noise scale B_noise in pushes, averaged over recent updates (the learner's `server::noise`); absent until

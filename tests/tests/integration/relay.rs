@@ -10,8 +10,8 @@ use vsn_proto::codec;
 use vsn_proto::v1::learner_client::LearnerClient;
 use vsn_proto::v1::{Codec, GetWeightsRequest, GradientPush, PushId, RegisterRequest};
 use vsn_tests::{
-    CutProxy, DelayProxy, LearnerProcess, RelayProcess, current_weights, gradient_push, hash, metric, runtime,
-    signal, small_run_config, start_actor, wait_with_timeout,
+    CutProxy, DelayProxy, LearnerProcess, RelayProcess, current_weights, gradient_push, hash, metric, runtime, signal,
+    small_run_config, start_actor, wait_with_timeout,
 };
 
 const MINUTE: Duration = Duration::from_secs(60);
@@ -95,7 +95,8 @@ fn two_relays_and_a_direct_actor_use_every_gradient_once_counted_as_the_actors_p
         let newest = current_weights(&mut learner.client().await).await;
         for relay in &relays {
             let mut through = client(&relay.uri()).await;
-            let request = GetWeightsRequest { actor_id: "check".into(), codec: Codec::F32Le as i32, known_version: None };
+            let request =
+                GetWeightsRequest { actor_id: "check".into(), codec: Codec::F32Le as i32, known_version: None };
             let reply = through.get_weights(request).await.unwrap().into_inner();
             let weights = reply.weights.expect("the relay sends the weights");
             assert_eq!((weights.version, hash(&weights.parameters)), (newest.version, newest.digest));
@@ -105,6 +106,18 @@ fn two_relays_and_a_direct_actor_use_every_gradient_once_counted_as_the_actors_p
 
 #[test]
 fn a_relay_killed_with_a_sum_in_flight_costs_nothing_twice_and_its_actors_go_on_to_the_learner() {
+    relay_killed_with_a_sum_in_flight(false);
+}
+
+#[test]
+fn a_relay_killed_with_a_sum_in_flight_costs_nothing_twice_and_its_actors_go_on_through_a_new_relay() {
+    relay_killed_with_a_sum_in_flight(true);
+}
+
+/// Three actors push through a relay a second away from the learner; the relay is killed as soon as the learner
+/// counts its first sum (whose reply is still on its way back). The actors send what was unanswered again: to
+/// the learner, their fallback, or (`replace`) to a new relay on the same address.
+fn relay_killed_with_a_sum_in_flight(replace: bool) {
     let dir = tempfile::tempdir().unwrap();
     let config = small_run_config(dir.path());
     let args = ["--config", config.as_str(), "--max-push-rate", "0", "--metrics", "127.0.0.1:0"];
@@ -112,11 +125,11 @@ fn a_relay_killed_with_a_sum_in_flight_costs_nothing_twice_and_its_actors_go_on_
     // A second each way between the relay and the learner: a sum the learner has applied is a second from
     // the relay, so a relay killed as soon as the learner counts it never sees the reply.
     let far = DelayProxy::start(&learner.address, Duration::from_secs(1));
-    let relay = RelayProcess::start(dir.path(), &far.uri(), &["--max-push-rate", "0"]);
+    let mut relay = RelayProcess::start(&dir.path().join("first"), &far.uri(), &["--max-push-rate", "0"]);
     const PUSHES: u64 = 8;
     let pushes = PUSHES.to_string();
     // The relay first, then the learner while the relay is unreachable.
-    let addresses = format!("{},{}", relay.uri(), learner.uri());
+    let addresses = if replace { relay.uri() } else { format!("{},{}", relay.uri(), learner.uri()) };
     let mut actors: Vec<_> = (0..3)
         .map(|a| {
             let (id, seed) = (format!("actor-{a}"), (20 + a).to_string());
@@ -124,19 +137,26 @@ fn a_relay_killed_with_a_sum_in_flight_costs_nothing_twice_and_its_actors_go_on_
         })
         .collect();
     let first = learner.wait_for("a relayed sum at the learner", MINUTE, |s| s.pushes_received > 0);
-    let mut relay = relay;
     relay.child.kill().unwrap();
     relay.child.wait().unwrap();
     assert!(first.pushes_received < 3 * PUSHES);
+    let second = replace.then(|| {
+        RelayProcess::start_on(&relay.address, &dir.path().join("second"), &learner.uri(), &["--max-push-rate", "0"])
+    });
     wait_for_actors(&mut actors);
 
     let status = learner.status();
-    // Every gradient reached the learner once: the sum's by the relay, then (sent again by their actors
-    // straight to the learner) answered as duplicates; nothing lost, nothing applied twice.
+    // Every gradient reached the learner once: the sum's by the relay, then (sent again by their actors) found
+    // settled; nothing lost, nothing applied twice.
     assert_eq!(status.pushes_received, 3 * PUSHES, "{status:?}\n{}", learner.log_text());
     assert_eq!(status.pushes_applied + status.gradients_dropped, status.pushes_received);
     let duplicates = metric(&learner.scrape(), "vsn_learner_duplicate_pushes_total").unwrap_or(0.0);
-    assert!(duplicates >= first.pushes_received as f64, "{duplicates} duplicates of {:?}", first);
+    assert!(duplicates >= first.pushes_received as f64, "{duplicates} duplicates of {first:?}");
+    if let Some(second) = second {
+        // The new relay's sums held those pushes: the learner sent them back, the relay answered them and summed
+        // the others again.
+        assert!(relay_metric(&second, "vsn_relay_sum_conflicts_total") >= first.pushes_received as f64);
+    }
 }
 
 /// Registers `actor` through `client`; the reply.
@@ -213,7 +233,12 @@ fn a_sum_whose_reply_was_lost_is_sent_again_and_applied_once() {
         let pushing = tokio::spawn(async move { through.push_gradients(push(0, &registered.lineage, 1)).await });
         let start = std::time::Instant::now();
         while !proxy.is_cut() {
-            assert!(start.elapsed() < MINUTE, "no reply cut off; the relay's log:\n{}\n{}", relay.log_text(), learner.log_text());
+            assert!(
+                start.elapsed() < MINUTE,
+                "no reply cut off; the relay's log:\n{}\n{}",
+                relay.log_text(),
+                learner.log_text()
+            );
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         let status = learner.client().await.status(vsn_proto::v1::StatusRequest {}).await.unwrap().into_inner();
@@ -232,7 +257,8 @@ fn a_sum_whose_reply_was_lost_is_sent_again_and_applied_once() {
 fn a_stopped_relay_answers_what_it_holds_and_its_actors_stop_cleanly() {
     let dir = tempfile::tempdir().unwrap();
     let config = small_run_config(dir.path());
-    let learner = LearnerProcess::start(&dir.path().join("run"), &["--config", config.as_str(), "--max-push-rate", "0"]);
+    let learner =
+        LearnerProcess::start(&dir.path().join("run"), &["--config", config.as_str(), "--max-push-rate", "0"]);
     let mut relay = RelayProcess::start(dir.path(), &learner.uri(), &["--max-push-rate", "0"]);
     let mut actor = start_actor(&format!("{},{}", relay.uri(), learner.uri()), &["--id", "a", "--max-pushes", "30"]);
     learner.wait_for("relayed gradients", MINUTE, |s| s.pushes_received >= 3);
