@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The compose cluster test: build the images, bring up a learner and 3 actors, watch progress through the
-# learner's metrics endpoint, kill one actor container and bring a replacement, restart the learner container and
-# check that it resumes from its checkpoint and that training goes on; then tear it all down.
+# The compose cluster test: build the images, bring up a learner, a relay and 3 actors that push through it,
+# watch progress through the learner's and the relay's metrics endpoints (every gradient goes through the relay's
+# sums), kill one actor container and bring a replacement, restart the learner container and check that it
+# resumes from its checkpoint and that training goes on through the relay; then tear it all down.
 #
 #   deploy/compose-test.sh            # SKIP_BUILD=1 to reuse images built by deploy/build-images.sh
 #
@@ -12,6 +13,7 @@ cd "$(dirname "$0")/.."
 if docker compose version >/dev/null 2>&1; then compose=(docker compose); else compose=(docker-compose); fi
 project="vsn-compose-test-$$"
 export VSN_METRICS_PORT="${VSN_METRICS_PORT:-19100}" VSN_GRPC_PORT="${VSN_GRPC_PORT:-15051}" VSN_CHECKPOINT_EVERY=20
+export VSN_RELAY_METRICS_PORT="${VSN_RELAY_METRICS_PORT:-19102}"
 cluster() { "${compose[@]}" -f deploy/docker-compose.yml -p "$project" "$@"; }
 log() { echo "compose-test: $*"; }
 fail() { echo "compose-test: FAILED: $*" >&2; exit 1; }
@@ -23,9 +25,10 @@ cleanup() {
 }
 trap cleanup EXIT
 
-# The value of one metric of the learner, or nothing while the endpoint does not answer.
+# The value of one metric of the learner (of the relay with PORT=$VSN_RELAY_METRICS_PORT), or nothing while the
+# endpoint does not answer.
 metric() {
-    curl -fsS --max-time 2 "http://127.0.0.1:$VSN_METRICS_PORT/metrics" 2>/dev/null | awk -v m="$1" '$1 == m {print $2}'
+    curl -fsS --max-time 2 "http://127.0.0.1:${PORT:-$VSN_METRICS_PORT}/metrics" 2>/dev/null | awk -v m="$1" '$1 == m {print $2}'
 }
 
 # Waits until metric $1 is at least $2, for at most $3 seconds; prints the value.
@@ -44,11 +47,21 @@ wait_metric() {
 
 [ "${SKIP_BUILD:-0}" = 1 ] || deploy/build-images.sh
 
-log "starting a learner and 3 actors (project $project)"
+log "starting a learner, a relay and 3 actors (project $project)"
 cluster up -d --scale actor=3
 updates="$(wait_metric vsn_learner_updates_applied_total 30 240)"
 connected="$(wait_metric vsn_learner_actors_connected 3 60)"
 log "training: $updates updates, $connected actors connected"
+# Through the relay: the learner's gradients are the relay's, and the relay sent fewer pushes than it took.
+# (The learner first: a gradient it counts went through the relay before.)
+PORT=$VSN_RELAY_METRICS_PORT wait_metric vsn_relay_sums_sent_total 10 60 >/dev/null
+received="$(metric vsn_learner_pushes_received_total)"
+sums="$(PORT=$VSN_RELAY_METRICS_PORT metric vsn_relay_sums_sent_total)"
+relayed="$(PORT=$VSN_RELAY_METRICS_PORT metric vsn_relay_gradients_received_total)"
+awk -v r="$relayed" -v s="$sums" 'BEGIN { exit !(s <= r && r > 0) }' || fail "the relay sent $sums sums of $relayed gradients"
+awk -v l="$received" -v r="$relayed" 'BEGIN { exit !(l <= r) }' ||
+    fail "the learner received $received gradients, more than the $relayed the relay took: some went around it"
+log "through the relay: $relayed gradients in $sums sums; the learner counted $received"
 
 # The token the one-shot service made at first start: the actors train with it, and one without it is refused.
 docker cp "$(cluster ps -q learner)":/secrets/token target/compose-token >/dev/null 2>&1 || fail "no token in the secrets volume"
@@ -56,7 +69,10 @@ grep -Eq '^[0-9a-f]{64}$' target/compose-token || fail "the generated token is n
 if cluster run --rm --no-deps actor --learner http://learner:50051 --max-pushes 1 >/dev/null 2>&1; then
     fail "an actor without the token was let in"
 fi
-log "token made at first start; an actor without it is refused"
+if cluster run --rm --no-deps actor --learner http://relay:50052 --max-pushes 1 >/dev/null 2>&1; then
+    fail "an actor without the token was let in by the relay"
+fi
+log "token made at first start; an actor without it is refused, at the learner and at the relay"
 
 # No `| head`: closing the pipe early would fail the pipeline under pipefail (SIGPIPE, seen).
 victim="$(cluster ps -q actor)"
@@ -87,4 +103,8 @@ awk -v now="$now" -v before="$version" 'BEGIN { exit !(now >= before) }' ||
     fail "version went back from $version to $now after the restart"
 connected="$(wait_metric vsn_learner_actors_connected 3 120)"
 log "resumed: version $version -> $now, $resumed updates since the restart, $connected actors reconnected"
+# The relay followed the restarted learner: its sums go on.
+sums_now="$(PORT=$VSN_RELAY_METRICS_PORT wait_metric vsn_relay_sums_sent_total $((${sums%.*} + 10)) 120)"
+grep -q "follows its new lineage" <<<"$(cluster logs --no-color relay 2>&1)" || fail "the relay did not follow the restarted learner"
+log "the relay registered with the restarted learner: $sums_now sums sent"
 log "PASSED"

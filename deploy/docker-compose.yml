@@ -1,13 +1,18 @@
-# A local cluster: one learner and N actors on one Docker host.
+# A local cluster: one learner, the Docker host's relay and N actors.
 #
 #   deploy/build-images.sh                                              # the two FROM-scratch images
 #   docker compose -f deploy/docker-compose.yml up -d --scale actor=3   # or docker-compose, the same arguments
 #   curl -s http://127.0.0.1:9100/metrics | grep vsn_learner_           # progress
+#   curl -s http://127.0.0.1:9102/metrics | grep vsn_relay_             # the relay's sums
 #   docker compose -f deploy/docker-compose.yml down                    # stop (add -v to drop the run dir)
 #
 # The run dir (config, checkpoints, metrics.jsonl) lives in the named volume `run-dir`, so a restarted learner
 # resumes from its newest checkpoint. Ports are published on 127.0.0.1 only; VSN_METRICS_PORT and VSN_GRPC_PORT
 # move them. Actors on other hosts can join through the published gRPC port (see README, "Run a cluster").
+#
+# The actors push to the host's relay (`learner relay`), which sends the learner one sum of their gradients per
+# batch and hands them the weights of its reply; while it is away they push to the learner itself (their second
+# address). Actors on other hosts use a relay of their own host (README, "Relays").
 #
 # Every Learner RPC carries the shared secret in the volume `secrets`: the one-shot `token` service makes it at
 # first start (random) and keeps it after; set VSN_TOKEN (for example in an env file next to this one, `.env`) to
@@ -55,13 +60,47 @@ services:
     stop_signal: SIGTERM
     stop_grace_period: 30s
     restart: unless-stopped
-  actor:
-    image: vsn-actor:latest
-    command: ["--learner", "http://learner:50051", "--metrics", "0.0.0.0:9101", "--token-file", "/secrets/token"]
+  relay:
+    image: vsn-learner:latest
+    command:
+      - relay
+      - --learner
+      - http://learner:50051
+      - --listen
+      - 0.0.0.0:50052
+      - --metrics
+      - 0.0.0.0:9102
+      - --token-file
+      - /secrets/token
     volumes:
       - secrets:/secrets:ro
     depends_on:
       learner:
+        condition: service_healthy
+    ports:
+      - "127.0.0.1:${VSN_RELAY_METRICS_PORT:-9102}:9102"
+    healthcheck:
+      test: ["CMD", "/learner", "health", "--address", "http://127.0.0.1:50052"]
+      interval: 5s
+      timeout: 4s
+      retries: 3
+      start_period: 10s
+    stop_signal: SIGTERM
+    stop_grace_period: 15s
+    restart: unless-stopped
+  actor:
+    image: vsn-actor:latest
+    command:
+      - --learner
+      - http://relay:50052,http://learner:50051
+      - --metrics
+      - 0.0.0.0:9101
+      - --token-file
+      - /secrets/token
+    volumes:
+      - secrets:/secrets:ro
+    depends_on:
+      relay:
         condition: service_healthy
     stop_signal: SIGTERM
     restart: unless-stopped

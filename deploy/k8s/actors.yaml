@@ -19,8 +19,9 @@ spec:
         - name: actor
           image: vsn-actor:latest
           imagePullPolicy: IfNotPresent
-          # The learner through its Service name; the token from the Secret `vsn-token`, as the learner's.
-          args: ["--learner", "http://learner:50051", "--metrics", "0.0.0.0:9101",
+          # Their node's relay (relays.yaml), and the learner through its Service name while that relay is away;
+          # the token from the Secret `vsn-token`, as the learner's.
+          args: ["--learner", "http://relay:50052,http://learner:50051", "--metrics", "0.0.0.0:9101",
                  "--token-file", "/var/run/secrets/vsn/token"]
           ports:
             - {name: metrics, containerPort: 9101}
