@@ -7,13 +7,17 @@
 //! `--pushes-in-flight`, rounds alternating. With EVAL_EPISODES above 0 the learner is stopped after the window
 //! and its final checkpoint evaluated (`rl-deterministic` on held-out seeds 1…EVAL_EPISODES): what it learned.
 //!
+//! ACTORS actors run on each host (1 by default); with RELAYS 1 each host also runs `learner relay`, which its
+//! actors push to and which crosses the host's (delayed) link to the learner, against 0, the actors crossing it
+//! themselves, in alternating rows.
+//!
 //! `cargo build --release && cargo run --release -p vsn-tests --example netns_training -- [SECONDS] [ROUNDS]
-//! [DELAYS_MS,…] [IN_FLIGHT,…] [RATE_MBIT] [HOSTS] [EVAL_EPISODES]`
+//! [DELAYS_MS,…] [IN_FLIGHT,…] [RATE_MBIT] [HOSTS] [EVAL_EPISODES] [ACTORS] [RELAYS,…]`
 
 use std::time::{Duration, Instant};
 
 use vsn_tests::netns::{NetnsCluster, unavailable};
-use vsn_tests::{DelayProxy, LearnerProcess, metric, run, start_actor_in, stdout};
+use vsn_tests::{DelayProxy, LearnerProcess, RelayProcess, metric, run, start_actor_in, stdout};
 
 /// What one window measured.
 struct Row {
@@ -35,10 +39,14 @@ struct Setup {
     rate_mbit: u32,
     hosts: usize,
     eval_episodes: u64,
+    /// Actors on each host.
+    actors: usize,
+    /// Whether each host runs a relay for its actors.
+    relay: bool,
 }
 
 fn measure(setup: &Setup) -> Row {
-    let Setup { seconds, delay_ms, in_flight, rate_mbit, hosts, eval_episodes } = *setup;
+    let Setup { seconds, delay_ms, in_flight, rate_mbit, hosts, eval_episodes, actors: per_host, relay } = *setup;
     let cluster = NetnsCluster::create(hosts);
     if rate_mbit > 0 {
         cluster.limit_rate(1, rate_mbit);
@@ -48,6 +56,7 @@ fn measure(setup: &Setup) -> Row {
     let mut learner = LearnerProcess::start_in(&cluster.hub, &run_dir, &["--fresh", "--metrics", "127.0.0.1:0"]);
     let port = learner.port();
     let mut proxies = Vec::new();
+    let mut relays = Vec::new();
     let mut actors = Vec::new();
     for (index, host) in cluster.hosts.iter().enumerate() {
         let target = format!("{}:{port}", host.hub_address);
@@ -59,14 +68,25 @@ fn measure(setup: &Setup) -> Row {
             proxies.push(proxy);
             uri
         };
-        let log = dir.path().join(format!("actor-{index}.log"));
-        let seed = index.to_string();
-        let in_flight = in_flight.to_string();
-        let args = ["--seed", seed.as_str(), "--pushes-in-flight", in_flight.as_str()];
-        actors.push(start_actor_in(&host.netns, &uri, &log, &args));
+        // With a relay, the host's actors push to it and it alone crosses the link.
+        let uri = if relay {
+            let relay = RelayProcess::start_in(&host.netns, &dir.path().join(format!("relay-{index}")), &uri, &[]);
+            let uri = relay.uri();
+            relays.push(relay);
+            uri
+        } else {
+            uri
+        };
+        for a in 0..per_host {
+            let log = dir.path().join(format!("actor-{index}-{a}.log"));
+            let seed = (index * per_host + a).to_string();
+            let in_flight = in_flight.to_string();
+            let args = ["--seed", seed.as_str(), "--pushes-in-flight", in_flight.as_str()];
+            actors.push(start_actor_in(&host.netns, &uri, &log, &args));
+        }
     }
     learner.wait_for("every actor training", Duration::from_secs(120), |s| {
-        s.actors_connected as usize == hosts && s.pushes_applied >= 20
+        s.actors_connected as usize == hosts * per_host && s.pushes_applied >= 20
     });
     std::thread::sleep(Duration::from_secs(5));
     let staleness = |text: &str| {
@@ -84,6 +104,7 @@ fn measure(setup: &Setup) -> Row {
         let _ = actor.kill();
         let _ = actor.wait();
     }
+    drop(relays);
     let capture_pct = (eval_episodes > 0).then(|| {
         assert!(learner.terminate(), "the learner stops cleanly: {}", learner.log_text());
         let episodes = eval_episodes.to_string();
@@ -126,26 +147,40 @@ fn main() {
     let rate_mbit: u32 = args.next().map_or(0, |s| s.parse().expect("RATE_MBIT is a number"));
     let hosts: usize = args.next().map_or(2, |s| s.parse().expect("HOSTS is a number"));
     let eval_episodes: u64 = args.next().map_or(0, |s| s.parse().expect("EVAL_EPISODES is a number"));
+    let actors: usize = args.next().map_or(1, |s| s.parse().expect("ACTORS is a number"));
+    let relays: Vec<u32> = list(args.next(), &[0]);
     let rate = if rate_mbit > 0 { format!("{rate_mbit} Mbit/s") } else { "none".into() };
     println!(
-        "| round | hosts | one-way delay | host 1's rate limit | pushes in flight | env steps/s | gradients used/s | updates/s | pushes an update | mean staleness | wasted | rl-deterministic |"
+        "| round | hosts | actors a host | relays | one-way delay | host 1's rate limit | pushes in flight | env steps/s | gradients used/s | updates/s | gradients an update | mean staleness | wasted | rl-deterministic |"
     );
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for round in 1..=rounds {
         for &delay_ms in &delays {
             for &depth in &in_flight {
-                let setup = Setup { seconds, delay_ms, in_flight: depth, rate_mbit, hosts, eval_episodes };
-                let row = measure(&setup);
-                let capture = row.capture_pct.map_or_else(|| "-".to_owned(), |pct| format!("{pct:.2}"));
-                println!(
-                    "| {round} | {hosts} | {delay_ms} ms | {rate} | {depth} | {:.0} | {:.1} | {:.1} | {:.1} | {:.2} | {} | {capture} |",
-                    row.steps_per_s,
-                    row.used_per_s,
-                    row.updates_per_s,
-                    row.pushes_per_update,
-                    row.mean_staleness,
-                    row.wasted
-                );
+                for &relay in &relays {
+                    let setup = Setup {
+                        seconds,
+                        delay_ms,
+                        in_flight: depth,
+                        rate_mbit,
+                        hosts,
+                        eval_episodes,
+                        actors,
+                        relay: relay > 0,
+                    };
+                    let row = measure(&setup);
+                    let capture = row.capture_pct.map_or_else(|| "-".to_owned(), |pct| format!("{pct:.2}"));
+                    let relays = if relay > 0 { "1 a host" } else { "none" };
+                    println!(
+                        "| {round} | {hosts} | {actors} | {relays} | {delay_ms} ms | {rate} | {depth} | {:.0} | {:.1} | {:.1} | {:.1} | {:.2} | {} | {capture} |",
+                        row.steps_per_s,
+                        row.used_per_s,
+                        row.updates_per_s,
+                        row.pushes_per_update,
+                        row.mean_staleness,
+                        row.wasted
+                    );
+                }
             }
         }
     }

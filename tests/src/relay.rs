@@ -16,6 +16,8 @@ pub struct RelayProcess {
     pub metrics_address: String,
     /// Where its stderr goes.
     pub log: PathBuf,
+    /// The network namespace it runs in; the machine's own when `None`.
+    pub netns: Option<String>,
 }
 
 impl RelayProcess {
@@ -27,10 +29,27 @@ impl RelayProcess {
 
     /// The same on a fixed address (to start a relay again where its actors look for it).
     pub fn start_on(listen: &str, dir: &Path, learner: &str, extra: &[&str]) -> Self {
+        Self::start_with(Command::new(binary("learner")), None, listen, dir, learner, extra)
+    }
+
+    /// The same inside namespace `netns`, on its `127.0.0.1`: the relay of that host, for the actors there.
+    pub fn start_in(netns: &str, dir: &Path, learner: &str, extra: &[&str]) -> Self {
+        let command = netns::NetnsCluster::command_in(netns, &binary("learner"));
+        Self::start_with(command, Some(netns.to_owned()), "127.0.0.1:0", dir, learner, extra)
+    }
+
+    fn start_with(
+        mut command: Command,
+        netns: Option<String>,
+        listen: &str,
+        dir: &Path,
+        learner: &str,
+        extra: &[&str],
+    ) -> Self {
         std::fs::create_dir_all(dir).expect("relay dir");
         let log = dir.join(format!("relay-{}.log", listen.replace([':', '.'], "-")));
         let log_file = std::fs::OpenOptions::new().create(true).append(true).open(&log).expect("log file");
-        let mut child = Command::new(binary("learner"))
+        let mut child = command
             .args(["relay", "--learner", learner, "--listen", listen, "--metrics", "127.0.0.1:0"])
             .args(extra)
             .stdout(Stdio::piped())
@@ -52,7 +71,8 @@ impl RelayProcess {
                 _ => panic!("relay exited before listening: {}", std::fs::read_to_string(&log).unwrap_or_default()),
             }
         }
-        let relay = Self { child, address: address.unwrap(), metrics_address: metrics_address.unwrap(), log };
+        let (address, metrics_address) = (address.unwrap(), metrics_address.unwrap());
+        let relay = Self { child, address, metrics_address, log, netns };
         // It listens once it has registered with the learner; its health says so.
         relay.wait_for_log("its registration", std::time::Duration::from_secs(60), |text| {
             text.contains("relay registered with the learner")
@@ -67,7 +87,11 @@ impl RelayProcess {
 
     /// The Prometheus text of its metrics endpoint.
     pub fn scrape(&self) -> String {
-        scrape(&self.metrics_address)
+        let address = self.metrics_address.clone();
+        match &self.netns {
+            Some(netns) => netns::in_netns(netns, move || scrape(&address)),
+            None => scrape(&address),
+        }
     }
 
     /// The relay's log so far.

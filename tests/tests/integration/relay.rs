@@ -269,3 +269,28 @@ fn a_stopped_relay_answers_what_it_holds_and_its_actors_stop_cleanly() {
     let status = learner.status();
     assert_eq!(status.pushes_received, 30, "{status:?}");
 }
+
+#[test]
+fn an_actors_push_sent_again_through_the_relay_after_its_reply_was_lost_is_applied_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(&dir.path().join("run"), &["--metrics", "127.0.0.1:0"]);
+    let relay = RelayProcess::start(dir.path(), &learner.uri(), &[]);
+    // Between the actor and its relay.
+    let proxy = CutProxy::start(&relay.address);
+    runtime().block_on(async {
+        let registered = register(&mut client(&proxy.uri()).await, "actor").await;
+        let push = push(0, &registered.lineage, 1);
+        proxy.cut_before_reply();
+        let lost = client(&proxy.uri()).await.push_gradients(push.clone()).await;
+        assert!(lost.is_err(), "the reply was cut off: {lost:?}");
+        proxy.restore();
+        // Sent again: the relay no longer holds it, so it goes in a new sum, which the learner sends back for the
+        // relay to answer with the first outcome.
+        let again = client(&proxy.uri()).await.push_gradients(push).await.unwrap().into_inner();
+        assert_eq!((again.applied, again.version, again.duplicate), (true, 1, true), "{again:?}");
+        assert!(again.weights.is_some(), "with the newest weights");
+    });
+    let status = learner.status();
+    assert_eq!((status.pushes_received, status.updates_applied), (1, 1), "{status:?}");
+    assert_eq!(relay_metric(&relay, "vsn_relay_sum_conflicts_total"), 1.0);
+}

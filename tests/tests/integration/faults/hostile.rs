@@ -147,8 +147,23 @@ fn rss_bytes(pid: u32) -> u64 {
 fn a_thousand_pushes_with_unique_huge_ids_leave_the_learners_memory_where_it_was() {
     let dir = tempfile::tempdir().unwrap();
     let learner = LearnerProcess::start(dir.path(), &["--metrics", "127.0.0.1:0"]);
+    huge_ids_leave_memory_where_it_was(&learner.uri(), learner.child.id(), || learner.scrape());
+}
+
+#[test]
+fn a_thousand_pushes_with_unique_huge_ids_leave_a_relays_memory_where_it_was() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(&dir.path().join("run"), &[]);
+    let relay = vsn_tests::RelayProcess::start(dir.path(), &learner.uri(), &[]);
+    huge_ids_leave_memory_where_it_was(&relay.uri(), relay.child.id(), || relay.scrape());
+}
+
+/// Pushes with 1,000 unique 1 MiB actor ids to `uri`, served by process `pid`: each refused, and its resident
+/// memory grows by less than 8 MiB, and `scrape` (its metrics) counts every refusal.
+fn huge_ids_leave_memory_where_it_was(uri: &str, pid: u32, scrape: impl Fn() -> String) {
     runtime().block_on(async {
-        let mut client = learner.client().await;
+        let channel = tonic::transport::Endpoint::from_shared(uri.to_owned()).unwrap().connect().await.unwrap();
+        let mut client = LearnerClient::new(channel);
         let refuse = |reply: Result<tonic::Response<vsn_proto::v1::PushReply>, tonic::Status>| {
             let status = reply.unwrap_err();
             assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
@@ -159,16 +174,16 @@ fn a_thousand_pushes_with_unique_huge_ids_leave_the_learners_memory_where_it_was
             let id = format!("{n:08}").repeat(1 << 17);
             refuse(client.push_gradients(gradient_push(&id, 0, Vec::new())).await);
         }
-        let before = rss_bytes(learner.child.id());
+        let before = rss_bytes(pid);
         for n in 20..1020 {
             let id = format!("{n:08}").repeat(1 << 17); // 1 MiB, each unique
             refuse(client.push_gradients(gradient_push(&id, 0, Vec::new())).await);
         }
-        let after = rss_bytes(learner.child.id());
+        let after = rss_bytes(pid);
         let grown = after.saturating_sub(before);
-        assert!(grown < 8 << 20, "the learner's RSS grew by {} KiB over 1,000 unique 1 MiB ids", grown >> 10);
+        assert!(grown < 8 << 20, "the RSS grew by {} KiB over 1,000 unique 1 MiB ids", grown >> 10);
     });
-    let text = learner.scrape();
+    let text = scrape();
     assert_eq!(metric(&text, "vsn_learner_rejected_total{reason=\"actor_id\"}"), Some(1020.0), "{text}");
 }
 
@@ -218,12 +233,26 @@ fn a_gradient_from_weights_of_an_earlier_learner_start_is_refused_even_at_a_matc
 fn rotating_actor_ids_from_one_host_get_no_more_than_the_clients_limit() {
     let dir = tempfile::tempdir().unwrap();
     // One push per 100 s from one address, a burst of one; no per-id limit.
-    let learner = LearnerProcess::start(
-        dir.path(),
-        &["--max-push-rate", "0", "--max-host-push-rate", "0.01", "--metrics", "127.0.0.1:0"],
-    );
+    let limits = ["--max-push-rate", "0", "--max-host-push-rate", "0.01"];
+    let learner = LearnerProcess::start(dir.path(), &[&limits[..], &["--metrics", "127.0.0.1:0"]].concat());
+    rotating_ids_meet_the_clients_limit(&learner.uri(), || learner.scrape());
+}
+
+#[test]
+fn rotating_actor_ids_from_one_host_get_no_more_than_the_clients_limit_at_a_relay() {
+    let dir = tempfile::tempdir().unwrap();
+    let learner = LearnerProcess::start(&dir.path().join("run"), &[]);
+    let limits = ["--max-push-rate", "0", "--max-host-push-rate", "0.01"];
+    let relay = vsn_tests::RelayProcess::start(dir.path(), &learner.uri(), &limits);
+    rotating_ids_meet_the_clients_limit(&relay.uri(), || relay.scrape());
+}
+
+/// 20 pushes of 20 ids from this host to `uri` (a learner or a relay limited to one push per 100 s a client):
+/// one gets past the client's limit, the others are refused and counted in `scrape`.
+fn rotating_ids_meet_the_clients_limit(uri: &str, scrape: impl Fn() -> String) {
     let refusals: Vec<tonic::Status> = runtime().block_on(async {
-        let mut client = learner.client().await;
+        let channel = tonic::transport::Endpoint::from_shared(uri.to_owned()).unwrap().connect().await.unwrap();
+        let mut client = LearnerClient::new(channel);
         let mut refusals = Vec::new();
         for n in 0..20 {
             // An empty gradient: refused for its length once past the rate limits.
@@ -234,7 +263,7 @@ fn rotating_actor_ids_from_one_host_get_no_more_than_the_clients_limit() {
     let over_rate = refusals.iter().filter(|s| s.code() == Code::ResourceExhausted).count();
     assert_eq!(over_rate, 19, "one push got past the host's limit, whatever its id: {refusals:?}");
     assert!(refusals[1].message().contains("from host 127.0.0.1 above"), "{:?}", refusals[1]);
-    assert_eq!(metric(&learner.scrape(), "vsn_learner_rejected_total{reason=\"host_rate\"}"), Some(19.0));
+    assert_eq!(metric(&scrape(), "vsn_learner_rejected_total{reason=\"host_rate\"}"), Some(19.0));
 }
 
 #[test]
