@@ -31,6 +31,14 @@ pub fn server() -> Server {
         .tcp_nodelay(true)
 }
 
+/// A server's accepted connections with `TCP_NODELAY` set, as [`server`]'s `tcp_nodelay` would set them: tonic
+/// ignores that setting for a listener of the caller's (`serve_with_incoming`), and without it Nagle's algorithm
+/// holds a reply's last segment until the client's delayed ACK, about 40 ms on Linux (BENCHMARKS.md, "Where a
+/// push waits").
+pub fn incoming(listener: impl Into<tonic::transport::server::TcpIncoming>) -> tonic::transport::server::TcpIncoming {
+    listener.into().with_nodelay(Some(true))
+}
+
 /// The project's HTTP/2 settings on a client endpoint.
 pub fn tune(endpoint: Endpoint) -> Endpoint {
     endpoint

@@ -98,6 +98,17 @@ struct Row {
     learner_pushes_per_s: f64,
     mb_in_per_gradient: f64,
     round_trip_ms: f64,
+    /// CPU time of the learner process (user and system) per gradient used.
+    learner_cpu_ms_per_gradient: f64,
+}
+
+/// CPU seconds (user and system) process `pid` has used.
+fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // After the command's parenthesised name: field 14 and 15 of the whole line are utime and stime.
+    let fields: Vec<&str> = stat.rsplit_once(')').unwrap().1.split_whitespace().collect();
+    let ticks: f64 = fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap();
+    ticks / 100.0
 }
 
 /// A constant gradient without statistics (the benchmark's earlier load).
@@ -141,9 +152,12 @@ async fn measure(
         ],
     );
     let relay_dir = tempfile::tempdir().unwrap();
-    let unlimited = ["--max-push-rate", "0", "--max-host-push-rate", "0", "--max-host-weights-rate", "0"];
+    // VSN_RELAY_ARGS: more options for every relay, e.g. "--target-staleness 1".
+    let extra = std::env::var("VSN_RELAY_ARGS").unwrap_or_default();
+    let mut relay_args = vec!["--max-push-rate", "0", "--max-host-push-rate", "0", "--max-host-weights-rate", "0"];
+    relay_args.extend(extra.split_whitespace());
     let relays: Vec<RelayProcess> = (0..relays)
-        .map(|r| RelayProcess::start(&relay_dir.path().join(r.to_string()), &learner.uri(), &unlimited))
+        .map(|r| RelayProcess::start(&relay_dir.path().join(r.to_string()), &learner.uri(), &relay_args))
         .collect();
     let target = |index: usize| match relays.len() {
         0 => learner.uri(),
@@ -214,10 +228,12 @@ async fn measure(
     start_gate.wait().await;
     tokio::time::sleep(Duration::from_millis(500)).await;
     let before = read_counters(&learner);
+    let cpu_before = cpu_seconds(learner.child.id());
     measuring.store(true, Ordering::Relaxed);
     let start = Instant::now();
     tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
     let after = read_counters(&learner);
+    let cpu = cpu_seconds(learner.child.id()) - cpu_before;
     measuring.store(false, Ordering::Relaxed);
     let elapsed = start.elapsed().as_secs_f64();
     stop.store(true, Ordering::Relaxed);
@@ -240,6 +256,7 @@ async fn measure(
         learner_pushes_per_s: gradient_bytes / (4 * PARAMETER_COUNT) as f64 / elapsed,
         mb_in_per_gradient: gradient_bytes / received / 1e6,
         round_trip_ms: 1e3 * trip_s / trips.max(1) as f64,
+        learner_cpu_ms_per_gradient: 1e3 * cpu / used.max(1.0),
     }
 }
 
@@ -272,9 +289,9 @@ async fn main() {
         |list| list.split(',').map(|n| n.parse().expect("RELAYS is a comma-separated list of counts")).collect(),
     );
     println!(
-        "| actors | relays | delivery | gradients/s | gradients used/s | used | gradients an update | weight messages sent per gradient | weight MB sent per gradient | learner pushes/s | gradient MB in per gradient | round trip ms |"
+        "| actors | relays | delivery | gradients/s | gradients used/s | used | gradients an update | weight messages sent per gradient | weight MB sent per gradient | learner pushes/s | gradient MB in per gradient | round trip ms | learner CPU ms per gradient |"
     );
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for &actors in &counts {
         for &relays in &relay_counts {
             for delivery in [Delivery::Stream, Delivery::Reply] {
@@ -285,7 +302,7 @@ async fn main() {
                 }
                 let row = measure(seconds, actors, relays, delivery, &gradients).await;
                 println!(
-                    "| {actors} | {relays} | {} | {:.0} | {:.0} | {:.1}% | {:.1} | {:.2} | {:.2} | {:.0} | {:.2} | {:.1} |",
+                    "| {actors} | {relays} | {} | {:.0} | {:.0} | {:.1}% | {:.1} | {:.2} | {:.2} | {:.0} | {:.2} | {:.1} | {:.3} |",
                     format!("{delivery:?}").to_lowercase(),
                     row.pushes_per_s,
                     row.used_per_s,
@@ -295,7 +312,8 @@ async fn main() {
                     row.mb_per_push,
                     row.learner_pushes_per_s,
                     row.mb_in_per_gradient,
-                    row.round_trip_ms
+                    row.round_trip_ms,
+                    row.learner_cpu_ms_per_gradient
                 );
             }
         }
@@ -365,7 +383,7 @@ mod echo {
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
         vsn_proto::transport::server()
             .add_service(server)
-            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+            .serve_with_incoming(vsn_proto::transport::incoming(listener))
             .await
             .unwrap();
     }

@@ -20,7 +20,8 @@ pub struct RelayArgs {
     /// Address the host's actors connect to; 127.0.0.1 unless asked otherwise.
     #[arg(long, default_value = "127.0.0.1:50052")]
     pub listen: String,
-    /// The relay's own id at the learner; `relay-` and the host name by default.
+    /// The relay's own id at the learner, unique among its relays (the learner takes one push an id a batch);
+    /// `relay-`, the host name and the process id by default.
     #[arg(long)]
     pub id: Option<String>,
     /// File holding the cluster's shared secret: required of the actors and sent to the learner.
@@ -69,12 +70,14 @@ pub struct RelayArgs {
     pub learner_tls: ClientTlsArgs,
 }
 
-/// This host's relay id: `relay-` and the host name (in a container, the pod's or the service's).
+/// This relay's id: `relay-`, the host name (in a container, the pod's) and the process id, so that relays of
+/// one host (or of containers that all run as pid 1) differ.
 fn default_id() -> String {
     let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    let pid = std::process::id();
     match host.trim() {
-        "" => format!("relay-{}", std::process::id()),
-        host => format!("relay-{host}"),
+        "" => format!("relay-{pid}"),
+        host => format!("relay-{host}-{pid}"),
     }
 }
 

@@ -32,7 +32,6 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use tokio::net::TcpListener;
 use tokio::sync::{mpsc, watch};
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::service::interceptor::InterceptedService;
 use tonic_health::ServingStatus;
 use vsn_proto::MAX_MESSAGE_BYTES;
@@ -118,7 +117,7 @@ pub async fn run(
         }))
         .add_service(health_service)
         .add_service(server)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal);
+        .serve_with_incoming_shutdown(vsn_proto::transport::incoming(listener), signal);
     tokio::select! {
         served = serving => served.context("the relay's gRPC server failed")?,
         _ = async { let _ = fired.wait_for(|stopped| *stopped).await; tokio::time::sleep(SHUTDOWN_GRACE).await } => {

@@ -74,7 +74,6 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use tokio::net::TcpListener;
 use tokio::sync::{mpsc, watch};
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::service::interceptor::InterceptedService;
 use tonic_health::ServingStatus;
 use vsn_proto::MAX_MESSAGE_BYTES;
@@ -271,7 +270,7 @@ impl Learner {
             }))
             .add_service(health_service)
             .add_service(server)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal);
+            .serve_with_incoming_shutdown(vsn_proto::transport::incoming(listener), signal);
         // Graceful shutdown waits for clients to close their connections; one that never does must not keep the
         // learner (and its final checkpoint) from stopping.
         tokio::select! {
