@@ -43,6 +43,9 @@ pub struct RelayArgs {
     /// The longest a sum's first gradient waits for the others, in milliseconds.
     #[arg(long, default_value_t = SumRule::default().max_wait.as_millis() as u64)]
     pub max_sum_wait_ms: u64,
+    /// Sums that may travel to the learner unanswered at once.
+    #[arg(long, default_value_t = SumRule::default().in_flight as u32, value_parser = clap::value_parser!(u32).range(1..=16))]
+    pub sums_in_flight: u32,
     /// Milliseconds every sum waits for its gradients (unless it reaches its target first), instead of the
     /// deadline from the recent push rate.
     #[arg(long)]
@@ -108,6 +111,7 @@ pub fn run(args: &RelayArgs) -> Result<()> {
             target_staleness: args.target_staleness,
             max_wait: Duration::from_millis(args.max_sum_wait_ms),
             fixed_wait: args.sum_wait_ms.map(Duration::from_millis),
+            in_flight: args.sums_in_flight as usize,
         },
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;

@@ -1,6 +1,6 @@
 //! The relay's sums: validated, clipped gradients gathered by the learner's own batch rule (as many as the
 //! relay's actors that push would give the learner at its target staleness, or what came within the deadline),
-//! one sum in flight at a time, its members answered from the learner's reply.
+//! up to `SumRule::in_flight` sums travelling at once, each one's members answered from the learner's reply.
 //!
 //! A sum holds at most one gradient of each actor id (the learner's rule for a batch); a later push of that actor
 //! waits for the next sum. A push sent again while the relay still holds it (in a sum being gathered, in flight,
@@ -36,6 +36,9 @@ pub struct SumRule {
     /// A fixed wait instead of the rule's: a sum goes when it reaches the target or its first gradient has
     /// waited this long.
     pub fixed_wait: Option<Duration>,
+    /// Sums that may travel unanswered at once: a sum gathered while another waits for its reply goes without
+    /// waiting a round trip (the learner takes it into the same batch when none of its actors is there yet).
+    pub in_flight: usize,
 }
 
 impl Default for SumRule {
@@ -44,6 +47,7 @@ impl Default for SumRule {
             target_staleness: AggregationRule::default().target_staleness,
             max_wait: Duration::from_millis(50),
             fixed_wait: None,
+            in_flight: 2,
         }
     }
 }
@@ -107,10 +111,12 @@ impl Entry {
     }
 }
 
-/// A sum sent and not yet answered.
+/// The sums sent and not yet answered: their tasks, each giving its sequence and the learner's answer, and their
+/// members by sequence.
+#[derive(Default)]
 struct InFlight {
-    task: tokio::task::JoinHandle<Result<PushReply, Status>>,
-    members: Vec<Entry>,
+    tasks: tokio::task::JoinSet<(u64, Result<PushReply, Status>)>,
+    members: HashMap<u64, Vec<Entry>>,
 }
 
 /// The sum task's state.
@@ -124,7 +130,7 @@ struct Summer {
     later: VecDeque<Entry>,
     /// Gradients the learner still holds through another path, with when they may go again.
     parked: Vec<(Instant, Entry)>,
-    in_flight: Option<InFlight>,
+    in_flight: InFlight,
     pushers: Pushers,
     clock: BatchClock,
     /// The relay's own push identity: a session for the process, a sequence a sum.
@@ -148,7 +154,7 @@ pub(super) async fn run(
         pending: Vec::new(),
         later: VecDeque::new(),
         parked: Vec::new(),
-        in_flight: None,
+        in_flight: InFlight::default(),
         pushers: Pushers::default(),
         clock: BatchClock::default(),
         session: vsn_common::unique_bytes().into(),
@@ -161,14 +167,14 @@ pub(super) async fn run(
         summer.unpark(now);
         let target = summer.target(now);
         let deadline = summer.deadline(target);
-        if summer.in_flight.is_none() && deadline.is_some_and(|at| summer.pending.len() >= target || now >= at) {
+        let room = summer.in_flight.tasks.len() < summer.rule.in_flight.max(1);
+        if room && deadline.is_some_and(|at| summer.pending.len() >= target || now >= at) {
             summer.send();
+            continue;
         }
-        let wake = [summer.in_flight.is_none().then_some(deadline).flatten(), summer.parked.iter().map(|p| p.0).min()]
-            .into_iter()
-            .flatten()
-            .min();
-        let mut flight = summer.in_flight.take();
+        let wake =
+            [room.then_some(deadline).flatten(), summer.parked.iter().map(|p| p.0).min()].into_iter().flatten().min();
+        let mut tasks = std::mem::take(&mut summer.in_flight.tasks);
         let sleep = async {
             match wake {
                 Some(at) => tokio::time::sleep_until(tokio::time::Instant::from_std(at)).await,
@@ -176,27 +182,33 @@ pub(super) async fn run(
             }
         };
         let done = async {
-            match &mut flight {
-                Some(flight) => (&mut flight.task).await,
-                None => std::future::pending().await,
+            match tasks.is_empty() {
+                false => tasks.join_next().await,
+                true => std::future::pending().await,
             }
         };
         tokio::select! {
             gradient = gradients.recv() => {
-                summer.in_flight = flight;
+                summer.in_flight.tasks = tasks;
                 match gradient {
                     Some(gradient) => summer.add(gradient, Instant::now()),
                     None => break,
                 }
             }
             done = done => {
-                let members = flight.take().map(|flight| flight.members).unwrap_or_default();
-                let result = done.unwrap_or_else(|error| Err(Status::internal(format!("the relay's push task failed: {error}"))));
-                summer.answer(members, result).await;
+                summer.in_flight.tasks = tasks;
+                match done {
+                    Some(Ok((sequence, result))) => {
+                        let members = summer.in_flight.members.remove(&sequence).unwrap_or_default();
+                        summer.answer(members, result).await;
+                    }
+                    Some(Err(error)) => tracing::error!(%error, "a relay's push task failed"),
+                    None => {}
+                }
             }
-            () = sleep => summer.in_flight = flight,
+            () = sleep => summer.in_flight.tasks = tasks,
             () = async { let _ = stopping.wait_for(|stopped| *stopped).await; } => {
-                summer.in_flight = flight;
+                summer.in_flight.tasks = tasks;
                 break;
             }
         }
@@ -222,13 +234,13 @@ impl Summer {
     }
 
     fn held(&self) -> usize {
-        let flying = self.in_flight.as_ref().map_or(0, |flight| flight.members.len());
+        let flying: usize = self.in_flight.members.values().map(Vec::len).sum();
         self.pending.len() + self.later.len() + self.parked.len() + flying
     }
 
     /// The entry that holds push `id`, wherever it waits.
     fn holding(&mut self, id: &crate::server::dedup::PushId) -> Option<&mut Entry> {
-        let flying = self.in_flight.iter_mut().flat_map(|flight| flight.members.iter_mut());
+        let flying = self.in_flight.members.values_mut().flatten();
         self.pending
             .iter_mut()
             .chain(self.later.iter_mut())
@@ -346,8 +358,9 @@ impl Summer {
         };
         metrics::counter!("vsn_relay_sums_sent_total").increment(1);
         metrics::histogram!("vsn_relay_sum_gradients").record(members.len() as f64);
-        let task = tokio::spawn(push_sum(self.upstream.clone(), push, self.stop.clone()));
-        self.in_flight = Some(InFlight { task, members });
+        let (upstream, stop, sequence) = (self.upstream.clone(), self.stop.clone(), self.sequence);
+        self.in_flight.tasks.spawn(async move { (sequence, push_sum(upstream, push, stop).await) });
+        self.in_flight.members.insert(sequence, members);
     }
 
     /// Answers the members of a sum from the learner's reply (or refusal).
@@ -419,15 +432,21 @@ impl Summer {
         for entry in self.pending.drain(..).chain(self.later.drain(..)).chain(self.parked.drain(..).map(|(_, e)| e)) {
             entry.fail(&stopping);
         }
-        if let Some(flight) = self.in_flight.take() {
-            match tokio::time::timeout(super::SHUTDOWN_GRACE, flight.task).await {
-                Ok(Ok(result)) => self.answer(flight.members, result).await,
-                _ => flight.members.into_iter().for_each(|entry| entry.fail(&stopping)),
+        let grace = tokio::time::Instant::now() + super::SHUTDOWN_GRACE;
+        while !self.in_flight.tasks.is_empty() {
+            match tokio::time::timeout_at(grace, self.in_flight.tasks.join_next()).await {
+                Ok(Some(Ok((sequence, result)))) => {
+                    let members = self.in_flight.members.remove(&sequence).unwrap_or_default();
+                    self.answer(members, result).await;
+                }
+                Ok(_) => {}
+                Err(_elapsed) => break,
             }
-            for entry in self.pending.drain(..).chain(self.later.drain(..)).chain(self.parked.drain(..).map(|(_, e)| e))
-            {
-                entry.fail(&stopping);
-            }
+        }
+        let flying: Vec<Entry> = std::mem::take(&mut self.in_flight.members).into_values().flatten().collect();
+        let left = self.pending.drain(..).chain(self.later.drain(..)).chain(self.parked.drain(..).map(|(_, e)| e));
+        for entry in left.chain(flying) {
+            entry.fail(&stopping);
         }
     }
 }

@@ -97,6 +97,8 @@ pub struct Batch<T> {
     members: Vec<Member<T>>,
     /// Gradients in the sum: one a push, a relay's members for its sum.
     gradients: usize,
+    /// The actor ids of those gradients (a relay's sum adds its members', not the relay's).
+    actors: std::collections::HashSet<String>,
     opened: Option<Instant>,
 }
 
@@ -115,7 +117,14 @@ pub struct Taken<T> {
 impl<T> Batch<T> {
     /// An empty batch that keeps the sum of squares too when `squares`.
     pub fn new(squares: bool) -> Self {
-        Self { sum: Vec::new(), squares: squares.then(Vec::new), members: Vec::new(), gradients: 0, opened: None }
+        Self {
+            sum: Vec::new(),
+            squares: squares.then(Vec::new),
+            members: Vec::new(),
+            gradients: 0,
+            actors: Default::default(),
+            opened: None,
+        }
     }
 
     /// Gradients gathered: one a push, and a relayed sum's members (what the batch size counts).
@@ -133,9 +142,9 @@ impl<T> Batch<T> {
         self.opened
     }
 
-    /// Whether a push of `actor_id` is in the batch.
+    /// Whether a gradient of `actor_id` is in the batch: its own push, or a member of a relay's sum.
     pub fn has(&self, actor_id: &str) -> bool {
-        self.members.iter().any(|member| member.actor_id == actor_id)
+        self.actors.contains(actor_id)
     }
 
     /// Adds `gradient` with `weight` (the sum is accumulated in the order of joining, so the same joins give the
@@ -146,12 +155,23 @@ impl<T> Batch<T> {
 
     /// [`Batch::add`] at the instant `now` (a virtual one, in an emulated run), which opens an empty batch.
     pub fn add_at(&mut self, member: Member<T>, gradient: &[f32], now: Instant) {
-        self.add_sum_at(member, gradient, 1, now);
+        let actor = member.actor_id.clone();
+        self.add_sum_at(member, gradient, std::iter::once(actor), now);
     }
 
-    /// Adds `sum`, the sum of `count` gradients (a relay's), with the member's weight, at `now`; the batch then
-    /// counts `count` gradients more. Never with squares: a sum does not carry its gradients' own.
-    pub fn add_sum_at(&mut self, member: Member<T>, gradient: &[f32], count: usize, now: Instant) {
+    /// Adds `sum`, the sum of the gradients of `actors` (a relay's members), with the member's weight, at `now`;
+    /// the batch then counts that many gradients more, and holds a gradient of each of those actors. Never with
+    /// squares for more than one: a sum does not carry its gradients' own.
+    pub fn add_sum_at(
+        &mut self,
+        member: Member<T>,
+        gradient: &[f32],
+        actors: impl IntoIterator<Item = String>,
+        now: Instant,
+    ) {
+        let actors: Vec<String> = actors.into_iter().collect();
+        let count = actors.len().max(1);
+        self.actors.extend(actors);
         assert!(count == 1 || self.squares.is_none(), "a sum of gradients carries no squares of its own");
         self.gradients += count;
         let weight = member.weight;
@@ -189,6 +209,7 @@ impl<T> Batch<T> {
             mean_square.iter_mut().flatten().for_each(|q| *q /= n);
         }
         self.opened = None;
+        self.actors.clear();
         Taken { mean, mean_square, members: std::mem::take(&mut self.members) }
     }
 }
@@ -322,6 +343,22 @@ mod tests {
 
     fn items(taken: Vec<Waiting<usize>>) -> Vec<(String, usize)> {
         taken.into_iter().map(|w| (w.actor_id, w.item)).collect()
+    }
+
+    #[test]
+    fn a_relays_sum_counts_and_holds_its_members_not_the_relay() {
+        let mut batch = Batch::new(false);
+        let member = |actor: &str| Member { actor_id: actor.into(), staleness: 0, weight: 1.0, item: () };
+        batch.add_at(member("direct"), &[1.0, 1.0], Instant::now());
+        let members = ["a".to_owned(), "b".to_owned(), "c".to_owned()];
+        batch.add_sum_at(member("relay"), &[3.0, 6.0], members, Instant::now());
+        assert_eq!(batch.len(), 4, "four gradients");
+        assert!(batch.has("direct") && batch.has("a") && batch.has("c"));
+        assert!(!batch.has("relay"), "the relay's own id holds no gradient: its next sum may join");
+        let taken = batch.take();
+        assert_eq!(taken.mean, [1.0, 1.75], "the mean over the four gradients");
+        assert_eq!(taken.members.len(), 2);
+        assert!(!batch.has("a") && batch.is_empty());
     }
 
     fn member(actor: &str, staleness: u64, weight: f32) -> Member<()> {

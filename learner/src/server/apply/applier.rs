@@ -333,7 +333,12 @@ impl Applier {
         let over_share = now.saturating_duration_since(since) < MAX_SHARE_WAIT
             && self.shares.others_active(&push.client, now)
             && self.shares.over_share(&push.client, &self.pushers.by_client(now), now);
-        if !over_share && !self.batch.has(&push.actor_id) {
+        // One gradient an actor a batch, whoever carries it (a relay's sum: each of its members').
+        let in_batch = match push.relayed.is_empty() {
+            true => self.batch.has(&push.actor_id),
+            false => push.relayed.iter().any(|member| self.batch.has(&member.actor_id)),
+        };
+        if !over_share && !in_batch {
             self.join(push, reply, staleness, now);
             return;
         }
@@ -380,6 +385,7 @@ impl Applier {
     fn join_sum(&mut self, mut push: Accepted, reply: ReplyTo, staleness: u64, now: Instant) {
         let rule = self.settings.aggregation;
         let version = self.state.version;
+        let actors: Vec<String> = push.relayed.iter().map(|m| m.actor_id.clone()).collect();
         let mut relayed = Vec::with_capacity(push.relayed.len());
         for member in push.relayed.drain(..) {
             let staleness = version - member.base_version.min(version);
@@ -395,7 +401,7 @@ impl Applier {
         let weight = relayed.iter().map(|g| g.weight).sum::<f32>() / count as f32;
         let joined = Joined { stats: push.stats, norm: push.norm, id: push.id.take(), reply, relayed };
         let member = Member { actor_id: push.actor_id, staleness, weight, item: joined };
-        self.batch.add_sum_at(member, &push.gradient, count, now);
+        self.batch.add_sum_at(member, &push.gradient, actors, now);
     }
 
     /// Settles `push` without applying it (for `why`): counted, remembered by identity, answered with the current
