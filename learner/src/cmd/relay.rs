@@ -44,7 +44,7 @@ pub struct RelayArgs {
     #[arg(long, default_value_t = SumRule::default().max_wait.as_millis() as u64)]
     pub max_sum_wait_ms: u64,
     /// Sums that may travel to the learner unanswered at once.
-    #[arg(long, default_value_t = SumRule::default().in_flight as u32, value_parser = clap::value_parser!(u32).range(1..=16))]
+    #[arg(long, default_value_t = SumRule::default().in_flight as u32, value_parser = clap::value_parser!(u32).range(1..=64))]
     pub sums_in_flight: u32,
     /// Milliseconds every sum waits for its gradients (unless it reaches its target first), instead of the
     /// deadline from the recent push rate.

@@ -36,8 +36,9 @@ pub struct SumRule {
     /// A fixed wait instead of the rule's: a sum goes when it reaches the target or its first gradient has
     /// waited this long.
     pub fixed_wait: Option<Duration>,
-    /// Sums that may travel unanswered at once: a sum gathered while another waits for its reply goes without
-    /// waiting a round trip (the learner takes it into the same batch when none of its actors is there yet).
+    /// Sums that may travel unanswered at once: a sum gathered while others wait for their replies (in the
+    /// learner's open batch, which may take several of a relay's sums) goes without waiting, so no gradient
+    /// waits at the relay longer than the sum's wait.
     pub in_flight: usize,
 }
 
@@ -47,7 +48,7 @@ impl Default for SumRule {
             target_staleness: AggregationRule::default().target_staleness,
             max_wait: Duration::from_millis(50),
             fixed_wait: None,
-            in_flight: 2,
+            in_flight: 8,
         }
     }
 }

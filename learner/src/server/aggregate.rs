@@ -11,7 +11,8 @@
 //!   waits for stragglers or for actors that went away. The rate is of pushes arriving freely: the time a batch
 //!   held its pushes until its deadline is not counted as a gap ([`BatchClock::held`]), so a deadline never
 //!   lengthens the next one.
-//! - **Fairness.** A batch takes at most one push per actor id; a second push of an id already in the batch waits
+//! - **Fairness.** A batch takes at most one gradient per actor id (a relay's sum counts its members' ids, not the
+//!   relay's); a second push of an id already in the batch waits
 //!   for the next one (at most [`MAX_DEFERRED_PER_ACTOR`] wait per id; beyond, a push is not used), so no actor,
 //!   however fast, can fill an update with its own pushes.
 //! - **Staleness.** A gradient up to `staleness_tolerance` versions old counts fully; an older one is weighted by
