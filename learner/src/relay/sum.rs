@@ -276,7 +276,7 @@ impl Summer {
         }
         let actor = accepted.actor_id.clone();
         let entry = Entry { accepted, lineage, replies: vec![(reply, with_weights)], since: now };
-        if !self.pending.iter().any(|held| held.accepted.actor_id == actor) {
+        if !self.has_actor(&actor) {
             self.pending.push(entry);
         } else if self.later.iter().filter(|held| held.accepted.actor_id == actor).count() >= MAX_LATER_PER_ACTOR {
             entry.fail(&Status::resource_exhausted(format!(
@@ -287,13 +287,19 @@ impl Summer {
         }
     }
 
+    /// Whether a gradient of `actor` is in the next sum or in a sum in flight: the learner takes one gradient an
+    /// actor a batch, so a later one waits here for the earlier one's answer, as it would wait at the learner, and
+    /// never holds up a whole sum there.
+    fn has_actor(&self, actor: &str) -> bool {
+        let mut flying = self.in_flight.members.values().flatten();
+        self.pending.iter().any(|p| p.accepted.actor_id == actor) || flying.any(|p| p.accepted.actor_id == actor)
+    }
+
     /// Moves what waits into the next sum, one gradient an actor.
     fn refill(&mut self) {
         let mut kept = VecDeque::new();
         while let Some(entry) = self.later.pop_front() {
-            if self.pending.len() < MAX_SUM
-                && !self.pending.iter().any(|p| p.accepted.actor_id == entry.accepted.actor_id)
-            {
+            if self.pending.len() < MAX_SUM && !self.has_actor(&entry.accepted.actor_id) {
                 self.pending.push(entry);
             } else {
                 kept.push_back(entry);

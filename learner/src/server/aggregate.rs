@@ -245,9 +245,15 @@ impl<T> Deferred<T> {
     /// Keeps `item` for a later batch; gives it back when its actor id has [`MAX_DEFERRED_PER_ACTOR`] waiting
     /// already, or its client `client_bound`.
     pub fn defer(&mut self, waiting: Waiting<T>, client_bound: usize) -> Result<(), T> {
+        self.defer_bounded(waiting, MAX_DEFERRED_PER_ACTOR, client_bound)
+    }
+
+    /// [`Deferred::defer`] with `actor_bound` pushes of one id instead of [`MAX_DEFERRED_PER_ACTOR`] (a relay's
+    /// sums carry many actors' gradients under the relay's id).
+    pub fn defer_bounded(&mut self, waiting: Waiting<T>, actor_bound: usize, client_bound: usize) -> Result<(), T> {
         let same_actor = self.waiting.iter().filter(|w| w.actor_id == waiting.actor_id).count();
         let same_client = self.waiting.iter().filter(|w| w.client == waiting.client).count();
-        if same_actor >= MAX_DEFERRED_PER_ACTOR || same_client >= client_bound {
+        if same_actor >= actor_bound || same_client >= client_bound {
             return Err(waiting.item);
         }
         self.waiting.push(waiting);

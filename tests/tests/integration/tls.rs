@@ -109,6 +109,43 @@ fn actors_train_over_mutual_tls_and_clients_without_a_certificate_are_refused() 
 }
 
 #[test]
+fn actors_train_through_a_relay_over_mutual_tls_at_both_hops() {
+    let dir = tempfile::tempdir().unwrap();
+    let pki = make_pki(dir.path());
+    let config = small_run_config(dir.path());
+    let serve_tls = ["--tls-cert", s(&pki.server_cert), "--tls-key", s(&pki.server_key), "--tls-client-ca", s(&pki.ca)];
+    let learner =
+        LearnerProcess::start(&dir.path().join("run"), &[&["--config", config.as_str()][..], &serve_tls].concat());
+    let client_tls = ["--tls-ca", s(&pki.ca), "--tls-cert", s(&pki.client_cert), "--tls-key", s(&pki.client_key)];
+    // The relay is a TLS client of the learner and a TLS server of its actors, both with client certificates.
+    let relay_serves = [
+        "--serve-tls-cert",
+        s(&pki.server_cert),
+        "--serve-tls-key",
+        s(&pki.server_key),
+        "--serve-tls-client-ca",
+        s(&pki.ca),
+    ];
+    let relay = vsn_tests::RelayProcess::start(
+        dir.path(),
+        &format!("https://{}", learner.address),
+        &[&relay_serves[..], &client_tls].concat(),
+    );
+    let https = format!("https://{}", relay.address);
+    let mut actor = start_actor(&https, &[&client_tls[..], &["--max-pushes", "3"]].concat());
+    let status = wait_with_timeout(&mut actor, Duration::from_secs(60)).expect("the TLS actor finishes its pushes");
+    assert!(status.success(), "{}\n{}", relay.log_text(), learner.log_text());
+    // In plain text, or without a client certificate, the relay lets nothing through.
+    let plain = run("learner", &["health", "--address", &relay.uri()]);
+    assert!(!plain.status.success(), "plain HTTP/2 was let in: {}", stdout(&plain));
+    let no_cert = run("learner", &["health", "--address", &https, "--tls-ca", s(&pki.ca)]);
+    assert!(!no_cert.status.success(), "a client without a certificate was let in: {}", stdout(&no_cert));
+    let text = relay.scrape();
+    assert_eq!(vsn_tests::metric(&text, "vsn_relay_gradients_received_total"), Some(3.0), "{text}");
+    assert!(vsn_tests::metric(&text, "vsn_relay_sums_sent_total").is_some_and(|sums| sums >= 1.0), "{text}");
+}
+
+#[test]
 fn a_certificate_without_its_key_is_refused_with_the_reason() {
     let dir = tempfile::tempdir().unwrap();
     let output = run("actor", &["--learner", "https://127.0.0.1:1", "--tls-cert", "client.pem"]);

@@ -346,7 +346,10 @@ impl Applier {
         let actors = self.pushers.of_client(&push.client, now).max(1);
         let waiting =
             Waiting { actor_id: push.actor_id.clone(), client: push.client.clone(), since, item: (push, reply) };
-        if let Err((push, reply)) = self.deferred.defer(waiting, MAX_DEFERRED_PER_ACTOR * actors) {
+        // A relay's sums wait under its id as its actors' pushes would under theirs.
+        let bound = MAX_DEFERRED_PER_ACTOR * actors;
+        let per_id = if waiting.item.0.relayed.is_empty() { MAX_DEFERRED_PER_ACTOR } else { bound };
+        if let Err((push, reply)) = self.deferred.defer_bounded(waiting, per_id, bound) {
             tracing::debug!(actor = %push.actor_id, client = %push.client, "push not used: its actor or client has as many waiting as it may");
             self.not_applied(push, reply, Dropped::OverShare);
         }
