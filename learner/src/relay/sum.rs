@@ -287,12 +287,10 @@ impl Summer {
         }
     }
 
-    /// Whether a gradient of `actor` is in the next sum or in a sum in flight: the learner takes one gradient an
-    /// actor a batch, so a later one waits here for the earlier one's answer, as it would wait at the learner, and
-    /// never holds up a whole sum there.
+    /// Whether a gradient of `actor` is in the next sum (one gradient an actor a sum; a later one waits for the
+    /// sum after).
     fn has_actor(&self, actor: &str) -> bool {
-        let mut flying = self.in_flight.members.values().flatten();
-        self.pending.iter().any(|p| p.accepted.actor_id == actor) || flying.any(|p| p.accepted.actor_id == actor)
+        self.pending.iter().any(|p| p.accepted.actor_id == actor)
     }
 
     /// Moves what waits into the next sum, one gradient an actor.

@@ -344,8 +344,13 @@ impl Applier {
         }
         // A client may keep a few pushes waiting for each of its actors that push.
         let actors = self.pushers.of_client(&push.client, now).max(1);
-        let waiting =
-            Waiting { actor_id: push.actor_id.clone(), client: push.client.clone(), since, item: (push, reply) };
+        // A relay's sum waits under a key of its own, so that every waiting sum is offered to the next batch (one
+        // whose members are all free there joins it), not one a relay a batch.
+        let key = match (&push.id, push.relayed.is_empty()) {
+            (Some(id), false) => format!("{} sum {}", push.actor_id, id.sequence),
+            _ => push.actor_id.clone(),
+        };
+        let waiting = Waiting { actor_id: key, client: push.client.clone(), since, item: (push, reply) };
         // A relay's sums wait under its id as its actors' pushes would under theirs.
         let bound = MAX_DEFERRED_PER_ACTOR * actors;
         let per_id = if waiting.item.0.relayed.is_empty() { MAX_DEFERRED_PER_ACTOR } else { bound };
