@@ -16,8 +16,8 @@ use vsn_proto::v1::{
 use super::RelayOptions;
 use super::sum::Gradient;
 use super::upstream::Upstream;
-use crate::server::rate::{RateLimiter, RateRefusal};
-use crate::server::service::client_identity;
+use crate::server::rate::RateLimiter;
+use crate::server::service::{admit_actor, admit_client, client_identity};
 use crate::server::validate::{Reason, check_actor_id, validate};
 use crate::server::{Counters, PushLimits, WEIGHTS_BURST_SECONDS};
 
@@ -62,29 +62,8 @@ impl RelayService {
 
     /// The learner's per-client and per-actor push limits, here.
     fn admit(&self, client: Option<&str>, actor: &str) -> Result<(), Status> {
-        if let Some(client) = client
-            && self.host_rate.admit(client, self.limits.max_host_push_rate).is_err()
-        {
-            self.counters.reject(Reason::HostRate);
-            return Err(Status::resource_exhausted(format!(
-                "pushes from {client} above the limit of {} pushes/s for one client",
-                self.limits.max_host_push_rate
-            )));
-        }
-        match self.rate.admit(actor, self.limits.max_push_rate) {
-            Ok(()) => Ok(()),
-            Err(RateRefusal::OverRate) => {
-                self.counters.reject(Reason::Rate);
-                Err(Status::resource_exhausted(format!(
-                    "push rate of actor {actor:?} above the limit of {} pushes/s",
-                    self.limits.max_push_rate
-                )))
-            }
-            Err(RateRefusal::TooManyActors) => {
-                self.counters.reject(Reason::TooManyActors);
-                Err(Status::resource_exhausted("too many other actors pushed within the last second; try again"))
-            }
-        }
+        admit_client(&self.host_rate, &self.limits, &self.counters, client)?;
+        admit_actor(&self.rate, &self.limits, &self.counters, actor)
     }
 
     fn stopped(&self) -> Status {

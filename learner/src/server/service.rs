@@ -153,22 +153,7 @@ impl Service {
 
     /// The per-actor rate limit for `actor`.
     fn admit_actor(&self, actor: &str) -> Result<(), Status> {
-        match self.rate.admit(actor, self.limits.max_push_rate) {
-            Ok(()) => Ok(()),
-            Err(RateRefusal::OverRate) => {
-                self.counters.reject(Reason::Rate);
-                Err(Status::resource_exhausted(format!(
-                    "push rate of actor {actor:?} above the limit of {} pushes/s",
-                    self.limits.max_push_rate
-                )))
-            }
-            Err(RateRefusal::TooManyActors) => {
-                self.counters.reject(Reason::TooManyActors);
-                Err(Status::resource_exhausted(format!(
-                    "{MAX_TRACKED_ACTORS} other actors pushed within the last second; try again"
-                )))
-            }
-        }
+        admit_actor(&self.rate, &self.limits, &self.counters, actor)
     }
 
     /// Counts a refusal and turns it into the actor's status.
@@ -210,15 +195,7 @@ impl Learner for Service {
         let push = request.into_inner();
         let with_weights = push.reply_with_weights;
         self.checked_id(&push.actor_id)?;
-        if let Some(client) = &client
-            && self.host_rate.admit(client, self.limits.max_host_push_rate).is_err()
-        {
-            self.counters.reject(Reason::HostRate);
-            return Err(Status::resource_exhausted(format!(
-                "pushes from {client} above the limit of {} pushes/s for one client",
-                self.limits.max_host_push_rate
-            )));
-        }
+        admit_client(&self.host_rate, &self.limits, &self.counters, client.as_deref())?;
         let slot = match &self.slots {
             // The order itself holds each slot to its turn, and a rate refusal would put the actor out of step.
             Some(table) => Some(table.slot_of(&push.actor_id).ok_or_else(|| {
@@ -334,6 +311,50 @@ impl Learner for Service {
             missing_slots,
             missing_slots_s,
         }))
+    }
+}
+
+/// The per-client push limit of `limits` on `host_rate` for `client` (when known), a refusal counted: what the
+/// learner and a relay check first of every push.
+pub(crate) fn admit_client(
+    host_rate: &RateLimiter,
+    limits: &PushLimits,
+    counters: &Counters,
+    client: Option<&str>,
+) -> Result<(), Status> {
+    let Some(client) = client else { return Ok(()) };
+    if host_rate.admit(client, limits.max_host_push_rate).is_err() {
+        counters.reject(Reason::HostRate);
+        return Err(Status::resource_exhausted(format!(
+            "pushes from {client} above the limit of {} pushes/s for one client",
+            limits.max_host_push_rate
+        )));
+    }
+    Ok(())
+}
+
+/// The per-actor push limit of `limits` on `rate` for `actor`, a refusal counted (the learner's and a relay's).
+pub(crate) fn admit_actor(
+    rate: &RateLimiter,
+    limits: &PushLimits,
+    counters: &Counters,
+    actor: &str,
+) -> Result<(), Status> {
+    match rate.admit(actor, limits.max_push_rate) {
+        Ok(()) => Ok(()),
+        Err(RateRefusal::OverRate) => {
+            counters.reject(Reason::Rate);
+            Err(Status::resource_exhausted(format!(
+                "push rate of actor {actor:?} above the limit of {} pushes/s",
+                limits.max_push_rate
+            )))
+        }
+        Err(RateRefusal::TooManyActors) => {
+            counters.reject(Reason::TooManyActors);
+            Err(Status::resource_exhausted(format!(
+                "{MAX_TRACKED_ACTORS} other actors pushed within the last second; try again"
+            )))
+        }
     }
 }
 

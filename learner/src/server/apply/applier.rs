@@ -188,6 +188,11 @@ impl Applier {
         }
         if let Some(id) = &push.id {
             self.in_flight.insert(id.clone(), Vec::new());
+            // An actor's own push is also held under the key of relayed gradients, so that a relay's sum holding
+            // a copy of it (sent through a relay before the actor came straight here) is sent back, not applied.
+            if push.relayed.is_empty() {
+                self.in_flight.insert(id.clone().relayed(), Vec::new());
+            }
         }
         for member in &push.relayed {
             if let Some(id) = &member.id {
@@ -227,7 +232,13 @@ impl Applier {
 
     /// Remembers the outcome of the held push `id` and answers the copies that waited for it.
     fn settle(&mut self, id: PushId, settled: Settled) {
-        let copies = self.in_flight.remove(&id).unwrap_or_default();
+        let mut copies = self.in_flight.remove(&id).unwrap_or_default();
+        // An actor's own push is remembered under the key of relayed gradients too (see `admit`).
+        let alias = id.clone().relayed();
+        if alias != id {
+            copies.extend(self.in_flight.remove(&alias).unwrap_or_default());
+            self.settled.record(alias, settled);
+        }
         self.settled.record(id, settled);
         for copy in copies {
             let answer = PushReply {
@@ -245,6 +256,7 @@ impl Applier {
     pub(super) fn release(&mut self, id: Option<&PushId>) {
         if let Some(id) = id {
             self.in_flight.remove(id);
+            self.in_flight.remove(&id.clone().relayed());
         }
     }
 
