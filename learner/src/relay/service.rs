@@ -17,7 +17,7 @@ use super::RelayOptions;
 use super::sum::Gradient;
 use super::upstream::Upstream;
 use crate::server::rate::RateLimiter;
-use crate::server::service::{admit_actor, admit_client, client_identity};
+use crate::server::service::{admit_actor, admit_client, client_identity, requested_codec};
 use crate::server::validate::{Reason, check_actor_id, validate};
 use crate::server::{Counters, PushLimits, WEIGHTS_BURST_SECONDS};
 
@@ -120,14 +120,7 @@ impl Learner for RelayService {
         let request = request.into_inner();
         self.checked_id(&request.actor_id)?;
         let ours = Codec::try_from(self.fingerprint.codec).unwrap_or(Codec::F32Le);
-        let codec = match Codec::try_from(request.codec) {
-            Ok(Codec::Unspecified) => Codec::F32Le,
-            Ok(codec) => codec,
-            Err(_) => {
-                self.counters.reject(Reason::Codec);
-                return Err(Status::invalid_argument(format!("unknown codec {}", request.codec)));
-            }
-        };
+        let codec = requested_codec(request.codec).inspect_err(|_| self.counters.reject(Reason::Codec))?;
         if codec != ours {
             // Not the codec the relay keeps: the learner answers it.
             return self.upstream.client().get_weights(request).await;

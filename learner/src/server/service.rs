@@ -125,7 +125,7 @@ pub(super) fn address_identity(ip: std::net::IpAddr) -> String {
 }
 
 /// The codec a weights request asks for (unset: f32), or its refusal.
-fn requested_codec(codec: i32) -> Result<Codec, Status> {
+pub(crate) fn requested_codec(codec: i32) -> Result<Codec, Status> {
     match Codec::try_from(codec) {
         Ok(Codec::Unspecified) => Ok(Codec::F32Le),
         Ok(codec) => Ok(codec),
