@@ -127,8 +127,8 @@ pub enum ExplainError {
     },
 }
 
-/// Plays episode `seed` with the learned policy on every sensor and explains `sensor`'s relations at every
-/// agent step in `steps` (steps past the episode's end are skipped).
+/// Plays episode `seed` of `config` with the learned policy on every sensor and explains `sensor`'s relations
+/// at every agent step in `steps` (steps past the episode's end are skipped).
 pub fn explain_episode(
     params: &[f32],
     config: &ScenarioConfig,
@@ -137,7 +137,18 @@ pub fn explain_episode(
     sensor: usize,
     deterministic: bool,
 ) -> Result<Vec<StepExplanation>, ExplainError> {
-    let mut episode = Episode::new(config, seed);
+    explain_played(params, Episode::new(config, seed), steps, sensor, deterministic)
+}
+
+/// [`explain_episode`] on a given episode (one of replayed tracks, say); its seed seeds the policy.
+pub fn explain_played(
+    params: &[f32],
+    mut episode: Episode,
+    steps: Range<u32>,
+    sensor: usize,
+    deterministic: bool,
+) -> Result<Vec<StepExplanation>, ExplainError> {
+    let seed = episode.seed();
     let count = episode.sensors().len();
     if sensor >= count {
         return Err(ExplainError::NoSuchSensor { sensor, seed, count });

@@ -20,6 +20,7 @@
 //! - [`registry`]: the policies by name (baselines, the learned policy, the oracle), built for evaluation, and
 //!   evaluation on a thread pool with a trace file.
 //! - [`replay`]: real tracker output (MOTChallenge files) as the objects of an episode.
+//! - [`fit`]: a scenario fitted to a site: traffic statistics of tracks, the config written from them, the check.
 //!
 //! Architecture invariant: this crate knows nothing of processes, networks or files a run leaves: no gRPC,
 //! prost, tokio or HTTP (checked by `tests/tests/integration/architecture.rs`), no checkpoint or metrics file
@@ -29,6 +30,7 @@ pub mod a3c;
 pub mod config;
 pub mod eval;
 pub mod explain;
+pub mod fit;
 pub mod kernel;
 pub mod model;
 pub mod observe;

@@ -45,6 +45,9 @@ struct Future {
     /// The agent step the future was read from.
     start_step: usize,
     tracks: Vec<Track>,
+    /// Objects that appeared by the end, those gone before their first tick ended included (an exit inside the
+    /// scene can take one in the tick it enters): they count as appeared, as in every policy's table.
+    appeared: u32,
 }
 
 impl Future {
@@ -70,7 +73,7 @@ impl Future {
                 }
             });
         }
-        Self { start_step, tracks }
+        Self { start_step, tracks, appeared: ahead.appeared() }
     }
 }
 
@@ -333,7 +336,7 @@ pub fn reachable(config: &ScenarioConfig, seed: u64) -> Option<EpisodeOutcome> {
     let episode = Episode::new(config, seed);
     let future = Future::read(&episode);
     let horizon = episode.agent_step_limit() as usize + 1;
-    let appeared = future.tracks.iter().filter(|track| !track.steps.is_empty()).count() as u32;
+    let appeared = future.appeared;
     let captured = future
         .tracks
         .iter()
@@ -419,6 +422,7 @@ mod tests {
             heading: 0.0,
             speed: 0.0,
             moving: false,
+            class: 0,
         };
         let episode = |objects: Vec<ObjectPlan>| {
             let sensor = |x: f64| Sensor { view: Aabb::centred(x, 0.0, 0.2, 0.2), speed: 0.1 };
@@ -430,6 +434,8 @@ mod tests {
                     ticks_per_step: 1,
                     required_fraction: 1.0,
                     dynamics: ObjectDynamics::FROZEN,
+                    zone_dynamics: Vec::new(),
+                    exit_region: Aabb::scene(),
                 },
                 0,
             )

@@ -162,12 +162,15 @@ mod tests {
                     heading: 0.0,
                     speed: 0.0,
                     moving: false,
+                    class: 0,
                 })
                 .collect(),
             agent_steps: 100,
             ticks_per_step: 1,
             required_fraction: 1.0,
             dynamics: ObjectDynamics::FROZEN,
+            zone_dynamics: Vec::new(),
+            exit_region: Aabb::scene(),
         };
         Episode::from_layout(layout, 0)
     }

@@ -266,6 +266,7 @@ impl Tracks {
                 heading: 0.0,
                 speed: 0.0,
                 moving: false,
+                class: 0,
             })
             .collect();
         let ticks_per_step = settings.ticks_per_step.max(1);
@@ -277,6 +278,8 @@ impl Tracks {
             ticks_per_step,
             required_fraction: settings.scenario.capture.required_fraction,
             dynamics: ObjectDynamics::FROZEN,
+            zone_dynamics: Vec::new(),
+            exit_region: Aabb::scene(),
         };
         Episode::from_tracks(layout, self.tracks.clone(), seed)
     }

@@ -7,7 +7,7 @@ use vsn_common::sim::{Aabb, EpisodeLayout, ObjectDynamics, ObjectPlan, Sensor};
 use vsn_common::{Action, Episode};
 
 fn object(cx: f64, cy: f64, entry_tick: u64) -> ObjectPlan {
-    ObjectPlan { bbox: Aabb::centred(cx, cy, 0.1, 0.2), entry_tick, heading: 0.0, speed: 0.0, moving: false }
+    ObjectPlan { bbox: Aabb::centred(cx, cy, 0.1, 0.2), entry_tick, heading: 0.0, speed: 0.0, moving: false, class: 0 }
 }
 
 /// Two sensors (0.4 × 0.4 views, speed 0.1) and three still objects; object 2 enters at tick 2.
@@ -23,6 +23,8 @@ fn scene() -> Episode {
             ticks_per_step: 1,
             required_fraction: 1.0,
             dynamics: ObjectDynamics::FROZEN,
+            zone_dynamics: Vec::new(),
+            exit_region: Aabb::scene(),
         },
         0,
     )
@@ -132,6 +134,8 @@ fn a_lone_sensor_with_nothing_in_view_is_an_empty_segment() {
             ticks_per_step: 1,
             required_fraction: 1.0,
             dynamics: ObjectDynamics::FROZEN,
+            zone_dynamics: Vec::new(),
+            exit_region: Aabb::scene(),
         },
         0,
     );

@@ -40,6 +40,9 @@ pub enum Command {
     Sweep(cmd::sweep::SweepArgs),
     /// Real tracker output (MOTChallenge) as the scene: policies control simulated sensors over tracked objects.
     Replay(cmd::replay::ReplayArgs),
+    /// Fits a scenario to a site's tracker output (entry zones, rates, platoons, motion, exits, sizes), writes it
+    /// and checks its statistics against the tracks'.
+    Fit(cmd::fit::FitArgs),
     /// Draws an episode as an animated GIF or PNG frames (the paper's Fig. 1).
     Render(cmd::render::RenderArgs),
     /// Training curves of run dirs as a PNG (the paper's Fig. 3).
@@ -64,6 +67,7 @@ pub fn main() -> ExitCode {
         Command::Explain(args) => cmd::explain::run(&args, &mut stdout),
         Command::Sweep(args) => cmd::sweep::run(&args, &mut stdout).map(|_| ()),
         Command::Replay(args) => cmd::replay::run(&args, &mut stdout).map(|_| ()),
+        Command::Fit(args) => cmd::fit::run(&args, &mut stdout),
         Command::Render(args) => cmd::render::run(&args, &mut stdout).map(|_| ()),
         Command::Plot(args) => cmd::plot::run(&args, &mut stdout),
         Command::Health(args) => cmd::health::run(&args, &mut stdout),
@@ -84,6 +88,7 @@ mod tests {
         for args in [
             &["learner", "--log-format", "json", "eval", "--policy", "greedy"][..],
             &["learner", "replay", "--tracks", "t.txt", "--format", "mot", "--log-format", "json"],
+            &["learner", "fit", "--tracks", "t.txt", "--frame-size", "640x480", "--out", "site.toml"],
             &["learner", "serve", "--run-dir", "r", "--codec", "bf16", "--metrics", "127.0.0.1:0"],
             &["learner", "health", "--address", "http://127.0.0.1:1", "--tls-ca", "ca.pem"],
         ] {

@@ -2,6 +2,7 @@
 //! settings, and the run config that joins them. One error type names the file and the field at fault.
 //!
 //! - [`scenario`]: every randomised range of the scene, with calibrated defaults.
+//! - [`traffic`]: the scenario's traffic options (entry zones, platoons, lights, smooth motion, exits).
 //! - [`training`]: the A3C settings (rollouts, losses, optimizer choice, learning-rate schedule).
 //! - [`run`]: scenario and training together, as a run dir records them and the learner hands them to actors.
 //!
@@ -9,6 +10,7 @@
 
 pub mod run;
 pub mod scenario;
+pub mod traffic;
 pub mod training;
 
 use std::path::Path;
@@ -18,6 +20,7 @@ use thiserror::Error;
 
 pub use run::RunConfig;
 pub use scenario::{CaptureConfig, EpisodeConfig, ObjectConfig, ScenarioConfig, SensorConfig, Span};
+pub use traffic::{LightConfig, TrafficConfig, ZoneConfig};
 pub use training::{
     BatchLrScaling, BatchStep, Credit, KickstartWeighting, LossPhase, MAX_ENVS_PER_ACTOR, MomentHorizon, OptimizerKind,
     Teacher, TrainingConfig, adascale_gain,

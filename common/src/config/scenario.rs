@@ -9,6 +9,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::traffic::TrafficConfig;
 use super::{ConfigError, load, read};
 
 /// An inclusive `[min, max]` range, written in TOML as a two-element array.
@@ -57,6 +58,10 @@ pub struct ScenarioConfig {
     pub episode: EpisodeConfig,
     /// When an object counts as captured at high resolution.
     pub capture: CaptureConfig,
+    /// Traffic as real sites have it (entry zones, platoons, lights, smooth motion, exits); left out, the paper's
+    /// scene, unchanged (and not written, so a default scenario's TOML is what it was before the options).
+    #[serde(skip_serializing_if = "TrafficConfig::is_default")]
+    pub traffic: TrafficConfig,
 }
 
 /// Sensor ranges, drawn per episode (count) and per sensor (view size, speed).
@@ -209,11 +214,11 @@ impl ScenarioConfig {
                 expected: "above 0 and at most 1",
             });
         }
-        Ok(())
+        self.traffic.validate()
     }
 }
 
-fn ordered<T: Copy + PartialOrd + ToString>(field: &'static str, span: Span<T>) -> Result<(), ConfigError> {
+pub(super) fn ordered<T: Copy + PartialOrd + ToString>(field: &str, span: Span<T>) -> Result<(), ConfigError> {
     if span.min > span.max {
         return Err(ConfigError::InvertedRange {
             field: field.into(),
@@ -225,7 +230,7 @@ fn ordered<T: Copy + PartialOrd + ToString>(field: &'static str, span: Span<T>) 
 }
 
 /// A count: at least 1.
-fn count_span(field: &'static str, span: Span<u32>) -> Result<(), ConfigError> {
+pub(super) fn count_span(field: &str, span: Span<u32>) -> Result<(), ConfigError> {
     if span.min < 1 {
         return Err(ConfigError::OutOfRange {
             field: field.into(),
@@ -238,7 +243,7 @@ fn count_span(field: &'static str, span: Span<u32>) -> Result<(), ConfigError> {
 
 /// A size or a distance: above 0 and at most the scene's side, so a view or box always fits in the scene and no
 /// move jumps across it.
-fn fraction_span(field: &'static str, span: Span<f64>) -> Result<(), ConfigError> {
+pub(super) fn fraction_span(field: &str, span: Span<f64>) -> Result<(), ConfigError> {
     for value in [span.min, span.max] {
         if !(value > 0.0 && value <= 1.0) {
             return Err(ConfigError::OutOfRange {
@@ -251,7 +256,7 @@ fn fraction_span(field: &'static str, span: Span<f64>) -> Result<(), ConfigError
     ordered(field, span)
 }
 
-fn unit_span(field: &'static str, span: Span<f64>) -> Result<(), ConfigError> {
+pub(super) fn unit_span(field: &str, span: Span<f64>) -> Result<(), ConfigError> {
     for value in [span.min, span.max] {
         if !(0.0..=1.0).contains(&value) {
             return Err(ConfigError::OutOfRange {
@@ -264,7 +269,7 @@ fn unit_span(field: &'static str, span: Span<f64>) -> Result<(), ConfigError> {
     ordered(field, span)
 }
 
-fn probability(field: &'static str, value: f64) -> Result<(), ConfigError> {
+pub(super) fn probability(field: &str, value: f64) -> Result<(), ConfigError> {
     if !(0.0..=1.0).contains(&value) {
         return Err(ConfigError::OutOfRange {
             field: field.into(),
@@ -275,7 +280,7 @@ fn probability(field: &'static str, value: f64) -> Result<(), ConfigError> {
     Ok(())
 }
 
-fn non_negative(field: &'static str, value: f64) -> Result<(), ConfigError> {
+pub(super) fn non_negative(field: &str, value: f64) -> Result<(), ConfigError> {
     if !(value >= 0.0 && value.is_finite()) {
         return Err(ConfigError::OutOfRange {
             field: field.into(),
@@ -296,6 +301,7 @@ mod tests {
         config.validate().unwrap();
         let text = config.to_toml_string();
         assert_eq!(ScenarioConfig::from_toml_str(&text).unwrap(), config);
+        assert!(!text.contains("traffic"), "the paper's scene writes no traffic options: {text}");
     }
 
     #[test]

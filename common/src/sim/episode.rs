@@ -1,7 +1,7 @@
 //! The episode: sensors and objects in the scene, stepped one agent step (and its ticks) at a time, with the
 //! captures and the team reward.
 
-use rand::SeedableRng;
+use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
 use crate::config::ScenarioConfig;
@@ -32,7 +32,9 @@ pub struct Episode {
     present: Vec<u32>,
     /// Ids of pending objects, latest entry first, so the next to enter is at the end.
     arrivals: Vec<u32>,
-    dynamics: ObjectDynamics,
+    /// Motion rules by object class: the scenario's own, then each entry zone's.
+    dynamics: Vec<ObjectDynamics>,
+    exit_region: Aabb,
     required_fraction: f64,
     ticks_per_step: u32,
     agent_steps: u32,
@@ -72,6 +74,10 @@ impl Episode {
 
     fn with_rng(layout: EpisodeLayout, seed: u64, rng: Pcg64Mcg) -> Self {
         assert!(layout.ticks_per_step >= 1, "an agent step needs at least one tick");
+        assert!(
+            layout.objects.iter().all(|o| usize::from(o.class) <= layout.zone_dynamics.len()),
+            "every object's class has its motion rules (0, or 1 + an index of zone_dynamics)"
+        );
         let objects: Vec<SceneObject> = layout
             .objects
             .iter()
@@ -86,6 +92,7 @@ impl Episode {
                 turn_rate: 0.0,
                 speed: plan.speed,
                 moving: plan.moving,
+                class: plan.class,
             })
             .collect();
         let mut arrivals: Vec<u32> = objects.iter().map(|o| o.id).collect();
@@ -101,7 +108,8 @@ impl Episode {
             present: Vec::with_capacity(objects.len()),
             objects,
             arrivals,
-            dynamics: layout.dynamics,
+            dynamics: std::iter::once(layout.dynamics).chain(layout.zone_dynamics).collect(),
+            exit_region: layout.exit_region,
             required_fraction: layout.required_fraction,
             ticks_per_step: layout.ticks_per_step,
             agent_steps: layout.agent_steps,
@@ -248,13 +256,19 @@ impl Episode {
         }
         self.admit_arrivals();
         for &id in &self.present {
-            advance(&mut self.objects[id as usize], &self.dynamics, &mut self.rng);
+            let object = &mut self.objects[id as usize];
+            advance(object, &self.dynamics[usize::from(object.class)], &mut self.rng);
         }
-        let objects = &mut self.objects;
+        let (objects, dynamics, rng, exit) = (&mut self.objects, &self.dynamics, &mut self.rng, &self.exit_region);
         self.present.retain(|&id| {
             let object = &mut objects[id as usize];
             let (cx, cy) = object.bbox.centre();
-            let inside = cx.abs() <= SCENE_HALF && cy.abs() <= SCENE_HALF;
+            let mut inside = cx >= exit.x0 && cx <= exit.x1 && cy >= exit.y0 && cy <= exit.y1;
+            // An exit inside the scene draws only when the option is set (the paper's scene draws nothing here).
+            let exit_probability = dynamics[usize::from(object.class)].exit_probability;
+            if inside && exit_probability > 0.0 && rng.random_bool(exit_probability) {
+                inside = false;
+            }
             if !inside {
                 object.phase = ObjectPhase::Left;
             }

@@ -4,6 +4,7 @@
 use rand::RngExt;
 use rand_pcg::Pcg64Mcg;
 
+use crate::config::traffic::MAX_EPISODE_OBJECTS;
 use crate::config::{ScenarioConfig, Span};
 
 use super::*;
@@ -21,8 +22,12 @@ pub struct EpisodeLayout {
     pub ticks_per_step: u32,
     /// Capture rule.
     pub required_fraction: f64,
-    /// Motion rules.
+    /// Motion rules of the objects of class 0.
     pub dynamics: ObjectDynamics,
+    /// Motion rules of each entry zone's objects: class `1 + i` is `zone_dynamics[i]`.
+    pub zone_dynamics: Vec<ObjectDynamics>,
+    /// Objects whose centre leaves this box are gone.
+    pub exit_region: Aabb,
 }
 
 pub(super) fn draw_span_f64(rng: &mut Pcg64Mcg, span: Span<f64>) -> f64 {
@@ -59,14 +64,24 @@ pub fn draw_layout(config: &ScenarioConfig, rng: &mut Pcg64Mcg) -> EpisodeLayout
         .collect();
 
     let rules = &config.objects;
+    let dynamics = ObjectDynamics {
+        stop_probability: rules.stop_probability,
+        start_probability: rules.start_probability,
+        reverse_probability: rules.reverse_probability,
+        max_turn_rate: rules.max_turn_rate,
+        turn_rate_jitter: rules.turn_rate_jitter,
+        heading_noise: config.traffic.heading_noise,
+        speed_noise: config.traffic.speed_noise,
+        speed_range: (rules.speed.min * SCENE_SIDE, rules.speed.max * SCENE_SIDE),
+        exit_probability: config.traffic.exit_probability,
+    };
+    if !config.traffic.zones.is_empty() {
+        return draw_zoned(config, rng, sensors, agent_steps, ticks_per_step, dynamics);
+    }
     let object_count = draw_span_u32(rng, rules.count);
     let initial_share = draw_span_f64(rng, rules.initial_fraction);
     let initial = ((f64::from(object_count) * initial_share).round() as u32).clamp(1, object_count);
-    let moving_share = if rules.start_probability + rules.stop_probability > 0.0 {
-        rules.start_probability / (rules.start_probability + rules.stop_probability)
-    } else {
-        1.0
-    };
+    let moving_share = dynamics.moving_share();
     let objects = (0..object_count)
         .map(|index| {
             let width = draw_span_f64(rng, rules.width) * SCENE_SIDE;
@@ -81,6 +96,7 @@ pub fn draw_layout(config: &ScenarioConfig, rng: &mut Pcg64Mcg) -> EpisodeLayout
                     heading: rng.random_range(0.0..TAU),
                     speed,
                     moving: rng.random_bool(moving_share),
+                    class: 0,
                 }
             } else {
                 // Enters touching one border from inside, heading into the scene within ±60° of the normal.
@@ -100,6 +116,7 @@ pub fn draw_layout(config: &ScenarioConfig, rng: &mut Pcg64Mcg) -> EpisodeLayout
                     heading: inward + rng.random_range(-FRAC_PI_3..=FRAC_PI_3),
                     speed,
                     moving: true,
+                    class: 0,
                 }
             }
         })
@@ -111,12 +128,120 @@ pub fn draw_layout(config: &ScenarioConfig, rng: &mut Pcg64Mcg) -> EpisodeLayout
         agent_steps,
         ticks_per_step,
         required_fraction: config.capture.required_fraction,
-        dynamics: ObjectDynamics {
-            stop_probability: rules.stop_probability,
-            start_probability: rules.start_probability,
-            reverse_probability: rules.reverse_probability,
-            max_turn_rate: rules.max_turn_rate,
-            turn_rate_jitter: rules.turn_rate_jitter,
-        },
+        dynamics,
+        zone_dynamics: Vec::new(),
+        exit_region: Aabb::scene(),
+    }
+}
+
+/// A uniform point in `[low, high]`, no draw when the range is one point.
+fn draw_between(rng: &mut Pcg64Mcg, low: f64, high: f64) -> f64 {
+    if low >= high { low } else { rng.random_range(low..=high) }
+}
+
+/// The objects of a scenario with entry zones: `traffic.initial` objects with their whole box in the exit region
+/// (where it fits), each of a
+/// zone drawn by the zones' rates, then each zone's platoons, a tick at a time (a platoon that would set off in
+/// its light's red sets off at the next green), until the episode's last tick or [`MAX_EPISODE_OBJECTS`].
+fn draw_zoned(
+    config: &ScenarioConfig,
+    rng: &mut Pcg64Mcg,
+    sensors: Vec<Sensor>,
+    agent_steps: u32,
+    ticks_per_step: u32,
+    dynamics: ObjectDynamics,
+) -> EpisodeLayout {
+    let traffic = &config.traffic;
+    let rules = &config.objects;
+    let total_ticks = u64::from(agent_steps) * u64::from(ticks_per_step);
+    let [ex0, ey0, ex1, ey1] = traffic.exit_box();
+    let zone_dynamics: Vec<ObjectDynamics> = traffic
+        .zones
+        .iter()
+        .map(|zone| {
+            let speed = zone.speed.unwrap_or(rules.speed);
+            ObjectDynamics {
+                stop_probability: zone.stop_probability.unwrap_or(dynamics.stop_probability),
+                start_probability: zone.start_probability.unwrap_or(dynamics.start_probability),
+                reverse_probability: zone.reverse_probability.unwrap_or(dynamics.reverse_probability),
+                heading_noise: zone.heading_noise.unwrap_or(dynamics.heading_noise),
+                speed_noise: zone.speed_noise.unwrap_or(dynamics.speed_noise),
+                speed_range: (speed.min * SCENE_SIDE, speed.max * SCENE_SIDE),
+                exit_probability: zone.exit_probability.unwrap_or(dynamics.exit_probability),
+                ..dynamics
+            }
+        })
+        .collect();
+    let size = |rng: &mut Pcg64Mcg| {
+        (draw_span_f64(rng, rules.width) * SCENE_SIDE, draw_span_f64(rng, rules.height) * SCENE_SIDE)
+    };
+    let arrival = |rng: &mut Pcg64Mcg, zone: usize, centre: (f64, f64), entry_tick: u64, moving: bool| {
+        let config = &traffic.zones[zone];
+        let (width, height) = size(rng);
+        let speed = draw_span_f64(rng, config.speed.unwrap_or(rules.speed)) * SCENE_SIDE;
+        ObjectPlan {
+            bbox: Aabb::centred(centre.0, centre.1, width, height),
+            entry_tick,
+            heading: draw_span_f64(rng, config.heading),
+            speed,
+            moving,
+            class: u16::try_from(zone + 1).expect("fewer than 65535 zones"),
+        }
+    };
+    let total_rate: f64 = traffic.zones.iter().map(|z| z.rate).sum();
+    let initial = draw_span_u32(rng, traffic.initial) as usize;
+    let mut objects = Vec::with_capacity(initial);
+    for _ in 0..initial.min(MAX_EPISODE_OBJECTS) {
+        let zone = if total_rate > 0.0 {
+            let mut pick = rng.random_range(0.0..total_rate);
+            traffic.zones.iter().position(|z| {
+                pick -= z.rate;
+                pick < 0.0
+            })
+        } else {
+            None
+        }
+        .unwrap_or_else(|| rng.random_range(0..traffic.zones.len()));
+        let moving = rng.random_bool(zone_dynamics[zone].moving_share());
+        let mut object = arrival(rng, zone, (0.0, 0.0), 0, moving);
+        // The whole box in the exit region where it fits, as a tracker's boxes lie in its frame.
+        let (half_w, half_h) = (object.bbox.width() / 2.0, object.bbox.height() / 2.0);
+        let (cx, cy) = (
+            draw_between(rng, (ex0 + half_w).min(ex1 - half_w), (ex1 - half_w).max(ex0 + half_w)),
+            draw_between(rng, (ey0 + half_h).min(ey1 - half_h), (ey1 - half_h).max(ey0 + half_h)),
+        );
+        object.bbox = object.bbox.translated(cx, cy);
+        objects.push(object);
+    }
+    'zones: for (index, zone) in traffic.zones.iter().enumerate() {
+        let [x0, y0, x1, y1] = zone.region;
+        for tick in 1..total_ticks {
+            if !rng.random_bool(zone.rate) {
+                continue;
+            }
+            let sets_off = zone.light.map_or(tick, |light| light.next_green(tick));
+            let members = draw_span_u32(rng, zone.platoon);
+            for member in 0..u64::from(members) {
+                let entry_tick = sets_off + member * u64::from(zone.platoon_gap);
+                if entry_tick >= total_ticks {
+                    break;
+                }
+                if objects.len() >= MAX_EPISODE_OBJECTS {
+                    break 'zones;
+                }
+                let centre = (draw_between(rng, x0, x1), draw_between(rng, y0, y1));
+                objects.push(arrival(rng, index, centre, entry_tick, true));
+            }
+        }
+    }
+    EpisodeLayout {
+        sensors,
+        objects,
+        agent_steps,
+        ticks_per_step,
+        required_fraction: config.capture.required_fraction,
+        dynamics,
+        zone_dynamics,
+        exit_region: Aabb { x0: ex0, y0: ey0, x1: ex1, y1: ey1 },
     }
 }

@@ -2,6 +2,7 @@
 //! motion, whose draws depend on the object's own state only.
 
 use rand::RngExt;
+use rand_distr::StandardNormal;
 use rand_pcg::Pcg64Mcg;
 
 use super::*;
@@ -30,6 +31,14 @@ pub struct ObjectDynamics {
     pub max_turn_rate: f64,
     /// Largest change of the turn rate per tick.
     pub turn_rate_jitter: f64,
+    /// Standard deviation of the heading's Gaussian change per tick while moving; 0 draws nothing.
+    pub heading_noise: f64,
+    /// Standard deviation of the log speed's Gaussian change per tick while moving; 0 draws nothing.
+    pub speed_noise: f64,
+    /// The speeds a changing speed stays within, scene units per tick.
+    pub speed_range: (f64, f64),
+    /// Chance per tick that a present object leaves where it is; 0 draws nothing.
+    pub exit_probability: f64,
 }
 
 impl ObjectDynamics {
@@ -40,7 +49,21 @@ impl ObjectDynamics {
         reverse_probability: 0.0,
         max_turn_rate: 0.0,
         turn_rate_jitter: 0.0,
+        heading_noise: 0.0,
+        speed_noise: 0.0,
+        speed_range: (0.0, 0.0),
+        exit_probability: 0.0,
     };
+
+    /// The share of objects moving in the long run of the stop/start chain: the chance an object present at the
+    /// start moves.
+    pub fn moving_share(&self) -> f64 {
+        if self.start_probability + self.stop_probability > 0.0 {
+            self.start_probability / (self.start_probability + self.stop_probability)
+        } else {
+            1.0
+        }
+    }
 }
 
 /// How one object enters and starts moving; an episode is made of these.
@@ -56,6 +79,9 @@ pub struct ObjectPlan {
     pub speed: f64,
     /// Whether it moves when it appears.
     pub moving: bool,
+    /// Its motion rules: 0 for the scenario's own, `1 + i` for entry zone `i`'s
+    /// ([`EpisodeLayout::zone_dynamics`]).
+    pub class: u16,
 }
 
 /// One vehicle of the scene.
@@ -74,9 +100,15 @@ pub struct SceneObject {
     pub(super) turn_rate: f64,
     pub(super) speed: f64,
     pub(super) moving: bool,
+    pub(super) class: u16,
 }
 
 impl SceneObject {
+    /// The index of its motion rules: 0 for the scenario's own, `1 + i` for entry zone `i`'s.
+    pub fn class(&self) -> u16 {
+        self.class
+    }
+
     /// Whether the object is in the scene and not yet captured: what the agent sees.
     pub fn is_visible(&self) -> bool {
         self.phase == ObjectPhase::Present && !self.captured
@@ -108,6 +140,16 @@ pub(super) fn advance(object: &mut SceneObject, dynamics: &ObjectDynamics, rng: 
         object.heading += object.turn_rate;
         if rng.random_bool(dynamics.reverse_probability) {
             object.heading += std::f64::consts::PI;
+        }
+        // The traffic options draw only when set, so the paper's scene keeps its exact sequence of draws.
+        if dynamics.heading_noise > 0.0 {
+            let step: f64 = rng.sample(StandardNormal);
+            object.heading += dynamics.heading_noise * step;
+        }
+        if dynamics.speed_noise > 0.0 {
+            let step: f64 = rng.sample(StandardNormal);
+            let (low, high) = dynamics.speed_range;
+            object.speed = (object.speed * (dynamics.speed_noise * step).exp()).clamp(low, high);
         }
         let (sin, cos) = object.heading.sin_cos();
         object.bbox = object.bbox.translated(cos * object.speed, sin * object.speed);

@@ -1,8 +1,15 @@
 use super::*;
-use crate::config::ScenarioConfig;
+use crate::config::{ScenarioConfig, Span};
 
 fn still_object(cx: f64, cy: f64, size: f64, entry_tick: u64) -> ObjectPlan {
-    ObjectPlan { bbox: Aabb::centred(cx, cy, size, size), entry_tick, heading: 0.0, speed: 0.0, moving: false }
+    ObjectPlan {
+        bbox: Aabb::centred(cx, cy, size, size),
+        entry_tick,
+        heading: 0.0,
+        speed: 0.0,
+        moving: false,
+        class: 0,
+    }
 }
 
 fn layout(sensors: Vec<Sensor>, objects: Vec<ObjectPlan>) -> EpisodeLayout {
@@ -13,6 +20,8 @@ fn layout(sensors: Vec<Sensor>, objects: Vec<ObjectPlan>) -> EpisodeLayout {
         ticks_per_step: 1,
         required_fraction: 1.0,
         dynamics: ObjectDynamics::FROZEN,
+        zone_dynamics: Vec::new(),
+        exit_region: Aabb::scene(),
     }
 }
 
@@ -81,4 +90,219 @@ fn episode_ends_at_its_drawn_step() {
     }
     assert!(episode.is_done());
     assert_eq!(episode.tick(), u64::from(limit) * u64::from(episode.ticks_per_step()));
+}
+
+/// FNV-1a over 64-bit words: a digest whose value is fixed by its inputs alone (std's hasher is not).
+fn fnv(digest: &mut u64, word: u64) {
+    for byte in word.to_le_bytes() {
+        *digest ^= u64::from(byte);
+        *digest = digest.wrapping_mul(0x0100_0000_01b3);
+    }
+}
+
+/// One default-scenario episode under a fixed random action sequence: every sensor view, every object's box,
+/// phase and capture, tick by tick, folded into one digest; with the episode's ticks, captures and arrivals.
+fn default_trace(seed: u64) -> String {
+    use rand::RngExt;
+    use rand::SeedableRng;
+    let mut episode = Episode::new(&ScenarioConfig::default(), seed);
+    let mut actions_rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed ^ 0x5eed);
+    let mut digest = 0xcbf2_9ce4_8422_2325_u64;
+    let mut actions = vec![Action::Stay; episode.sensors().len()];
+    while !episode.is_done() {
+        for action in &mut actions {
+            *action = Action::ALL[actions_rng.random_range(0..Action::COUNT)];
+        }
+        episode.step_observed(&actions, |scene, report| {
+            fnv(&mut digest, report.tick);
+            fnv(&mut digest, u64::from(report.reward));
+            for sensor in scene.sensors() {
+                sensor.view.corners().iter().for_each(|c| fnv(&mut digest, c.to_bits()));
+            }
+            for object in scene.objects() {
+                object.bbox.corners().iter().for_each(|c| fnv(&mut digest, c.to_bits()));
+                fnv(&mut digest, object.phase as u64 * 2 + u64::from(object.captured));
+            }
+        });
+    }
+    format!("{seed} {digest:016x} {} {} {}", episode.tick(), episode.captured(), episode.appeared())
+}
+
+/// The paper's scenario is what every published figure of the project was measured on: its episodes must stay
+/// the same, bit for bit, whatever traffic options the simulator gains. The trace was recorded before the first
+/// of them (`VSN_RECORD_TRACE=1` rewrites it, which is a change to review, never a fix).
+#[test]
+fn default_scenario_episodes_are_unchanged_bit_for_bit() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/sim/default_trace.txt");
+    let traces: Vec<String> = (0..64).map(default_trace).collect();
+    if std::env::var_os("VSN_RECORD_TRACE").is_some() {
+        std::fs::write(&path, traces.join("\n") + "\n").unwrap();
+    }
+    let recorded = std::fs::read_to_string(&path).unwrap();
+    let recorded: Vec<&str> = recorded.lines().collect();
+    assert_eq!(recorded.len(), traces.len(), "{} holds {} episodes", path.display(), recorded.len());
+    for (now, then) in traces.iter().zip(recorded) {
+        assert_eq!(now, then, "episode (seed digest ticks captured appeared) differs from the recorded trace");
+    }
+}
+
+/// A scenario of one zone and nothing else moving it: the statistics tests' base.
+fn zoned(zone: &str, traffic: &str) -> ScenarioConfig {
+    let text = format!(
+        "[episode]\nagent_steps = [400, 400]\nticks_per_step = [1, 1]\n[traffic]\n{traffic}\n[[traffic.zones]]\n{zone}\n"
+    );
+    ScenarioConfig::from_toml_str(&text).unwrap()
+}
+
+fn binomial_band(expected: f64, trials: f64, p: f64) -> f64 {
+    // Five standard deviations: a test that fails by chance once in millions of runs.
+    5.0 * (trials * p * (1.0 - p)).sqrt().max(1.0) + 1e-9 * expected
+}
+
+#[test]
+fn each_zone_sends_platoons_at_its_rate_with_their_sizes_and_gaps() {
+    let mut config = zoned(
+        "region = [-1.0, -0.5, -0.9, 0.5]\nrate = 0.02\nplatoon = [2, 4]\nplatoon_gap = 3\nheading = [-0.2, 0.2]",
+        "",
+    );
+    config.traffic.zones.push(config.traffic.zones[0].clone());
+    let east = &mut config.traffic.zones[1];
+    east.region = [0.9, -0.5, 1.0, 0.5];
+    east.heading = Span::new(3.0, 3.2);
+    east.rate = 0.05;
+    east.platoon = Span::fixed(1);
+    let (mut platoons, mut arrivals) = ([0usize; 2], [0usize; 2]);
+    let episodes = 200;
+    for seed in 0..episodes {
+        let layout = draw_layout(&config, &mut <rand_pcg::Pcg64Mcg as rand::SeedableRng>::seed_from_u64(seed));
+        for zone in 0..2 {
+            let config = &config.traffic.zones[zone];
+            // Zones draw in turn, a platoon's members one after the other: in the layout's order a platoon is a
+            // run of entries `platoon_gap` apart, at most `platoon.max` long.
+            let ticks: Vec<u64> =
+                layout.objects.iter().filter(|o| usize::from(o.class) == zone + 1).map(|o| o.entry_tick).collect();
+            arrivals[zone] += ticks.len();
+            let mut run = 0;
+            for (index, &tick) in ticks.iter().enumerate() {
+                let follows = index > 0 && tick == ticks[index - 1] + u64::from(config.platoon_gap);
+                if follows && run < config.platoon.max {
+                    run += 1;
+                } else {
+                    platoons[zone] += 1;
+                    run = 1;
+                }
+            }
+            for object in layout.objects.iter().filter(|o| usize::from(o.class) == zone + 1) {
+                let [x0, y0, x1, y1] = config.region;
+                let (cx, cy) = object.bbox.centre();
+                assert!(cx >= x0 && cx <= x1 && cy >= y0 && cy <= y1, "arrival outside its zone: {cx}, {cy}");
+                assert!(object.moving && (config.heading.min..=config.heading.max).contains(&object.heading));
+            }
+        }
+    }
+    let trials = (episodes * 399) as f64;
+    for (zone, rate, mean_size) in [(0, 0.02, 3.0), (1, 0.05, 1.0)] {
+        let expected = rate * trials;
+        let band = binomial_band(expected, trials, rate);
+        let measured = platoons[zone] as f64;
+        assert!((measured - expected).abs() <= band, "zone {zone}: {measured} platoons, expected {expected} ± {band}");
+        let size = arrivals[zone] as f64 / measured;
+        assert!((size - mean_size).abs() < 0.1, "zone {zone}: {size} objects a platoon, expected {mean_size}");
+    }
+}
+
+#[test]
+fn a_light_holds_its_zone_in_red_and_releases_the_platoons_at_green() {
+    let config =
+        zoned("region = [-1.0, 0.0, -0.9, 0.0]\nrate = 0.1\nlight = { period = 50, green = 10, phase = 7 }", "");
+    let light = config.traffic.zones[0].light.unwrap();
+    let (mut arrivals, mut kept) = (0usize, 0.0);
+    for seed in 0..100 {
+        let layout = draw_layout(&config, &mut <rand_pcg::Pcg64Mcg as rand::SeedableRng>::seed_from_u64(seed));
+        let total = u64::from(layout.agent_steps);
+        for object in &layout.objects {
+            assert!(light.is_green(object.entry_tick), "an arrival at tick {} in red", object.entry_tick);
+        }
+        arrivals += layout.objects.len();
+        // A platoon that sets off at tick t in red waits to the next green; one whose green comes after the end
+        // never enters. Expected arrivals: the rate over the ticks whose next green is inside the episode.
+        kept += (1..total).filter(|&t| light.next_green(t) < total).count() as f64;
+    }
+    // Several platoons held through one red set off on the same green tick: more arrivals a green tick than the
+    // rate alone gives.
+    let band = binomial_band(0.1 * kept, kept, 0.1);
+    assert!((arrivals as f64 - 0.1 * kept).abs() <= band, "{arrivals} arrivals, expected {} ± {band}", 0.1 * kept);
+}
+
+#[test]
+fn smooth_motion_changes_heading_and_speed_by_their_noise_and_exits_at_their_rate() {
+    let mut config = zoned(
+        "region = [-0.1, -0.1, 0.1, 0.1]\nrate = 0.05\nspeed = [0.0005, 0.02]\nstop_probability = 0.0",
+        "heading_noise = 0.05\nspeed_noise = 0.1\nexit_probability = 0.01\nexit_region = [-1.0, -0.75, 1.0, 0.75]",
+    );
+    // The paper's turns and reversals off, so headings change by the noise alone.
+    config.objects.max_turn_rate = 0.0;
+    config.objects.turn_rate_jitter = 0.0;
+    config.objects.reverse_probability = 0.0;
+    let (mut heading_steps, mut log_speed_steps) = (Vec::new(), Vec::new());
+    let (mut trials, mut exits) = (0u64, 0u64);
+    for seed in 0..40 {
+        let mut episode = Episode::new(&config, seed);
+        let mut before: Vec<(f64, f64, ObjectPhase)> =
+            episode.objects().iter().map(|o| (o.heading, o.speed, o.phase)).collect();
+        let actions = vec![Action::Stay; episode.sensors().len()];
+        while !episode.is_done() {
+            episode.step(&actions);
+            for (object, then) in episode.objects().iter().zip(&mut before) {
+                let (cx, cy) = object.bbox.centre();
+                let inside = cx.abs() <= 1.0 && cy.abs() <= 0.75;
+                // An exit draw is made for every object present after its move and still inside the region.
+                if then.2 != ObjectPhase::Left && object.phase != ObjectPhase::Pending && inside {
+                    trials += 1;
+                    exits += u64::from(object.phase == ObjectPhase::Left);
+                }
+                if then.2 == ObjectPhase::Present && object.phase == ObjectPhase::Present {
+                    heading_steps.push(object.heading - then.0);
+                    // Speeds near the range's ends are clamped: only those far inside count.
+                    if then.1 > 0.004 && then.1 < 0.01 {
+                        log_speed_steps.push((object.speed / then.1).ln());
+                    }
+                }
+                if object.phase == ObjectPhase::Present {
+                    assert!(object.speed >= 0.001 - 1e-12 && object.speed <= 0.04 + 1e-12, "{}", object.speed);
+                    assert!(cy_within(object, 0.75), "an object beyond the exit region: {:?}", object.bbox);
+                }
+                *then = (object.heading, object.speed, object.phase);
+            }
+        }
+    }
+    let sd = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    let (heading_sd, log_speed_sd) = (sd(&heading_steps), sd(&log_speed_steps));
+    assert!((heading_sd - 0.05).abs() < 0.002, "heading steps sd {heading_sd} of {}", heading_steps.len());
+    assert!((log_speed_sd - 0.1).abs() < 0.004, "log speed steps sd {log_speed_sd} of {}", log_speed_steps.len());
+    let rate = exits as f64 / trials as f64;
+    let band = binomial_band(0.01 * trials as f64, trials as f64, 0.01) / trials as f64;
+    assert!((rate - 0.01).abs() <= band, "inside exits {rate} a tick over {trials}, expected 0.01 ± {band}");
+}
+
+fn cy_within(object: &SceneObject, half_height: f64) -> bool {
+    object.bbox.centre().1.abs() <= half_height
+}
+
+#[test]
+fn zoned_initial_objects_lie_in_the_exit_region_and_are_counted_by_traffic_initial() {
+    let config =
+        zoned("region = [-1.0, -0.5, -0.9, 0.5]\nrate = 0.0", "initial = [3, 6]\nexit_region = [-1.0, -0.5, 1.0, 0.5]");
+    for seed in 0..50 {
+        let layout = draw_layout(&config, &mut <rand_pcg::Pcg64Mcg as rand::SeedableRng>::seed_from_u64(seed));
+        assert!((3..=6).contains(&layout.objects.len()), "{}", layout.objects.len());
+        for object in &layout.objects {
+            let b = object.bbox;
+            assert!(object.entry_tick == 0, "{object:?}");
+            assert!(
+                b.x0 >= -1.0 && b.x1 <= 1.0 && b.y0 >= -0.5 - 1e-12 && b.y1 <= 0.5 + 1e-12,
+                "{b:?} not in the region"
+            );
+        }
+    }
 }

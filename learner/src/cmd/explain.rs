@@ -6,7 +6,8 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use vsn_common::explain::{StepExplanation, explain_episode};
+use vsn_common::explain::{StepExplanation, explain_episode, explain_played};
+use vsn_common::replay::{ReplaySettings, build_tracks, parse_mot};
 use vsn_common::sim::Aabb;
 
 use super::tables::ScenarioArgs;
@@ -40,6 +41,14 @@ pub struct ExplainArgs {
     /// Side of the scene in pixels, for --out.
     #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u32).range(64..=4096))]
     pub size: u32,
+    /// Explains the policy over real tracker output (the MOTChallenge files `replay` reads) instead of a simulated
+    /// episode: the objects follow the tracks, sensors are drawn from the scenario with `--seed` and scaled as
+    /// `replay` scales them.
+    #[arg(long)]
+    pub tracks: Option<PathBuf>,
+    /// Frame size of `--tracks` in pixels, WIDTHxHEIGHT.
+    #[arg(long, default_value = "640x480", value_parser = super::replay::parse_frame_size, requires = "tracks")]
+    pub frame_size: (f64, f64),
 }
 
 /// Parses `FIRST..END` with FIRST < END.
@@ -57,9 +66,21 @@ fn parse_steps(text: &str) -> Result<Range<u32>, String> {
 pub fn run(args: &ExplainArgs, out: &mut dyn Write) -> Result<()> {
     let config = args.scenario.scenario()?;
     let weights = super::tables::load_weights(&args.checkpoint)?;
-    let explained =
-        explain_episode(&weights, &config, args.scenario.seed, args.steps.clone(), args.sensor, !args.stochastic)
-            .context("cannot explain the episode")?;
+    let explained = match &args.tracks {
+        None => {
+            explain_episode(&weights, &config, args.scenario.seed, args.steps.clone(), args.sensor, !args.stochastic)
+        }
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read tracker output {}", path.display()))?;
+            let detections = parse_mot(&text).with_context(|| format!("{}", path.display()))?;
+            let tracks = build_tracks(&detections, args.frame_size.0, args.frame_size.1, 10)?;
+            let settings = ReplaySettings { scenario: config, ticks_per_step: 1, view_scale: None };
+            let episode = tracks.episode(&settings, args.scenario.seed);
+            explain_played(&weights, episode, args.steps.clone(), args.sensor, !args.stochastic)
+        }
+    }
+    .context("cannot explain the episode")?;
     if explained.is_empty() {
         bail!("episode {} ends before step {}", args.scenario.seed, args.steps.start);
     }

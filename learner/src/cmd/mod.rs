@@ -8,6 +8,7 @@
 //! - [`explain`]: relation contributions of a learned policy (Fig. 4).
 //! - [`sweep`]: the hyperparameter search of the paper's section 5.
 //! - [`replay`]: policies over real tracker output (Fig. 5).
+//! - [`fit`]: a scenario fitted to a site's tracks, with the check of its statistics.
 //! - [`render`]: an episode as a GIF or PNG frames (Fig. 1).
 //! - [`plot`]: training curves of run dirs (Fig. 3).
 //! - [`health`]: one gRPC health check, for container probes.
@@ -18,6 +19,7 @@
 pub mod emulate;
 pub mod eval;
 pub mod explain;
+pub mod fit;
 pub mod health;
 pub mod learner_args;
 pub mod plot;

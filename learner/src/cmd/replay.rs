@@ -57,7 +57,7 @@ pub struct ReplayArgs {
 }
 
 /// Parses `WIDTHxHEIGHT`.
-fn parse_frame_size(text: &str) -> Result<(f64, f64), String> {
+pub fn parse_frame_size(text: &str) -> Result<(f64, f64), String> {
     let (w, h) = text.split_once(['x', 'X']).ok_or_else(|| format!("{text:?} is not WIDTHxHEIGHT, e.g. 640x480"))?;
     let parse = |v: &str| v.trim().parse::<f64>().ok().filter(|v| *v > 0.0 && v.is_finite());
     match (parse(w), parse(h)) {

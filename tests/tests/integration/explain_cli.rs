@@ -60,3 +60,38 @@ fn explain_prints_each_relations_contribution_as_json() {
     assert!(!refused.status.success());
     assert!(stderr(&refused).contains("sensor 9 asked for"), "{}", stderr(&refused));
 }
+
+#[test]
+fn explain_over_tracker_output_follows_the_tracked_boxes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut learner = LearnerProcess::start(dir.path(), &["--seed", "6"]);
+    assert!(learner.terminate(), "the learner writes its checkpoint at shutdown");
+    let run_dir = dir.path().to_str().unwrap();
+    // Two people walking right, 4 px a frame, over 10 frames of 640×480.
+    let tracks = dir.path().join("tracks.txt");
+    let text: String =
+        (1..=10).map(|f| format!("{f},1,{},100,40,80,1\n{f},2,{},300,40,80,1\n", 100 + 4 * f, 400 + 4 * f)).collect();
+    std::fs::write(&tracks, text).unwrap();
+    let output = run(
+        "learner",
+        &["explain", "--checkpoint", run_dir, "--tracks", tracks.to_str().unwrap(), "--steps", "0..3", "--json"],
+    );
+    assert!(output.status.success(), "{}", stderr(&output));
+    let steps: Vec<serde_json::Value> = serde_json::from_str(&stdout(&output)).unwrap();
+    assert_eq!(steps.len(), 3);
+    // Step k shows frame k + 1: the first person's left edge at 100 + 4(k + 1) px, in scene units.
+    for (k, step) in steps.iter().enumerate() {
+        let boxes = step["object_boxes"].as_array().unwrap();
+        let lefts: Vec<f64> = boxes.iter().map(|b| b[0].as_f64().unwrap()).collect();
+        let expected = |start: f64| (start + 4.0 * (k as f64 + 1.0) - 320.0) * 2.0 / 640.0;
+        // Captured people leave the observation; at step 0 nothing is captured yet (captures come in ticks).
+        assert!(boxes.len() <= 2 && (k > 0 || boxes.len() == 2), "step {k}: {lefts:?}");
+        for left in &lefts {
+            let matches = [100.0, 400.0].iter().any(|&start| (left - expected(start)).abs() < 1e-9);
+            assert!(matches, "step {k}: a box at {left}, not where a track is at frame {}", k + 1);
+        }
+    }
+    let missing = run("learner", &["explain", "--checkpoint", run_dir, "--tracks", "/nonexistent/tracks.txt"]);
+    assert!(!missing.status.success());
+    assert!(stderr(&missing).contains("/nonexistent/tracks.txt"), "{}", stderr(&missing));
+}

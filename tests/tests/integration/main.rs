@@ -7,6 +7,7 @@ mod emulate_cli;
 mod eval_cli;
 mod explain_cli;
 mod faults;
+mod fit_cli;
 mod fuzz_corpus;
 mod learner_grpc;
 mod netns_cluster;
