@@ -406,42 +406,22 @@ impl SiteStats {
                     half = half.max(FEW_HEADING_HALF);
                 }
                 ZoneConfig {
-                    name: entry.name().to_owned(),
-                    region,
-                    rate: (zone.platoons as f64 / self.arrival_ticks.max(1) as f64).min(1.0),
                     platoon: Span::new(1, largest),
                     platoon_gap: (median(&mut gaps).round() as u32).max(1),
                     heading: Span::new(heading - half, heading + half),
                     speed: (zone.speeds.len() >= ZONE_OWN_SPEED).then(|| uniform(&zone.speeds)),
-                    stop_probability: None,
-                    start_probability: None,
-                    reverse_probability: None,
-                    heading_noise: None,
-                    speed_noise: None,
-                    exit_probability: None,
-                    light: None,
+                    ..ZoneConfig::new(
+                        entry.name(),
+                        region,
+                        (zone.platoons as f64 / self.arrival_ticks.max(1) as f64).min(1.0),
+                    )
                 }
             })
             .collect();
         if traffic.zones.is_empty() {
             // No arrival at all: the objects present at the start are the whole traffic, drawn as a zone of rate
             // 0 covering the site.
-            traffic.zones.push(ZoneConfig {
-                name: "site".into(),
-                region: [site.x0, site.y0, site.x1, site.y1],
-                rate: 0.0,
-                platoon: Span::fixed(1),
-                platoon_gap: 1,
-                heading: Span::new(0.0, TAU),
-                speed: None,
-                stop_probability: None,
-                start_probability: None,
-                reverse_probability: None,
-                heading_noise: None,
-                speed_noise: None,
-                exit_probability: None,
-                light: None,
-            });
+            traffic.zones.push(ZoneConfig::new("site", [site.x0, site.y0, site.x1, site.y1], 0.0));
         }
         let ticks = (self.ticks / self.episodes.max(1) as u64).max(2);
         let steps = u32::try_from(ticks - 1).unwrap_or(u32::MAX);

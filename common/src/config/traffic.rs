@@ -102,6 +102,28 @@ pub struct ZoneConfig {
     pub light: Option<LightConfig>,
 }
 
+impl ZoneConfig {
+    /// A zone of one object a platoon, any heading, and every motion rule the scenario's own.
+    pub fn new(name: impl Into<String>, region: [f64; 4], rate: f64) -> Self {
+        Self {
+            name: name.into(),
+            region,
+            rate,
+            platoon: single(),
+            platoon_gap: one(),
+            heading: any_heading(),
+            speed: None,
+            stop_probability: None,
+            start_probability: None,
+            reverse_probability: None,
+            heading_noise: None,
+            speed_noise: None,
+            exit_probability: None,
+            light: None,
+        }
+    }
+}
+
 fn single() -> Span<u32> {
     Span::fixed(1)
 }

@@ -7,7 +7,9 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use vsn_common::explain::{StepExplanation, explain_episode, explain_played};
-use vsn_common::replay::{ReplaySettings, build_tracks, parse_mot};
+use vsn_common::replay::ReplaySettings;
+
+use super::replay::{TrackFormat, load_tracks};
 use vsn_common::sim::Aabb;
 
 use super::tables::ScenarioArgs;
@@ -71,10 +73,7 @@ pub fn run(args: &ExplainArgs, out: &mut dyn Write) -> Result<()> {
             explain_episode(&weights, &config, args.scenario.seed, args.steps.clone(), args.sensor, !args.stochastic)
         }
         Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("cannot read tracker output {}", path.display()))?;
-            let detections = parse_mot(&text).with_context(|| format!("{}", path.display()))?;
-            let tracks = build_tracks(&detections, args.frame_size.0, args.frame_size.1, 10)?;
+            let (tracks, _) = load_tracks(path, TrackFormat::Mot, args.frame_size, 10)?;
             let settings = ReplaySettings { scenario: config, ticks_per_step: 1, view_scale: None };
             let episode = tracks.episode(&settings, args.scenario.seed);
             explain_played(&weights, episode, args.steps.clone(), args.sensor, !args.stochastic)

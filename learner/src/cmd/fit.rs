@@ -10,9 +10,8 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 use vsn_common::fit::{SiteStats, check_table, frame_site};
-use vsn_common::replay::{build_tracks, parse_mot};
 
-use super::replay::{TrackFormat, parse_frame_size};
+use super::replay::{TrackFormat, load_tracks, parse_frame_size};
 use super::tables::scenario_or_default;
 
 /// Options of `learner fit`.
@@ -45,11 +44,7 @@ pub struct FitArgs {
 /// Runs `learner fit`.
 pub fn run(args: &FitArgs, out: &mut dyn Write) -> Result<()> {
     let base = scenario_or_default(args.base.as_deref())?;
-    let text = std::fs::read_to_string(&args.tracks)
-        .with_context(|| format!("cannot read tracker output {}", args.tracks.display()))?;
-    let TrackFormat::Mot = args.format;
-    let detections = parse_mot(&text).with_context(|| format!("{}", args.tracks.display()))?;
-    let tracks = build_tracks(&detections, args.frame_size.0, args.frame_size.1, args.max_gap)?;
+    let (tracks, _) = load_tracks(&args.tracks, args.format, args.frame_size, args.max_gap)?;
     let site = frame_site(args.frame_size.0, args.frame_size.1);
     let stats = SiteStats::measure(std::slice::from_ref(&tracks), &site);
     let fitted = stats.fit(&base, &site, tracks.median_side);

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use vsn_common::eval::{EpisodeOutcome, PolicySummary, policy_seed};
-use vsn_common::replay::{ReplaySettings, build_tracks, parse_mot};
+use vsn_common::replay::{ReplaySettings, Tracks, build_tracks, parse_mot};
 use vsn_common::sim::Action;
 
 use super::tables::{PolicyTableArgs, ScenarioArgs, seed_range};
@@ -66,17 +66,29 @@ pub fn parse_frame_size(text: &str) -> Result<(f64, f64), String> {
     }
 }
 
+/// Reads a tracker file of `format` into tracks (what `replay`, `fit` and `explain --tracks` share); returns them
+/// with the number of detections read. Errors name the file, and a malformed line its number.
+pub fn load_tracks(
+    path: &std::path::Path,
+    format: TrackFormat,
+    (frame_width, frame_height): (f64, f64),
+    max_gap: u32,
+) -> Result<(Tracks, usize)> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read tracker output {}", path.display()))?;
+    let TrackFormat::Mot = format;
+    let detections = parse_mot(&text).with_context(|| format!("{}", path.display()))?;
+    let tracks = build_tracks(&detections, frame_width, frame_height, max_gap)?;
+    Ok((tracks, detections.len()))
+}
+
 /// Runs `learner replay`; returns one summary a policy.
 pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<Vec<PolicySummary>> {
     let (policies, versus) = args.table.resolve()?;
     let scenario = args.scenario.scenario()?;
-    let text = std::fs::read_to_string(&args.tracks)
-        .with_context(|| format!("cannot read tracker output {}", args.tracks.display()))?;
-    let TrackFormat::Mot = args.format;
-    let detections = parse_mot(&text).with_context(|| format!("{}", args.tracks.display()))?;
-    let tracks = build_tracks(&detections, args.frame_size.0, args.frame_size.1, args.max_gap)?;
+    let (tracks, detections) = load_tracks(&args.tracks, args.format, args.frame_size, args.max_gap)?;
     tracing::info!(
-        detections = detections.len(),
+        detections,
         objects = tracks.tracks.len(),
         frames = tracks.ticks,
         view_scale = args.view_scale.unwrap_or_else(|| tracks.view_scale(&scenario)),
