@@ -182,6 +182,13 @@ impl Scene {
     }
 
     /// Whether the episode has ended (its length is hidden from the sensors).
+    /// Each sensor's difference reward for the last step: the captures the team would not have made without its
+    /// view (a capture two views made counts for neither).
+    #[getter]
+    fn difference_rewards(&self) -> Vec<u32> {
+        self.state.episode.difference_rewards().to_vec()
+    }
+
     #[getter]
     fn done(&self) -> bool {
         self.state.episode.is_done()

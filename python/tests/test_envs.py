@@ -56,6 +56,30 @@ def test_agents_are_the_episodes_sensors_and_every_one_terminates_at_the_end():
     assert counts == {1, 2, 3}, "episodes draw 1 to 3 sensors"
 
 
+def test_the_three_credits_share_the_team_reward_as_the_simulator_does():
+    envs = {credit: vsn_rl.parallel_env(credit=credit) for credit in vsn_rl.CREDITS}
+    totals = dict.fromkeys(vsn_rl.CREDITS, 0.0)
+    rng = np.random.default_rng(5)
+    for seed in range(1, 6):
+        for env in envs.values():
+            env.reset(seed=seed)
+        while envs["team"].agents:
+            agents = list(envs["team"].agents)
+            actions = {agent: int(rng.integers(5)) for agent in agents}
+            steps = {credit: env.step(actions)[1] for credit, env in envs.items()}
+            team = steps["team"]["sensor_0"]
+            assert all(reward == team for reward in steps["team"].values())
+            assert sum(steps["sensor"].values()) == team
+            assert sum(steps["difference"].values()) <= team
+            differences = envs["difference"].scene.difference_rewards
+            assert steps["difference"] == {agent: float(r) for agent, r in zip(agents, differences)}
+            for credit in vsn_rl.CREDITS:
+                totals[credit] += sum(steps[credit].values())
+    assert totals["difference"] > 0, "some captures are one view's alone"
+    with pytest.raises(ValueError, match="'team', 'sensor' or 'difference'"):
+        vsn_rl.parallel_env(credit="shared")
+
+
 def test_the_same_seed_gives_the_same_episode_and_another_seed_another():
     env = vsn_rl.parallel_env()
     first, _ = env.reset(seed=7)

@@ -329,6 +329,7 @@ impl A3cWorker {
                     let reward = match self.training.credit {
                         Credit::Team => team_reward,
                         Credit::Sensor => env.episode.sensor_rewards()[sensor] as f32,
+                        Credit::Difference => env.episode.difference_rewards()[sensor] as f32,
                     };
                     self.rollout.rewards.push(reward);
                     self.rollout.dones.push(done);

@@ -111,6 +111,11 @@ pub enum Credit {
     Team,
     /// Each sensor gets the captures its own view made (beyond the paper).
     Sensor,
+    /// Each sensor gets its difference reward (`Episode::difference_rewards`): the captures the team would not
+    /// have made in the step without its view, so a capture another view makes as well counts for no one and a
+    /// sensor gains nothing from following an object another holds (Wolpert & Tumer's difference utility, the
+    /// counterfactual of COMA computed by the simulator instead of a learned critic; beyond the paper).
+    Difference,
 }
 
 /// Whose actions the imitation phase (`imitation_updates`) trains the policy towards, in the states the policy

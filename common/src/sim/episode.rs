@@ -44,7 +44,23 @@ pub struct Episode {
     appeared: u32,
     /// First captures credited to each sensor in the last agent step.
     sensor_rewards: Vec<u32>,
+    /// Per object, who could have captured it in the last agent step: [`HOLDER_UNHELD`], [`HOLDER_DONE`],
+    /// [`HOLDER_SHARED`] or the index of the one sensor whose view alone held it (see
+    /// [`Episode::difference_rewards`]).
+    holders: Vec<u32>,
+    /// Objects first captured in the last agent step.
+    step_captures: Vec<u32>,
+    /// The last agent step's difference rewards.
+    difference_rewards: Vec<u32>,
 }
+
+/// An object no view has held in this agent step.
+const HOLDER_UNHELD: u32 = u32::MAX;
+/// An object out of this step's account: captured before it (or not yet arrived).
+const HOLDER_DONE: u32 = u32::MAX - 1;
+/// An object held in this step by two views at once, or by two different views at different ticks: the team
+/// captures it this step without any one of them.
+const HOLDER_SHARED: u32 = u32::MAX - 2;
 
 impl Episode {
     /// Draws an episode from the config; the same (config, seed) always gives the same episode.
@@ -101,6 +117,9 @@ impl Episode {
         let sensor_count = layout.sensors.len();
         let mut episode = Self {
             sensor_rewards: vec![0; sensor_count],
+            holders: vec![HOLDER_DONE; objects.len()],
+            step_captures: Vec::new(),
+            difference_rewards: vec![0; sensor_count],
             seed,
             script: None,
             rng,
@@ -201,6 +220,23 @@ impl Episode {
         &self.sensor_rewards
     }
 
+    /// The sensors, to change by hand in tests (a counterfactual made by blinding one).
+    #[cfg(test)]
+    pub(super) fn sensors_mut(&mut self) -> &mut [Sensor] {
+        &mut self.sensors
+    }
+
+    /// Each sensor's difference reward for the last agent step (Wolpert & Tumer's difference utility, the
+    /// counterfactual COMA's baseline asks about, computed exactly by the simulator): the step's team reward less
+    /// the team reward the same step would have earned without that sensor's view. An object counts for a sensor
+    /// when its view alone held it in every tick of the step that any view held it; one that two views held
+    /// counts for neither, since the team captures it without either. Within the step the counterfactual is exact
+    /// (the objects' motion does not depend on the views); later steps are not replayed. Sums to at most the team
+    /// reward.
+    pub fn difference_rewards(&self) -> &[u32] {
+        &self.difference_rewards
+    }
+
     /// Runs one agent step: each sensor applies its action, then the scene runs its ticks. Returns the team
     /// reward, the number of first captures.
     pub fn step(&mut self, actions: &[Action]) -> u32 {
@@ -218,6 +254,11 @@ impl Episode {
             sensor.apply(action);
         }
         self.sensor_rewards.iter_mut().for_each(|r| *r = 0);
+        self.step_captures.clear();
+        for &id in &self.present {
+            let id = id as usize;
+            self.holders[id] = if self.objects[id].captured { HOLDER_DONE } else { HOLDER_UNHELD };
+        }
         let mut reward = 0;
         for _ in 0..self.ticks_per_step {
             let tick_reward = self.run_tick();
@@ -226,6 +267,13 @@ impl Episode {
             on_tick(self, report);
         }
         self.agent_step += 1;
+        self.difference_rewards.iter_mut().for_each(|r| *r = 0);
+        for &id in &self.step_captures {
+            let holder = self.holders[id as usize];
+            if (holder as usize) < self.sensors.len() {
+                self.difference_rewards[holder as usize] += 1;
+            }
+        }
         reward
     }
 
@@ -287,24 +335,37 @@ impl Episode {
             }
             self.arrivals.pop();
             object.phase = ObjectPhase::Present;
+            self.holders[id as usize] = HOLDER_UNHELD;
             self.present.push(id);
             self.appeared += 1;
         }
     }
 
-    /// Marks every visible object that a sensor view captures; returns how many.
+    /// Marks every visible object that a sensor view captures; returns how many. Also follows, for the difference
+    /// rewards, which views held each object of this step's account.
     fn capture_visible(&mut self) -> u32 {
         let mut newly = 0;
         for &id in &self.present {
-            let object = &mut self.objects[id as usize];
-            if object.captured {
+            let index = id as usize;
+            let holder = self.holders[index];
+            if holder == HOLDER_DONE || holder == HOLDER_SHARED {
                 continue;
             }
-            if let Some(sensor) =
-                self.sensors.iter().position(|s| captures(&s.view, &object.bbox, self.required_fraction))
-            {
+            let object = &mut self.objects[index];
+            let fraction = self.required_fraction;
+            let mut holding =
+                self.sensors.iter().enumerate().filter(|(_, s)| captures(&s.view, &object.bbox, fraction));
+            let Some((first, _)) = holding.next() else { continue };
+            let alone = holding.next().is_none();
+            self.holders[index] = match holder {
+                HOLDER_UNHELD if alone => first as u32,
+                h if alone && h == first as u32 => h,
+                _ => HOLDER_SHARED,
+            };
+            if !object.captured {
                 object.captured = true;
-                self.sensor_rewards[sensor] += 1;
+                self.sensor_rewards[first] += 1;
+                self.step_captures.push(id);
                 newly += 1;
             }
         }

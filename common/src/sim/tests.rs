@@ -306,3 +306,94 @@ fn zoned_initial_objects_lie_in_the_exit_region_and_are_counted_by_traffic_initi
         }
     }
 }
+
+#[test]
+fn a_capture_two_views_share_counts_for_neither_in_the_difference_rewards() {
+    let view = |cx: f64| Sensor { view: Aabb::centred(cx, 0.0, 0.4, 0.4), speed: 0.1 };
+    // Object 0 under views 0 and 1, object 1 under view 2 alone.
+    let sensors = vec![view(-0.5), view(-0.45), view(0.5)];
+    let objects = vec![still_object(-0.47, 0.0, 0.1, 0), still_object(0.5, 0.0, 0.1, 0)];
+    let mut episode = Episode::from_layout(layout(sensors, objects), 3);
+    assert_eq!(episode.step(&[Action::Stay; 3]), 2);
+    assert_eq!(episode.sensor_rewards(), &[1, 0, 1]);
+    assert_eq!(episode.difference_rewards(), &[0, 0, 1]);
+    // The next step captures nothing new: every difference is back to 0.
+    assert_eq!(episode.step(&[Action::Stay; 3]), 0);
+    assert_eq!(episode.difference_rewards(), &[0, 0, 0]);
+}
+
+#[test]
+fn an_object_two_views_hold_at_different_ticks_of_a_step_counts_for_neither() {
+    // An object walking right through view 0 (tick 1) and then view 1 (tick 5) in one 5-tick step.
+    let sensors = vec![
+        Sensor { view: Aabb::centred(-0.3, 0.0, 0.3, 0.3), speed: 0.1 },
+        Sensor { view: Aabb::centred(0.3, 0.0, 0.3, 0.3), speed: 0.1 },
+    ];
+    let mut walker = still_object(-0.4, 0.0, 0.1, 0);
+    (walker.moving, walker.speed) = (true, 0.15);
+    let mut scene = layout(sensors, vec![walker]);
+    scene.ticks_per_step = 5;
+    let mut episode = Episode::from_layout(scene.clone(), 1);
+    assert_eq!(episode.step(&[Action::Stay; 2]), 1);
+    assert_eq!(episode.sensor_rewards(), &[1, 0]);
+    assert_eq!(episode.difference_rewards(), &[0, 0], "view 1 would have caught it later in the step");
+    // Without view 1 in its path, view 0's capture is its own.
+    scene.sensors[1].view = Aabb::centred(0.3, 0.8, 0.3, 0.3);
+    let mut episode = Episode::from_layout(scene, 1);
+    assert_eq!(episode.step(&[Action::Stay; 2]), 1);
+    assert_eq!(episode.difference_rewards(), &[1, 0]);
+}
+
+/// Each sensor's difference reward is the step's team reward less what the same step earns with that sensor
+/// blinded, on every step of episodes of the paper's scene, the randomised one and the fitted site (exits,
+/// zones, noise), under random actions.
+#[test]
+fn difference_rewards_are_the_team_reward_less_the_reward_without_the_sensor() {
+    use rand::RngExt;
+    use rand::SeedableRng;
+    let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let scenarios = [
+        ScenarioConfig::default(),
+        ScenarioConfig::from_file(&configs.join("randomised.toml")).expect("randomised.toml"),
+        ScenarioConfig::from_file(&configs.join("tud-campus.toml")).expect("tud-campus.toml"),
+    ];
+    let (mut steps, mut shared, mut own) = (0, 0, 0);
+    for (c, config) in scenarios.iter().enumerate() {
+        for seed in 0..100 {
+            let mut episode = Episode::new(config, seed);
+            let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed ^ (c as u64) << 32);
+            // Odd seeds follow the greedy rule, which captures far more than random moves do.
+            let mut greedy = crate::policy::Greedy::default();
+            crate::policy::Policy::begin_episode(&mut greedy, &episode, seed);
+            let mut actions = vec![Action::Stay; episode.sensors().len()];
+            while !episode.is_done() {
+                if seed % 2 == 1 {
+                    crate::policy::Policy::act(&mut greedy, &episode, &mut actions);
+                } else {
+                    for action in &mut actions {
+                        *action = Action::ALL[rng.random_range(0..Action::COUNT)];
+                    }
+                }
+                let before = episode.clone();
+                let team = episode.step(&actions);
+                let differences = episode.difference_rewards().to_vec();
+                for (sensor, &difference) in differences.iter().enumerate() {
+                    let mut without = before.clone();
+                    without.sensors_mut()[sensor] = Sensor { view: Aabb::centred(0.0, 0.0, 0.0, 0.0), speed: 0.0 };
+                    let team_without = without.step(&actions);
+                    assert_eq!(
+                        difference,
+                        team - team_without,
+                        "config {c} seed {seed} step {} sensor {sensor}",
+                        before.agent_step()
+                    );
+                }
+                let credited: u32 = differences.iter().sum();
+                assert!(credited <= team);
+                (steps, shared, own) = (steps + 1, shared + team - credited, own + credited);
+            }
+        }
+    }
+    // Both kinds of capture happen often enough for the comparison to mean something.
+    assert!(steps > 30_000 && shared > 100 && own > 3_000, "{steps} steps, {shared} shared, {own} own");
+}

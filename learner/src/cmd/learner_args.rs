@@ -108,7 +108,8 @@ pub struct TrainingOverrides {
     /// Train on every sensor's transitions (beyond the paper's one main agent per environment).
     #[arg(long)]
     pub train_all_sensors: Option<bool>,
-    /// Reward credit: team (the paper's) or sensor (each sensor its own captures).
+    /// Reward credit: team (the paper's), sensor (each sensor its own captures) or difference (the captures the
+    /// team would not have made without the sensor's view).
     #[arg(long, value_enum)]
     pub credit: Option<CreditArg>,
     /// Dropout on f's output in the loss (acting never drops; 0: the trained policy is the acting one).
@@ -211,6 +212,8 @@ pub enum CreditArg {
     Team,
     /// Each sensor its own captures.
     Sensor,
+    /// Each sensor the captures the team would not have made without its view.
+    Difference,
 }
 
 impl From<CreditArg> for Credit {
@@ -218,6 +221,7 @@ impl From<CreditArg> for Credit {
         match value {
             CreditArg::Team => Credit::Team,
             CreditArg::Sensor => Credit::Sensor,
+            CreditArg::Difference => Credit::Difference,
         }
     }
 }

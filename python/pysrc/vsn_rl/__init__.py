@@ -12,7 +12,7 @@ workspace); episodes, actions and numbers are those of `learner eval`.
 """
 
 from vsn_rl._native import ACTIONS, ENTITY_DIM, RELATION_DIM
-from vsn_rl.envs import ParallelSensorEnv, SensorEnv, VectorEnv, parallel_env
+from vsn_rl.envs import CREDITS, ParallelSensorEnv, SensorEnv, VectorEnv, parallel_env
 from vsn_rl.policies import BASELINES, Baseline, Policy, baseline, evaluate
 
 import gymnasium as _gymnasium
@@ -25,6 +25,7 @@ if SENSOR_ENV_ID not in _gymnasium.registry:
 __all__ = [
     "ACTIONS",
     "BASELINES",
+    "CREDITS",
     "ENTITY_DIM",
     "RELATION_DIM",
     "SENSOR_ENV_ID",

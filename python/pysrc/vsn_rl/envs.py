@@ -56,6 +56,19 @@ def _observe(scene: "_native.Scene", sensor: int, relations: bool, shared=None) 
     return observation
 
 
+CREDITS = ("team", "sensor", "difference")
+"""The reward credits an environment offers, as ``learner train --credit`` names them."""
+
+
+def _credited(scene: "_native.Scene", credit: str, team: int, own: list) -> list:
+    """Each sensor's reward for the step just taken under ``credit``."""
+    if credit == "team":
+        return [team] * len(own)
+    if credit == "sensor":
+        return own
+    return scene.difference_rewards
+
+
 def _first_seed(seed: Optional[int], rng: Optional[np.random.Generator]) -> tuple[int, np.random.Generator]:
     """The episode seed of a reset, and the generator later resets without a seed draw from. A given seed is the
     episode's seed itself, so that ``reset(seed=s)`` plays the episode ``learner eval --seed s`` plays."""
@@ -77,7 +90,8 @@ class ParallelSensorEnv(ParallelEnv):
     right). Every agent observes the padded entity vectors of the last 4 steps (``entities``, sensors first, then
     visible objects, with ``mask``) and its own index (``sensor``: its own vector is ``entities[sensor]``);
     ``relations=True`` adds the relation rows exactly as the network takes them. Rewards are the team's first
-    captures of the step for every agent (the paper's), or with ``credit="sensor"`` each sensor's own. An
+    captures of the step for every agent (the paper's), with ``credit="sensor"`` each sensor's own, or with
+    ``credit="difference"`` the captures the team would not have made without the sensor's view. An
     episode ends at a length hidden from the agents: every agent terminates then. ``infos`` hold the episode's
     ``captured`` and ``appeared`` counts.
     """
@@ -87,8 +101,8 @@ class ParallelSensorEnv(ParallelEnv):
     def __init__(self, config=None, render_mode=None, credit="team", relations=False, render_size=400):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r}: only 'rgb_array' is offered")
-        if credit not in ("team", "sensor"):
-            raise ValueError(f"credit {credit!r}: 'team' or 'sensor'")
+        if credit not in CREDITS:
+            raise ValueError(f"credit {credit!r}: 'team', 'sensor' or 'difference'")
         self._scene = _native.Scene(scenario_text(config))
         self.render_mode = render_mode
         self._credit = credit
@@ -133,10 +147,8 @@ class ParallelSensorEnv(ParallelEnv):
             raise ValueError(f"actions for agents not in this episode: {sorted(unknown)}")
         # An agent without an action stays.
         team, own = self._scene.step([int(actions.get(agent, 0)) for agent in self.agents])
-        if self._credit == "team":
-            rewards = {agent: float(team) for agent in self.agents}
-        else:
-            rewards = {agent: float(own[i]) for i, agent in enumerate(self.agents)}
+        shares = _credited(self._scene, self._credit, team, own)
+        rewards = {agent: float(shares[i]) for i, agent in enumerate(self.agents)}
         done = self._scene.done
         observations = self._observations()
         terminations = {agent: done for agent in self.agents}
@@ -171,7 +183,8 @@ class SensorEnv(gymnasium.Env):
     a baseline name (``"greedy"`` by default), a :class:`vsn_rl.Baseline` or a :class:`vsn_rl.Policy`.
 
     Observations and actions are one agent's of :class:`ParallelSensorEnv`; the reward is the team's first
-    captures of the step, or with ``credit="sensor"`` the sensor's own.
+    captures of the step, with ``credit="sensor"`` the sensor's own, or with ``credit="difference"`` the captures
+    the team would not have made without it.
     """
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -181,8 +194,8 @@ class SensorEnv(gymnasium.Env):
 
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r}: only 'rgb_array' is offered")
-        if credit not in ("team", "sensor"):
-            raise ValueError(f"credit {credit!r}: 'team' or 'sensor'")
+        if credit not in CREDITS:
+            raise ValueError(f"credit {credit!r}: 'team', 'sensor' or 'difference'")
         self._scene = _native.Scene(scenario_text(config))
         self._others = as_controller(others)
         self._credit = credit
@@ -215,7 +228,7 @@ class SensorEnv(gymnasium.Env):
         actions = self._others.act(self._scene)
         actions[0] = int(action)
         team, own = self._scene.step(actions)
-        reward = float(team if self._credit == "team" else own[0])
+        reward = float(_credited(self._scene, self._credit, team, own)[0])
         return _observe(self._scene, 0, self._relations), reward, self._scene.done, False, self._info()
 
     def render(self):
