@@ -6,14 +6,13 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use vsn_artifacts::draw::{self, Canvas, GifWriter};
 use vsn_common::explain::{StepExplanation, explain_episode, explain_played};
 use vsn_common::replay::ReplaySettings;
-
-use super::replay::{TrackFormat, load_tracks};
 use vsn_common::sim::Aabb;
 
+use super::replay::{TrackFormat, load_tracks};
 use super::tables::ScenarioArgs;
-use vsn_artifacts::draw::{self, Canvas, GifWriter};
 
 /// Options of `learner explain`.
 #[derive(Debug, Args)]
