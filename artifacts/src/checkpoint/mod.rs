@@ -88,6 +88,24 @@ pub enum CheckpointError {
         /// The folder.
         dir: PathBuf,
     },
+    /// An average asks for more checkpoints than the folder holds readable, or for none.
+    #[error("{}: an average of the newest {wanted} checkpoints needs {wanted} readable ones, it holds {found}", dir.display())]
+    TooFewToAverage {
+        /// The checkpoint folder.
+        dir: PathBuf,
+        /// The checkpoints asked for.
+        wanted: usize,
+        /// The readable checkpoints found.
+        found: usize,
+    },
+    /// An average of several checkpoints was asked of one checkpoint file.
+    #[error("{}: an average of the newest {wanted} checkpoints needs a run dir or a checkpoint folder, not a file", path.display())]
+    AverageOfFile {
+        /// The file.
+        path: PathBuf,
+        /// The checkpoints asked for.
+        wanted: usize,
+    },
     /// Checkpoints exist but none reads back.
     #[error("{} holds checkpoints but none is readable (newest: {newest}); use --fresh to start over", dir.display())]
     NoneReadable {
@@ -241,6 +259,43 @@ pub fn load_weights(path: &Path) -> Result<Vec<f32>, CheckpointError> {
         return Ok(checkpoint.params);
     }
     Ok(load(path)?.params)
+}
+
+/// The weights of a run: the newest valid checkpoint's ([`load_weights`]) when `last` is 1, otherwise the
+/// element-wise mean of the newest `last` valid checkpoints' weights (checkpoint averaging, as Polyak averaging
+/// over the run's last stretch: single checkpoints differ by more than their evaluation's interval), with the
+/// versions averaged, newest first. Unreadable files are skipped with a warning, as a resume skips them; fewer
+/// readable checkpoints than `last`, or `last` 0, is an error, never a smaller average.
+pub fn load_averaged_weights(path: &Path, last: usize) -> Result<(Vec<f32>, Vec<u64>), CheckpointError> {
+    if last == 1 && !path.is_dir() {
+        let checkpoint = load(path)?;
+        return Ok((checkpoint.params, vec![checkpoint.version]));
+    }
+    if !path.is_dir() {
+        return Err(CheckpointError::AverageOfFile { path: path.to_owned(), wanted: last });
+    }
+    let dir = if path.join("checkpoints").is_dir() { path.join("checkpoints") } else { path.to_owned() };
+    let mut sum = vec![0.0f64; PARAMETER_COUNT];
+    let mut versions = Vec::with_capacity(last);
+    for (_, file) in list(&dir)? {
+        if versions.len() == last {
+            break;
+        }
+        match load(&file) {
+            Ok(checkpoint) => {
+                for (total, &value) in sum.iter_mut().zip(&checkpoint.params) {
+                    *total += f64::from(value);
+                }
+                versions.push(checkpoint.version);
+            }
+            Err(error) => tracing::warn!(%error, "checkpoint refused"),
+        }
+    }
+    if last == 0 || versions.len() < last {
+        return Err(CheckpointError::TooFewToAverage { dir, wanted: last, found: versions.len() });
+    }
+    let n = versions.len() as f64;
+    Ok((sum.into_iter().map(|total| (total / n) as f32).collect(), versions))
 }
 
 /// Writes a checkpoint atomically into `dir` and keeps only the newest `keep`; returns its path.

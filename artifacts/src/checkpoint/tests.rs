@@ -91,3 +91,37 @@ fn corrupt_and_truncated_files_are_refused_and_skipped() {
     assert!(messages[0].contains("not a readable safetensors file"), "{messages:?}");
     assert!(messages[1].contains("checksum mismatch"), "{messages:?}");
 }
+
+#[test]
+fn an_average_is_the_mean_of_the_newest_readable_checkpoints_and_never_of_fewer() {
+    let dir = tempfile::tempdir().unwrap();
+    let with = |version: u64, offset: f32| Checkpoint {
+        params: sample(version).params.iter().map(|p| p + offset).collect(),
+        ..sample(version)
+    };
+    save(dir.path(), &with(100, 3.0), 10).unwrap();
+    save(dir.path(), &with(200, 1.0), 10).unwrap();
+    let torn = save(dir.path(), &with(300, 50.0), 10).unwrap();
+    save(dir.path(), &with(400, -1.0), 10).unwrap();
+    let bytes = fs::read(&torn).unwrap();
+    fs::write(&torn, &bytes[..bytes.len() / 2]).unwrap();
+
+    let base = sample(0).params;
+    // The newest three readable: 400, 200 and 100 (300 is torn and skipped), offsets −1, 1 and 3: a mean of 1.
+    let (weights, versions) = load_averaged_weights(dir.path(), 3).unwrap();
+    assert_eq!(versions, [400, 200, 100]);
+    for (w, b) in weights.iter().zip(&base) {
+        assert!((w - (b + 1.0)).abs() < 1e-6, "{w} against {}", b + 1.0);
+    }
+    let (newest, versions) = load_averaged_weights(dir.path(), 1).unwrap();
+    assert_eq!((newest, versions), (load_weights(dir.path()).unwrap(), vec![400]));
+
+    let error = load_averaged_weights(dir.path(), 4).unwrap_err().to_string();
+    assert!(error.contains("newest 4 checkpoints needs 4 readable ones, it holds 3"), "{error}");
+    let error = load_averaged_weights(dir.path(), 0).unwrap_err().to_string();
+    assert!(error.contains("it holds 0"), "{error}");
+    let file = dir.path().join("checkpoint-000000000400.safetensors");
+    assert_eq!(load_averaged_weights(&file, 1).unwrap().1, [400]);
+    let error = load_averaged_weights(&file, 2).unwrap_err().to_string();
+    assert!(error.contains("needs a run dir or a checkpoint folder, not a file"), "{error}");
+}

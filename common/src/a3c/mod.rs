@@ -10,7 +10,14 @@
 //! and step and never a second time for the update (one row pass in eight saved at five sensors), and no update
 //! materialises all of a rollout's rows at once. g itself runs as [`crate::kernel`]'s fused layers.
 //!
-//! The main agent, drawn per episode and fixed for it, is credited with the team reward (all captures). With
+//! With `baseline = "counterfactual"` the policy gradient's `A` is `R − b` instead, where `b` is COMA's
+//! counterfactual baseline taken one step through the simulator: before each real step the worker re-runs it on
+//! copies of the scene once per action of each trained sensor, the other sensors' actions kept (the copies carry
+//! the scene's generator, so they meet the motion the real step will), and `b = Σ_a π(a|s) · (r(a) + γ·V(s'(a)))`
+//! from the re-runs' rewards and the value head on their next states, in one more batched inference pass a step.
+//!
+//! The main agent, drawn per episode and fixed for it, is credited as `credit` says (its own captures by
+//! default, the team's in the paper). With
 //! `train_all_sensors` every sensor's transitions are trained on instead, an option beyond the paper. From weights
 //! the learner made before using `imitation_updates` gradients ([`A3cWorker::rollout_for`]) the policy term is the cross-entropy to the
 //! greedy rule's action in each trained state instead, while the policy still acts (a warm start beyond the

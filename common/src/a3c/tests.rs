@@ -88,6 +88,104 @@ mod rollouts {
     }
 
     #[test]
+    fn the_counterfactual_baseline_is_the_policys_mean_over_the_sensors_actions_of_reward_and_next_value() {
+        use crate::config::{Baseline, Credit, LossPhase};
+        for credit in [Credit::Sensor, Credit::Team, Credit::Difference] {
+            // Every sensor trained and one step a rollout: the rollout holds the step's joint action.
+            let training = TrainingConfig {
+                envs_per_actor: 3,
+                t_max: 1,
+                train_all_sensors: true,
+                credit,
+                baseline: Baseline::Counterfactual,
+                gamma: 0.9,
+                ..TrainingConfig::default()
+            };
+            let mut worker = A3cWorker::new(small_scenario(), training, 7);
+            let mut scratch = Default::default();
+            let (mut checked, mut ended, mut differing) = (0, 0, 0);
+            for _ in 0..80 {
+                let before: Vec<(Episode, ObservationHistory)> =
+                    worker.envs.iter().map(|env| (env.episode.clone(), env.history.clone())).collect();
+                worker.act(&mut RolloutStats::default(), LossPhase::Reinforcement);
+                assert_eq!(worker.rollout.baselines.len(), worker.rollout.len());
+                let mut t = 0;
+                for (episode, history) in &before {
+                    let sensors = episode.sensors().len();
+                    let taken = &worker.rollout.actions[t..t + sensors];
+                    let joint: Vec<Action> = taken.iter().map(|&a| Action::from_index(a as usize).unwrap()).collect();
+                    let mut batch = RelationBatch::new();
+                    batch.push_environment(episode, history, 0..sensors);
+                    let device = &worker.inference_device;
+                    let (policy, _) =
+                        action_probabilities(&worker.inference, &worker.weights, &batch, &mut scratch, device);
+                    for s in 0..sensors {
+                        let mut next = RelationBatch::new();
+                        let mut outcomes = Vec::new();
+                        for action in Action::ALL {
+                            let mut episode = episode.clone();
+                            let mut actions = joint.clone();
+                            actions[s] = action;
+                            let team = episode.step(&actions);
+                            let reward = match credit {
+                                Credit::Team => team,
+                                Credit::Sensor => episode.sensor_rewards()[s],
+                                Credit::Difference => episode.difference_rewards()[s],
+                            } as f32;
+                            let mut history = history.clone();
+                            history.record(&episode);
+                            next.push_environment(&episode, &history, [s]);
+                            outcomes.push((reward, episode.is_done()));
+                        }
+                        let (_, values) =
+                            action_probabilities(&worker.inference, &worker.weights, &next, &mut scratch, device);
+                        let mut expected = 0.0;
+                        for (a, &(reward, done)) in outcomes.iter().enumerate() {
+                            let value = if done { 0.0 } else { values[a] };
+                            expected += policy[s * Action::COUNT + a] * (reward + 0.9 * value);
+                        }
+                        let got = worker.rollout.baselines[t + s];
+                        assert!(
+                            (got - expected).abs() <= 1e-5 * (1.0 + expected.abs()),
+                            "sensor {s}: {got} against {expected}"
+                        );
+                        // The taken action's re-run is the step that happened.
+                        let (reward, done) = outcomes[joint[s].index()];
+                        assert_eq!((reward, done), (worker.rollout.rewards[t + s], worker.rollout.dones[t + s]));
+                        checked += 1;
+                        ended += usize::from(done);
+                        differing += usize::from(outcomes.iter().any(|o| o.0 != outcomes[0].0));
+                    }
+                    t += sensors;
+                }
+                assert_eq!(t, worker.rollout.len());
+            }
+            // Not vacuous: episodes ended under the re-runs and actions changed rewards.
+            assert!(checked > 300 && ended > 30 && differing > 15, "{credit:?}: {checked} {ended} {differing}");
+        }
+    }
+
+    #[test]
+    fn the_counterfactual_baseline_is_what_the_policy_gradient_subtracts() {
+        use crate::config::{Baseline, LossPhase};
+        let training = TrainingConfig { baseline: Baseline::Counterfactual, ..policy_terms_alone() };
+        let mut worker = A3cWorker::new(small_scenario(), training, 31);
+        worker.act(&mut RolloutStats::default(), LossPhase::Reinforcement);
+        let returns = worker.returns();
+        let counterfactual = worker.gradient(&returns, &mut RolloutStats::default());
+        assert!(counterfactual.iter().all(|g| g.is_finite()) && counterfactual.iter().any(|&g| g != 0.0));
+        // The returns themselves as baselines: no advantage, no policy gradient (the loss has nothing else).
+        worker.rollout.baselines = returns.clone();
+        assert!(worker.gradient(&returns, &mut RolloutStats::default()).iter().all(|&g| g == 0.0));
+        worker.rollout.counterfactual = false;
+        let value = worker.gradient(&returns, &mut RolloutStats::default());
+        assert_ne!(counterfactual, value);
+        // Pure imitation has no baseline to compute.
+        worker.act(&mut RolloutStats::default(), LossPhase::Imitation);
+        assert!(!worker.rollout.counterfactual && worker.rollout.baselines.is_empty());
+    }
+
+    #[test]
     fn acting_on_an_observations_entities_is_acting_on_the_episode() {
         let weights = crate::model::RelationalNet::new(&Device::flex()).to_flat();
         let mut on_episode = NetworkPolicy::new(&weights, true).unwrap();

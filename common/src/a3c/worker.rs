@@ -7,7 +7,7 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
 use crate::config::ScenarioConfig;
-use crate::config::{Credit, KickstartWeighting, LossPhase, Teacher, TrainingConfig};
+use crate::config::{Baseline, Credit, KickstartWeighting, LossPhase, Teacher, TrainingConfig};
 use crate::kernel::{self, BackwardScratch, RelationActivations, RelationWeights};
 use crate::model::{RELATION_FEATURES, RELATION_PARAMETER_COUNT, RelationalNet};
 use crate::observe::{ObservationHistory, RelationBatch};
@@ -53,6 +53,10 @@ struct Rollout {
     phase: LossPhase,
     /// This rollout's entropy weight β (see `TrainingConfig::entropy_beta_at`).
     entropy_beta: f64,
+    /// Whether the policy gradient subtracts `baselines` (COMA's counterfactual) instead of the value estimates.
+    counterfactual: bool,
+    /// With `counterfactual`: each transition's baseline, `Σ_a π(a|s) · (r(a) + γ·V(s'(a)))`.
+    baselines: Vec<f32>,
 }
 
 impl Default for Rollout {
@@ -66,6 +70,8 @@ impl Default for Rollout {
             labels: Vec::new(),
             phase: LossPhase::Reinforcement,
             entropy_beta: 0.0,
+            counterfactual: false,
+            baselines: Vec::new(),
         }
     }
 }
@@ -83,10 +89,85 @@ impl Rollout {
         self.dones.clear();
         self.keys.clear();
         self.labels.clear();
+        self.baselines.clear();
     }
 
     fn len(&self) -> usize {
         self.actions.len()
+    }
+}
+
+/// The counterfactual baseline's re-runs of one agent step ([`Baseline::Counterfactual`]): each trained
+/// transition's step once per action of its sensor, the other sensors' actions kept.
+#[derive(Default)]
+struct Counterfactuals {
+    /// One segment per trained transition and action: the sensor's observation after that action's step.
+    batch: RelationBatch,
+    /// Per trained transition and action: the re-run step's reward, credited as the transitions' are, and
+    /// whether it ended the episode.
+    rewards: Vec<f32>,
+    dones: Vec<bool>,
+    /// Per trained transition: the policy's 5 action probabilities in its state.
+    probabilities: Vec<f32>,
+    /// The joint action of one re-run.
+    actions: Vec<Action>,
+}
+
+impl Counterfactuals {
+    fn clear(&mut self) {
+        self.batch.clear();
+        self.rewards.clear();
+        self.dones.clear();
+        self.probabilities.clear();
+    }
+
+    /// Re-runs `episode`'s next step once per action of `sensor` with the others' `actions` kept, on copies
+    /// (the scene's own generator is copied with it, so every re-run meets the motion the real step will: the
+    /// objects' motion does not depend on the views), and keeps each one's reward and next observation.
+    fn rerun(
+        &mut self,
+        (episode, history): (&Episode, &ObservationHistory),
+        actions: &[Action],
+        sensor: usize,
+        probabilities: &[f32],
+        credit: Credit,
+    ) {
+        self.probabilities.extend_from_slice(probabilities);
+        for action in Action::ALL {
+            let mut episode = episode.clone();
+            self.actions.clear();
+            self.actions.extend_from_slice(actions);
+            self.actions[sensor] = action;
+            let team_reward = episode.step(&self.actions);
+            self.rewards.push(credited(credit, team_reward, &episode, sensor));
+            self.dones.push(episode.is_done());
+            let mut history = history.clone();
+            history.record(&episode);
+            self.batch.push_environment(&episode, &history, [sensor]);
+        }
+    }
+
+    /// Appends each re-run transition's baseline to `out`, in order, from the values of the re-runs' segments:
+    /// `Σ_a π(a) · (r(a) + γ·V(s'(a)))`, no value past an episode's end.
+    fn baselines(&self, values: &[f32], gamma: f32, out: &mut Vec<f32>) {
+        for (k, probabilities) in self.probabilities.chunks_exact(Action::COUNT).enumerate() {
+            let mut baseline = 0.0;
+            for (a, &p) in probabilities.iter().enumerate() {
+                let i = k * Action::COUNT + a;
+                let next = if self.dones[i] { 0.0 } else { values[i] };
+                baseline += p * (self.rewards[i] + gamma * next);
+            }
+            out.push(baseline);
+        }
+    }
+}
+
+/// A trained sensor's reward for a step under `credit`, from the team's and the episode's bookkeeping.
+fn credited(credit: Credit, team_reward: u32, episode: &Episode, sensor: usize) -> f32 {
+    match credit {
+        Credit::Team => team_reward as f32,
+        Credit::Sensor => episode.sensor_rewards()[sensor] as f32,
+        Credit::Difference => episode.difference_rewards()[sensor] as f32,
     }
 }
 
@@ -114,6 +195,8 @@ pub struct A3cWorker {
     step_pool: Vec<TrainedStep>,
     backward_scratch: BackwardScratch,
     rollout: Rollout,
+    /// The counterfactual baseline's re-runs of the current step.
+    counterfactual: Counterfactuals,
     actions: Vec<Action>,
     /// The teacher's actions for one environment's step, the labels of imitation.
     teacher_actions: Vec<Action>,
@@ -168,6 +251,7 @@ impl A3cWorker {
             step_pool: Vec::new(),
             backward_scratch: BackwardScratch::default(),
             rollout: Rollout::default(),
+            counterfactual: Counterfactuals::default(),
             actions: Vec::new(),
             teacher_actions: Vec::new(),
             relation_rows: 0,
@@ -240,6 +324,10 @@ impl A3cWorker {
         self.step_pool.append(&mut self.rollout.steps);
         self.rollout.clear();
         self.rollout.phase = phase;
+        // Pure imitation has no policy gradient to subtract a baseline from.
+        let counterfactual = self.training.baseline == Baseline::Counterfactual && phase != LossPhase::Imitation;
+        self.rollout.counterfactual = counterfactual;
+        let gamma = self.training.gamma as f32;
         let imitating = self.rollout.labelled();
         let all = self.training.train_all_sensors;
         // Per environment: its first trained segment and its first acting-only segment.
@@ -247,6 +335,7 @@ impl A3cWorker {
         for _ in 0..self.training.t_max {
             self.batch.clear();
             self.acting.clear();
+            self.counterfactual.clear();
             firsts.clear();
             for env in &self.envs {
                 let sensors = env.episode.sensors().len();
@@ -320,18 +409,19 @@ impl A3cWorker {
                     if imitating {
                         self.rollout.labels.push(self.teacher_actions[s].index() as i32);
                     }
+                    if counterfactual {
+                        let segment = if all { trained_first + s } else { trained_first };
+                        let p = &trained_probabilities[segment * Action::COUNT..(segment + 1) * Action::COUNT];
+                        let scene = (&env.episode, &env.history);
+                        self.counterfactual.rerun(scene, &self.actions, s, p, self.training.credit);
+                    }
                 }
-                let team_reward = env.episode.step(&self.actions) as f32;
+                let team_reward = env.episode.step(&self.actions);
                 env.history.record(&env.episode);
                 let done = env.episode.is_done();
                 for t in step_start..self.rollout.len() {
                     let sensor = self.rollout.keys[t] - e * self.max_sensors;
-                    let reward = match self.training.credit {
-                        Credit::Team => team_reward,
-                        Credit::Sensor => env.episode.sensor_rewards()[sensor] as f32,
-                        Credit::Difference => env.episode.difference_rewards()[sensor] as f32,
-                    };
-                    self.rollout.rewards.push(reward);
+                    self.rollout.rewards.push(credited(self.training.credit, team_reward, &env.episode, sensor));
                     self.rollout.dones.push(done);
                 }
                 if done {
@@ -340,6 +430,14 @@ impl A3cWorker {
                     stats.appeared += u64::from(env.episode.appeared());
                     *env = Self::fresh_env(&self.scenario, &mut self.rng);
                 }
+            }
+            if counterfactual {
+                let re_runs = &self.counterfactual.batch;
+                self.relation_rows += re_runs.rows() as u64;
+                let device = &self.inference_device;
+                let values =
+                    action_probabilities(&self.inference, &self.weights, re_runs, &mut self.acting_scratch, device).1;
+                self.counterfactual.baselines(&values, gamma, &mut self.rollout.baselines);
             }
             stats.agent_steps += self.envs.len() as u64;
         }
@@ -398,11 +496,12 @@ impl A3cWorker {
             log_probs.clone().gather(1, indices.unsqueeze_dim::<2>(1)).squeeze_dim::<1>(1)
         };
         let entropy = (probs * log_probs.clone()).sum_dim(1).squeeze_dim::<1>(1).neg();
-        // `R − V` from the values read back, a constant in the gradient.
+        // `R − V` from the values read back (`R − b` under the counterfactual baseline), a constant in the gradient.
+        let baselines = if self.rollout.counterfactual { &self.rollout.baselines } else { estimates };
         let advantages = if self.training.normalise_advantages {
-            standardised_advantages(returns, estimates)
+            standardised_advantages(returns, baselines)
         } else {
-            returns.iter().zip(estimates).map(|(r, v)| r - v).collect()
+            returns.iter().zip(baselines).map(|(r, v)| r - v).collect()
         };
         let advantage = Tensor::<1>::from_data(TensorData::new(advantages, [n]), &self.device);
         let returns = Tensor::<1>::from_data(TensorData::new(returns.to_vec(), [n]), &self.device);

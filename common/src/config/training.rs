@@ -118,6 +118,29 @@ pub enum Credit {
     Difference,
 }
 
+/// What the policy gradient subtracts from each trained transition's n-step return `R`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Baseline {
+    /// The value head's estimate of the state, `V(s)` (A3C's, the paper's).
+    #[default]
+    Value,
+    /// COMA's counterfactual baseline (Foerster et al. 2018), with the critic's `Q` taken one step through the
+    /// simulator: `Σ_a' π(a'|s) · (r(a') + γ·V(s'(a')))` over the sensor's 5 actions, each step re-run with the
+    /// other sensors' actions kept, its reward credited as the transitions' are and its next state valued by the
+    /// value head (which sees every sensor and every present object: a critic of the joint state). So a sensor
+    /// is credited only with what its own action changed, now and in the value of the state it leaves, against
+    /// what its other actions would have made (beyond the paper).
+    Counterfactual,
+}
+
+impl Baseline {
+    /// Whether this is the default, the value estimate.
+    fn is_value(&self) -> bool {
+        *self == Baseline::Value
+    }
+}
+
 /// Whose actions the imitation phase (`imitation_updates`) trains the policy towards, in the states the policy
 /// visits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -231,6 +254,11 @@ pub struct TrainingConfig {
     /// Reward credit of the trained transitions. The default is `sensor` (beyond the paper), which learns far
     /// faster than the paper's `team` rule (BENCHMARKS.md).
     pub credit: Credit,
+    /// What the policy gradient subtracts from the returns: the value estimate, or COMA's counterfactual over
+    /// the sensor's actions. Written only where it is not the default, so that the training settings a learner
+    /// sends stay readable by actors of earlier builds.
+    #[serde(skip_serializing_if = "Baseline::is_value")]
+    pub baseline: Baseline,
     /// Environments simulated by each actor (an actor's `--envs` may differ); with `t_max`, the size of the
     /// push every schedule counts experience in.
     pub envs_per_actor: u32,
@@ -289,6 +317,7 @@ impl Default for TrainingConfig {
             adam_eps: 1e-8,
             train_all_sensors: false,
             credit: Credit::Sensor,
+            baseline: Baseline::Value,
             envs_per_actor: 8,
             loss_dropout: crate::model::DROPOUT,
             imitation_updates: 2_000,

@@ -7,7 +7,8 @@ use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use vsn_common::ScenarioConfig;
 use vsn_common::config::{
-    BatchLrScaling, Credit, KickstartWeighting, MomentHorizon, OptimizerKind, RunConfig, Teacher, TrainingConfig,
+    Baseline, BatchLrScaling, Credit, KickstartWeighting, MomentHorizon, OptimizerKind, RunConfig, Teacher,
+    TrainingConfig,
 };
 use vsn_runtime::cli::{CodecOption, MetricsOption};
 
@@ -112,6 +113,11 @@ pub struct TrainingOverrides {
     /// team would not have made without the sensor's view).
     #[arg(long, value_enum)]
     pub credit: Option<CreditArg>,
+    /// What the policy gradient subtracts from the returns: value (the value estimate, A3C's) or counterfactual
+    /// (COMA's: the policy's mean over the sensor's 5 actions of the step's reward and the next state's value,
+    /// each action's step re-run with the other sensors' actions kept).
+    #[arg(long, value_enum)]
+    pub baseline: Option<BaselineArg>,
     /// Dropout on f's output in the loss (acting never drops; 0: the trained policy is the acting one).
     #[arg(long)]
     pub loss_dropout: Option<f64>,
@@ -226,6 +232,24 @@ impl From<CreditArg> for Credit {
     }
 }
 
+/// The policy gradient's baseline, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum BaselineArg {
+    /// The value estimate V(s).
+    Value,
+    /// COMA's counterfactual over the sensor's actions, one step through the simulator.
+    Counterfactual,
+}
+
+impl From<BaselineArg> for Baseline {
+    fn from(value: BaselineArg) -> Self {
+        match value {
+            BaselineArg::Value => Baseline::Value,
+            BaselineArg::Counterfactual => Baseline::Counterfactual,
+        }
+    }
+}
+
 impl TrainingOverrides {
     /// Applies the given overrides to `config`.
     pub fn apply(&self, config: &mut RunConfig) {
@@ -250,6 +274,9 @@ impl TrainingOverrides {
         }
         if let Some(credit) = self.credit {
             training.credit = credit.into();
+        }
+        if let Some(baseline) = self.baseline {
+            training.baseline = baseline.into();
         }
         if let Some(optimizer) = self.optimizer {
             training.optimizer = optimizer.into();

@@ -12,7 +12,7 @@ use clap::Args;
 use vsn_common::ScenarioConfig;
 use vsn_common::eval::{NamedPolicy, PolicySummary, format_table, pair_with};
 
-pub use vsn_artifacts::checkpoint::load_weights;
+pub use vsn_artifacts::checkpoint::{load_averaged_weights, load_weights};
 pub use vsn_common::registry::{PolicyName, evaluate_on_pool, resolve_policies};
 
 /// The policies a table compares and how it is printed (`eval`, `replay`).
@@ -26,6 +26,11 @@ pub struct PolicyTableArgs {
     /// A checkpoint file, or a run dir (its newest valid checkpoint), for the rl-* policies.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// The rl-* policies' weights are the mean of the newest N valid checkpoints of --checkpoint's run dir
+    /// (checkpoint averaging: a run's single checkpoints differ by more than an evaluation's interval); 1, the
+    /// default, is the newest alone.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..), requires = "checkpoint")]
+    pub average_last: u32,
     /// Adds a column with every other policy's paired difference from this one over the same episodes (the mean
     /// of the per-episode differences, with its 95% interval); it must be among --policy.
     #[arg(long)]
@@ -40,7 +45,21 @@ impl PolicyTableArgs {
     /// everything refused here is refused before an episode runs.
     pub fn resolve(&self) -> Result<(Vec<NamedPolicy>, Option<usize>)> {
         let versus = versus_index(self.versus, &self.policy)?;
-        let weights = self.checkpoint.as_deref().map(load_weights).transpose()?.map(Arc::new);
+        let weights = match &self.checkpoint {
+            Some(path) => {
+                let (weights, versions) = load_averaged_weights(path, self.average_last as usize)?;
+                if versions.len() > 1 {
+                    tracing::info!(
+                        newest = versions[0],
+                        oldest = versions[versions.len() - 1],
+                        checkpoints = versions.len(),
+                        "the rl-* policies' weights are the mean of the newest checkpoints"
+                    );
+                }
+                Some(Arc::new(weights))
+            }
+            None => None,
+        };
         Ok((resolve_policies(&self.policy, weights)?, versus))
     }
 
