@@ -71,6 +71,51 @@ fn short_training_on_an_easy_scenario_beats_random() {
 }
 
 #[test]
+fn short_training_with_comas_counterfactual_baseline_beats_random_and_its_checkpoints_average() {
+    // The baseline travels to the actors in the training settings; reproducible, so the outcome is one number
+    // (67.5% against random's 32.4%; 15.5% with the advantage's sign flipped under this baseline).
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("easy.toml");
+    std::fs::write(&config, EASY_RUN).unwrap();
+    let run_dir = dir.path().join("run");
+    let args = ["--updates", "2000", "--actors", "2", "--imitation-updates", "0", "--kickstart-weight", "0"];
+    let extra = [
+        "--reproducible",
+        "--seed",
+        "1",
+        "--baseline",
+        "counterfactual",
+        "--checkpoint-every",
+        "200",
+        "--keep-checkpoints",
+        "10",
+    ];
+    let output = train(&run_dir, &config, &[&args[..], &extra].concat());
+    assert!(output.status.success(), "learner train failed: {}", stderr(&output));
+    let recorded = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
+    assert!(recorded.contains("baseline = \"counterfactual\""), "{recorded}");
+    let rows: Vec<Value> = serde_json::from_str(&stdout(&output)).unwrap();
+    let pct = |name: &str| rows.iter().find(|r| r["policy"] == name).unwrap()["mean_capture_pct"].as_f64().unwrap();
+    let (learned, random) = (pct("rl-deterministic"), pct("random"));
+    assert!(learned > random + 10.0, "rl-deterministic {learned:.1}% does not beat random {random:.1}%");
+
+    // The mean of the newest checkpoints evaluates; more than the run kept is refused, naming both counts.
+    let eval = |average: &str| {
+        let run_dir = run_dir.to_str().unwrap();
+        let args = ["eval", "--checkpoint", run_dir, "--average-last", average, "--policy", "rl-deterministic"];
+        run("learner", &[&args[..], &["--episodes", "3", "--json"]].concat())
+    };
+    let averaged = eval("3");
+    assert!(averaged.status.success(), "{}", stderr(&averaged));
+    assert!(stderr(&averaged).contains("checkpoints=3"), "{}", stderr(&averaged));
+    let kept = vsn_artifacts::checkpoint::list(&run_dir.join("checkpoints")).unwrap().len();
+    let refused = eval("999");
+    assert!(!refused.status.success());
+    let expected = format!("an average of the newest 999 checkpoints needs 999 readable ones, it holds {kept}");
+    assert!(stderr(&refused).contains(&expected), "{}", stderr(&refused));
+}
+
+#[test]
 fn short_asynchronous_training_on_an_easy_scenario_learns() {
     // Asynchronous, as training runs: the order of pushes is the machine's, and so is the outcome. Over 20 runs
     // beside a busy loop the learned policy beat random by 7.5 to 40.2 points (two runs in 20 under 12), and a
