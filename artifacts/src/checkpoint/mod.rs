@@ -252,7 +252,7 @@ pub fn set_aside(dir: &Path) -> Result<Option<PathBuf>, CheckpointError> {
 /// or of a checkpoint folder.
 pub fn load_weights(path: &Path) -> Result<Vec<f32>, CheckpointError> {
     if path.is_dir() {
-        let dir = if path.join("checkpoints").is_dir() { path.join("checkpoints") } else { path.to_owned() };
+        let dir = checkpoint_dir(path);
         let Some((_, checkpoint)) = load_newest_valid(&dir)?.logged().found else {
             return Err(CheckpointError::NoneFound { dir });
         };
@@ -261,20 +261,26 @@ pub fn load_weights(path: &Path) -> Result<Vec<f32>, CheckpointError> {
     Ok(load(path)?.params)
 }
 
+/// The checkpoint folder of a run dir (its `checkpoints/`), or `dir` itself when it has none.
+fn checkpoint_dir(dir: &Path) -> PathBuf {
+    let inner = dir.join("checkpoints");
+    if inner.is_dir() { inner } else { dir.to_owned() }
+}
+
 /// The weights of a run: the newest valid checkpoint's ([`load_weights`]) when `last` is 1, otherwise the
 /// element-wise mean of the newest `last` valid checkpoints' weights (checkpoint averaging, as Polyak averaging
 /// over the run's last stretch: single checkpoints differ by more than their evaluation's interval), with the
 /// versions averaged, newest first. Unreadable files are skipped with a warning, as a resume skips them; fewer
 /// readable checkpoints than `last`, or `last` 0, is an error, never a smaller average.
 pub fn load_averaged_weights(path: &Path, last: usize) -> Result<(Vec<f32>, Vec<u64>), CheckpointError> {
-    if last == 1 && !path.is_dir() {
+    if !path.is_dir() {
+        if last != 1 {
+            return Err(CheckpointError::AverageOfFile { path: path.to_owned(), wanted: last });
+        }
         let checkpoint = load(path)?;
         return Ok((checkpoint.params, vec![checkpoint.version]));
     }
-    if !path.is_dir() {
-        return Err(CheckpointError::AverageOfFile { path: path.to_owned(), wanted: last });
-    }
-    let dir = if path.join("checkpoints").is_dir() { path.join("checkpoints") } else { path.to_owned() };
+    let dir = checkpoint_dir(path);
     let mut sum = vec![0.0f64; PARAMETER_COUNT];
     let mut versions = Vec::with_capacity(last);
     for (_, file) in list(&dir)? {
