@@ -14,7 +14,7 @@ use burn::tensor::activation::log_softmax;
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::Serialize;
 
-use crate::a3c::NetworkPolicy;
+use crate::a3c::{NetworkPolicy, PolicyPrior};
 use crate::config::ScenarioConfig;
 use crate::model::{LayoutMismatch, RelationInput, RelationalNet};
 use crate::observe::{ObservationHistory, RelationBatch, relation_pairs};
@@ -127,17 +127,18 @@ pub enum ExplainError {
     },
 }
 
-/// Plays episode `seed` of `config` with the learned policy on every sensor and explains `sensor`'s relations
-/// at every agent step in `steps` (steps past the episode's end are skipped).
+/// Plays episode `seed` of `config` with the learned policy on every sensor (tilted towards `prior`'s rule) and
+/// explains `sensor`'s relations at every agent step in `steps` (steps past the episode's end are skipped): the
+/// contributions and the probabilities are the network's own, the action the one the policy took.
 pub fn explain_episode(
     params: &[f32],
     config: &ScenarioConfig,
     seed: u64,
     steps: Range<u32>,
     sensor: usize,
-    deterministic: bool,
+    (deterministic, prior): (bool, PolicyPrior),
 ) -> Result<Vec<StepExplanation>, ExplainError> {
-    explain_played(params, Episode::new(config, seed), steps, sensor, deterministic)
+    explain_played(params, Episode::new(config, seed), steps, sensor, (deterministic, prior))
 }
 
 /// [`explain_episode`] on a given episode (one of replayed tracks, say); its seed seeds the policy.
@@ -146,14 +147,14 @@ pub fn explain_played(
     mut episode: Episode,
     steps: Range<u32>,
     sensor: usize,
-    deterministic: bool,
+    (deterministic, prior): (bool, PolicyPrior),
 ) -> Result<Vec<StepExplanation>, ExplainError> {
     let seed = episode.seed();
     let count = episode.sensors().len();
     if sensor >= count {
         return Err(ExplainError::NoSuchSensor { sensor, seed, count });
     }
-    let mut policy = NetworkPolicy::new(params, deterministic)?;
+    let mut policy = NetworkPolicy::new(params, deterministic)?.with_prior(prior);
     policy.begin_episode(&episode, seed);
     let mut history = ObservationHistory::new(&episode);
     let mut batch = RelationBatch::new();

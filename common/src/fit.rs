@@ -8,7 +8,10 @@
 //! windows, stops and starts (moving → still and back) and reversals (a heading change above 150°). A track's first
 //! box says where it entered: at a border of the site (within [`BORDER_MARGIN`] of it) or inside. Arrivals of one
 //! entry zone no more than [`PLATOON_GAP`] ticks apart are one platoon. A track that ends before the last tick away
-//! from the borders left inside the scene (a door, an occlusion the tracker did not bridge).
+//! from the borders left inside the scene (a door, an occlusion the tracker did not bridge). A track that starts
+//! at most [`SWITCH_GAP`] ticks after another ended, its first box's centre within the other's last box's width
+//! of that box's centre, continues it under a new id (a tracker's id switch, or a lost track found again): the
+//! pair is an id switch, neither an exit nor an arrival.
 //!
 //! # From statistics to a scenario
 //! Spreads are fitted as uniform ranges of the same mean and standard deviation (mean ± √3·sd); rates per tick
@@ -34,6 +37,9 @@ pub const MOVING_SHARE: f64 = 0.3;
 /// A track starting (or ending) with its box this close to a border of the site entered (or left) there, scene
 /// units.
 pub const BORDER_MARGIN: f64 = 0.06;
+/// A track starting this many ticks after another's last, or fewer (and at least 1), where the other ended, is
+/// the other under a new id.
+pub const SWITCH_GAP: u64 = 2;
 /// Arrivals of one zone this many ticks apart or fewer are one platoon.
 pub const PLATOON_GAP: u64 = 3;
 /// Tracks a zone needs for a speed range of its own.
@@ -145,6 +151,43 @@ pub struct SiteStats {
     /// Ticks a track was seen away from every border: the exposure of `inside_exits` (an exit near a border
     /// cannot be told from a walk out of the frame, on real tracks or simulated ones).
     pub inside_presence: u64,
+    /// Tracks continued by another under a new id (module docs); their exposure is `presence`.
+    pub id_switches: usize,
+}
+
+/// Per track of `episode`: whether it ends in an id switch, and whether it starts from one (module docs). Each
+/// ended track is paired with the nearest start that qualifies, in the order the tracks end.
+fn id_switches(episode: &Tracks) -> (Vec<bool>, Vec<bool>) {
+    let n = episode.tracks.len();
+    let (mut ends, mut starts) = (vec![false; n], vec![false; n]);
+    let last = |i: usize| {
+        let boxes = &episode.tracks[i].boxes;
+        boxes.iter().rev().flatten().next().map(|b| (episode.entry_ticks[i] + boxes.len() as u64 - 1, *b))
+    };
+    let first = |i: usize| episode.tracks[i].boxes.iter().flatten().next().map(|b| (episode.entry_ticks[i], *b));
+    let mut order: Vec<usize> = (0..n).filter(|&i| last(i).is_some()).collect();
+    order.sort_by_key(|&i| (last(i).map(|l| l.0), i));
+    for i in order {
+        let Some((end, ended)) = last(i) else { continue };
+        if end + 1 >= episode.ticks {
+            continue;
+        }
+        let (cx, cy) = ended.centre();
+        let nearest = (0..n)
+            .filter(|&j| j != i && !starts[j])
+            .filter_map(|j| {
+                let (start, started) = first(j)?;
+                let (sx, sy) = started.centre();
+                let distance = (sx - cx).hypot(sy - cy);
+                (start > end && start - end <= SWITCH_GAP && distance <= ended.width()).then_some((distance, j))
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        if let Some((_, j)) = nearest {
+            ends[i] = true;
+            starts[j] = true;
+        }
+    }
+    (ends, starts)
 }
 
 fn wrap(angle: f64) -> f64 {
@@ -253,7 +296,9 @@ impl SiteStats {
             stats.ticks += episode.ticks;
             stats.arrival_ticks += episode.ticks.saturating_sub(1);
             let mut arrivals: Vec<(u64, Entry)> = Vec::new();
-            for (track, &entry_tick) in episode.tracks.iter().zip(&episode.entry_ticks) {
+            let (switched_out, switched_in) = id_switches(episode);
+            stats.id_switches += switched_out.iter().filter(|&&s| s).count();
+            for (index, (track, &entry_tick)) in episode.tracks.iter().zip(&episode.entry_ticks).enumerate() {
                 stats.objects += 1;
                 let length = track.boxes.len() as u64;
                 stats.presence += length;
@@ -286,12 +331,16 @@ impl SiteStats {
                     }
                 }
                 if entry_tick + length < episode.ticks
+                    && !switched_out[index]
                     && let Some(last) = seen.last()
                 {
                     stats.inside_exits += usize::from(Entry::of(last, site) == Entry::Inside);
                 }
                 if entry_tick == 0 {
                     stats.initial += 1;
+                    continue;
+                }
+                if switched_in[index] {
                     continue;
                 }
                 let entry = Entry::of(&seen[0], site);
@@ -371,6 +420,8 @@ impl SiteStats {
         traffic.speed_noise = Self::walk_sigma(&self.log_speed_changes);
         traffic.exit_probability =
             if self.inside_presence > 0 { self.inside_exits as f64 / self.inside_presence as f64 } else { 0.0 };
+        traffic.id_switch_probability =
+            if self.presence > 0 { self.id_switches as f64 / self.presence as f64 } else { 0.0 };
         traffic.exit_region = Some([site.x0, site.y0, site.x1, site.y1]);
         let initial = (self.initial as f64 / self.episodes.max(1) as f64).round() as u32;
         traffic.initial = Span::fixed(initial);
@@ -472,6 +523,7 @@ impl SiteStats {
             ("stops / 100 moving windows".to_owned(), per_100(self.stops, self.moving_pairs as u64)),
             ("starts / 100 still windows".to_owned(), per_100(self.starts, self.still_pairs as u64)),
             ("inside exits / 1000 ticks inside".to_owned(), 10.0 * per_100(self.inside_exits, self.inside_presence)),
+            ("id switches / 1000 ticks".to_owned(), 10.0 * per_100(self.id_switches, self.presence)),
             ("width (side)".to_owned(), mean_sd(&widths).0),
             ("height (side)".to_owned(), mean_sd(&heights).0),
         ]);
@@ -509,7 +561,7 @@ pub fn check_table(tracks: &SiteStats, config: &ScenarioConfig, site: &Aabb, epi
 mod tests {
     use super::*;
 
-    /// A site of two entry zones (one with platoons), smooth motion, stops and exits inside.
+    /// A site of two entry zones (one with platoons), smooth motion, stops, exits inside and id switches.
     const TRUTH: &str = r#"
 [objects]
 width = [0.03, 0.06]
@@ -527,6 +579,7 @@ ticks_per_step = [1, 1]
 heading_noise = 0.03
 speed_noise = 0.05
 exit_probability = 0.003
+id_switch_probability = 0.004
 exit_region = [-1.0, -0.75, 1.0, 0.75]
 initial = [3, 3]
 [[traffic.zones]]
@@ -584,6 +637,7 @@ heading = [2.7, 3.5]
         close("stop probability", o.stop_probability, 0.01, 0.4);
         close("start probability", o.start_probability, 0.05, 0.4);
         close("exit probability", t.exit_probability, 0.003, 0.3);
+        close("id switch probability", t.id_switch_probability, 0.004, 0.25);
         close("width min", o.width.min, 0.03, 0.1);
         close("width max", o.width.max, 0.06, 0.1);
         close("height min", o.height.min, 0.05, 0.1);

@@ -436,6 +436,7 @@ mod tests {
                     dynamics: ObjectDynamics::FROZEN,
                     zone_dynamics: Vec::new(),
                     exit_region: Aabb::scene(),
+                    switches: Vec::new(),
                 },
                 0,
             )

@@ -171,6 +171,7 @@ mod tests {
             dynamics: ObjectDynamics::FROZEN,
             zone_dynamics: Vec::new(),
             exit_region: Aabb::scene(),
+            switches: Vec::new(),
         };
         Episode::from_layout(layout, 0)
     }

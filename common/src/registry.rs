@@ -13,7 +13,7 @@ use std::sync::Arc;
 use thiserror::Error;
 
 use crate::ScenarioConfig;
-use crate::a3c::NetworkPolicy;
+use crate::a3c::{NetworkPolicy, PolicyPrior};
 use crate::eval::{NamedPolicy, PolicyFactory, PolicySummary, evaluate};
 use crate::model::LayoutMismatch;
 use crate::oracle::{MixedTeacher, Oracle};
@@ -140,10 +140,12 @@ pub enum RegistryError {
     },
 }
 
-/// The controllers of `names`, each listed once; the learned ones need `weights`.
+/// The controllers of `names`, each listed once; the learned ones need `weights`, and act tilted towards
+/// `prior`'s rule (the prior they were trained with; [`PolicyPrior::NONE`] for the network's own distribution).
 pub fn resolve_policies(
     names: &[PolicyName],
     weights: Option<Arc<Vec<f32>>>,
+    prior: PolicyPrior,
 ) -> Result<Vec<NamedPolicy>, RegistryError> {
     let mut policies = Vec::with_capacity(names.len());
     for (index, &name) in names.iter().enumerate() {
@@ -169,7 +171,9 @@ pub fn resolve_policies(
                 let deterministic = name == PolicyName::RlDeterministic;
                 // Checked once here, so that the factory cannot fail.
                 NetworkPolicy::new(&weights, deterministic)?;
-                Box::new(move || Box::new(NetworkPolicy::new(&weights, deterministic).expect("weights checked")))
+                Box::new(move || {
+                    Box::new(NetworkPolicy::new(&weights, deterministic).expect("weights checked").with_prior(prior))
+                })
             }
         };
         policies.push(NamedPolicy { name: label.to_owned(), factory });
@@ -223,11 +227,12 @@ mod tests {
     #[test]
     fn duplicates_and_learned_policies_without_weights_are_refused() {
         let greedy = PolicyName::Baseline(Baseline::Greedy);
-        let refusal = |names: &[PolicyName]| resolve_policies(names, None).err().expect("refused").to_string();
+        let refusal =
+            |names: &[PolicyName]| resolve_policies(names, None, PolicyPrior::NONE).err().expect("refused").to_string();
         assert!(refusal(&[greedy, greedy]).contains("listed twice"));
         let message = refusal(&[PolicyName::RlStochastic]);
         assert!(message.contains("needs --checkpoint"), "{message}");
-        assert_eq!(resolve_policies(&[greedy], None).unwrap()[0].name, "greedy");
-        assert!(matches!(resolve_policies(&[], None), Err(RegistryError::Empty)));
+        assert_eq!(resolve_policies(&[greedy], None, PolicyPrior::NONE).unwrap()[0].name, "greedy");
+        assert!(matches!(resolve_policies(&[], None, PolicyPrior::NONE), Err(RegistryError::Empty)));
     }
 }

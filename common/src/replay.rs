@@ -280,6 +280,7 @@ impl Tracks {
             dynamics: ObjectDynamics::FROZEN,
             zone_dynamics: Vec::new(),
             exit_region: Aabb::scene(),
+            switches: Vec::new(),
         };
         Episode::from_tracks(layout, self.tracks.clone(), seed)
     }

@@ -25,6 +25,7 @@ fn scene() -> Episode {
             dynamics: ObjectDynamics::FROZEN,
             zone_dynamics: Vec::new(),
             exit_region: Aabb::scene(),
+            switches: Vec::new(),
         },
         0,
     )
@@ -136,6 +137,7 @@ fn a_lone_sensor_with_nothing_in_view_is_an_empty_segment() {
             dynamics: ObjectDynamics::FROZEN,
             zone_dynamics: Vec::new(),
             exit_region: Aabb::scene(),
+            switches: Vec::new(),
         },
         0,
     );

@@ -12,6 +12,7 @@
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use vsn_common::ScenarioConfig;
+use vsn_common::a3c::PolicyPrior;
 use vsn_common::config::RunConfig;
 use vsn_common::observe::{ENTITY_DIM, RELATION_DIM};
 use vsn_common::registry::{PolicyName, evaluate_on_pool, resolve_policies};
@@ -84,7 +85,8 @@ fn evaluate(
         .map(|name| name.parse::<PolicyName>())
         .collect::<Result<Vec<_>, _>>()
         .map_err(|error| PyValueError::new_err(format!("{error}")))?;
-    let policies = resolve_policies(&names, weights.map(|w| w.flat.clone()))
+    let prior = weights.map_or(PolicyPrior::NONE, |w| w.prior);
+    let policies = resolve_policies(&names, weights.map(|w| w.flat.clone()), prior)
         .map_err(|error| PyValueError::new_err(format!("{error:#}")))?;
     let summaries = py
         .detach(|| evaluate_on_pool(&config, &policies, &seeds, None, None))

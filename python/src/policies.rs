@@ -6,8 +6,9 @@ use std::sync::Arc;
 use numpy::{PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
-use vsn_artifacts::checkpoint::load_weights;
-use vsn_common::a3c::NetworkPolicy;
+use vsn_artifacts::checkpoint::{CheckpointError, load_weights, recorded_training};
+use vsn_common::a3c::{NetworkPolicy, PolicyPrior};
+use vsn_common::config::Prior;
 use vsn_common::eval::policy_seed;
 use vsn_common::observe::{ENTITY_DIM, EntityVector};
 use vsn_common::policy::Policy;
@@ -20,15 +21,30 @@ use crate::*;
 #[pyclass(module = "vsn_rl._native", frozen)]
 pub(crate) struct Weights {
     pub(crate) flat: Arc<Vec<f32>>,
+    /// The prior rule the run was trained with (its config.toml's), which the policy acts with on scenes.
+    pub(crate) prior: PolicyPrior,
 }
 
 #[pymethods]
 impl Weights {
-    /// The weights of a checkpoint file, or of the newest valid checkpoint of a run dir.
+    /// The weights of a checkpoint file, or of the newest valid checkpoint of a run dir, with the prior rule
+    /// its run was trained with (none where the checkpoint is not in a run dir).
     #[staticmethod]
     fn load(path: std::path::PathBuf) -> PyResult<Self> {
-        let flat = load_weights(&path).map_err(|error| PyValueError::new_err(format!("{error:#}")))?;
-        Ok(Self { flat: Arc::new(flat) })
+        let refused = |error: CheckpointError| PyValueError::new_err(format!("{error:#}"));
+        let flat = load_weights(&path).map_err(refused)?;
+        let prior = recorded_training(&path).map_err(refused)?.map_or(PolicyPrior::NONE, |t| PolicyPrior::of(&t));
+        Ok(Self { flat: Arc::new(flat), prior })
+    }
+
+    /// The prior rule the policy acts with on scenes: `none`, `greedy` or `planner`.
+    #[getter]
+    fn prior(&self) -> &'static str {
+        match self.prior.rule {
+            Prior::None => "none",
+            Prior::Greedy => "greedy",
+            Prior::Planner => "planner",
+        }
     }
 
     /// Parameters held.
@@ -54,7 +70,8 @@ impl Controller {
     #[pyo3(signature = (name, weights=None))]
     fn new(name: &str, weights: Option<&Weights>) -> PyResult<Self> {
         let name: PolicyName = name.parse().map_err(|error| PyValueError::new_err(format!("{error}")))?;
-        let policy = resolve_policies(&[name], weights.map(|w| w.flat.clone()))
+        let prior = weights.map_or(PolicyPrior::NONE, |w| w.prior);
+        let policy = resolve_policies(&[name], weights.map(|w| w.flat.clone()), prior)
             .map_err(|error| PyValueError::new_err(format!("{error:#}")))?
             .remove(0);
         Ok(Self { policy: (policy.factory)(), begun: None, actions: Vec::new() })

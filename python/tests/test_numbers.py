@@ -1,6 +1,8 @@
 """The same numbers as the Rust side: baselines and a checkpoint played through the Python environment give
 `learner eval`'s mean capture % to the last printed digit."""
 
+import subprocess
+
 import numpy as np
 import pytest
 
@@ -59,6 +61,23 @@ def test_a_checkpoint_through_the_env_gives_learner_evals_figure(learner_bin, ch
     # Through the observations the env hands out, not the scene behind them: what a user's loop sees.
     on_observations = play_on_observations(policy, vsn_rl.parallel_env())
     assert f"{on_observations:.2f}" == f"{expected['mean_capture_pct']:.2f}"
+    assert vsn_rl.evaluate(policy, episodes=100) == expected
+
+
+def test_a_run_trained_with_a_prior_acts_with_it_as_learner_eval_does(learner_bin, checkpoint_dir, tmp_path):
+    run_dir = tmp_path / "prior-run"
+    result = subprocess.run(
+        [str(learner_bin), "train", "--run-dir", str(run_dir), "--updates", "6", "--actors", "1",
+         "--eval-episodes", "1", "--max-push-rate", "0", "--prior", "planner"],
+        capture_output=True, text=True, check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    expected = learner_eval(
+        learner_bin, "--checkpoint", str(run_dir), "--policy", "rl-deterministic", "--episodes", "100"
+    )[0]
+    policy = vsn_rl.Policy.load(run_dir)
+    assert policy.prior == "planner" and vsn_rl.Policy.load(checkpoint_dir).prior == "none"
+    assert f"{play(policy, vsn_rl.parallel_env()):.2f}" == f"{expected['mean_capture_pct']:.2f}"
     assert vsn_rl.evaluate(policy, episodes=100) == expected
 
 

@@ -15,7 +15,7 @@ use std::fs::{self, File};
 use std::path::{Path, PathBuf};
 
 use thiserror::Error;
-use vsn_common::config::OptimizerKind;
+use vsn_common::config::{OptimizerKind, RunConfig, TrainingConfig};
 use vsn_common::model::{PARAMETER_COUNT, RelationalNet};
 use vsn_common::optim::OptimizerState;
 
@@ -105,6 +105,14 @@ pub enum CheckpointError {
         path: PathBuf,
         /// The checkpoints asked for.
         wanted: usize,
+    },
+    /// The config.toml of the run a checkpoint belongs to does not read back.
+    #[error("cannot read the training settings the run was trained with from {}: {source}", path.display())]
+    RunConfig {
+        /// The run's config.toml.
+        path: PathBuf,
+        /// Why.
+        source: vsn_common::ConfigError,
     },
     /// Checkpoints exist but none reads back.
     #[error("{} holds checkpoints but none is readable (newest: {newest}); use --fresh to start over", dir.display())]
@@ -259,6 +267,20 @@ pub fn load_weights(path: &Path) -> Result<Vec<f32>, CheckpointError> {
         return Ok(checkpoint.params);
     }
     Ok(load(path)?.params)
+}
+
+/// The training settings of the run the policy at `path` belongs to (a run dir, or a checkpoint file in a run
+/// dir's `checkpoints/`), from the run's `config.toml`: what a trained policy is beside its weights (its prior,
+/// `vsn_common::a3c::PolicyPrior::of`). `None` where there is no such file (a checkpoint kept on its own).
+pub fn recorded_training(path: &Path) -> Result<Option<TrainingConfig>, CheckpointError> {
+    let run_dir = if path.is_dir() { Some(path) } else { path.parent().and_then(Path::parent) };
+    let Some(config) = run_dir.map(|dir| dir.join("config.toml")).filter(|config| config.is_file()) else {
+        return Ok(None);
+    };
+    match RunConfig::from_file(&config) {
+        Ok(run) => Ok(Some(run.training)),
+        Err(source) => Err(CheckpointError::RunConfig { path: config, source }),
+    }
 }
 
 /// The checkpoint folder of a run dir (its `checkpoints/`), or `dir` itself when it has none.

@@ -23,6 +23,11 @@
 //! greedy rule's action in each trained state instead, while the policy still acts (a warm start beyond the
 //! paper).
 //!
+//! With `prior` set ([`PolicyPrior`]), every distribution the policy acts with, in training and in evaluation,
+//! is the network's tilted towards a hand-made rule's action, `π(a|s) ∝ exp(f(s)_a + w·[a = rule(s)])`, and the
+//! loss differentiates that distribution (residual policy learning over the rule); the entropy bonus is then
+//! the network's own distribution's, which pulls its logits level (towards the rule) rather than against the tilt.
+//!
 //! `worker` holds [`A3cWorker`], `network` the learned policy for evaluation, [`NetworkPolicy`]; this module the
 //! rollout's types and the inference helpers both use.
 
@@ -31,9 +36,13 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::RngExt;
 use rand_pcg::Pcg64Mcg;
 
+use crate::config::{Prior, TrainingConfig};
 use crate::kernel::{self, RelationActivations, RelationWeights};
 use crate::model::{RELATION_FEATURES, RelationalNet};
 use crate::observe::RelationBatch;
+use crate::planner::Planner;
+use crate::policy::{Greedy, Policy};
+use crate::sim::Action;
 
 mod network;
 mod worker;
@@ -43,6 +52,51 @@ pub use worker::{A3cWorker, Acted};
 
 /// Training episodes draw seeds with the top bit set, so they never meet evaluation seeds (small numbers).
 pub const TRAINING_SEED_BIT: u64 = 1 << 63;
+
+/// The rule a learned policy is tilted towards and the tilt ([`crate::config::Prior`], `training.prior_weight`):
+/// part of what a trained policy is, as its weights are.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolicyPrior {
+    /// The rule; [`Prior::None`] for the network's own distribution.
+    pub rule: Prior,
+    /// The tilt added to the rule's action's logit.
+    pub weight: f32,
+}
+
+impl PolicyPrior {
+    /// No prior: the network's own distribution.
+    pub const NONE: Self = Self { rule: Prior::None, weight: 0.0 };
+
+    /// The prior a run config trains with.
+    pub fn of(training: &TrainingConfig) -> Self {
+        match training.prior {
+            Prior::None => Self::NONE,
+            rule => Self { rule, weight: training.prior_weight as f32 },
+        }
+    }
+
+    /// A fresh instance of the rule, `None` without a prior (or with a tilt of 0, which changes nothing).
+    pub(crate) fn rule_policy(&self) -> Option<Box<dyn Policy>> {
+        if self.weight == 0.0 {
+            return None;
+        }
+        match self.rule {
+            Prior::None => None,
+            Prior::Greedy => Some(Box::new(Greedy::default())),
+            Prior::Planner => Some(Box::new(Planner::default())),
+        }
+    }
+}
+
+/// Tilts one segment's 5 probabilities towards `action`: its probability times `e^weight`, then all renormalised
+/// (the softmax of the logits with `weight` added to `action`'s).
+pub(crate) fn tilt(probabilities: &mut [f32], action: Action, weight: f32) {
+    probabilities[action.index()] *= weight.exp();
+    let total: f32 = probabilities.iter().sum();
+    for p in probabilities.iter_mut() {
+        *p /= total;
+    }
+}
 
 /// What a rollout saw and how the model looked, sent beside the gradient.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -55,7 +109,8 @@ pub struct RolloutStats {
     pub captured: u64,
     /// Appearances in the finished episodes.
     pub appeared: u64,
-    /// Mean policy entropy over the trained transitions, in nats.
+    /// Mean policy entropy over the trained transitions, in nats (under a prior, of the network's own
+    /// distribution, before the tilt).
     pub entropy: f64,
     /// Fraction of g's 256 output units that were positive for at least one relation row.
     pub live_g_fraction: f64,

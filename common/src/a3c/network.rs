@@ -1,5 +1,5 @@
 //! The learned policy as a [`Policy`] for evaluation: the relational network on flat weights, acting on every
-//! sensor, its most likely action or a sampled one.
+//! sensor, its most likely action or a sampled one, tilted towards its prior rule's where it has one.
 
 use burn::tensor::Device;
 use rand::SeedableRng;
@@ -24,6 +24,9 @@ pub struct NetworkPolicy {
     history: Option<ObservationHistory>,
     recorded_step: u32,
     batch: RelationBatch,
+    /// The prior rule and its tilt ([`PolicyPrior`]), with the rule's actions of the current step.
+    prior: Option<(Box<dyn Policy>, f32)>,
+    prior_actions: Vec<Action>,
 }
 
 impl NetworkPolicy {
@@ -41,14 +44,23 @@ impl NetworkPolicy {
             history: None,
             recorded_step: 0,
             batch: RelationBatch::new(),
+            prior: None,
+            prior_actions: Vec::new(),
         })
+    }
+
+    /// This policy tilted towards `prior`'s rule on episodes ([`Policy::act`]); [`Self::act_on_entities`], which
+    /// has no episode for the rule to read, stays the network's own.
+    pub fn with_prior(mut self, prior: PolicyPrior) -> Self {
+        self.prior = prior.rule_policy().map(|rule| (rule, prior.weight));
+        self
     }
 }
 
 impl NetworkPolicy {
     /// The action for sensor `controlled` from entity vectors as an observation holds them (the sensors' first,
     /// `sensor_count` of them, then the visible objects'), with the action probabilities; drawn from this
-    /// policy's generator unless deterministic.
+    /// policy's generator unless deterministic. The network's own distribution, without a prior.
     pub fn act_on_entities(
         &mut self,
         entities: &[EntityVector],
@@ -79,6 +91,9 @@ impl Policy for NetworkPolicy {
             None => self.history = Some(ObservationHistory::new(episode)),
         }
         self.recorded_step = episode.agent_step();
+        if let Some((rule, _)) = &mut self.prior {
+            rule.begin_episode(episode, seed);
+        }
     }
 
     fn act(&mut self, episode: &Episode, actions: &mut [Action]) {
@@ -89,8 +104,16 @@ impl Policy for NetworkPolicy {
         }
         self.batch.clear();
         self.batch.push_environment(episode, history, 0..episode.sensors().len());
-        let probabilities =
+        let mut probabilities =
             action_probabilities(&self.model, &self.weights, &self.batch, &mut self.scratch, &self.device).0;
+        if let Some((rule, weight)) = &mut self.prior {
+            self.prior_actions.clear();
+            self.prior_actions.resize(actions.len(), Action::Stay);
+            rule.act(episode, &mut self.prior_actions);
+            for (p, &prior) in probabilities.chunks_exact_mut(Action::COUNT).zip(&self.prior_actions) {
+                tilt(p, prior, *weight);
+            }
+        }
         for (s, action) in actions.iter_mut().enumerate() {
             let p = &probabilities[s * Action::COUNT..(s + 1) * Action::COUNT];
             *action = Action::from_index(choose(p, self.deterministic, &mut self.rng)).expect("5 actions");

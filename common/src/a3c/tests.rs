@@ -631,3 +631,143 @@ fn a_workers_gradient_depends_on_its_own_seed_alone_whatever_computes_beside_it(
     worker.set_weights(&weights).unwrap();
     assert!(worker.rollout_for(f64::MAX).gradient != alone, "the loss's dropout changes the gradient");
 }
+
+mod prior_tests {
+    use super::*;
+    use crate::config::{Prior, Span};
+    use crate::planner::Planner;
+
+    fn scenario() -> ScenarioConfig {
+        let mut scenario = ScenarioConfig::default();
+        scenario.episode.agent_steps = Span::new(10, 20);
+        scenario
+    }
+
+    /// The policy gradient alone after a planner prior of `prior_weight`: no imitation, no Kickstarting.
+    fn with_planner_prior(prior_weight: f64) -> TrainingConfig {
+        TrainingConfig {
+            prior: Prior::Planner,
+            prior_weight,
+            imitation_updates: 0,
+            kickstart_weight: 0.0,
+            ..policy_terms_alone()
+        }
+    }
+
+    #[test]
+    fn a_prior_tilts_every_sensors_draw_towards_the_rules_action_and_the_rollout_keeps_the_rules_actions() {
+        let training = TrainingConfig { train_all_sensors: true, ..with_planner_prior(60.0) };
+        let mut worker = A3cWorker::new(scenario(), training, 41);
+        // The first step's prior actions are what a fresh planner does in each environment's first state.
+        let expected: Vec<i32> = worker
+            .envs
+            .iter()
+            .flat_map(|env| {
+                let mut planner = Planner::default();
+                planner.begin_episode(&env.episode, 0);
+                let mut actions = vec![Action::Stay; env.episode.sensors().len()];
+                planner.act(&env.episode, &mut actions);
+                actions.into_iter().map(|a| a.index() as i32)
+            })
+            .collect();
+        worker.act(&mut RolloutStats::default(), LossPhase::Reinforcement);
+        assert_eq!(&worker.rollout.priors[..expected.len()], &expected[..]);
+        assert_eq!(worker.rollout.priors.len(), worker.rollout.len());
+        // A tilt of 60 leaves the other actions e^-60 of the rule's: every sensor draws the rule's action.
+        assert_eq!(worker.rollout.actions, worker.rollout.priors);
+
+        // Without a tilt nothing is recorded and the draws are the network's own, which leave the rule somewhere.
+        let training = TrainingConfig { train_all_sensors: true, ..with_planner_prior(0.0) };
+        let mut untilted = A3cWorker::new(scenario(), training, 41);
+        untilted.act(&mut RolloutStats::default(), LossPhase::Reinforcement);
+        assert!(untilted.rollout.priors.is_empty());
+        assert_ne!(&untilted.rollout.actions[..expected.len()], &expected[..]);
+    }
+
+    #[test]
+    fn with_a_prior_the_policy_gradient_is_of_the_tilted_logits_and_the_entropy_of_the_networks_own() {
+        let (w, beta) = (1.5, 0.05);
+        let mut worker = A3cWorker::new(scenario(), with_planner_prior(w), 43);
+        worker.act(&mut RolloutStats::default(), LossPhase::Reinforcement);
+        worker.rollout.entropy_beta = beta;
+        let returns = worker.returns();
+        let n = worker.rollout.len();
+        assert!(n > 4 && worker.rollout.priors.len() == n);
+        let raw: Vec<f32> = (0..n * 5).map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.3).collect();
+        let logits = Tensor::<2>::from_data(TensorData::new(raw.clone(), [n, 5]), &worker.device).require_grad();
+        let estimates: Vec<f32> = (0..n).map(|i| 0.05 * i as f32).collect();
+        let values = Tensor::<1>::from_data(TensorData::new(estimates.clone(), [n]), &worker.device);
+        let (loss, _, _) = worker.loss(logits.clone(), values, &estimates, &returns);
+        let value = f64::from(loss.clone().into_scalar::<f32>());
+        let gradients = loss.backward();
+        let got = logits.grad(&gradients).unwrap().try_into_vec_as::<f32>().unwrap();
+        // By hand, per transition with σ = softmax(z), τ = softmax(z + w·e_p) for the prior's action p, the action
+        // a and the advantage A: loss −ln τ_a·A − β·H(σ), and d/dz_k = A·(τ_k − [k = a]) + β·σ_k·(ln σ_k + H(σ));
+        // all over n.
+        let by_hand = |tilt: f64| {
+            let (mut value, mut gradient) = (0.0f64, vec![0.0f64; n * 5]);
+            for i in 0..n {
+                let softmax = |row: &[f64]| {
+                    let top = row.iter().copied().fold(f64::MIN, f64::max);
+                    let total: f64 = row.iter().map(|z| (z - top).exp()).sum();
+                    row.iter().map(|z| (z - top).exp() / total).collect::<Vec<f64>>()
+                };
+                let row: Vec<f64> = raw[i * 5..(i + 1) * 5].iter().map(|&z| f64::from(z)).collect();
+                let (a, p) = (worker.rollout.actions[i] as usize, worker.rollout.priors[i] as usize);
+                let sigma = softmax(&row);
+                let mut tilted = row.clone();
+                tilted[p] += tilt;
+                let tau = softmax(&tilted);
+                let entropy: f64 = -sigma.iter().map(|s| s * s.ln()).sum::<f64>();
+                let advantage = f64::from(returns[i] - estimates[i]);
+                value += (-tau[a].ln() * advantage - beta * entropy) / n as f64;
+                for k in 0..5 {
+                    let reinforce = advantage * (tau[k] - f64::from(u8::from(k == a)));
+                    gradient[i * 5 + k] = (reinforce + beta * sigma[k] * (sigma[k].ln() + entropy)) / n as f64;
+                }
+            }
+            (value, gradient)
+        };
+        let (expected_value, expected) = by_hand(w);
+        assert!((value - expected_value).abs() <= 1e-5 * expected_value.abs().max(1e-3), "{value} vs {expected_value}");
+        let scale = expected.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+        let worst =
+            |expected: &[f64]| expected.iter().zip(&got).map(|(e, &g)| (e - f64::from(g)).abs()).fold(0.0, f64::max);
+        assert!(
+            scale > 0.0 && worst(&expected) <= 1e-4 * scale,
+            "largest difference {} against {scale}",
+            worst(&expected)
+        );
+        // The check tells the tilted loss from the untilted one.
+        assert!(worst(&by_hand(0.0).1) > 1e-2 * scale);
+    }
+
+    #[test]
+    fn a_learned_policy_with_a_heavy_planner_prior_acts_as_the_planner_does_at_every_step() {
+        let weights = crate::model::RelationalNet::new(&Device::flex()).to_flat();
+        let prior = PolicyPrior { rule: Prior::Planner, weight: 60.0 };
+        for (seed, deterministic) in [(3, true), (4, false)] {
+            let mut learned = NetworkPolicy::new(&weights, deterministic).unwrap().with_prior(prior);
+            let mut own = NetworkPolicy::new(&weights, deterministic).unwrap();
+            let mut planner = Planner::default();
+            let mut episode = Episode::new(&scenario(), seed);
+            learned.begin_episode(&episode, seed);
+            own.begin_episode(&episode, seed);
+            planner.begin_episode(&episode, seed);
+            let count = episode.sensors().len();
+            let (mut actions, mut planned, mut untilted) =
+                (vec![Action::Stay; count], vec![Action::Stay; count], vec![Action::Stay; count]);
+            let mut differ = 0;
+            while !episode.is_done() {
+                learned.act(&episode, &mut actions);
+                planner.act(&episode, &mut planned);
+                own.act(&episode, &mut untilted);
+                assert_eq!(actions, planned, "seed {seed}, step {}", episode.agent_step());
+                differ += usize::from(untilted != planned);
+                episode.step(&actions);
+            }
+            // Without the prior the same weights play otherwise.
+            assert!(differ > 0, "seed {seed}");
+        }
+    }
+}

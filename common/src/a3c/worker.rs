@@ -24,6 +24,8 @@ struct EnvSlot {
     main: usize,
     /// The teacher of this episode, made (and the oracle's future read) the first time it labels a step.
     teacher: Option<Box<dyn Policy>>,
+    /// The prior rule of this episode ([`PolicyPrior`]), when the policy has one.
+    prior: Option<Box<dyn Policy>>,
 }
 
 /// What one agent step kept of its trained segments for the update. Kept in a pool: its buffers only grow.
@@ -49,6 +51,8 @@ struct Rollout {
     keys: Vec<usize>,
     /// While the loss imitates: the teacher's action index in each transition's state.
     labels: Vec<i32>,
+    /// With a prior: the prior rule's action index in each transition's state, whose logit the loss tilts.
+    priors: Vec<i32>,
     /// This rollout's policy loss (see `TrainingConfig::loss_phase`).
     phase: LossPhase,
     /// This rollout's entropy weight β (see `TrainingConfig::entropy_beta_at`).
@@ -68,6 +72,7 @@ impl Default for Rollout {
             dones: Vec::new(),
             keys: Vec::new(),
             labels: Vec::new(),
+            priors: Vec::new(),
             phase: LossPhase::Reinforcement,
             entropy_beta: 0.0,
             counterfactual: false,
@@ -89,6 +94,7 @@ impl Rollout {
         self.dones.clear();
         self.keys.clear();
         self.labels.clear();
+        self.priors.clear();
         self.baselines.clear();
     }
 
@@ -183,6 +189,10 @@ pub struct A3cWorker {
     /// g's weights for the fused kernels.
     weights: RelationWeights,
     envs: Vec<EnvSlot>,
+    /// The rule every distribution the policy acts with is tilted towards, and the tilt.
+    prior: PolicyPrior,
+    /// The prior rule's actions for one environment's step.
+    prior_actions: Vec<Action>,
     max_sensors: usize,
     rng: Pcg64Mcg,
     /// The trained segments of a step (the main agents', or all with `train_all_sensors`).
@@ -231,7 +241,8 @@ impl A3cWorker {
         let inference = model.valid();
         let weights = RelationWeights::from_flat(&model.to_flat());
         let mut rng = Pcg64Mcg::seed_from_u64(seed);
-        let envs = (0..training.envs_per_actor).map(|_| Self::fresh_env(&scenario, &mut rng)).collect();
+        let prior = PolicyPrior::of(&training);
+        let envs = (0..training.envs_per_actor).map(|_| Self::fresh_env(&scenario, prior, &mut rng)).collect();
         let max_sensors = scenario.sensors.count.max as usize;
         Self {
             scenario,
@@ -242,6 +253,8 @@ impl A3cWorker {
             inference,
             weights,
             envs,
+            prior,
+            prior_actions: Vec::new(),
             max_sensors,
             rng,
             dropout,
@@ -258,12 +271,16 @@ impl A3cWorker {
         }
     }
 
-    fn fresh_env(scenario: &ScenarioConfig, rng: &mut Pcg64Mcg) -> EnvSlot {
+    fn fresh_env(scenario: &ScenarioConfig, prior: PolicyPrior, rng: &mut Pcg64Mcg) -> EnvSlot {
         let seed = TRAINING_SEED_BIT | rng.random::<u64>();
         let episode = Episode::new(scenario, seed);
         let history = ObservationHistory::new(&episode);
         let main = rng.random_range(0..episode.sensors().len());
-        EnvSlot { episode, history, main, teacher: None }
+        let mut prior = prior.rule_policy();
+        if let Some(rule) = &mut prior {
+            rule.begin_episode(&episode, 0);
+        }
+        EnvSlot { episode, history, main, teacher: None, prior }
     }
 
     /// Loads the global weights (flat, in parameter order) into the local model.
@@ -359,9 +376,9 @@ impl A3cWorker {
             step.segments = self.batch.segments();
             let TrainedStep { features, row_segments, activations, summed, segments } = &mut step;
             relation_sums(&self.weights, features, row_segments, *segments, activations, summed);
-            let trained_probabilities = heads(&self.inference, summed, *segments, &self.inference_device).0;
+            let mut trained_probabilities = heads(&self.inference, summed, *segments, &self.inference_device).0;
             self.rollout.steps.push(step);
-            let acting_probabilities = if self.acting.segments() == 0 {
+            let mut acting_probabilities = if self.acting.segments() == 0 {
                 Vec::new()
             } else {
                 let device = &self.inference_device;
@@ -371,15 +388,23 @@ impl A3cWorker {
                 let (trained_first, acting_first) = firsts[e];
                 let sensors = env.episode.sensors().len();
                 self.actions.clear();
+                if let Some(rule) = &mut env.prior {
+                    self.prior_actions.clear();
+                    self.prior_actions.resize(sensors, Action::Stay);
+                    rule.act(&env.episode, &mut self.prior_actions);
+                }
                 for s in 0..sensors {
                     let (probabilities, segment) = if all {
-                        (&trained_probabilities, trained_first + s)
+                        (&mut trained_probabilities, trained_first + s)
                     } else if s == env.main {
-                        (&trained_probabilities, trained_first)
+                        (&mut trained_probabilities, trained_first)
                     } else {
-                        (&acting_probabilities, acting_first + s - usize::from(s > env.main))
+                        (&mut acting_probabilities, acting_first + s - usize::from(s > env.main))
                     };
-                    let p = &probabilities[segment * Action::COUNT..(segment + 1) * Action::COUNT];
+                    let p = &mut probabilities[segment * Action::COUNT..(segment + 1) * Action::COUNT];
+                    if env.prior.is_some() {
+                        tilt(p, self.prior_actions[s], self.prior.weight);
+                    }
                     let index = choose(p, false, &mut self.rng);
                     self.actions.push(Action::from_index(index).expect("5 actions"));
                 }
@@ -409,6 +434,9 @@ impl A3cWorker {
                     if imitating {
                         self.rollout.labels.push(self.teacher_actions[s].index() as i32);
                     }
+                    if env.prior.is_some() {
+                        self.rollout.priors.push(self.prior_actions[s].index() as i32);
+                    }
                     if counterfactual {
                         let segment = if all { trained_first + s } else { trained_first };
                         let p = &trained_probabilities[segment * Action::COUNT..(segment + 1) * Action::COUNT];
@@ -428,7 +456,7 @@ impl A3cWorker {
                     stats.episodes += 1;
                     stats.captured += u64::from(env.episode.captured());
                     stats.appeared += u64::from(env.episode.appeared());
-                    *env = Self::fresh_env(&self.scenario, &mut self.rng);
+                    *env = Self::fresh_env(&self.scenario, self.prior, &mut self.rng);
                 }
             }
             if counterfactual {
@@ -480,7 +508,8 @@ impl A3cWorker {
     /// values read back: the loss, the mean entropy and the mean squared value error. While imitating, the policy
     /// term is the cross-entropy to the teacher's actions instead; while kickstarting, that cross-entropy with its
     /// weight is added to it. With `normalise_advantages` the policy gradient takes the rollout's advantages
-    /// standardised.
+    /// standardised. With a prior the policy terms are of the logits tilted towards the prior's actions, the
+    /// entropy of the network's own.
     fn loss(
         &self,
         logits: Tensor<2>,
@@ -489,13 +518,23 @@ impl A3cWorker {
         returns: &[f32],
     ) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
         let n = self.rollout.len();
-        let log_probs = log_softmax(logits, 1);
-        let probs = log_probs.clone().exp();
+        let own_log_probs = log_softmax(logits.clone(), 1);
+        let log_probs = if self.rollout.priors.len() == n && n > 0 {
+            let mut tilt = vec![0.0f32; n * Action::COUNT];
+            for (t, &prior) in self.rollout.priors.iter().enumerate() {
+                tilt[t * Action::COUNT + prior as usize] = self.prior.weight;
+            }
+            let tilt = Tensor::<2>::from_data(TensorData::new(tilt, [n, Action::COUNT]), &self.device);
+            log_softmax(logits + tilt, 1)
+        } else {
+            own_log_probs.clone()
+        };
+        let probs = own_log_probs.clone().exp();
         let log_prob_of = |targets: &[i32]| {
             let indices = Tensor::<1, Int>::from_data(TensorData::new(targets.to_vec(), [n]), &self.device);
             log_probs.clone().gather(1, indices.unsqueeze_dim::<2>(1)).squeeze_dim::<1>(1)
         };
-        let entropy = (probs * log_probs.clone()).sum_dim(1).squeeze_dim::<1>(1).neg();
+        let entropy = (probs * own_log_probs).sum_dim(1).squeeze_dim::<1>(1).neg();
         // `R − V` from the values read back (`R − b` under the counterfactual baseline), a constant in the gradient.
         let baselines = if self.rollout.counterfactual { &self.rollout.baselines } else { estimates };
         let advantages = if self.training.normalise_advantages {

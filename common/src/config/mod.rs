@@ -22,8 +22,8 @@ pub use run::RunConfig;
 pub use scenario::{CaptureConfig, EpisodeConfig, ObjectConfig, ScenarioConfig, SensorConfig, Span};
 pub use traffic::{LightConfig, TrafficConfig, ZoneConfig};
 pub use training::{
-    Baseline, BatchLrScaling, BatchStep, Credit, KickstartWeighting, LossPhase, MAX_ENVS_PER_ACTOR, MomentHorizon,
-    OptimizerKind, Teacher, TrainingConfig, adascale_gain,
+    Baseline, BatchLrScaling, BatchStep, Credit, DEFAULT_PRIOR_WEIGHT, KickstartWeighting, LossPhase,
+    MAX_ENVS_PER_ACTOR, MomentHorizon, OptimizerKind, Prior, Teacher, TrainingConfig, adascale_gain,
 };
 
 /// Why a config was refused. Each variant names the file or the field at fault by its TOML path.

@@ -32,6 +32,12 @@ pub struct TrafficConfig {
     pub speed_noise: f64,
     /// Chance per tick that a present object leaves where it is (a door, a car park, a tracker that loses it).
     pub exit_probability: f64,
+    /// Chance per tick that a present object's track switches to a new id, as a tracker's does: the object leaves
+    /// and a new, uncaptured one takes its place with the same box and motion (so capturing it again earns
+    /// again). Drawn when the episode is laid out (the switches do not depend on the views); 0 for none, and then
+    /// not written (so that the settings a learner sends stay readable by actors of earlier builds).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub id_switch_probability: f64,
     /// `[x0, y0, x1, y1]`: objects whose centre leaves this box are gone; by default the scene.
     pub exit_region: Option<[f64; 4]>,
     /// Objects present at the start, drawn per episode, when entry zones are given (they then replace
@@ -48,11 +54,16 @@ impl Default for TrafficConfig {
             heading_noise: 0.0,
             speed_noise: 0.0,
             exit_probability: 0.0,
+            id_switch_probability: 0.0,
             exit_region: None,
             initial: Span::fixed(0),
             zones: Vec::new(),
         }
     }
+}
+
+fn is_zero(value: &f64) -> bool {
+    *value == 0.0
 }
 
 /// Where and how objects enter: a part of a border or a point inside, its arrival rate, its platoons and light,
@@ -178,6 +189,7 @@ impl TrafficConfig {
         non_negative("traffic.heading_noise", self.heading_noise)?;
         non_negative("traffic.speed_noise", self.speed_noise)?;
         probability("traffic.exit_probability", self.exit_probability)?;
+        probability("traffic.id_switch_probability", self.id_switch_probability)?;
         if let Some(region) = self.exit_region {
             region_within("traffic.exit_region", region, [-1.0, -1.0, 1.0, 1.0], "within the scene, [-1, -1, 1, 1]")?;
             if !(region[0] < region[2] && region[1] < region[3]) {

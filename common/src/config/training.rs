@@ -141,6 +141,29 @@ impl Baseline {
     }
 }
 
+/// A hand-made rule whose action the learned policy's logits are tilted towards, in training and wherever the
+/// policy acts (residual policy learning over a rule, beyond the paper): `π(a|s) ∝ exp(f(s)_a + w·[a = rule(s)])`,
+/// `w` being `prior_weight`. The network learns where to leave the rule; with its own logits level, the
+/// deterministic policy is the rule.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Prior {
+    /// No tilt: the network's own distribution (the paper's).
+    #[default]
+    None,
+    /// The greedy rule's action (`policy::Greedy`).
+    Greedy,
+    /// The planner's action (`planner::Planner`: the present objects' tracks predicted, sensors assigned to them).
+    Planner,
+}
+
+impl Prior {
+    /// Whether this is the default, no prior.
+    pub fn is_none(&self) -> bool {
+        *self == Prior::None
+    }
+}
+
 /// Whose actions the imitation phase (`imitation_updates`) trains the policy towards, in the states the policy
 /// visits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -259,6 +282,15 @@ pub struct TrainingConfig {
     /// sends stay readable by actors of earlier builds.
     #[serde(skip_serializing_if = "Baseline::is_value")]
     pub baseline: Baseline,
+    /// The rule the policy's logits are tilted towards ([`Prior`]); none by default. Part of the trained policy:
+    /// evaluation reads it from the run dir's `config.toml`. Written only where it is not the default, as
+    /// `baseline` is.
+    #[serde(skip_serializing_if = "Prior::is_none")]
+    pub prior: Prior,
+    /// The tilt `w` added to the prior rule's action's logit; 3 by default (with level logits the rule's action is
+    /// drawn with probability e³/(e³ + 4) ≈ 0.83). Written only with a prior.
+    #[serde(skip_serializing_if = "is_default_prior_weight")]
+    pub prior_weight: f64,
     /// Environments simulated by each actor (an actor's `--envs` may differ); with `t_max`, the size of the
     /// push every schedule counts experience in.
     pub envs_per_actor: u32,
@@ -286,6 +318,13 @@ pub struct TrainingConfig {
     pub kickstart_updates: u64,
     /// How the Kickstarting cross-entropy is weighted across transitions.
     pub kickstart_weighting: KickstartWeighting,
+}
+
+/// `prior_weight`'s default.
+pub const DEFAULT_PRIOR_WEIGHT: f64 = 3.0;
+
+fn is_default_prior_weight(weight: &f64) -> bool {
+    *weight == DEFAULT_PRIOR_WEIGHT
 }
 
 /// The most environments one actor may simulate (`envs_per_actor`, `actor --envs`); the learner refuses rollout
@@ -318,6 +357,8 @@ impl Default for TrainingConfig {
             train_all_sensors: false,
             credit: Credit::Sensor,
             baseline: Baseline::Value,
+            prior: Prior::None,
+            prior_weight: DEFAULT_PRIOR_WEIGHT,
             envs_per_actor: 8,
             loss_dropout: crate::model::DROPOUT,
             imitation_updates: 2_000,
@@ -355,6 +396,7 @@ impl TrainingConfig {
             ("value_coef", self.value_coef),
             ("max_grad_norm", self.max_grad_norm),
             ("kickstart_weight", self.kickstart_weight),
+            ("prior_weight", self.prior_weight),
         ];
         for (field, value) in non_negative {
             if !(value >= 0.0 && value.is_finite()) {

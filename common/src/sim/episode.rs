@@ -30,8 +30,11 @@ pub struct Episode {
     objects: Vec<SceneObject>,
     /// Ids of present objects, in order of arrival.
     present: Vec<u32>,
-    /// Ids of pending objects, latest entry first, so the next to enter is at the end.
+    /// Ids of pending objects, latest entry first, so the next to enter is at the end (successors of id
+    /// switches enter by their predecessors' switches instead, and are not among them).
     arrivals: Vec<u32>,
+    /// Per object, the id switch that ends its track ([`EpisodeLayout::switches`]); empty for none.
+    switches: Vec<Option<IdSwitch>>,
     /// Motion rules by object class: the scenario's own, then each entry zone's.
     dynamics: Vec<ObjectDynamics>,
     exit_region: Aabb,
@@ -111,7 +114,7 @@ impl Episode {
                 class: plan.class,
             })
             .collect();
-        let mut arrivals: Vec<u32> = objects.iter().map(|o| o.id).collect();
+        let mut arrivals: Vec<u32> = objects.iter().filter(|o| o.entry_tick != SUCCESSOR_ENTRY).map(|o| o.id).collect();
         // Latest first; ties by id so the order is fixed.
         arrivals.sort_by_key(|&id| std::cmp::Reverse((objects[id as usize].entry_tick, id)));
         let sensor_count = layout.sensors.len();
@@ -127,6 +130,7 @@ impl Episode {
             present: Vec::with_capacity(objects.len()),
             objects,
             arrivals,
+            switches: layout.switches,
             dynamics: std::iter::once(layout.dynamics).chain(layout.zone_dynamics).collect(),
             exit_region: layout.exit_region,
             required_fraction: layout.required_fraction,
@@ -322,8 +326,35 @@ impl Episode {
             }
             inside
         });
+        if !self.switches.is_empty() {
+            self.switch_ids();
+        }
         self.tick += 1;
         self.capture_visible()
+    }
+
+    /// Ends the tracks whose id switch is due in the tick being run: each such object leaves, and its successor
+    /// takes its box and motion, uncaptured, as an arrival of this tick.
+    fn switch_ids(&mut self) {
+        let now = self.tick + 1;
+        let mut index = 0;
+        while index < self.present.len() {
+            let id = self.present[index] as usize;
+            let old = self.objects[id];
+            let Some(switch) = self.switches[id].filter(|s| now >= old.entry_tick + s.after) else {
+                index += 1;
+                continue;
+            };
+            self.objects[id].phase = ObjectPhase::Left;
+            let successor = switch.successor;
+            self.objects[successor as usize] =
+                SceneObject { id: successor, phase: ObjectPhase::Present, captured: false, entry_tick: now, ..old };
+            self.holders[successor as usize] = HOLDER_UNHELD;
+            // Out of the order of arrival, and in again at its end as this tick's arrival.
+            self.present.remove(index);
+            self.present.push(successor);
+            self.appeared += 1;
+        }
     }
 
     /// Moves the objects whose entry tick has come into the scene.

@@ -28,6 +28,61 @@ pub struct EpisodeLayout {
     pub zone_dynamics: Vec<ObjectDynamics>,
     /// Objects whose centre leaves this box are gone.
     pub exit_region: Aabb,
+    /// Per object, the id switch that ends its track, if any (`traffic.id_switch_probability`); empty for none.
+    /// A successor is an object of [`Self::objects`] that enters only by its predecessor's switch (its plan's
+    /// `entry_tick` is [`SUCCESSOR_ENTRY`]).
+    pub switches: Vec<Option<IdSwitch>>,
+}
+
+/// The end of a track by an id switch: after `after` ticks present the object leaves and `successor` takes its
+/// place, with its box and motion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct IdSwitch {
+    /// Ticks the object is present before the switch (at least 1).
+    pub after: u64,
+    /// The id of the object that takes its place.
+    pub successor: u32,
+}
+
+/// The entry tick of a successor's plan: it enters at its predecessor's switch, never on its own.
+pub const SUCCESSOR_ENTRY: u64 = u64::MAX;
+
+/// Each object's id switch for `traffic.id_switch_probability = probability`, drawn after the objects: a
+/// geometric number of ticks present, and a successor appended where the switch can come before the episode's
+/// last tick (successors switch in turn), until [`MAX_EPISODE_OBJECTS`]. Draws nothing at probability 0.
+fn draw_switches(
+    objects: &mut Vec<ObjectPlan>,
+    probability: f64,
+    total_ticks: u64,
+    rng: &mut Pcg64Mcg,
+) -> Vec<Option<IdSwitch>> {
+    if probability <= 0.0 {
+        return Vec::new();
+    }
+    // The earliest tick each object can be present from: its entry, or its predecessor's earliest switch.
+    let mut earliest: Vec<u64> = objects.iter().map(|o| o.entry_tick).collect();
+    let mut switches = Vec::with_capacity(objects.len());
+    let mut index = 0;
+    while index < objects.len() {
+        // Ticks until the first success of a per-tick chance: 1 + ⌊ln U / ln(1 − p)⌋.
+        let after = if probability >= 1.0 {
+            1
+        } else {
+            let u: f64 = rng.random_range(f64::MIN_POSITIVE..1.0);
+            1 + (u.ln() / (1.0 - probability).ln()).floor().min(total_ticks as f64) as u64
+        };
+        let switch_tick = earliest[index].saturating_add(after);
+        if switch_tick < total_ticks && objects.len() < MAX_EPISODE_OBJECTS {
+            let successor = u32::try_from(objects.len()).expect("fewer than 2^32 objects");
+            objects.push(ObjectPlan { entry_tick: SUCCESSOR_ENTRY, ..objects[index] });
+            earliest.push(switch_tick);
+            switches.push(Some(IdSwitch { after, successor }));
+        } else {
+            switches.push(None);
+        }
+        index += 1;
+    }
+    switches
 }
 
 pub(super) fn draw_span_f64(rng: &mut Pcg64Mcg, span: Span<f64>) -> f64 {
@@ -76,13 +131,15 @@ pub fn draw_layout(config: &ScenarioConfig, rng: &mut Pcg64Mcg) -> EpisodeLayout
         exit_probability: config.traffic.exit_probability,
     };
     if !config.traffic.zones.is_empty() {
-        return draw_zoned(config, rng, sensors, agent_steps, ticks_per_step, dynamics);
+        let mut layout = draw_zoned(config, rng, sensors, agent_steps, ticks_per_step, dynamics);
+        layout.switches = draw_switches(&mut layout.objects, config.traffic.id_switch_probability, total_ticks, rng);
+        return layout;
     }
     let object_count = draw_span_u32(rng, rules.count);
     let initial_share = draw_span_f64(rng, rules.initial_fraction);
     let initial = ((f64::from(object_count) * initial_share).round() as u32).clamp(1, object_count);
     let moving_share = dynamics.moving_share();
-    let objects = (0..object_count)
+    let mut objects: Vec<ObjectPlan> = (0..object_count)
         .map(|index| {
             let width = draw_span_f64(rng, rules.width) * SCENE_SIDE;
             let height = draw_span_f64(rng, rules.height) * SCENE_SIDE;
@@ -121,6 +178,7 @@ pub fn draw_layout(config: &ScenarioConfig, rng: &mut Pcg64Mcg) -> EpisodeLayout
             }
         })
         .collect();
+    let switches = draw_switches(&mut objects, config.traffic.id_switch_probability, total_ticks, rng);
 
     EpisodeLayout {
         sensors,
@@ -131,6 +189,7 @@ pub fn draw_layout(config: &ScenarioConfig, rng: &mut Pcg64Mcg) -> EpisodeLayout
         dynamics,
         zone_dynamics: Vec::new(),
         exit_region: Aabb::scene(),
+        switches,
     }
 }
 
@@ -243,5 +302,6 @@ fn draw_zoned(
         dynamics,
         zone_dynamics,
         exit_region: Aabb { x0: ex0, y0: ey0, x1: ex1, y1: ey1 },
+        switches: Vec::new(),
     }
 }

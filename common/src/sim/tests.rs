@@ -22,6 +22,7 @@ fn layout(sensors: Vec<Sensor>, objects: Vec<ObjectPlan>) -> EpisodeLayout {
         dynamics: ObjectDynamics::FROZEN,
         zone_dynamics: Vec::new(),
         exit_region: Aabb::scene(),
+        switches: Vec::new(),
     }
 }
 
@@ -396,4 +397,69 @@ fn difference_rewards_are_the_team_reward_less_the_reward_without_the_sensor() {
     }
     // Both kinds of capture happen often enough for the comparison to mean something.
     assert!(steps > 30_000 && shared > 100 && own > 3_000, "{steps} steps, {shared} shared, {own} own");
+}
+
+#[test]
+fn id_switches_hand_an_object_over_to_an_uncaptured_successor_with_its_box_and_motion_at_their_rate() {
+    let mut config = ScenarioConfig::default();
+    // Every object present from the start, so that every later entry is a successor.
+    config.objects.initial_fraction = Span::new(1.0, 1.0);
+    config.episode.ticks_per_step = Span::fixed(1);
+    config.episode.agent_steps = Span::fixed(100);
+    let p = 0.02;
+    config.traffic.id_switch_probability = p;
+    config.validate().unwrap();
+    let (mut trials, mut switches, mut recaptures) = (0u64, 0u64, 0u64);
+    for seed in 0..100 {
+        let mut episode = Episode::new(&config, seed);
+        let actions = vec![Action::Stay; episode.sensors().len()];
+        while !episode.is_done() {
+            let before: Vec<SceneObject> = episode.objects().to_vec();
+            // No switch can be due in the episode's last tick: its successor would never be seen.
+            let last_tick = episode.agent_step() + 1 == episode.agent_step_limit();
+            episode.step(&actions);
+            let now = episode.objects();
+            let was = |i: usize, phase| before[i].phase == phase;
+            let entered: Vec<usize> = (0..now.len())
+                .filter(|&i| was(i, ObjectPhase::Pending) && now[i].phase != ObjectPhase::Pending)
+                .collect();
+            let left: Vec<usize> =
+                (0..now.len()).filter(|&i| was(i, ObjectPhase::Present) && now[i].phase == ObjectPhase::Left).collect();
+            let mut handed_over = 0;
+            for &i in &entered {
+                let successor = &now[i];
+                let predecessor = left
+                    .iter()
+                    .map(|&j| &now[j])
+                    .find(|o| o.bbox == successor.bbox && o.heading == successor.heading && o.speed == successor.speed);
+                let predecessor =
+                    predecessor.unwrap_or_else(|| panic!("seed {seed}: object {i} entered with no predecessor"));
+                assert!(successor.id > predecessor.id);
+                assert_eq!((successor.moving, successor.class), (predecessor.moving, predecessor.class));
+                // A new track starts uncaptured: captured now only where a view holds it in this tick.
+                if successor.captured {
+                    assert!(episode.sensors().iter().any(|s| captures(&s.view, &successor.bbox, 1.0)));
+                    recaptures += u64::from(predecessor.captured);
+                }
+                handed_over += 1;
+            }
+            assert!(!last_tick || handed_over == 0, "seed {seed}: a switch in the last tick");
+            if !last_tick {
+                // A draw for every object present before the tick that did not walk out of the scene in it.
+                let stayed =
+                    (0..now.len()).filter(|&i| was(i, ObjectPhase::Present) && now[i].phase == ObjectPhase::Present);
+                trials += stayed.count() as u64 + handed_over;
+                switches += handed_over;
+            }
+        }
+        let seen = episode.objects().iter().filter(|o| o.phase != ObjectPhase::Pending).count();
+        assert_eq!(episode.appeared() as usize, seen, "seed {seed}: successors that never entered counted");
+    }
+    let band = binomial_band(p * trials as f64, trials as f64, p);
+    assert!(
+        (switches as f64 - p * trials as f64).abs() <= band,
+        "{switches} switches in {trials} object-ticks, expected {} ± {band}",
+        p * trials as f64
+    );
+    assert!(recaptures > 0, "no captured object's successor was captured again");
 }

@@ -144,7 +144,7 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
         return Ok(());
     }
     let held_out = super::train::HeldOut { run_dir: &args.run_dir, seed: args.eval_seed, episodes: args.eval_episodes };
-    let summaries = super::train::final_evaluation(&config.scenario, trained, held_out, !args.learner.no_tensorboard)?;
+    let summaries = super::train::final_evaluation(&config, trained, held_out, !args.learner.no_tensorboard)?;
     write_summaries(out, &summaries, args.json)?;
     Ok(())
 }

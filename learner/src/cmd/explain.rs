@@ -12,7 +12,7 @@ use vsn_common::replay::ReplaySettings;
 use vsn_common::sim::Aabb;
 
 use super::replay::{TrackFormat, load_tracks};
-use super::tables::ScenarioArgs;
+use super::tables::{PriorArgs, ScenarioArgs};
 
 /// Options of `learner explain`.
 #[derive(Debug, Args)]
@@ -23,6 +23,9 @@ pub struct ExplainArgs {
     /// The scenario and the episode's seed.
     #[command(flatten)]
     pub scenario: ScenarioArgs,
+    /// The rule the policy is tilted towards while it plays the episode.
+    #[command(flatten)]
+    pub prior: PriorArgs,
     /// Agent steps to explain, `FIRST..END` (END excluded), e.g. 10..20.
     #[arg(long, default_value = "10..20", value_parser = parse_steps)]
     pub steps: Range<u32>,
@@ -67,15 +70,14 @@ fn parse_steps(text: &str) -> Result<Range<u32>, String> {
 pub fn run(args: &ExplainArgs, out: &mut dyn Write) -> Result<()> {
     let config = args.scenario.scenario()?;
     let weights = super::tables::load_weights(&args.checkpoint)?;
+    let policy = (!args.stochastic, args.prior.resolve(&args.checkpoint)?);
     let explained = match &args.tracks {
-        None => {
-            explain_episode(&weights, &config, args.scenario.seed, args.steps.clone(), args.sensor, !args.stochastic)
-        }
+        None => explain_episode(&weights, &config, args.scenario.seed, args.steps.clone(), args.sensor, policy),
         Some(path) => {
             let (tracks, _) = load_tracks(path, TrackFormat::Mot, args.frame_size, 10)?;
             let settings = ReplaySettings { scenario: config, ticks_per_step: 1, view_scale: None };
             let episode = tracks.episode(&settings, args.scenario.seed);
-            explain_played(&weights, episode, args.steps.clone(), args.sensor, !args.stochastic)
+            explain_played(&weights, episode, args.steps.clone(), args.sensor, policy)
         }
     }
     .context("cannot explain the episode")?;

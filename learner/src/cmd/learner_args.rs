@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use vsn_common::ScenarioConfig;
 use vsn_common::config::{
-    Baseline, BatchLrScaling, Credit, KickstartWeighting, MomentHorizon, OptimizerKind, RunConfig, Teacher,
+    Baseline, BatchLrScaling, Credit, KickstartWeighting, MomentHorizon, OptimizerKind, Prior, RunConfig, Teacher,
     TrainingConfig,
 };
 use vsn_runtime::cli::{CodecOption, MetricsOption};
@@ -118,6 +118,15 @@ pub struct TrainingOverrides {
     /// each action's step re-run with the other sensors' actions kept).
     #[arg(long, value_enum)]
     pub baseline: Option<BaselineArg>,
+    /// A hand-made rule the policy's logits are tilted towards, in training and wherever the trained policy acts
+    /// (residual policy learning over the rule): none (the paper's), greedy or planner. Recorded in the run dir's
+    /// config.toml, where eval, replay, render and explain read it.
+    #[arg(long, value_enum)]
+    pub prior: Option<PriorArg>,
+    /// The tilt added to the prior rule's action's logit (3: with level logits the rule's action is drawn 83% of
+    /// the time).
+    #[arg(long)]
+    pub prior_weight: Option<f64>,
     /// Dropout on f's output in the loss (acting never drops; 0: the trained policy is the acting one).
     #[arg(long)]
     pub loss_dropout: Option<f64>,
@@ -250,6 +259,27 @@ impl From<BaselineArg> for Baseline {
     }
 }
 
+/// The prior rule, on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PriorArg {
+    /// The network's own distribution.
+    None,
+    /// The greedy rule.
+    Greedy,
+    /// The planner that sees only the present.
+    Planner,
+}
+
+impl From<PriorArg> for Prior {
+    fn from(value: PriorArg) -> Self {
+        match value {
+            PriorArg::None => Prior::None,
+            PriorArg::Greedy => Prior::Greedy,
+            PriorArg::Planner => Prior::Planner,
+        }
+    }
+}
+
 impl TrainingOverrides {
     /// Applies the given overrides to `config`.
     pub fn apply(&self, config: &mut RunConfig) {
@@ -259,7 +289,10 @@ impl TrainingOverrides {
         }
         set!(lr, lr_final, lr_anneal_updates, entropy_beta, gamma, t_max, value_coef, max_grad_norm);
         set!(envs_per_actor, train_all_sensors, loss_dropout, imitation_updates, batch_lr_warmup);
-        set!(kickstart_weight, kickstart_updates, entropy_anneal_updates, normalise_advantages);
+        set!(kickstart_weight, kickstart_updates, entropy_anneal_updates, normalise_advantages, prior_weight);
+        if let Some(prior) = self.prior {
+            training.prior = prior.into();
+        }
         if let Some(last) = self.entropy_beta_final {
             training.entropy_beta_final = Some(last);
         }

@@ -9,8 +9,9 @@ use clap::Args;
 use vsn_common::eval::policy_seed;
 use vsn_common::sim::{Action, Episode};
 
-use super::tables::{PolicyName, ScenarioArgs, load_weights, resolve_policies};
+use super::tables::{PolicyName, PriorArgs, ScenarioArgs, load_weights, resolve_policies};
 use vsn_artifacts::draw::{Canvas, GifWriter};
+use vsn_common::a3c::PolicyPrior;
 
 /// Options of `learner render`.
 #[derive(Debug, Args)]
@@ -39,6 +40,9 @@ pub struct RenderArgs {
     /// The scenario and the episode's seed.
     #[command(flatten)]
     pub scenario: ScenarioArgs,
+    /// The rule the learned policy is tilted towards.
+    #[command(flatten)]
+    pub prior: PriorArgs,
 }
 
 /// Runs `learner render`; returns the number of frames.
@@ -53,7 +57,8 @@ pub fn run(args: &RenderArgs, out: &mut dyn Write) -> Result<usize> {
         (None, None) => bail!("give --policy NAME or --checkpoint C"),
     };
     let weights = args.checkpoint.as_deref().map(load_weights).transpose()?.map(Arc::new);
-    let policy = resolve_policies(&[name], weights)?.remove(0);
+    let prior = args.checkpoint.as_deref().map(|path| args.prior.resolve(path)).transpose()?;
+    let policy = resolve_policies(&[name], weights, prior.unwrap_or(PolicyPrior::NONE))?.remove(0);
     let mut controller = (policy.factory)();
     if let Some(dir) = &args.frames {
         std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;

@@ -16,6 +16,7 @@ use clap::Args;
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::Serialize;
+use vsn_common::a3c::PolicyPrior;
 use vsn_common::eval::PolicySummary;
 
 use super::learner_args::LearnerArgs;
@@ -122,7 +123,9 @@ pub fn run(args: &SweepArgs, out: &mut dyn Write) -> Result<Vec<Trial>> {
             report[report.len() - 1]
         );
     }
-    let scenario = args.learner.run_config(&args.sweep_dir)?.scenario;
+    let config = args.learner.run_config(&args.sweep_dir)?;
+    let prior = PolicyPrior::of(&config.training);
+    let scenario = config.scenario;
     std::fs::create_dir_all(&args.sweep_dir)
         .with_context(|| format!("cannot create sweep dir {}", args.sweep_dir.display()))?;
     let mut rng = Pcg64Mcg::seed_from_u64(args.sweep_seed);
@@ -160,7 +163,7 @@ pub fn run(args: &SweepArgs, out: &mut dyn Write) -> Result<Vec<Trial>> {
         let newest = checkpoint::list(&run_dir.join("checkpoints"))?;
         let (_, trained) = newest.first().with_context(|| format!("trial {trial} left no checkpoint"))?;
         let params = Arc::new(checkpoint::load(trained)?.params);
-        let policies = resolve_policies(&[PolicyName::RlDeterministic, PolicyName::RlStochastic], Some(params))?;
+        let policies = resolve_policies(&[PolicyName::RlDeterministic, PolicyName::RlStochastic], Some(params), prior)?;
         let reported = evaluate_on_pool(&scenario, &policies, &report, None, None)?;
         let pct = |summaries: &[PolicySummary], name: PolicyName| {
             summaries.iter().find(|s| s.policy == name.as_str()).map_or(f64::NAN, |s| s.mean_capture_pct)

@@ -9,10 +9,14 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
+
+use super::learner_args::PriorArg;
 use vsn_common::ScenarioConfig;
+use vsn_common::a3c::PolicyPrior;
+use vsn_common::config::TrainingConfig;
 use vsn_common::eval::{NamedPolicy, PolicySummary, format_table, pair_with};
 
-pub use vsn_artifacts::checkpoint::{load_averaged_weights, load_weights};
+pub use vsn_artifacts::checkpoint::{load_averaged_weights, load_weights, recorded_training};
 pub use vsn_common::registry::{PolicyName, evaluate_on_pool, resolve_policies};
 
 /// The policies a table compares and how it is printed (`eval`, `replay`).
@@ -31,6 +35,9 @@ pub struct PolicyTableArgs {
     /// default, is the newest alone.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..), requires = "checkpoint")]
     pub average_last: u32,
+    /// The rule the rl-* policies are tilted towards.
+    #[command(flatten)]
+    pub prior: PriorArgs,
     /// Adds a column with every other policy's paired difference from this one over the same episodes (the mean
     /// of the per-episode differences, with its 95% interval); it must be among --policy.
     #[arg(long)]
@@ -45,6 +52,10 @@ impl PolicyTableArgs {
     /// everything refused here is refused before an episode runs.
     pub fn resolve(&self) -> Result<(Vec<NamedPolicy>, Option<usize>)> {
         let versus = versus_index(self.versus, &self.policy)?;
+        let prior = match &self.checkpoint {
+            Some(path) => self.prior.resolve(path)?,
+            None => PolicyPrior::NONE,
+        };
         let weights = match &self.checkpoint {
             Some(path) => {
                 let (weights, versions) = load_averaged_weights(path, self.average_last as usize)?;
@@ -60,13 +71,52 @@ impl PolicyTableArgs {
             }
             None => None,
         };
-        Ok((resolve_policies(&self.policy, weights)?, versus))
+        Ok((resolve_policies(&self.policy, weights, prior)?, versus))
     }
 
     /// Adds the paired differences from the `versus` position and writes the table or JSON to `out`.
     pub fn write(&self, out: &mut dyn Write, summaries: &mut [PolicySummary], versus: Option<usize>) -> Result<()> {
         add_versus(summaries, versus)?;
         write_summaries(out, summaries, self.json)
+    }
+}
+
+/// The prior rule of a checkpoint's policy (`eval`, `replay`, `render`, `explain`): the one its run was trained
+/// with unless given.
+#[derive(Debug, Clone, Args)]
+pub struct PriorArgs {
+    /// The rule the rl-* policies are tilted towards (none, greedy or planner); by default the run's, from the
+    /// config.toml of --checkpoint's run dir (or of the run dir a checkpoint file is in), else none.
+    #[arg(long, value_enum, requires = "checkpoint")]
+    pub prior: Option<PriorArg>,
+    /// The tilt of the prior rule's action's logit; by default the run's, else 3.
+    #[arg(long, requires = "checkpoint")]
+    pub prior_weight: Option<f64>,
+}
+
+impl PriorArgs {
+    /// The prior of the policy at `checkpoint`: the flags over what its run's config.toml recorded.
+    pub fn resolve(&self, checkpoint: &Path) -> Result<PolicyPrior> {
+        let mut training = TrainingConfig::default();
+        if (self.prior.is_none() || self.prior_weight.is_none())
+            && let Some(recorded) = recorded_training(checkpoint)?
+        {
+            training = recorded;
+        }
+        if let Some(prior) = self.prior {
+            training.prior = prior.into();
+        }
+        if let Some(weight) = self.prior_weight {
+            if !(weight >= 0.0 && weight.is_finite()) {
+                bail!("--prior-weight {weight} is not a finite value of at least 0");
+            }
+            training.prior_weight = weight;
+        }
+        let prior = PolicyPrior::of(&training);
+        if prior != PolicyPrior::NONE {
+            tracing::info!(prior = ?prior.rule, weight = prior.weight, "the rl-* policies are tilted towards a rule");
+        }
+        Ok(prior)
     }
 }
 

@@ -12,7 +12,8 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use tokio::process::{Child, Command};
-use vsn_common::ScenarioConfig;
+use vsn_common::a3c::PolicyPrior;
+use vsn_common::config::RunConfig;
 use vsn_common::eval::PolicySummary;
 use vsn_runtime::cli::shutdown_signal;
 
@@ -147,7 +148,7 @@ pub fn run(args: &TrainArgs, out: &mut dyn std::io::Write) -> Result<Vec<PolicyS
         anyhow::Ok(checkpoint)
     })?;
     let held_out = HeldOut { run_dir: &args.run_dir, seed: args.eval_seed, episodes: args.eval_episodes };
-    let summaries = final_evaluation(&config.scenario, trained, held_out, !args.learner.no_tensorboard)?;
+    let summaries = final_evaluation(&config, trained, held_out, !args.learner.no_tensorboard)?;
     write_summaries(out, &summaries, args.json)?;
     Ok(summaries)
 }
@@ -353,15 +354,16 @@ pub(super) struct HeldOut<'a> {
 /// The final policy against the baselines on the held-out seeds, written to `RUN_DIR/eval.json` and, with
 /// `tensorboard`, as the final table in TensorBoard (a failure there is said and training's result kept).
 pub(super) fn final_evaluation(
-    scenario: &ScenarioConfig,
+    config: &RunConfig,
     trained: Checkpoint,
     held_out: HeldOut<'_>,
     tensorboard: bool,
 ) -> Result<Vec<PolicySummary>> {
     let version = trained.version;
-    let policies = resolve_policies(&PolicyName::TABLE_1, Some(Arc::new(trained.params)))?;
+    let prior = PolicyPrior::of(&config.training);
+    let policies = resolve_policies(&PolicyName::TABLE_1, Some(Arc::new(trained.params)), prior)?;
     let seeds = seed_range(held_out.seed, held_out.episodes, "--eval-seed + --eval-episodes")?;
-    let summaries = evaluate_on_pool(scenario, &policies, &seeds, None, None)?;
+    let summaries = evaluate_on_pool(&config.scenario, &policies, &seeds, None, None)?;
     write_json(&held_out.run_dir.join("eval.json"), &summaries)?;
     if tensorboard && let Err(error) = server::board::write_final_evaluation(held_out.run_dir, version, &summaries) {
         tracing::warn!(%error, "cannot write the final evaluation to TensorBoard");

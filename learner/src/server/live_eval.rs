@@ -17,6 +17,7 @@ use super::board::EvalReport;
 use super::counters::EvalPoint;
 use super::weights::WeightSnapshot;
 use vsn_artifacts::draw::episode_strip;
+use vsn_common::a3c::PolicyPrior;
 use vsn_common::registry::{PolicyName, resolve_policies};
 
 /// Frames in an episode image, and the side of each.
@@ -46,7 +47,7 @@ impl LiveEval {
 /// Starts the thread; it ends when `stop`'s sender is dropped or nobody takes its reports any more.
 pub(super) fn spawn(
     settings: LiveEval,
-    scenario: ScenarioConfig,
+    (scenario, prior): (ScenarioConfig, PolicyPrior),
     weights: watch::Receiver<Arc<WeightSnapshot>>,
     reports: mpsc::Sender<EvalReport>,
     stop: mpsc::Receiver<()>,
@@ -84,7 +85,8 @@ pub(super) fn spawn(
                 if evaluated != Some(snapshot.version) {
                     evaluated = Some(snapshot.version);
                     let params = decoded();
-                    report.point = pool.install(|| evaluate_now(&settings, &scenario, snapshot.version, params));
+                    report.point =
+                        pool.install(|| evaluate_now(&settings, (&scenario, prior), snapshot.version, params));
                 }
             }
             if let (Some(at), Some(every)) = (next_render, settings.render_every)
@@ -93,7 +95,7 @@ pub(super) fn spawn(
                 next_render = Some(now + every);
                 if rendered != Some(snapshot.version) {
                     rendered = Some(snapshot.version);
-                    report.frames = draw_now(&settings, &scenario, decoded());
+                    report.frames = draw_now(&settings, (&scenario, prior), decoded());
                 }
             }
             if (report.point.is_some() || report.frames.is_some()) && reports.send(report).is_err() {
@@ -103,15 +105,16 @@ pub(super) fn spawn(
     })
 }
 
-/// `rl-deterministic` with the weights `params` of `version` on the held-out seeds.
+/// `rl-deterministic` with the weights `params` of `version` (tilted towards the run's prior) on the held-out
+/// seeds.
 fn evaluate_now(
     settings: &LiveEval,
-    scenario: &ScenarioConfig,
+    (scenario, prior): (&ScenarioConfig, PolicyPrior),
     version: u64,
     params: Arc<Vec<f32>>,
 ) -> Option<EvalPoint> {
     let started = Instant::now();
-    let policies = match resolve_policies(&[PolicyName::RlDeterministic], Some(params)) {
+    let policies = match resolve_policies(&[PolicyName::RlDeterministic], Some(params), prior) {
         Ok(policies) => policies,
         Err(error) => {
             tracing::warn!(error = %format!("{error:#}"), "live evaluation skipped");
@@ -140,11 +143,11 @@ fn evaluate_now(
 /// One episode (the first held-out seed) of `rl-deterministic` with the weights `params`, as a strip of frames.
 fn draw_now(
     settings: &LiveEval,
-    scenario: &ScenarioConfig,
+    (scenario, prior): (&ScenarioConfig, PolicyPrior),
     params: Arc<Vec<f32>>,
 ) -> Option<vsn_artifacts::tensorboard::Png> {
     let name = PolicyName::RlDeterministic;
-    let drawn = resolve_policies(&[name], Some(params)).map_err(anyhow::Error::from).and_then(|mut policies| {
+    let drawn = resolve_policies(&[name], Some(params), prior).map_err(anyhow::Error::from).and_then(|mut policies| {
         let mut policy = (policies.remove(0).factory)();
         let strip =
             episode_strip(scenario, policy.as_mut(), name.as_str(), settings.first_seed, STRIP_TILES, STRIP_SIDE);

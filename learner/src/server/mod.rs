@@ -87,6 +87,7 @@ pub use counters::{CaptureMark, Counters, EvalPoint, MetricsRecord, Vitals};
 pub use live_eval::LiveEval;
 use vsn_artifacts::checkpoint::{self, Checkpoint};
 use vsn_artifacts::run_dir;
+use vsn_common::a3c::PolicyPrior;
 
 use apply::{ApplySettings, ApplyThread};
 use auth::{TokenCheck, codec_refusal};
@@ -150,8 +151,8 @@ pub fn prepare(options: ServeOptions) -> Result<Learner> {
     let (live_stop, evals) = if options.live_eval.is_on() {
         let (reports, evals) = std::sync::mpsc::channel();
         let (stop, stopped) = std::sync::mpsc::channel();
-        let scenario = options.config.scenario.clone();
-        live_eval::spawn(options.live_eval, scenario, weights.clone(), reports, stopped)
+        let learned = (options.config.scenario.clone(), PolicyPrior::of(&options.config.training));
+        live_eval::spawn(options.live_eval, learned, weights.clone(), reports, stopped)
             .context("cannot start the live evaluation thread")?;
         (Some(stop), Some(evals))
     } else {

@@ -61,7 +61,9 @@ class Policy:
     ``Policy.load(path)`` reads a checkpoint file, or the newest valid checkpoint of a run dir. ``policy(env)``
     acts on an environment's state like a :class:`Baseline`; ``policy.act(observation)`` gives the action for
     one agent's observation (the entity vectors, their mask and the sensor's index), deterministic (the most
-    likely action) unless ``deterministic=False``.
+    likely action) unless ``deterministic=False``. A policy whose run was trained with a prior rule
+    (``training.prior``, read from the run dir's config.toml) acts tilted towards the rule in ``policy(env)``,
+    where the scene is there for the rule to read; ``policy.act(observation)`` is the network's own distribution.
     """
 
     def __init__(self, weights: "_native.Weights", deterministic: bool = True, seed: int = 0):
@@ -74,6 +76,11 @@ class Policy:
     def load(cls, path, deterministic: bool = True, seed: int = 0) -> "Policy":
         """The policy of the checkpoint at ``path`` (a file, or a run dir's newest valid one)."""
         return cls(_native.Weights.load(str(path)), deterministic, seed)
+
+    @property
+    def prior(self) -> str:
+        """The prior rule ``policy(env)`` acts with: ``none``, ``greedy`` or ``planner``."""
+        return self._weights.prior
 
     @property
     def name(self) -> str:

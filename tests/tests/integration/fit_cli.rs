@@ -1,5 +1,6 @@
 //! `learner fit` through the built binary: a site's tracks become a scenario that the other commands take, the
-//! shipped TUD-Campus configs are what the command writes, and bad traffic options are refused by name.
+//! shipped TUD-Campus configs are what the command writes (the switching one the ground truth's fit with the
+//! tracker output's id switches), and bad traffic options are refused by name.
 
 use std::path::Path;
 
@@ -73,6 +74,7 @@ fn the_shipped_tud_campus_configs_are_what_fit_writes_from_the_fetched_tracks() 
         return;
     }
     let dir = tempfile::tempdir().unwrap();
+    let mut fitted = Vec::new();
     for (file, shipped) in [("gt.txt", "tud-campus.toml"), ("test.txt", "tud-campus-tracker.toml")] {
         let out = dir.path().join(shipped);
         let output = run(
@@ -91,7 +93,17 @@ fn the_shipped_tud_campus_configs_are_what_fit_writes_from_the_fetched_tracks() 
         let fresh = ScenarioConfig::from_file(&out).unwrap();
         let shipped = ScenarioConfig::from_file(&root.join("configs").join(shipped)).unwrap();
         assert_eq!(fresh, shipped, "configs/{shipped:?} is not what `learner fit` writes from {file} now");
+        fitted.push(fresh);
     }
+    // The ground truth's fit with the tracker output's id switches.
+    let [mut switching, tracker] = <[ScenarioConfig; 2]>::try_from(fitted).unwrap();
+    assert!(tracker.traffic.id_switch_probability > 0.0 && switching.traffic.id_switch_probability == 0.0);
+    switching.traffic.id_switch_probability = tracker.traffic.id_switch_probability;
+    let shipped = ScenarioConfig::from_file(&root.join("configs/tud-campus-switching.toml")).unwrap();
+    assert_eq!(
+        shipped, switching,
+        "configs/tud-campus-switching.toml is not the ground truth's fit with the tracker's switches"
+    );
 }
 
 #[test]

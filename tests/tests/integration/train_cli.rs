@@ -116,6 +116,42 @@ fn short_training_with_comas_counterfactual_baseline_beats_random_and_its_checkp
 }
 
 #[test]
+fn a_policy_trained_with_the_planner_prior_is_evaluated_with_the_prior_its_run_recorded() {
+    // The prior travels to the actors in the training settings and is recorded in the run dir, where `eval`
+    // reads it; reproducible, so the figures are fixed (against the planner: −6.14 tilted, −62.83 the network alone).
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("easy.toml");
+    std::fs::write(&config, EASY_RUN).unwrap();
+    let run_dir = dir.path().join("run");
+    let args = ["--updates", "300", "--actors", "2", "--imitation-updates", "0", "--kickstart-weight", "0"];
+    let extra = ["--reproducible", "--seed", "1", "--prior", "planner", "--eval-episodes", "5"];
+    let output = train(&run_dir, &config, &[&args[..], &extra].concat());
+    assert!(output.status.success(), "learner train failed: {}", stderr(&output));
+    let recorded = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
+    assert!(recorded.contains("prior = \"planner\""), "{recorded}");
+
+    let eval = |prior: &[&str]| {
+        let args = ["eval", "--checkpoint", run_dir.to_str().unwrap(), "--policy", "rl-deterministic,planner"];
+        let output =
+            run("learner", &[&args[..], prior, &["--episodes", "20", "--versus", "planner", "--json"]].concat());
+        assert!(output.status.success(), "{}", stderr(&output));
+        let rows: Vec<Value> = serde_json::from_str(&stdout(&output)).unwrap();
+        let lead = rows[0]["versus"]["mean_pct"].as_f64().unwrap_or_else(|| panic!("{rows:?}"));
+        (lead, stderr(&output))
+    };
+    // The recorded rule with a tilt no learned logit outweighs is the planner itself, to the episode.
+    let (tilted, log) = eval(&[]);
+    assert!(log.contains("tilted towards a rule") && log.contains("Planner"), "{log}");
+    let (heavy, _) = eval(&["--prior-weight", "60"]);
+    assert_eq!(heavy, 0.0, "rl-deterministic under a tilt of 60 is not the planner");
+    // The network's own distribution, the prior left out, plays otherwise than the tilted one.
+    let (own, log) = eval(&["--prior", "none"]);
+    assert!(!log.contains("tilted towards a rule"), "{log}");
+    assert_ne!(own, tilted, "the network alone plays as the tilted policy");
+    eprintln!("against the planner: tilted {tilted:+.2}, the network alone {own:+.2}");
+}
+
+#[test]
 fn short_asynchronous_training_on_an_easy_scenario_learns() {
     // Asynchronous, as training runs: the order of pushes is the machine's, and so is the outcome. Over 20 runs
     // beside a busy loop the learned policy beat random by 7.5 to 40.2 points (two runs in 20 under 12), and a
