@@ -16,20 +16,27 @@ fn policy_terms_alone() -> TrainingConfig {
     }
 }
 
-/// What a fresh teacher from `make` does for each environment's main sensor in the state before the worker's next
-/// rollout: that rollout's first-step labels when `make` gives the worker's teacher.
-fn first_step_labels(worker: &A3cWorker, make: impl Fn() -> Box<dyn Policy>) -> Vec<i32> {
+/// What a fresh policy from `make` does for every sensor of each environment in the state before the worker's
+/// next rollout, by environment.
+fn first_step_actions(worker: &A3cWorker, make: impl Fn() -> Box<dyn Policy>) -> Vec<Vec<i32>> {
     worker
         .envs
         .iter()
         .map(|env| {
-            let mut teacher = make();
-            teacher.begin_episode(&env.episode, 0);
+            let mut policy = make();
+            policy.begin_episode(&env.episode, 0);
             let mut actions = vec![Action::Stay; env.episode.sensors().len()];
-            teacher.act(&env.episode, &mut actions);
-            actions[env.main].index() as i32
+            policy.act(&env.episode, &mut actions);
+            actions.into_iter().map(|a| a.index() as i32).collect()
         })
         .collect()
+}
+
+/// What a fresh teacher from `make` does for each environment's main sensor in the state before the worker's next
+/// rollout: that rollout's first-step labels when `make` gives the worker's teacher.
+fn first_step_labels(worker: &A3cWorker, make: impl Fn() -> Box<dyn Policy>) -> Vec<i32> {
+    let actions = first_step_actions(worker, make);
+    worker.envs.iter().zip(actions).map(|(env, actions)| actions[env.main]).collect()
 }
 
 mod rollouts {
@@ -367,17 +374,7 @@ mod update_tests {
         };
         let mut worker = A3cWorker::new(scenario.clone(), training, 11);
         // What an oracle of its own does in each environment's state before the rollout: the first step's labels.
-        let expected: Vec<i32> = worker
-            .envs
-            .iter()
-            .map(|env| {
-                let mut oracle = Oracle::default();
-                oracle.begin_episode(&env.episode, 0);
-                let mut actions = vec![Action::Stay; env.episode.sensors().len()];
-                oracle.act(&env.episode, &mut actions);
-                actions[env.main].index() as i32
-            })
-            .collect();
+        let expected = first_step_labels(&worker, || Box::new(Oracle::default()));
         let mut stats = RolloutStats::default();
         worker.act(&mut stats, LossPhase::Imitation);
         assert_eq!(worker.rollout.labels.len(), worker.rollout.len());
@@ -659,17 +656,7 @@ mod prior_tests {
         let training = TrainingConfig { train_all_sensors: true, ..with_planner_prior(60.0) };
         let mut worker = A3cWorker::new(scenario(), training, 41);
         // The first step's prior actions are what a fresh planner does in each environment's first state.
-        let expected: Vec<i32> = worker
-            .envs
-            .iter()
-            .flat_map(|env| {
-                let mut planner = Planner::default();
-                planner.begin_episode(&env.episode, 0);
-                let mut actions = vec![Action::Stay; env.episode.sensors().len()];
-                planner.act(&env.episode, &mut actions);
-                actions.into_iter().map(|a| a.index() as i32)
-            })
-            .collect();
+        let expected: Vec<i32> = first_step_actions(&worker, || Box::new(Planner::default())).concat();
         worker.act(&mut RolloutStats::default(), LossPhase::Reinforcement);
         assert_eq!(&worker.rollout.priors[..expected.len()], &expected[..]);
         assert_eq!(worker.rollout.priors.len(), worker.rollout.len());

@@ -380,6 +380,7 @@ rate = 0.01
         let cases = [
             ("[traffic]\nheading_noise = -0.1\n", "traffic.heading_noise: -0.1"),
             ("[traffic]\nexit_probability = 1.5\n", "traffic.exit_probability: 1.5"),
+            ("[traffic]\nid_switch_probability = -0.01\n", "traffic.id_switch_probability: -0.01"),
             ("[traffic]\nexit_region = [-1.0, -2.0, 1.0, 1.0]\n", "traffic.exit_region"),
             ("[traffic]\nexit_region = [0.5, -1.0, 0.5, 1.0]\n", "traffic.exit_region"),
             (

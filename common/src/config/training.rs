@@ -287,8 +287,9 @@ pub struct TrainingConfig {
     /// `baseline` is.
     #[serde(skip_serializing_if = "Prior::is_none")]
     pub prior: Prior,
-    /// The tilt `w` added to the prior rule's action's logit; 3 by default (with level logits the rule's action is
-    /// drawn with probability e³/(e³ + 4) ≈ 0.83). Written only with a prior.
+    /// The tilt `w` added to the prior rule's action's logit; 2 by default (with level logits the rule's action is
+    /// drawn with probability e²/(e² + 4) ≈ 0.65; at 3 the network did not move in 35,000 gradients,
+    /// BENCHMARKS.md). Written only where it is not the default.
     #[serde(skip_serializing_if = "is_default_prior_weight")]
     pub prior_weight: f64,
     /// Environments simulated by each actor (an actor's `--envs` may differ); with `t_max`, the size of the
@@ -321,7 +322,7 @@ pub struct TrainingConfig {
 }
 
 /// `prior_weight`'s default.
-pub const DEFAULT_PRIOR_WEIGHT: f64 = 3.0;
+pub const DEFAULT_PRIOR_WEIGHT: f64 = 2.0;
 
 fn is_default_prior_weight(weight: &f64) -> bool {
     *weight == DEFAULT_PRIOR_WEIGHT
@@ -627,5 +628,20 @@ mod tests {
         assert!(message.contains("training.gamma: 1.5"), "{message}");
         let message = TrainingConfig::from_toml_str("colour = 1\n").unwrap_err().to_string();
         assert!(message.contains("colour"), "{message}");
+        let message = TrainingConfig::from_toml_str("prior_weight = -1.0\n").unwrap_err().to_string();
+        assert!(message.contains("training.prior_weight: -1"), "{message}");
+        let message = TrainingConfig::from_toml_str("prior = \"wizard\"\n").unwrap_err().to_string();
+        assert!(message.contains("prior") && message.contains("planner"), "{message}");
+    }
+
+    #[test]
+    fn the_prior_is_written_only_where_it_is_not_the_default() {
+        let table = |config: &TrainingConfig| toml::to_string(config).unwrap();
+        let defaults = table(&TrainingConfig::default());
+        assert!(!defaults.contains("prior"), "actors of earlier builds read it: {defaults}");
+        let planner = TrainingConfig { prior: Prior::Planner, ..TrainingConfig::default() };
+        let text = table(&planner);
+        assert!(text.contains("prior = \"planner\"") && !text.contains("prior_weight"), "{text}");
+        assert_eq!(TrainingConfig::from_toml_str(&text).unwrap(), planner);
     }
 }

@@ -123,7 +123,7 @@ pub struct TrainingOverrides {
     /// config.toml, where eval, replay, render and explain read it.
     #[arg(long, value_enum)]
     pub prior: Option<PriorArg>,
-    /// The tilt added to the prior rule's action's logit (3: with level logits the rule's action is drawn 83% of
+    /// The tilt added to the prior rule's action's logit (2: with level logits the rule's action is drawn 65% of
     /// the time).
     #[arg(long)]
     pub prior_weight: Option<f64>,

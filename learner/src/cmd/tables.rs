@@ -89,7 +89,7 @@ pub struct PriorArgs {
     /// config.toml of --checkpoint's run dir (or of the run dir a checkpoint file is in), else none.
     #[arg(long, value_enum, requires = "checkpoint")]
     pub prior: Option<PriorArg>,
-    /// The tilt of the prior rule's action's logit; by default the run's, else 3.
+    /// The tilt of the prior rule's action's logit; by default the run's, else 2.
     #[arg(long, requires = "checkpoint")]
     pub prior_weight: Option<f64>,
 }

@@ -118,7 +118,7 @@ fn short_training_with_comas_counterfactual_baseline_beats_random_and_its_checkp
 #[test]
 fn a_policy_trained_with_the_planner_prior_is_evaluated_with_the_prior_its_run_recorded() {
     // The prior travels to the actors in the training settings and is recorded in the run dir, where `eval`
-    // reads it; reproducible, so the figures are fixed (against the planner: −6.14 tilted, −62.83 the network alone).
+    // reads it; reproducible, so the figures are fixed (against the planner: −31.90 tilted, −62.83 the network alone).
     let dir = tempfile::tempdir().unwrap();
     let config = dir.path().join("easy.toml");
     std::fs::write(&config, EASY_RUN).unwrap();
