@@ -39,6 +39,22 @@ fn first_step_labels(worker: &A3cWorker, make: impl Fn() -> Box<dyn Policy>) -> 
     worker.envs.iter().zip(actions).map(|(env, actions)| actions[env.main]).collect()
 }
 
+/// The loss of `worker`'s stored rollout on logits and values of the test's own: the logits, a leaf of the loss,
+/// varied so that the probabilities differ from one transition to the next; the values constants (tests that use
+/// it give the value term no weight). Gives the logits, the values, the loss and its gradient by the logits.
+fn loss_on_test_logits(worker: &A3cWorker, returns: &[f32]) -> (Vec<f32>, Vec<f32>, f64, Vec<f32>) {
+    let n = worker.rollout.len();
+    let raw: Vec<f32> = (0..n * 5).map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.3).collect();
+    let logits = Tensor::<2>::from_data(TensorData::new(raw.clone(), [n, 5]), &worker.device).require_grad();
+    let estimates: Vec<f32> = (0..n).map(|i| 0.05 * i as f32).collect();
+    let values = Tensor::<1>::from_data(TensorData::new(estimates.clone(), [n]), &worker.device);
+    let (loss, _, _) = worker.loss(logits.clone(), values, &estimates, returns);
+    let value = f64::from(loss.clone().into_scalar::<f32>());
+    let gradients = loss.backward();
+    let got = logits.grad(&gradients).unwrap().try_into_vec_as::<f32>().unwrap();
+    (raw, estimates, value, got)
+}
+
 mod rollouts {
     use super::*;
     use crate::config::Span;
@@ -471,16 +487,7 @@ mod update_tests {
         let returns = worker.returns();
         let n = worker.rollout.len();
         assert!(n > 4);
-        // Logits of the test's own, a leaf of the loss, varied so that p differs from one transition to the next;
-        // the values are constants (the value term's weight is 0).
-        let raw: Vec<f32> = (0..n * 5).map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.3).collect();
-        let logits = Tensor::<2>::from_data(TensorData::new(raw.clone(), [n, 5]), &worker.device).require_grad();
-        let estimates: Vec<f32> = (0..n).map(|i| 0.05 * i as f32).collect();
-        let values = Tensor::<1>::from_data(TensorData::new(estimates.clone(), [n]), &worker.device);
-        let (loss, _, _) = worker.loss(logits.clone(), values, &estimates, &returns);
-        let value = f64::from(loss.clone().into_scalar::<f32>());
-        let gradients = loss.backward();
-        let got = logits.grad(&gradients).unwrap().try_into_vec_as::<f32>().unwrap();
+        let (raw, estimates, value, got) = loss_on_test_logits(&worker, &returns);
         // By hand, per transition with softmax σ, action a, teacher's action l, p = σ_l and advantage A:
         // loss (1 − p)·(−ln σ_a)·A + w·p·(−ln σ_l), and with p held, d/dz_k = (1 − p)·A·(σ_k − [k = a]) +
         // w·p·(σ_k − [k = l]); all over n.
@@ -680,14 +687,7 @@ mod prior_tests {
         let returns = worker.returns();
         let n = worker.rollout.len();
         assert!(n > 4 && worker.rollout.priors.len() == n);
-        let raw: Vec<f32> = (0..n * 5).map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.3).collect();
-        let logits = Tensor::<2>::from_data(TensorData::new(raw.clone(), [n, 5]), &worker.device).require_grad();
-        let estimates: Vec<f32> = (0..n).map(|i| 0.05 * i as f32).collect();
-        let values = Tensor::<1>::from_data(TensorData::new(estimates.clone(), [n]), &worker.device);
-        let (loss, _, _) = worker.loss(logits.clone(), values, &estimates, &returns);
-        let value = f64::from(loss.clone().into_scalar::<f32>());
-        let gradients = loss.backward();
-        let got = logits.grad(&gradients).unwrap().try_into_vec_as::<f32>().unwrap();
+        let (raw, estimates, value, got) = loss_on_test_logits(&worker, &returns);
         // By hand, per transition with σ = softmax(z), τ = softmax(z + w·e_p) for the prior's action p, the action
         // a and the advantage A: loss −ln τ_a·A − β·H(σ), and d/dz_k = A·(τ_k − [k = a]) + β·σ_k·(ln σ_k + H(σ));
         // all over n.
