@@ -52,9 +52,16 @@ fn a_fresh_run_in_a_used_run_dir_keeps_its_own_checkpoints_and_moves_the_old_one
     let run_dir = dir.path().join("run");
     let config = small_run_config(dir.path());
     let args = ["--config", config.as_str(), "--checkpoint-every", "5", "--keep-checkpoints", "2"];
-    // An earlier run up to version 20: checkpoints 15 and 20 kept.
+    // An earlier run up to version 20: checkpoints 15 and 20 kept. It waits for the interval's checkpoint at 15
+    // before going on: an interval checkpoint due while the writer is busy is postponed to the newest state then,
+    // so pushing on at once could turn it into a second 20 on a slow machine.
     let mut first = LearnerProcess::start(&run_dir, &args);
-    assert_eq!(push_updates(&first, 20), 20);
+    assert_eq!(push_updates(&first, 15), 15);
+    wait_until("the earlier run's checkpoint at version 15", MINUTE, || {
+        vsn_artifacts::checkpoint::list(&run_dir.join("checkpoints"))
+            .is_ok_and(|kept| kept.iter().any(|(version, _)| *version == 15))
+    });
+    assert_eq!(push_updates(&first, 5), 20);
     assert!(first.terminate());
     // A fresh run in the same dir, up to version 5.
     let mut fresh = LearnerProcess::start(&run_dir, &[&args[..], &["--fresh"]].concat());
@@ -74,13 +81,9 @@ fn a_fresh_run_in_a_used_run_dir_keeps_its_own_checkpoints_and_moves_the_old_one
     let resumed = LearnerProcess::start(&run_dir, &args);
     assert_eq!(resumed.status().version, 5, "{}", resumed.log_text());
     let aside = vsn_artifacts::checkpoint::list(&run_dir.join("checkpoints/previous-1")).unwrap();
-    // The earlier run's two newest (the final one, 20, and an interval's: 15, or a later state when that interval
-    // was postponed while the writer was busy) are kept aside.
+    // The earlier run's two newest (the final one, 20, and the interval's at 15) are kept aside.
     let kept: Vec<u64> = aside.iter().map(|(v, _)| *v).collect();
-    assert!(
-        kept.len() == 2 && kept[0] == 20 && (15..20).contains(&kept[1]),
-        "the earlier run's are kept aside: {kept:?}"
-    );
+    assert_eq!(kept, [20, 15], "the earlier run's are kept aside");
 }
 
 /// A 2 MiB tmpfs mounted on a temporary folder (room for one checkpoint, not two), unmounted when dropped.
