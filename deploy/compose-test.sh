@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The compose cluster test: build the images, bring up a learner, a relay and 3 actors that push through it,
 # watch progress through the learner's and the relay's metrics endpoints (every gradient goes through the relay's
-# sums), kill one actor container and bring a replacement, restart the learner container and check that it
-# resumes from its checkpoint and that training goes on through the relay; then tear it all down.
+# sums), check the two tokens (the actors' and the relay's, which no actor mounts), kill one actor container and
+# bring a replacement, restart the learner container and check that it resumes from its checkpoint and that
+# training goes on through the relay; then tear it all down.
 #
 #   deploy/compose-test.sh            # SKIP_BUILD=1 to reuse images built by deploy/build-images.sh
 #
@@ -73,6 +74,22 @@ if cluster run --rm --no-deps actor --learner http://relay:50052 --max-pushes 1 
     fail "an actor without the token was let in by the relay"
 fi
 log "token made at first start; an actor without it is refused, at the learner and at the relay"
+
+# The relay token, made by its own one-shot service: apart from the actors' (the relay's sums above went through
+# with it) and mounted in no actor container.
+docker cp "$(cluster ps -q learner)":/relay-secrets/relay-token target/compose-relay-token >/dev/null 2>&1 ||
+    fail "no relay token in the relay-secrets volume"
+grep -Eq '^[0-9a-f]{64}$' target/compose-relay-token || fail "the generated relay token is not 64 hex digits"
+if cmp -s target/compose-token target/compose-relay-token; then fail "the relay token is the actors' token"; fi
+actors="$(cluster ps -q actor)"
+[ -n "$actors" ] || fail "no actor container"
+# (One line a container, VOLUME:DESTINATION for each mount; the ids unquoted, one word each.)
+# shellcheck disable=SC2086
+mounts="$(docker inspect --format '{{range .Mounts}}{{.Name}}:{{.Destination}} {{end}}' $actors)"
+# (Every line names the actors' token: the format read the mounts.)
+if grep -vq ':/secrets ' <<<"$mounts"; then fail "an actor container without the actors' token mounted: $mounts"; fi
+if grep -q 'relay-secrets' <<<"$mounts"; then fail "an actor container mounts the relay token: $mounts"; fi
+log "relay token made at first start, apart from the actors' token, mounted in no actor"
 
 # No `| head`: closing the pipe early would fail the pipeline under pipefail (SIGPIPE, seen).
 victim="$(cluster ps -q actor)"

@@ -14,10 +14,15 @@
 # batch and hands them the weights of its reply; while it is away they push to the learner itself (their second
 # address). Actors on other hosts use a relay of their own host (README, "Relays").
 #
-# Every Learner RPC carries the shared secret in the volume `secrets`: the one-shot `token` service makes it at
-# first start (random) and keeps it after; set VSN_TOKEN (for example in an env file next to this one, `.env`) to
-# bring your own. Copy it out for actors on other hosts:
+# Two secrets, each made at first start (random) by a one-shot service and kept after: the actors' token in the
+# volume `secrets` (service `token`), which the actors present to the relay and the learner, and the relay token
+# in `relay-secrets` (service `relay-token`), which the relay presents to the learner and which only the two of
+# them mount: it lets a client push sums that count as many gradients, so an actor must never hold it. Set
+# VSN_TOKEN and VSN_RELAY_TOKEN (for example in an env file next to this one, `.env`) to bring your own. Copy them
+# out for other hosts: the actors' token for their actors, both for their relays (`learner relay --token-file
+# token --relay-token-file relay-token`):
 #   docker cp "$(docker compose -f deploy/docker-compose.yml ps -q learner)":/secrets/token ./token
+#   docker cp "$(docker compose -f deploy/docker-compose.yml ps -q learner)":/relay-secrets/relay-token ./relay-token
 services:
   token:
     image: vsn-learner:latest
@@ -26,6 +31,14 @@ services:
       VSN_TOKEN: "${VSN_TOKEN:-}"
     volumes:
       - secrets:/secrets
+    restart: "no"
+  relay-token:
+    image: vsn-learner:latest
+    command: ["token", "--out", "/relay-secrets/relay-token", "--from-env", "VSN_RELAY_TOKEN"]
+    environment:
+      VSN_RELAY_TOKEN: "${VSN_RELAY_TOKEN:-}"
+    volumes:
+      - relay-secrets:/relay-secrets
     restart: "no"
   learner:
     image: vsn-learner:latest
@@ -41,11 +54,16 @@ services:
       - "${VSN_CHECKPOINT_EVERY:-100}"
       - --token-file
       - /secrets/token
+      - --relay-token-file
+      - /relay-secrets/relay-token
     volumes:
       - run-dir:/run-dir
       - secrets:/secrets:ro
+      - relay-secrets:/relay-secrets:ro
     depends_on:
       token:
+        condition: service_completed_successfully
+      relay-token:
         condition: service_completed_successfully
     ports:
       - "127.0.0.1:${VSN_METRICS_PORT:-9100}:9100"
@@ -72,8 +90,11 @@ services:
       - 0.0.0.0:9102
       - --token-file
       - /secrets/token
+      - --relay-token-file
+      - /relay-secrets/relay-token
     volumes:
       - secrets:/secrets:ro
+      - relay-secrets:/relay-secrets:ro
     depends_on:
       learner:
         condition: service_healthy
@@ -97,6 +118,7 @@ services:
       - 0.0.0.0:9101
       - --token-file
       - /secrets/token
+    # The actors' token only: never `relay-secrets`.
     volumes:
       - secrets:/secrets:ro
     depends_on:
@@ -107,3 +129,4 @@ services:
 volumes:
   run-dir:
   secrets:
+  relay-secrets:

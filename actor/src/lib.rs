@@ -73,8 +73,8 @@ pub struct ActorSummary {
 ///
 /// Weights come with the replies to the actor's own pushes (and from `GetWeights` after connecting or a refused
 /// push), so the learner sends one weight message per push however many actors there are; a presence-only
-/// stream marks the actor as connected. Refusals that retrying cannot fix (a fingerprint mismatch, a wrong
-/// token, an invalid gradient) end the actor with an error; an absent or restarting learner is waited for. A
+/// stream marks the actor as connected. Refusals that retrying cannot fix (a fingerprint mismatch at
+/// registration, a wrong token) end the actor with an error; a gradient refused is lost and the actor goes on; an absent or restarting learner is waited for. A
 /// gradient whose push failed because the connection broke is sent again after reconnecting, so that the
 /// learner, not the actor, decides whether it is too stale to apply. Up to `pushes_in_flight` pushes travel
 /// while the next rollout runs, which starts from the newest weights answered so far; on a stop every push sent
@@ -104,8 +104,11 @@ pub async fn run(options: ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSu
     let mut held: Option<Arc<VersionedWeights>> = None;
     while !stop.load(Ordering::Relaxed) {
         let Some(mut client) = connect(&endpoints, &auth, &stop).await else { break };
-        let register =
-            RegisterRequest { actor_id: options.actor_id.clone(), fingerprint: Some(fingerprint(options.codec)) };
+        let register = RegisterRequest {
+            actor_id: options.actor_id.clone(),
+            fingerprint: Some(fingerprint(options.codec)),
+            session: identity.session().to_vec().into(),
+        };
         let reply = match client.register(register).await {
             Ok(reply) => reply.into_inner(),
             Err(status) if is_transient(&status) => {

@@ -30,6 +30,11 @@ impl PushIdentity {
         Self { session: vsn_common::unique_bytes(), next: 0 }
     }
 
+    /// The session of every push of this process, as the actor registers it.
+    pub(crate) fn session(&self) -> &[u8] {
+        &self.session
+    }
+
     /// The next push's identity.
     fn next(&mut self) -> PushId {
         self.next += 1;
@@ -114,7 +119,26 @@ pub(crate) async fn send(client: &mut Client, push: &GradientPush, summary: &mut
             tracing::warn!(status = %status.message(), "gradient refused; going on");
             Ok(PushAnswer::Answered(None))
         }
-        Err(status) => bail!("the learner refused a gradient: {}", status.message()),
+        Err(status) if status.code() == Code::PermissionDenied => {
+            // A relay's member not registered through it (a relay restarted, a registration expired): register
+            // again, through whatever address answers, and send the push again.
+            metrics::counter!("vsn_actor_pushes_total", "outcome" => "not_registered").increment(1);
+            tracing::warn!(status = %status.message(), "push refused as not registered; registering again");
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            Ok(PushAnswer::Reconnect)
+        }
+        Err(status) if status.code() == Code::Unauthenticated => {
+            bail!("the learner refused the actor's credential: {}", status.message())
+        }
+        Err(status) => {
+            // A gradient refused (its statistics, its identity, a relay's sum that could not be taken): this one is
+            // lost, the actor goes on after a pause and says why.
+            summary.dropped += 1;
+            metrics::counter!("vsn_actor_pushes_total", "outcome" => "refused").increment(1);
+            tracing::warn!(code = ?status.code(), status = %status.message(), "gradient refused; going on");
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            Ok(PushAnswer::Answered(None))
+        }
     }
 }
 

@@ -20,7 +20,8 @@ spec:
           image: vsn-actor:latest
           imagePullPolicy: IfNotPresent
           # Their node's relay (relays.yaml), and the learner through its Service name while that relay is away;
-          # the token from the Secret `vsn-token`, as the learner's.
+          # the token from the Secret `vsn-token`, as the learner's. Never `vsn-relay-token`: with it a pod could
+          # push sums that count as many gradients.
           args: ["--learner", "http://relay:50052,http://learner:50051", "--metrics", "0.0.0.0:9101",
                  "--token-file", "/var/run/secrets/vsn/token"]
           ports:

@@ -36,10 +36,11 @@ spec:
         - name: learner
           image: vsn-learner:latest
           imagePullPolicy: IfNotPresent
-          # The shared secret comes from the Secret `vsn-token` (key `token`), made out of band (README):
-          # never a literal in a manifest.
+          # The actors' shared secret comes from the Secret `vsn-token` (key `token`), the relays' from
+          # `vsn-relay-token` (key `relay-token`), both made out of band (README): never a literal in a manifest.
           args: ["serve", "--listen", "0.0.0.0:50051", "--metrics", "0.0.0.0:9100", "--run-dir", "/run-dir",
-                 "--checkpoint-every", "100", "--token-file", "/var/run/secrets/vsn/token"]
+                 "--checkpoint-every", "100", "--token-file", "/var/run/secrets/vsn/token",
+                 "--relay-token-file", "/var/run/secrets/vsn-relay/relay-token"]
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9100}
@@ -59,9 +60,12 @@ spec:
           volumeMounts:
             - {name: run-dir, mountPath: /run-dir}
             - {name: token, mountPath: /var/run/secrets/vsn, readOnly: true}
+            - {name: relay-token, mountPath: /var/run/secrets/vsn-relay, readOnly: true}
       volumes:
         - name: token
           secret: {secretName: vsn-token, defaultMode: 0400}
+        - name: relay-token
+          secret: {secretName: vsn-relay-token, defaultMode: 0400}
   volumeClaimTemplates:
     - metadata:
         name: run-dir

@@ -32,10 +32,12 @@ spec:
         - name: relay
           image: vsn-learner:latest
           imagePullPolicy: IfNotPresent
-          # The learner through its Service name; the token from the Secret `vsn-token`, required of the node's
-          # actors and sent to the learner.
+          # The learner through its Service name; the actors' token from the Secret `vsn-token`, required of the
+          # node's actors, and the relay token from `vsn-relay-token`, sent to the learner (which takes relayed
+          # sums only with it).
           args: ["relay", "--learner", "http://learner:50051", "--listen", "0.0.0.0:50052",
-                 "--metrics", "0.0.0.0:9102", "--token-file", "/var/run/secrets/vsn/token"]
+                 "--metrics", "0.0.0.0:9102", "--token-file", "/var/run/secrets/vsn/token",
+                 "--relay-token-file", "/var/run/secrets/vsn-relay/relay-token"]
           ports:
             - {name: grpc, containerPort: 50052}
             - {name: metrics, containerPort: 9102}
@@ -55,6 +57,9 @@ spec:
             limits: {cpu: "1", memory: 1Gi}
           volumeMounts:
             - {name: token, mountPath: /var/run/secrets/vsn, readOnly: true}
+            - {name: relay-token, mountPath: /var/run/secrets/vsn-relay, readOnly: true}
       volumes:
         - name: token
           secret: {secretName: vsn-token, defaultMode: 0400}
+        - name: relay-token
+          secret: {secretName: vsn-relay-token, defaultMode: 0400}

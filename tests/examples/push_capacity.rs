@@ -40,7 +40,7 @@ use vsn_proto::MAX_MESSAGE_BYTES;
 use vsn_proto::codec;
 use vsn_proto::convert::fingerprint;
 use vsn_proto::v1::learner_client::LearnerClient;
-use vsn_proto::v1::{Codec, GradientPush, RolloutStats, SubscribeRequest};
+use vsn_proto::v1::{Codec, GradientPush, PushId, RegisterRequest, RolloutStats, SubscribeRequest};
 use vsn_tests::{LearnerProcess, RelayProcess, metric};
 
 async fn client(uri: &str) -> LearnerClient<tonic::transport::Channel> {
@@ -156,8 +156,15 @@ async fn measure(
     let extra = std::env::var("VSN_RELAY_ARGS").unwrap_or_default();
     let mut relay_args = vec!["--max-push-rate", "0", "--max-host-push-rate", "0", "--max-host-weights-rate", "0"];
     relay_args.extend(extra.split_whitespace());
+    // Each relay connects to the learner from an address of its own, as relays on their own hosts do: the
+    // learner bounds what a relay may speak for by that identity (the actors registered through it).
     let relays: Vec<RelayProcess> = (0..relays)
-        .map(|r| RelayProcess::start(&relay_dir.path().join(r.to_string()), &learner.uri(), &relay_args))
+        .map(|r| {
+            let address = format!("127.0.0.{}", r + 2);
+            let mut args = relay_args.clone();
+            args.extend(["--upstream-address", &address]);
+            RelayProcess::start(&relay_dir.path().join(r.to_string()), &learner.uri(), &args)
+        })
         .collect();
     let target = |index: usize| match relays.len() {
         0 => learner.uri(),
@@ -191,10 +198,20 @@ async fn measure(
         let mut pusher = client(&target(index)).await;
         let (stop, gradients, gate) = (stop.clone(), gradients.to_vec(), start_gate.clone());
         let (measuring, round_trips) = (measuring.clone(), round_trips.clone());
+        // Registered as a real actor is, with a push session of its own (a relay takes only the gradients of
+        // actors registered through it), and each push carries its identity.
+        let session = bytes::Bytes::from(vsn_common::unique_bytes());
+        let request = RegisterRequest {
+            actor_id: format!("bench-{index}"),
+            fingerprint: Some(fingerprint(Codec::F32Le)),
+            session: session.clone(),
+        };
+        let lineage = pusher.register(request).await.expect("registration").into_inner().lineage;
         tasks.push(tokio::spawn(async move {
             gate.wait().await;
             let mut version = 0;
             let mut next = index;
+            let mut sequence = 0;
             while !stop.load(Ordering::Relaxed) {
                 let (gradient, stats) = &gradients[next % gradients.len()];
                 next += 1;
@@ -205,12 +222,21 @@ async fn measure(
                     gradient: gradient.clone(),
                     stats: *stats,
                     reply_with_weights: delivery == Delivery::Reply,
-                    id: None,
-                    lineage: Default::default(),
+                    id: Some(PushId { session: session.clone(), sequence }),
+                    lineage: lineage.clone(),
                     relayed: None,
                 };
+                sequence += 1;
                 let sent = Instant::now();
-                let Ok(reply) = pusher.push_gradients(push).await else { break };
+                let reply = match pusher.push_gradients(push).await {
+                    Ok(reply) => reply,
+                    Err(status) => {
+                        if !stop.load(Ordering::Relaxed) {
+                            eprintln!("bench-{index}: push refused, this actor stops: {status}");
+                        }
+                        break;
+                    }
+                };
                 if measuring.load(Ordering::Relaxed) {
                     let mut sum = round_trips.lock().unwrap();
                     *sum = (sum.0 + 1, sum.1 + sent.elapsed().as_secs_f64());

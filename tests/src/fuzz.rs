@@ -73,7 +73,8 @@ pub fn push(data: &[u8]) -> bool {
     if accepted.relayed.is_empty() {
         assert!(bounds.check(&accepted.stats).is_ok());
     }
-    // A relay's sum: every member as an actor's own push would be, and no longer than their clipped norms.
+    // A relay's sum: every member as an actor's own push would be, and no longer than their clipped norms (with the
+    // slack of the relay's arithmetic and its codec's rounding).
     assert!(accepted.relayed.len() <= vsn_learner::server::validate::MAX_RELAYED_GRADIENTS);
     let mut clipped = 0.0;
     for member in &accepted.relayed {
@@ -81,7 +82,8 @@ pub fn push(data: &[u8]) -> bool {
         assert!(member.base_version <= current && member.norm <= limits.refuse_norm_above);
         clipped += member.norm.min(bounds.max_grad_norm);
     }
-    assert!(accepted.relayed.is_empty() || accepted.norm <= clipped * (1.0 + 1e-4) + 1e-6);
+    let slack = vsn_learner::server::validate::sum_slack(accepted.relayed.len(), codec);
+    assert!(accepted.relayed.is_empty() || accepted.norm <= clipped * (1.0 + slack) + 1e-6);
     true
 }
 

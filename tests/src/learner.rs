@@ -11,6 +11,10 @@ use vsn_proto::v1::learner_client::LearnerClient;
 
 use crate::*;
 
+/// The mark in a learner's arguments that [`LearnerProcess::start_shipped`] leaves for `start_with`: add no relay
+/// credential (it is not passed on).
+const NO_RELAY_TOKEN: &str = "\u{0}no relay token";
+
 /// A `learner serve` process on a loopback port 0, killed when dropped.
 pub struct LearnerProcess {
     /// The child process.
@@ -26,7 +30,9 @@ pub struct LearnerProcess {
 }
 
 impl LearnerProcess {
-    /// Starts `learner serve --listen 127.0.0.1:0 --run-dir RUN_DIR EXTRA…` and waits for its address.
+    /// Starts `learner serve --listen 127.0.0.1:0 --run-dir RUN_DIR EXTRA…` (with `--relay-token-file` of
+    /// [`relay_token_file`] unless `EXTRA` names one: the relays of the tests may send sums) and waits for its
+    /// address.
     pub fn start(run_dir: &Path, extra: &[&str]) -> Self {
         Self::start_on("127.0.0.1:0", run_dir, extra)
     }
@@ -35,6 +41,16 @@ impl LearnerProcess {
     /// its actors look for it) and waits for its address.
     pub fn start_on(listen: &str, run_dir: &Path, extra: &[&str]) -> Self {
         Self::start_with(Command::new(binary("learner")), None, listen, run_dir, extra)
+    }
+
+    /// Starts `learner serve --listen 127.0.0.1:0 --run-dir RUN_DIR EXTRA…` with nothing added: the learner as
+    /// shipped, with no relay credential unless `EXTRA` names one.
+    pub fn start_shipped(run_dir: &Path, extra: &[&str]) -> Self {
+        let mut extra = extra.to_vec();
+        if !extra.contains(&"--relay-token-file") {
+            extra.push(NO_RELAY_TOKEN);
+        }
+        Self::start_with(Command::new(binary("learner")), None, "127.0.0.1:0", run_dir, &extra)
     }
 
     /// Starts `learner serve --listen 0.0.0.0:0 …` inside namespace `netns`, listening on every address of
@@ -48,14 +64,12 @@ impl LearnerProcess {
         std::fs::create_dir_all(run_dir).expect("run dir");
         let log = run_dir.join(format!("learner-{}.log", std::process::id()));
         let log_file = std::fs::OpenOptions::new().create(true).append(true).open(&log).expect("log file");
-        let mut child = command
-            .args(["serve", "--listen", listen, "--run-dir"])
-            .arg(run_dir)
-            .args(extra)
-            .stdout(Stdio::piped())
-            .stderr(log_file)
-            .spawn()
-            .expect("learner starts");
+        command.args(["serve", "--listen", listen, "--run-dir"]).arg(run_dir);
+        command.args(extra.iter().filter(|arg| **arg != NO_RELAY_TOKEN));
+        if !extra.contains(&"--relay-token-file") && !extra.contains(&NO_RELAY_TOKEN) {
+            command.arg("--relay-token-file").arg(relay_token_file());
+        }
+        let mut child = command.stdout(Stdio::piped()).stderr(log_file).spawn().expect("learner starts");
         let mut lines = BufReader::new(child.stdout.take().expect("piped stdout")).lines();
         let mut metrics_address = None;
         let address = loop {

@@ -6,6 +6,21 @@ use std::process::{Child, Command, Stdio};
 
 use crate::*;
 
+/// The relays' credential of the test processes: every [`LearnerProcess`] takes it (`--relay-token-file`) and
+/// every [`RelayProcess`] presents it, unless the test names its own.
+pub const RELAY_TOKEN: &str = "test-relay-credential";
+
+/// A file holding [`RELAY_TOKEN`], written once per test process (in the temporary directory, which processes in
+/// the tests' network namespaces see too).
+pub fn relay_token_file() -> &'static Path {
+    static FILE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    FILE.get_or_init(|| {
+        let path = std::env::temp_dir().join(format!("vsn-test-relay-token-{}", std::process::id()));
+        std::fs::write(&path, RELAY_TOKEN).expect("relay token file");
+        path
+    })
+}
+
 /// A `learner relay` process in front of a learner, killed when dropped.
 pub struct RelayProcess {
     /// The child process.
@@ -21,8 +36,9 @@ pub struct RelayProcess {
 }
 
 impl RelayProcess {
-    /// Starts `learner relay --learner LEARNER --listen 127.0.0.1:0 --metrics 127.0.0.1:0 EXTRA…`, its log in
-    /// `dir`, and waits until it registered with the learner and listens.
+    /// Starts `learner relay --learner LEARNER --listen 127.0.0.1:0 --metrics 127.0.0.1:0 EXTRA…` (with
+    /// `--relay-token-file` of [`relay_token_file`] unless `EXTRA` names one), its log in `dir`, and waits until it
+    /// registered with the learner and listens.
     pub fn start(dir: &Path, learner: &str, extra: &[&str]) -> Self {
         Self::start_on("127.0.0.1:0", dir, learner, extra)
     }
@@ -49,13 +65,11 @@ impl RelayProcess {
         std::fs::create_dir_all(dir).expect("relay dir");
         let log = dir.join(format!("relay-{}.log", listen.replace([':', '.'], "-")));
         let log_file = std::fs::OpenOptions::new().create(true).append(true).open(&log).expect("log file");
-        let mut child = command
-            .args(["relay", "--learner", learner, "--listen", listen, "--metrics", "127.0.0.1:0"])
-            .args(extra)
-            .stdout(Stdio::piped())
-            .stderr(log_file)
-            .spawn()
-            .expect("relay starts");
+        command.args(["relay", "--learner", learner, "--listen", listen, "--metrics", "127.0.0.1:0"]).args(extra);
+        if !extra.contains(&"--relay-token-file") {
+            command.arg("--relay-token-file").arg(relay_token_file());
+        }
+        let mut child = command.stdout(Stdio::piped()).stderr(log_file).spawn().expect("relay starts");
         let mut lines = BufReader::new(child.stdout.take().expect("piped stdout")).lines();
         let (mut metrics_address, mut address) = (None, None);
         while address.is_none() || metrics_address.is_none() {

@@ -453,6 +453,7 @@ impl LearnerArgs {
                 max_host_weights_rate: self.max_host_weights_rate,
             },
             token,
+            relay_token: None,
             run_dir: run_dir.to_owned(),
             config,
             aggregation: AggregationRule {

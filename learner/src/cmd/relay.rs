@@ -24,9 +24,17 @@ pub struct RelayArgs {
     /// `relay-`, the host name and the process id by default.
     #[arg(long)]
     pub id: Option<String>,
-    /// File holding the cluster's shared secret: required of the actors and sent to the learner.
+    /// File holding the actors' shared secret: required of the actors that connect to this relay.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
+    /// File holding the relays' credential (the learner's --relay-token-file), sent to the learner in place of
+    /// the actors' token: only it lets the relay send sums. Give it to relays only, never to actors.
+    #[arg(long)]
+    pub relay_token_file: PathBuf,
+    /// The local address of the connection to the learner, on a host of several (the learner tells relays apart
+    /// by their address, or their client certificate).
+    #[arg(long)]
+    pub upstream_address: Option<std::net::IpAddr>,
     /// PEM certificate (chain) of the relay: serve TLS to the actors (they connect to https://…).
     #[arg(long, requires = "serve_tls_key")]
     pub serve_tls_cert: Option<PathBuf>,
@@ -87,6 +95,11 @@ fn default_id() -> String {
 /// Runs `learner relay` until SIGTERM or SIGINT.
 pub fn run(args: &RelayArgs) -> Result<()> {
     let token = args.token_file.as_deref().map(vsn_proto::transport::read_token).transpose()?;
+    let relay_token = vsn_proto::transport::read_token(&args.relay_token_file)?;
+    anyhow::ensure!(
+        token.as_deref() != Some(relay_token.as_str()),
+        "the relay token is the actors' token: the relay's credential must be its own (`learner token --out relay-token`)"
+    );
     let tls = match (&args.serve_tls_cert, &args.serve_tls_key) {
         (Some(cert), Some(key)) => {
             Some(vsn_proto::transport::server_tls(cert, key, args.serve_tls_client_ca.as_deref())?)
@@ -99,6 +112,8 @@ pub fn run(args: &RelayArgs) -> Result<()> {
         relay_id: args.id.clone().unwrap_or_else(default_id),
         codec: args.codec.codec.into(),
         token,
+        relay_token,
+        upstream_address: args.upstream_address,
         tls,
         learner_tls: args.learner_tls.clone().into(),
         limits: PushLimits {

@@ -21,6 +21,10 @@ pub struct ServeArgs {
     /// File holding a shared secret; every Learner RPC must then carry it as `authorization: Bearer TOKEN`.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
+    /// File holding the relays' credential (made by `learner token`, given only to relays, never to actors): only
+    /// a client carrying it may push a relay's sum of its actors' gradients. Without it no relayed sum is taken.
+    #[arg(long)]
+    pub relay_token_file: Option<PathBuf>,
     /// PEM certificate (chain) of the learner: serve TLS (actors then connect to https://…).
     #[arg(long, requires = "tls_key")]
     pub tls_cert: Option<PathBuf>,
@@ -43,6 +47,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
     let config = args.learner.run_config(&args.run_dir)?;
     let token = args.token_file.as_deref().map(vsn_proto::transport::read_token).transpose()?;
     let mut options = args.learner.serve_options(&args.run_dir, config, token);
+    options.relay_token = args.relay_token_file.as_deref().map(vsn_proto::transport::read_token).transpose()?;
     if args.learner.reproducible {
         let Some(slots) = args.actors else {
             anyhow::bail!("--reproducible needs --actors N: the number of actor slots in the fixed order");

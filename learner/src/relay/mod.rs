@@ -59,8 +59,13 @@ pub struct RelayOptions {
     pub relay_id: String,
     /// The codec of gradients and weights; the learner's and the actors' must be the same.
     pub codec: Codec,
-    /// The shared secret: required of the actors and sent to the learner.
+    /// The actors' shared secret, required of the actors that connect.
     pub token: Option<String>,
+    /// The relay's own credential at the learner (its `--relay-token-file`): what lets the relay send sums.
+    pub relay_token: String,
+    /// The local address of the relay's connection to the learner, on a host of several; the system's choice when
+    /// `None`. The learner tells relays apart by this address (or a client certificate).
+    pub upstream_address: Option<std::net::IpAddr>,
     /// TLS towards the actors (and, with a client CA, mutual TLS); plain HTTP/2 when `None`.
     pub tls: Option<tonic::transport::ServerTlsConfig>,
     /// TLS towards the learner.
@@ -95,7 +100,7 @@ pub async fn run(
     let server = LearnerServer::new(service)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let server = InterceptedService::new(server, TokenCheck::new(options.token.as_deref(), counters.clone()));
+    let server = InterceptedService::new(server, TokenCheck::new(options.token.as_deref(), None, counters.clone()));
     health.set_service_status(LEARNER_SERVICE, ServingStatus::Serving).await;
     let mut builder = vsn_proto::transport::server();
     if let Some(tls) = options.tls.clone() {

@@ -16,7 +16,7 @@ use vsn_proto::v1::{
 use super::RelayOptions;
 use super::sum::Gradient;
 use super::upstream::Upstream;
-use crate::server::rate::RateLimiter;
+use crate::server::rate::{RateLimiter, StreamSlots};
 use crate::server::service::{admit_actor, admit_client, client_identity, requested_codec};
 use crate::server::validate::{Reason, check_actor_id, validate};
 use crate::server::{Counters, PushLimits, WEIGHTS_BURST_SECONDS};
@@ -29,6 +29,11 @@ pub(super) struct RelayService {
     rate: RateLimiter,
     host_rate: RateLimiter,
     weights_rate: RateLimiter,
+    /// The calls forwarded to the learner (`Register`, `Status`, `GetWeights`), per client: no client of the
+    /// host spends the relay's budget at the learner for the others.
+    calls_rate: RateLimiter,
+    /// Weight streams open, per client, as the learner bounds them.
+    streams: Arc<StreamSlots>,
     /// The refusals made here, by reason (the learner's counters, of this process).
     counters: Arc<Counters>,
     sums: mpsc::Sender<Gradient>,
@@ -50,6 +55,8 @@ impl RelayService {
             rate: RateLimiter::default(),
             host_rate: RateLimiter::default(),
             weights_rate: RateLimiter::default(),
+            calls_rate: RateLimiter::default(),
+            streams: Arc::default(),
             counters,
             sums,
             shutdown,
@@ -66,6 +73,20 @@ impl RelayService {
         admit_actor(&self.rate, &self.limits, &self.counters, actor)
     }
 
+    /// The per-client limit on calls forwarded to the learner: the weight-request rate of `limits`, with its
+    /// burst (every actor of the host starting at once).
+    fn admit_call(&self, client: Option<&str>, call: &str) -> Result<(), Status> {
+        let rate = self.limits.max_host_weights_rate;
+        let Some(client) = client else { return Ok(()) };
+        if self.calls_rate.admit_burst(client, rate, rate * WEIGHTS_BURST_SECONDS).is_err() {
+            self.counters.reject(Reason::WeightsRate);
+            return Err(Status::resource_exhausted(format!(
+                "{call} calls from {client} above the relay's limit of {rate} a second for one client"
+            )));
+        }
+        Ok(())
+    }
+
     fn stopped(&self) -> Status {
         Status::unavailable("the relay is stopping")
     }
@@ -74,8 +95,10 @@ impl RelayService {
 #[tonic::async_trait]
 impl Learner for RelayService {
     async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
+        let client = client_identity(&request);
         let request = request.into_inner();
         self.checked_id(&request.actor_id)?;
+        self.admit_call(client.as_deref(), "Register")?;
         if let Err(mismatch) = self.fingerprint.check(request.fingerprint.as_ref()) {
             self.counters.reject(Reason::Fingerprint);
             return Err(Status::invalid_argument(mismatch.to_string()));
@@ -119,6 +142,7 @@ impl Learner for RelayService {
         let client = client_identity(&request);
         let request = request.into_inner();
         self.checked_id(&request.actor_id)?;
+        self.admit_call(client.as_deref(), "GetWeights")?;
         let ours = Codec::try_from(self.fingerprint.codec).unwrap_or(Codec::F32Le);
         let codec = requested_codec(request.codec).inspect_err(|_| self.counters.reject(Reason::Codec))?;
         if codec != ours {
@@ -164,12 +188,19 @@ impl Learner for RelayService {
         &self,
         request: Request<SubscribeRequest>,
     ) -> Result<Response<Self::SubscribeWeightsStream>, Status> {
+        let client = client_identity(&request).unwrap_or_default();
         let request = request.into_inner();
         self.checked_id(&request.actor_id)?;
+        let slot = self.streams.take(&client, !request.presence_only).map_err(|bound| {
+            self.counters.reject(Reason::Streams);
+            Status::resource_exhausted(format!("{client} holds {bound} weight streams of this kind open at the relay"))
+        })?;
         let mut upstream = self.upstream.client().subscribe_weights(request).await?.into_inner();
         let (sender, receiver) = mpsc::channel(2);
         let mut shutdown = self.shutdown.clone();
         tokio::spawn(async move {
+            // Held while the stream is open.
+            let _slot = slot;
             loop {
                 tokio::select! {
                     message = upstream.message() => match message {
@@ -193,6 +224,7 @@ impl Learner for RelayService {
     }
 
     async fn status(&self, request: Request<StatusRequest>) -> Result<Response<StatusReply>, Status> {
+        self.admit_call(client_identity(&request).as_deref(), "Status")?;
         self.upstream.client().status(request.into_inner()).await
     }
 }

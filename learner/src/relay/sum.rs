@@ -400,21 +400,25 @@ impl Summer {
         self.refill();
     }
 
-    /// A sum the learner refused for gradients it saw before: those settled are answered with their first
-    /// outcome, those it holds wait a moment, the others go first in the next sum.
+    /// A sum the learner sent back for some of its members: those refused on their own are answered with their
+    /// refusal, those dropped as stale as not applied, those it had settled before with their first outcome;
+    /// those it holds wait a moment, and the others go first in the next sum.
     fn resum(&mut self, members: Vec<Entry>, conflicts: &[MemberConflict], weights: &Option<Weights>) {
         metrics::counter!("vsn_relay_sum_conflicts_total").increment(conflicts.len() as u64);
         tracing::info!(
             conflicts = conflicts.len(),
             gradients = members.len(),
-            "a sum held pushes the learner had seen; summed again without them"
+            "the learner sent a sum back for some of its members; the others summed again without them"
         );
         let by_member: HashMap<u32, &MemberConflict> = conflicts.iter().map(|c| (c.member, c)).collect();
         let mut again = Vec::new();
         for (index, entry) in members.into_iter().enumerate() {
             match by_member.get(&(index as u32)) {
+                Some(MemberConflict { refused: Some(refusal), .. }) => {
+                    entry.fail(&Status::new(Code::from_i32(refusal.code), refusal.message.clone()))
+                }
                 Some(conflict) if conflict.held => self.parked.push((Instant::now() + PARK, entry)),
-                Some(conflict) => entry.answer(conflict.applied, conflict.version, true, weights),
+                Some(conflict) => entry.answer(conflict.applied, conflict.version, !conflict.stale, weights),
                 None => again.push(entry),
             }
         }
@@ -476,5 +480,181 @@ async fn push_sum(
             }
             Err(status) => return Err(status),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::server::dedup::PushId as HeldId;
+
+    const LINEAGE: &[u8] = b"lineage-1";
+
+    fn summer() -> Summer {
+        let (_stop_tx, stop) = watch::channel(false);
+        Summer {
+            upstream: Upstream::unconnected(LINEAGE),
+            rule: SumRule::default(),
+            codec: Codec::F32Le,
+            pending: Vec::new(),
+            later: VecDeque::new(),
+            parked: Vec::new(),
+            in_flight: InFlight::default(),
+            pushers: Pushers::default(),
+            clock: BatchClock::default(),
+            session: bytes::Bytes::from_static(b"relay-session"),
+            sequence: 0,
+            stop,
+        }
+    }
+
+    /// A validated push of `actor` with identity (`session`, `sequence`), and where its answer arrives.
+    fn gradient(
+        actor: &str,
+        session: &[u8],
+        sequence: u64,
+    ) -> (Gradient, oneshot::Receiver<Result<PushReply, Status>>) {
+        let (reply, answer) = oneshot::channel();
+        let accepted = Accepted {
+            actor_id: actor.into(),
+            client: "127.0.0.1".into(),
+            gradient: vec![1.0, 2.0],
+            norm: 5f64.sqrt(),
+            base_version: 0,
+            stats: Default::default(),
+            id: Some(HeldId { client: "127.0.0.1".into(), session: session.to_vec(), sequence }),
+            paths: Vec::new(),
+            slot: None,
+            relayed: Vec::new(),
+        };
+        (Gradient { accepted, lineage: bytes::Bytes::from_static(LINEAGE), with_weights: false, reply }, answer)
+    }
+
+    fn actors(entries: &[Entry]) -> Vec<&str> {
+        entries.iter().map(|entry| entry.accepted.actor_id.as_str()).collect()
+    }
+
+    fn answered(answer: &mut oneshot::Receiver<Result<PushReply, Status>>) -> Result<PushReply, Status> {
+        answer.try_recv().expect("answered")
+    }
+
+    #[tokio::test]
+    async fn copies_of_a_held_push_wait_for_its_outcome_up_to_a_bound() {
+        let mut summer = summer();
+        let now = Instant::now();
+        let mut answers = Vec::new();
+        for _ in 0..=MAX_COPIES {
+            let (push, answer) = gradient("a", b"s", 1);
+            summer.add(push, now);
+            answers.push(answer);
+        }
+        assert_eq!(summer.pending.len(), 1, "copies join the push they copy, not the sum");
+        assert_eq!(summer.pending[0].replies.len(), MAX_COPIES);
+        let refused = answered(answers.last_mut().expect("answers")).expect_err("one copy too many");
+        assert_eq!(refused.code(), Code::ResourceExhausted);
+
+        summer.pending.remove(0).answer(true, 3, false, &None);
+        let replies: Vec<PushReply> = answers[..MAX_COPIES].iter_mut().map(|a| answered(a).expect("reply")).collect();
+        assert!(replies.iter().all(|reply| reply.applied && reply.version == 3));
+        assert!(!replies[0].duplicate, "the first push is answered as the learner answered it");
+        assert!(replies[1..].iter().all(|reply| reply.duplicate), "its copies as duplicates");
+    }
+
+    #[tokio::test]
+    async fn an_actor_has_one_gradient_a_sum_and_a_bounded_queue_for_later_ones() {
+        let mut summer = summer();
+        let now = Instant::now();
+        let mut answers = Vec::new();
+        for sequence in 1..=(MAX_LATER_PER_ACTOR as u64 + 2) {
+            let (push, answer) = gradient("a", b"s", sequence);
+            summer.add(push, now);
+            answers.push(answer);
+        }
+        let (push, _b) = gradient("b", b"t", 1);
+        summer.add(push, now);
+        assert_eq!(actors(&summer.pending), ["a", "b"]);
+        assert_eq!(summer.later.len(), MAX_LATER_PER_ACTOR);
+        let refused = answered(answers.last_mut().expect("answers")).expect_err("over the per-actor queue");
+        assert_eq!(refused.code(), Code::ResourceExhausted);
+        assert!(refused.message().contains("\"a\""), "{}", refused.message());
+
+        // The next sum takes the oldest waiting gradient of `a`, and only one.
+        summer.pending.clear();
+        summer.refill();
+        assert_eq!(actors(&summer.pending), ["a"]);
+        assert_eq!(summer.pending[0].accepted.id.as_ref().map(|id| id.sequence), Some(2));
+        assert_eq!(summer.later.len(), MAX_LATER_PER_ACTOR - 1);
+    }
+
+    #[tokio::test]
+    async fn the_relay_holds_a_bounded_number_of_gradients() {
+        let mut summer = summer();
+        let now = Instant::now();
+        let mut receivers = Vec::new();
+        for actor in 0..MAX_HELD {
+            let (push, answer) = gradient(&format!("actor-{actor}"), format!("s{actor}").as_bytes(), 1);
+            summer.add(push, now);
+            receivers.push(answer);
+        }
+        assert_eq!(summer.held(), MAX_HELD);
+        let (push, mut answer) = gradient("one-more", b"late", 1);
+        summer.add(push, now);
+        let refused = answered(&mut answer).expect_err("over the relay's bound");
+        assert_eq!(refused.code(), Code::ResourceExhausted);
+        assert_eq!(summer.held(), MAX_HELD, "nothing held beyond the bound");
+        assert!(receivers.iter_mut().all(|answer| answer.try_recv().is_err()), "the held ones still wait");
+    }
+
+    #[tokio::test]
+    async fn a_sum_sent_back_answers_each_member_by_its_conflict_and_sums_the_rest_again_first() {
+        let mut summer = summer();
+        let mut answers = HashMap::new();
+        let mut members = Vec::new();
+        for actor in ["refused", "held", "settled", "stale", "again"] {
+            let (push, answer) = gradient(actor, actor.as_bytes(), 1);
+            let Gradient { accepted, lineage, with_weights, reply } = push;
+            members.push(Entry { accepted, lineage, replies: vec![(reply, with_weights)], since: Instant::now() });
+            answers.insert(actor, answer);
+        }
+        // A newer push of the member sent again came meanwhile, and so did another actor's.
+        let (newer, mut newer_answer) = gradient("again", b"again", 2);
+        summer.add(newer, Instant::now());
+        let (other, _other) = gradient("other", b"other", 1);
+        summer.add(other, Instant::now());
+
+        let conflicts = [
+            MemberConflict {
+                member: 0,
+                refused: Some(vsn_proto::v1::MemberRefusal {
+                    code: Code::PermissionDenied as i32,
+                    message: "not registered through this relay".into(),
+                }),
+                ..Default::default()
+            },
+            MemberConflict { member: 1, held: true, ..Default::default() },
+            MemberConflict { member: 2, applied: true, version: 7, ..Default::default() },
+            MemberConflict { member: 3, stale: true, version: 8, ..Default::default() },
+        ];
+        summer.resum(members, &conflicts, &None);
+
+        let refused = answered(answers.get_mut("refused").expect("refused")).expect_err("its own refusal");
+        assert_eq!(refused.code(), Code::PermissionDenied);
+        assert_eq!(refused.message(), "not registered through this relay");
+        let settled = answered(answers.get_mut("settled").expect("settled")).expect("its first outcome");
+        assert!(settled.applied && settled.duplicate && settled.version == 7, "{settled:?}");
+        let stale = answered(answers.get_mut("stale").expect("stale")).expect("dropped as stale");
+        assert!(!stale.applied && !stale.duplicate && stale.version == 8, "{stale:?}");
+        assert!(answers.get_mut("held").expect("held").try_recv().is_err(), "a held member waits");
+        let parked: Vec<&str> = summer.parked.iter().map(|(_, entry)| entry.accepted.actor_id.as_str()).collect();
+        assert_eq!(parked, ["held"]);
+        assert_eq!(actors(&summer.pending), ["again", "other"], "the member sent again goes first");
+        assert_eq!(summer.pending[0].accepted.id.as_ref().map(|id| id.sequence), Some(1));
+        assert_eq!(actors(summer.later.make_contiguous()), ["again"], "its newer push waits for the sum after");
+        assert!(newer_answer.try_recv().is_err());
+
+        // The parked member goes again once its pause is over.
+        summer.unpark(Instant::now() + PARK);
+        assert!(summer.parked.is_empty());
+        assert_eq!(actors(&summer.pending), ["again", "other", "held"]);
     }
 }

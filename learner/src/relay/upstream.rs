@@ -66,15 +66,21 @@ impl Upstream {
             Some(tls) => endpoint.tls_config(tls).context("invalid TLS settings")?,
             None => endpoint,
         };
-        let auth = AuthToken::new(options.token.as_deref())
-            .context("the token holds characters not allowed in gRPC metadata")?;
+        let endpoint = endpoint.local_address(options.upstream_address);
+        // The relay's own credential, never the actors' token: the learner takes sums only from a relay's.
+        let auth = AuthToken::new(Some(&options.relay_token))
+            .context("the relay token holds characters not allowed in gRPC metadata")?;
         // A lazy channel connects again by itself after the learner went away.
         let client = LearnerClient::with_interceptor(endpoint.connect_lazy(), auth)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
         let mut delay = Duration::from_millis(100);
         let fingerprint = fingerprint(options.codec);
-        let request = RegisterRequest { actor_id: options.relay_id.clone(), fingerprint: Some(fingerprint.clone()) };
+        let request = RegisterRequest {
+            actor_id: options.relay_id.clone(),
+            fingerprint: Some(fingerprint.clone()),
+            session: bytes::Bytes::new(),
+        };
         let reply = loop {
             match client.clone().register(request.clone()).await {
                 Ok(reply) => break reply.into_inner(),
@@ -133,7 +139,11 @@ impl Upstream {
 
     /// Registers the relay again (after the learner refused a sum's lineage: it restarted).
     pub(super) async fn register_again(&self) -> Result<(), Status> {
-        let request = RegisterRequest { actor_id: self.relay_id.clone(), fingerprint: Some(self.fingerprint.clone()) };
+        let request = RegisterRequest {
+            actor_id: self.relay_id.clone(),
+            fingerprint: Some(self.fingerprint.clone()),
+            session: bytes::Bytes::new(),
+        };
         let reply = self.client().register(request).await?.into_inner();
         self.adopt(&reply)
     }
@@ -176,4 +186,24 @@ fn session_of(reply: &RegisterReply) -> Result<Session, Status> {
         ));
     }
     Ok(Session { lineage: reply.lineage.clone(), bounds, max_grad_norm })
+}
+
+#[cfg(test)]
+impl Upstream {
+    /// An upstream of lineage `lineage` whose channel never connects (nothing is sent in the tests that use it:
+    /// they drive the sum task's bookkeeping, not its pushes). Needs a Tokio runtime.
+    pub(super) fn unconnected(lineage: &'static [u8]) -> Arc<Self> {
+        let channel = Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
+        let client = LearnerClient::with_interceptor(channel, AuthToken::new(None).expect("no token"));
+        let bounds = StatsBounds::for_run(&RunConfig::default());
+        let session = Session { lineage: bytes::Bytes::from_static(lineage), bounds, max_grad_norm: 40.0 };
+        Arc::new(Self {
+            client,
+            relay_id: "relay-under-test".into(),
+            fingerprint: fingerprint(vsn_proto::v1::Codec::F32Le),
+            session: RwLock::new(Arc::new(session)),
+            version: AtomicU64::new(0),
+            weights: RwLock::new(None),
+        })
+    }
 }

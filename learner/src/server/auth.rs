@@ -8,37 +8,61 @@ use tonic::{Request, Status};
 use super::counters::Counters;
 use super::validate::Reason;
 
-/// Requires `authorization: Bearer TOKEN` on every Learner RPC when a token is set; the health service stays open
+/// What a client's credential lets it say: the role is in the credential it holds, never in what it sends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// The actors' token (or none where the learner sets none): its own pushes, registrations, weights.
+    Actor,
+    /// The relay token (`--relay-token-file`): also sums of the gradients of actors registered through it.
+    Relay,
+}
+
+impl Role {
+    /// The role the token check put on `request`; `Actor` where no check ran.
+    pub fn of<T>(request: &Request<T>) -> Self {
+        request.extensions().get::<Role>().copied().unwrap_or(Role::Actor)
+    }
+}
+
+/// Requires `authorization: Bearer TOKEN` on every Learner RPC when a token is set, and marks each request with
+/// its [`Role`]: a relay's when it carries the relay token, an actor's otherwise. The health service stays open
 /// for probes.
 #[derive(Clone)]
 pub(crate) struct TokenCheck {
     /// `Bearer TOKEN`, the whole expected header value.
     expected: Option<Arc<[u8]>>,
+    /// `Bearer RELAY_TOKEN`: the relays' credential, apart from the actors'.
+    relay: Option<Arc<[u8]>>,
     counters: Arc<Counters>,
 }
 
 impl TokenCheck {
-    /// The check for `token` (none: every request passes), counting refusals in `counters`.
-    pub(crate) fn new(token: Option<&str>, counters: Arc<Counters>) -> Self {
-        Self { expected: token.map(|t| Arc::from(format!("Bearer {t}").into_bytes())), counters }
+    /// The check for `token` (none: every request passes as an actor's) and the relays' `relay_token` (none: no
+    /// request is a relay's), counting refusals in `counters`.
+    pub(crate) fn new(token: Option<&str>, relay_token: Option<&str>, counters: Arc<Counters>) -> Self {
+        let header = |t: &str| Arc::from(format!("Bearer {t}").into_bytes());
+        Self { expected: token.map(header), relay: relay_token.map(header), counters }
     }
 }
 
 impl tonic::service::Interceptor for TokenCheck {
-    fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
-        let Some(expected) = &self.expected else { return Ok(request) };
+    fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
         let given = request.metadata().get("authorization").map(|v| v.as_bytes()).unwrap_or_default();
-        // Constant time, so that the time of a refusal tells nothing of how much of the token was right.
-        if bool::from(given.ct_eq(expected)) {
-            Ok(request)
+        // Constant time, so that the time of a refusal tells nothing of how much of a token was right.
+        let role = if self.relay.as_ref().is_some_and(|relay| bool::from(given.ct_eq(relay))) {
+            Role::Relay
+        } else if self.expected.as_ref().is_none_or(|expected| bool::from(given.ct_eq(expected))) {
+            Role::Actor
         } else {
             self.counters.reject(Reason::Token);
-            Err(Status::unauthenticated(if given.is_empty() {
+            return Err(Status::unauthenticated(if given.is_empty() {
                 "missing authorization token (the learner runs with --token-file)"
             } else {
                 "wrong authorization token"
-            }))
-        }
+            }));
+        };
+        request.extensions_mut().insert(role);
+        Ok(request)
     }
 }
 

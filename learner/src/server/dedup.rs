@@ -3,11 +3,15 @@
 //! answered with its first outcome instead of being applied twice.
 //!
 //! Memory and work are bounded: the newest [`OUTCOMES_PER_SESSION`] outcomes of each session (an actor has at
-//! most a few pushes unanswered, and resends them in order), at most [`MAX_SESSIONS`] sessions, the least recently
-//! used forgotten first, and at most [`MAX_SESSIONS_PER_CLIENT`] of them from one client, whose own least recently
-//! used go first: a client rotating session ids pushes out its own, never the table. Sessions are keyed by client
-//! and session id, so that no client can answer for another's pushes. Finding the session to forget takes
-//! constant work on average (a queue in order of use, compacted now and then), not a scan of the table.
+//! most a few pushes unanswered, and resends them in order), at most [`MAX_SESSIONS`] sessions, and at most
+//! [`MAX_SESSIONS_PER_CLIENT`] of them from one client, whose own least recently used go first: a client rotating
+//! session ids pushes out its own. When the whole table is full, the client holding the most sessions loses its
+//! least recently used, so no client can push out the sessions of one that holds fewer. Sessions are keyed by the
+//! client that made them (a relay, for its members) and the session id, so that no client can answer for, evict
+//! or settle in advance another's pushes; a push sent again over another path is looked for under the other
+//! clients its session registered through (`registrations`), never under any client's word. Finding the session to forget takes
+//! constant work on average (a queue in order of use per client, compacted now and then); only a full table
+//! looks over its clients for the largest.
 
 use std::collections::{HashMap, VecDeque};
 
@@ -34,17 +38,11 @@ pub struct PushId {
     pub sequence: u64,
 }
 
-/// The client name under which the gradients of relays' sums are remembered, whichever relay or client sent them:
-/// a push an actor sends again through another relay, or straight to the learner, is found under it. No
-/// address or certificate identity takes this form.
-pub const RELAYED: &str = "relayed gradient";
-
 impl PushId {
-    /// This identity as a relayed gradient's: under [`RELAYED`] instead of the sender's client, so that its
-    /// outcome is found whatever path the push takes next. (The relayed gradients of all relays share one
-    /// client's part of the table, [`MAX_SESSIONS_PER_CLIENT`] sessions.)
-    pub fn relayed(self) -> Self {
-        Self { client: RELAYED.to_owned(), ..self }
+    /// The same push as `client` would have recorded it: where a push sent again over another path (another
+    /// relay, or straight to the learner) is looked for.
+    pub fn on(&self, client: &str) -> Self {
+        Self { client: client.to_owned(), ..self.clone() }
     }
 }
 
@@ -90,6 +88,17 @@ impl UseOrder {
         None
     }
 
+    /// When the least recently used session still remembered was used, the entries passed over dropped.
+    fn oldest_use(&mut self, sessions: &HashMap<Key, Session>) -> Option<u64> {
+        while let Some((key, at)) = self.entries.front() {
+            if sessions.get(key).is_some_and(|s| s.used == *at) {
+                return Some(*at);
+            }
+            self.entries.pop_front();
+        }
+        None
+    }
+
     /// Drops the entries passed over, once they outnumber the live ones: constant work per use on average.
     fn compact(&mut self, sessions: &HashMap<Key, Session>, live: usize) {
         if self.entries.len() > 2 * live + 64 {
@@ -102,8 +111,6 @@ impl UseOrder {
 #[derive(Debug, Default)]
 pub struct SettledPushes {
     sessions: HashMap<Key, Session>,
-    /// All sessions in order of use.
-    order: UseOrder,
     /// Each client's sessions in order of use, and how many it has.
     clients: HashMap<String, (UseOrder, usize)>,
     clock: u64,
@@ -121,14 +128,30 @@ impl SettledPushes {
         self.clock += 1;
         let key = (id.client, id.session);
         if !self.sessions.contains_key(&key) {
-            let (order, count) = self.clients.entry(key.0.clone()).or_default();
-            let forget = if *count >= MAX_SESSIONS_PER_CLIENT {
-                order.oldest(&self.sessions)
+            let own = self.clients.get(&key.0).map_or(0, |(_, count)| *count);
+            let from = if own >= MAX_SESSIONS_PER_CLIENT {
+                Some(key.0.clone())
             } else if self.sessions.len() >= MAX_SESSIONS {
-                self.order.oldest(&self.sessions)
+                // The client holding the most sessions gives one up (the newcomer itself when it holds as many);
+                // among clients holding as many, the one whose oldest session was used longest ago.
+                let most = self.clients.values().map(|(_, n)| *n).max().unwrap_or(0);
+                if most > own {
+                    let sessions = &self.sessions;
+                    self.clients
+                        .iter_mut()
+                        .filter(|(_, (_, n))| *n == most)
+                        .filter_map(|(client, (order, _))| Some((order.oldest_use(sessions)?, client.clone())))
+                        .min()
+                        .map(|(_, client)| client)
+                } else {
+                    Some(key.0.clone())
+                }
             } else {
                 None
             };
+            let sessions = &self.sessions;
+            let forget =
+                from.and_then(|client| self.clients.get_mut(&client)).and_then(|(order, _)| order.oldest(sessions));
             if let Some(forgotten) = forget {
                 self.forget(&forgotten);
             }
@@ -141,10 +164,8 @@ impl SettledPushes {
             session.outcomes.pop_front();
         }
         let (order, count) = self.clients.get_mut(&key.0).expect("the client was counted");
-        order.used(key.clone(), self.clock);
+        order.used(key, self.clock);
         order.compact(&self.sessions, *count);
-        self.order.used(key, self.clock);
-        self.order.compact(&self.sessions, self.sessions.len());
     }
 
     fn forget(&mut self, key: &Key) {
@@ -228,5 +249,28 @@ mod tests {
         assert_eq!(table.find(&from("flood", vec![1; 16], 5)), None, "another client's session is not its own");
         // The flood's newest sessions are the ones kept.
         assert!(table.find(&from("flood", (MAX_SESSIONS as u64 * 3 - 1).to_le_bytes().to_vec(), 0)).is_some());
+    }
+
+    #[test]
+    fn several_flooding_clients_fill_the_table_without_pushing_out_a_client_holding_fewer() {
+        let mut table = SettledPushes::default();
+        for session in 0..3u8 {
+            table.record(from("honest", vec![session; 16], 1), Settled { applied: true, version: 1 });
+        }
+        let floods = 5;
+        for n in 0..(MAX_SESSIONS_PER_CLIENT as u64 * 2) {
+            for flood in 0..floods {
+                let client = format!("flood {flood}");
+                table.record(from(&client, n.to_le_bytes().to_vec(), 0), Settled { applied: true, version: n });
+            }
+        }
+        assert_eq!(table.sessions(), MAX_SESSIONS, "the table is full");
+        for session in 0..3u8 {
+            assert!(table.find(&from("honest", vec![session; 16], 1)).is_some(), "the honest client's oldest stay");
+        }
+        let held: Vec<usize> = (0..floods).map(|flood| table.sessions_of(&format!("flood {flood}"))).collect();
+        let (least, most) = (held.iter().min().copied(), held.iter().max().copied());
+        assert!(most.unwrap_or(0) - least.unwrap_or(0) <= 1, "the floods share what is left evenly: {held:?}");
+        assert_eq!(held.iter().sum::<usize>(), MAX_SESSIONS - 3);
     }
 }

@@ -15,6 +15,7 @@
 //! - `apply`: the apply thread (duplicates, batches, clip, optimizer, version, checkpoints).
 //! - [`emulate`]: a cluster of N machines in virtual time, on the apply thread's own code.
 //! - [`dedup`]: the outcomes of recent pushes by identity, so that a push sent again is applied at most once.
+//! - [`registrations`]: which actors and sessions registered through which client: what a relay may speak for.
 //! - [`order`]: the reproducible mode's slots and round-robin order of pushes.
 //! - `weights`: weight snapshots, encoded once per version, and their delivery to subscribers.
 //! - `writer`: the checkpoint writer thread, so that a slow disk never holds an update.
@@ -24,7 +25,8 @@
 //!   CPU record, and the metrics and events of an earlier run set aside; `watchdog`: NOT_SERVING on a stall.
 //! - [`board`]: the TensorBoard event file of a learner start (the records as scalars, the config as text).
 //! - [`live_eval`]: evaluations and episode images of the current weights during training, at low priority.
-//! - `auth`: the token check and the layer that counts refusals tonic makes itself.
+//! - `auth`: the token check (and the role it gives: actor or relay) and the layer that counts refusals tonic makes
+//!   itself.
 //! - `service`: the RPC handlers.
 //!
 //! Architecture invariant: every arrow in `server/` points down. This file holds only the set-up and the listener
@@ -48,6 +50,7 @@ pub mod noise;
 pub mod order;
 pub mod pushers;
 pub mod rate;
+pub mod registrations;
 pub(crate) mod service;
 pub mod share;
 pub mod validate;
@@ -108,6 +111,7 @@ const APPLY_QUEUE: usize = 64;
 pub struct Learner {
     service: Service,
     token: Option<String>,
+    relay_token: Option<String>,
     tls: Option<tonic::transport::ServerTlsConfig>,
     apply: ApplyThread,
     /// How long pushes may wait with nothing applied before health says NOT_SERVING.
@@ -122,6 +126,12 @@ pub struct Learner {
 
 /// Loads or creates the global state, writes the run dir's config, and starts the apply thread.
 pub fn prepare(options: ServeOptions) -> Result<Learner> {
+    if options.relay_token.is_some() && options.relay_token == options.token {
+        anyhow::bail!(
+            "the relay token is the actors' token: a relay's credential must be its own, or every actor could send sums \
+             (make one with `learner token --out relay-token`)"
+        );
+    }
     std::fs::create_dir_all(&options.run_dir)
         .with_context(|| format!("cannot create run dir {}", options.run_dir.display()))?;
     let config_path = options.run_dir.join("config.toml");
@@ -199,10 +209,13 @@ pub fn prepare(options: ServeOptions) -> Result<Learner> {
         apply_failed: apply.failed(),
         weights,
         shutdown,
+        registrations: Default::default(),
+        said: Default::default(),
     };
     Ok(Learner {
         service,
         token: options.token,
+        relay_token: options.relay_token,
         tls: options.tls,
         apply,
         apply_stall_limit: options.apply_stall_limit,
@@ -217,7 +230,18 @@ impl Learner {
     /// Serves on `listener` until `shutdown` completes; then ends the weight streams, drains the apply queue and
     /// writes the final checkpoint, which it returns.
     pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()> + Send) -> Result<Checkpoint> {
-        let Learner { service, token, tls, apply, apply_stall_limit, shutdown_tx, reports, live_stop, counters } = self;
+        let Learner {
+            service,
+            token,
+            relay_token,
+            tls,
+            apply,
+            apply_stall_limit,
+            shutdown_tx,
+            reports,
+            live_stop,
+            counters,
+        } = self;
         // The metrics writer has its own stop, given once the apply thread has applied what was gathered, so that
         // the last line counts every push.
         let (metrics_stop, metrics_stopped) = watch::channel(false);
@@ -226,7 +250,10 @@ impl Learner {
         let server = LearnerServer::new(service)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
-        let server = InterceptedService::new(server, TokenCheck::new(token.as_deref(), counters.clone()));
+        let server = InterceptedService::new(
+            server,
+            TokenCheck::new(token.as_deref(), relay_token.as_deref(), counters.clone()),
+        );
         let (health, health_service) = tonic_health::server::health_reporter();
         health.set_service_status(LEARNER_SERVICE, ServingStatus::Serving).await;
         // Health for Prometheus (the shipped alert rules): 1 while SERVING, 0 once NOT_SERVING.

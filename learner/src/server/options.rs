@@ -39,6 +39,9 @@ pub struct ServeOptions {
     pub limits: PushLimits,
     /// The shared secret every Learner RPC must carry as `authorization: Bearer TOKEN`; none when `None`.
     pub token: Option<String>,
+    /// The relays' credential, apart from the actors' token: only a client that carries it may push relayed sums
+    /// (and speak for the actors registered through it). No relayed sum is taken when `None`.
+    pub relay_token: Option<String>,
     /// TLS (and, with a client CA, mutual TLS); plain HTTP/2 when `None`.
     pub tls: Option<tonic::transport::ServerTlsConfig>,
     /// The reproducible mode: pushes applied in a fixed round-robin order over actor slots; in order of arrival

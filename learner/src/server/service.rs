@@ -8,16 +8,18 @@ use tokio::sync::{mpsc, oneshot, watch};
 use tonic::{Request, Response, Status};
 use vsn_proto::v1::learner_server::Learner;
 use vsn_proto::v1::{
-    Codec, GetWeightsReply, GetWeightsRequest, GradientPush, ModelFingerprint, PushReply, RegisterReply,
-    RegisterRequest, StatusReply, StatusRequest, SubscribeRequest,
+    Codec, GetWeightsReply, GetWeightsRequest, GradientPush, MemberConflict, MemberRefusal, ModelFingerprint,
+    PushReply, RegisterReply, RegisterRequest, StatusReply, StatusRequest, SubscribeRequest,
 };
 
 use super::apply::ApplyMessage;
+use super::auth::Role;
 use super::counters::Counters;
 use super::options::PushLimits;
 use super::order::SlotTable;
 use super::rate::{MAX_TRACKED_ACTORS, RateLimiter, RateRefusal};
-use super::validate::{Reason, Refusal, check_actor_id, validate};
+use super::registrations::Registrations;
+use super::validate::{Accepted, Reason, Refusal, check_actor_id, validate};
 use super::weights::{self, WeightSnapshot, WeightStream};
 
 /// The run config as the learner hands it to every actor that registers.
@@ -52,6 +54,25 @@ pub(super) struct Service {
     pub(super) apply_failed: Arc<std::sync::atomic::AtomicBool>,
     pub(super) weights: watch::Receiver<Arc<WeightSnapshot>>,
     pub(super) shutdown: watch::Receiver<bool>,
+    /// Which actors (and sessions) registered through which client: what a relay may speak for.
+    pub(super) registrations: std::sync::Mutex<Registrations>,
+    /// The clients told of already in the log, per kind of refusal: a refusal is logged once per client.
+    pub(super) said: Said,
+}
+
+/// Clients whose refusal of one kind was logged already, so that a flood is logged once, not once a push.
+#[derive(Debug, Default)]
+pub(super) struct Said(std::sync::Mutex<std::collections::HashSet<(Reason, String)>>);
+
+impl Said {
+    /// Clients remembered; past them every refusal is logged again at debug level only.
+    const MAX: usize = 4096;
+
+    /// Whether `client`'s refusal for `reason` is the first logged (and so to log at warning level).
+    pub(super) fn first(&self, reason: Reason, client: &str) -> bool {
+        let mut said = self.0.lock().expect("said lock");
+        said.len() < Self::MAX && said.insert((reason, client.to_owned()))
+    }
 }
 
 /// The gRPC name of the learner service, as the health service reports it.
@@ -161,13 +182,98 @@ impl Service {
         self.counters.reject(refusal.reason());
         refusal.status()
     }
+
+    /// The refusal of a relayed sum from a client without the relay credential: counted, logged once per client.
+    fn refuse_sum_role(&self, client: &str) -> Status {
+        self.counters.reject(Reason::RelayRole);
+        let why = "a relayed sum needs the relay credential (the learner's --relay-token-file, given only to \
+                   relays): this client's credential is an actor's, which may push only its own gradients";
+        if self.said.first(Reason::RelayRole, client) {
+            tracing::warn!(%client, "relayed sum refused: the client holds no relay credential");
+        } else {
+            tracing::debug!(%client, "relayed sum refused: the client holds no relay credential");
+        }
+        Status::permission_denied(why)
+    }
+
+    /// A relayed sum none of which is applied because of the members `refused` (each counted already, with the
+    /// status its own push would have had): the relay answers those and sends the others again.
+    fn refuse_members(&self, client: &str, refused: Vec<(u32, Status)>, current: u64) -> PushReply {
+        let first = refused.first().map(|(_, status)| status.message().to_owned()).unwrap_or_default();
+        if self.said.first(Reason::NotRegistered, client) {
+            tracing::warn!(%client, refused = refused.len(), %first, "relayed sum sent back: members refused on their own");
+        } else {
+            tracing::debug!(%client, refused = refused.len(), %first, "relayed sum sent back: members refused on their own");
+        }
+        let conflicts = refused
+            .into_iter()
+            .map(|(member, status)| MemberConflict {
+                member,
+                refused: Some(MemberRefusal { code: status.code() as i32, message: status.message().to_owned() }),
+                ..MemberConflict::default()
+            })
+            .collect();
+        PushReply { applied: false, version: current, conflicts, ..PushReply::default() }
+    }
+
+    /// What the relay `client` may speak for: every member registered through it with its session, then each at
+    /// its actor's push rate. `None` when every member passes; else the reply that sends the sum back with the
+    /// members refused (a rate is spent only once every member is known).
+    fn admit_members(&self, client: &str, accepted: &mut Accepted, current: u64) -> Option<PushReply> {
+        let now = std::time::Instant::now();
+        let mut refused = Vec::new();
+        {
+            let mut registrations = self.registrations.lock().expect("registrations lock");
+            for (index, member) in accepted.relayed.iter().enumerate() {
+                let session = member.id.as_ref().map_or(&[][..], |id| &id.session);
+                if let Err(unknown) = registrations.member(client, &member.actor_id, session, now) {
+                    self.counters.reject(Reason::NotRegistered);
+                    refused.push((index as u32, Status::permission_denied(unknown.to_string())));
+                }
+            }
+        }
+        if refused.is_empty() {
+            for (index, member) in accepted.relayed.iter().enumerate() {
+                if let Err(status) = self.admit_actor(&member.actor_id) {
+                    refused.push((index as u32, status));
+                }
+            }
+        }
+        (!refused.is_empty()).then(|| self.refuse_members(client, refused, current))
+    }
+
+    /// Keys the push's identities (and its members') by `client`, the identity that made them, with the other
+    /// paths their sessions registered through.
+    fn key_identities(&self, client: &str, accepted: &mut Accepted) {
+        accepted.client = client.to_owned();
+        let registrations = self.registrations.lock().expect("registrations lock");
+        if let Some(id) = &mut accepted.id {
+            id.client = client.to_owned();
+            // A relay's sum has a session of the relay's own, which registered nowhere.
+            if accepted.relayed.is_empty() {
+                accepted.paths = registrations.other_paths(&id.session, client);
+            }
+        }
+        for member in &mut accepted.relayed {
+            if let Some(id) = &mut member.id {
+                id.client = client.to_owned();
+                member.paths = registrations.other_paths(&id.session, client);
+            }
+        }
+    }
 }
 
 #[tonic::async_trait]
 impl Learner for Service {
     async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterReply>, Status> {
+        let client = client_identity(&request).unwrap_or_default();
+        let role = Role::of(&request);
         let request = request.into_inner();
         self.checked_id(&request.actor_id)?;
+        if request.session.len() > super::dedup::MAX_SESSION_BYTES {
+            self.counters.reject(Reason::PushId);
+            return Err(Refusal::PushId(request.session.len()).status());
+        }
         if let Err(mismatch) = self.fingerprint.check(request.fingerprint.as_ref()) {
             self.counters.reject(Reason::Fingerprint);
             tracing::warn!(actor = %request.actor_id, %mismatch, "registration refused");
@@ -180,7 +286,15 @@ impl Learner for Service {
             })?),
             None => None,
         };
-        tracing::info!(actor = %request.actor_id, slot = reproducible.as_ref().map(|r| r.slot), "actor registered");
+        let relay = role == Role::Relay;
+        self.registrations.lock().expect("registrations lock").register(
+            &client,
+            relay,
+            &request.actor_id,
+            &request.session,
+            std::time::Instant::now(),
+        );
+        tracing::info!(actor = %request.actor_id, %client, relay, slot = reproducible.as_ref().map(|r| r.slot), "actor registered");
         Ok(Response::new(RegisterReply {
             version: self.weights.borrow().version,
             scenario_toml: self.config_toml.scenario.clone(),
@@ -192,10 +306,23 @@ impl Learner for Service {
 
     async fn push_gradients(&self, request: Request<GradientPush>) -> Result<Response<PushReply>, Status> {
         let client = client_identity(&request);
+        let role = Role::of(&request);
         let push = request.into_inner();
         let with_weights = push.reply_with_weights;
+        let relayed = push.relayed.is_some();
         self.checked_id(&push.actor_id)?;
         admit_client(&self.host_rate, &self.limits, &self.counters, client.as_deref())?;
+        if relayed && self.slots.is_some() {
+            self.counters.reject(Reason::Relayed);
+            return Err(Status::failed_precondition(
+                "a reproducible run takes each slot's pushes in turn, not relayed sums: connect its actors straight \
+                 to the learner",
+            ));
+        }
+        let client = client.unwrap_or_default();
+        if relayed && role != Role::Relay {
+            return Err(self.refuse_sum_role(&client));
+        }
         let slot = match &self.slots {
             // The order itself holds each slot to its turn, and a rate refusal would put the actor out of step.
             Some(table) => Some(table.slot_of(&push.actor_id).ok_or_else(|| {
@@ -204,28 +331,29 @@ impl Learner for Service {
                     push.actor_id
                 ))
             })?),
+            // A relay's sum is limited by its members, each at its actor's rate.
+            None if relayed => None,
             None => {
                 self.admit_actor(&push.actor_id)?;
                 None
             }
         };
-        if push.relayed.is_some() && self.slots.is_some() {
-            self.counters.reject(Reason::Relayed);
-            return Err(Status::failed_precondition(
-                "a reproducible run takes each slot's pushes in turn, not relayed sums: connect its actors straight \
-                 to the learner",
-            ));
-        }
         let current = self.weights.borrow().version;
         let bytes = push.gradient.len();
-        let mut accepted = validate(push, &self.fingerprint, &self.limits, &self.bounds, &self.lineage, current)
-            .map_err(|refusal| self.refuse(&refusal))?;
+        let mut accepted = match validate(push, &self.fingerprint, &self.limits, &self.bounds, &self.lineage, current) {
+            Ok(accepted) => accepted,
+            Err(Refusal::Members(refused)) => {
+                let refused = refused.into_iter().map(|(index, refusal)| (index, self.refuse(&refusal))).collect();
+                return Ok(Response::new(self.refuse_members(&client, refused, current)));
+            }
+            Err(refusal) => return Err(self.refuse(&refusal)),
+        };
+        if relayed && let Some(reply) = self.admit_members(&client, &mut accepted, current) {
+            return Ok(Response::new(reply));
+        }
         self.counters.gradient_bytes(bytes);
         accepted.slot = slot;
-        accepted.client = client.unwrap_or_default();
-        if let Some(id) = &mut accepted.id {
-            id.client = accepted.client.clone();
-        }
+        self.key_identities(&client, &mut accepted);
         let (reply, answer) = oneshot::channel();
         hand_over(&self.apply, &self.counters, ApplyMessage::Gradient(accepted, reply))
             .await

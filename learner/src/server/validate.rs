@@ -52,6 +52,10 @@ pub enum Reason {
     Streams,
     /// A relay's sum that cannot be what its members add up to, or that this learner does not take.
     Relayed,
+    /// A relayed sum from a client without the relay credential.
+    RelayRole,
+    /// A relay's member whose actor (or session) did not register through that relay.
+    NotRegistered,
 }
 
 impl Reason {
@@ -77,6 +81,8 @@ impl Reason {
             Reason::WeightsRate => "weights_rate",
             Reason::Streams => "streams",
             Reason::Relayed => "relayed",
+            Reason::RelayRole => "relay_role",
+            Reason::NotRegistered => "not_registered",
         }
     }
 }
@@ -135,6 +141,10 @@ pub enum Refusal {
     /// A relay's sum that its members cannot add up to, or one this learner does not take.
     #[error("relayed sum refused: {0}")]
     Relayed(String),
+    /// Members of a relay's sum refused on their own (by index), each with its own refusal: the sum is not
+    /// applied, and the relay answers those members and sends the others again.
+    #[error("relayed sum refused: {} of its members refused", .0.len())]
+    Members(Vec<(u32, Refusal)>),
 }
 
 impl Refusal {
@@ -150,7 +160,7 @@ impl Refusal {
             Refusal::Stats(_) => Reason::Stats,
             Refusal::PushId(_) => Reason::PushId,
             Refusal::Lineage => Reason::Lineage,
-            Refusal::Relayed(_) => Reason::Relayed,
+            Refusal::Relayed(_) | Refusal::Members(_) => Reason::Relayed,
         }
     }
 
@@ -184,6 +194,9 @@ pub struct Accepted {
     pub stats: RolloutStats,
     /// Its identity, when the actor sent one: what makes applying it at most once possible.
     pub id: Option<super::dedup::PushId>,
+    /// The other clients its session registered through (`registrations`), where a copy sent over another path
+    /// is looked for; set by the service.
+    pub paths: Vec<String>,
     /// The sender's slot in a reproducible run (set by the service from its registration).
     pub slot: Option<u32>,
     /// The gradients a relay summed into `gradient` (each clipped to `max_grad_norm` before it was added); empty
@@ -202,8 +215,10 @@ pub struct RelayedMember {
     pub stats: RolloutStats,
     /// Its global norm before the relay clipped it.
     pub norm: f64,
-    /// Its push identity, keyed as a relayed gradient's (`dedup::PushId::relayed`).
+    /// Its push identity, keyed by the relay that sent it (set by the service).
     pub id: Option<super::dedup::PushId>,
+    /// The other clients its session registered through, as [`Accepted::paths`].
+    pub paths: Vec<String>,
 }
 
 impl Accepted {
@@ -318,7 +333,7 @@ pub fn validate(
     let norm = global_norm(&gradient);
     let id = push_id(push.id)?;
     if let Some(sum) = push.relayed {
-        let relayed = validate_members(sum, norm, limits, bounds, current)?;
+        let relayed = validate_members(sum, norm, fingerprint.codec, limits, bounds, current)?;
         let base_version = relayed.iter().map(|m| m.base_version).min().unwrap_or(0);
         let mut stats = RolloutStats::default();
         for member in &relayed {
@@ -336,6 +351,7 @@ pub fn validate(
             base_version,
             stats,
             id,
+            paths: Vec::new(),
             slot: None,
             relayed,
         });
@@ -357,6 +373,7 @@ pub fn validate(
         base_version: push.base_version,
         stats,
         id,
+        paths: Vec::new(),
         slot: None,
         relayed: Vec::new(),
     })
@@ -376,13 +393,30 @@ fn push_id(id: Option<vsn_proto::v1::PushId>) -> Result<Option<super::dedup::Pus
     }
 }
 
+/// The largest relative error the relay's arithmetic and its codec can add to a sum of `members` clipped
+/// gradients: the clip's scaling and the f32 additions (a few units of f32's roundoff each), then the encoding's
+/// rounding of every value (half a unit in the last place: 2⁻²⁴ for f32, 2⁻⁸ for bf16), which can lengthen the
+/// whole vector by as much.
+pub fn sum_slack(members: usize, codec: i32) -> f64 {
+    let f32_unit = f64::from(f32::EPSILON) / 2.0;
+    let rounding = match vsn_proto::v1::Codec::try_from(codec) {
+        Ok(vsn_proto::v1::Codec::Bf16Le) => 2f64.powi(-8),
+        _ => f32_unit,
+    };
+    let arithmetic = (members as f64 + 4.0) * f32_unit;
+    (1.0 + arithmetic) * (1.0 + rounding) - 1.0
+}
+
 /// Checks a relay's members as their own pushes would be checked (actor id, norm limit, base version,
-/// statistics, identity), that no actor or identity is in the sum twice, and that the sum of norm `sum_norm` is
-/// no longer than the members' norms clipped to the run's `max_grad_norm` add up to (the triangle inequality, with
-/// f32 rounding's slack): a relay cannot claim gradients it did not add.
+/// statistics, identity), each on its own: members refused are named with their refusals
+/// ([`Refusal::Members`]), so that the others are not refused with them. Then, of the sum as a whole: that no
+/// actor or identity is in it twice, and that the sum of norm `sum_norm` is no longer than the members' norms
+/// clipped to the run's `max_grad_norm` add up to (the triangle inequality, with the slack of the relay's
+/// arithmetic and of `codec`'s rounding, [`sum_slack`]): a relay cannot claim gradients it did not add.
 fn validate_members(
     sum: vsn_proto::v1::RelayedSum,
     sum_norm: f64,
+    codec: i32,
     limits: &PushLimits,
     bounds: &StatsBounds,
     current: u64,
@@ -401,8 +435,9 @@ fn validate_members(
     let mut actors = std::collections::HashSet::new();
     let mut ids = std::collections::HashSet::new();
     let mut members = Vec::with_capacity(sum.members.len());
+    let mut refused = Vec::new();
     let mut bound = 0.0;
-    for member in sum.members {
+    for (index, member) in sum.members.into_iter().enumerate() {
         if member.actor_id.len() > MAX_ACTOR_ID_BYTES {
             return refuse(format!(
                 "a member's actor id of {} bytes, at most {MAX_ACTOR_ID_BYTES}",
@@ -416,28 +451,41 @@ fn validate_members(
         if !(norm.is_finite() && norm >= 0.0) {
             return refuse(format!("actor {:?}'s norm {norm}", member.actor_id));
         }
-        if limits.refuse_norm_above > 0.0 && norm > limits.refuse_norm_above {
-            return Err(Refusal::Norm { norm, limit: limits.refuse_norm_above });
-        }
-        if member.base_version > current {
-            return Err(Refusal::FutureVersion { base: member.base_version, current });
-        }
-        let stats = RolloutStats::from(member.stats.unwrap_or_default());
-        bounds.check(&stats)?;
-        let id = push_id(member.id)?.map(super::dedup::PushId::relayed);
+        let id = push_id(member.id)?;
         if let Some(id) = &id
             && !ids.insert((id.session.clone(), id.sequence))
         {
             return refuse(format!("push {} of one session twice in one sum", id.sequence));
         }
         bound += if bounds.max_grad_norm > 0.0 { norm.min(bounds.max_grad_norm) } else { norm };
-        members.push(RelayedMember { actor_id: member.actor_id, base_version: member.base_version, stats, norm, id });
+        let stats = RolloutStats::from(member.stats.unwrap_or_default());
+        let own = if limits.refuse_norm_above > 0.0 && norm > limits.refuse_norm_above {
+            Err(Refusal::Norm { norm, limit: limits.refuse_norm_above })
+        } else if member.base_version > current {
+            Err(Refusal::FutureVersion { base: member.base_version, current })
+        } else {
+            bounds.check(&stats)
+        };
+        match own {
+            Ok(()) => members.push(RelayedMember {
+                actor_id: member.actor_id,
+                base_version: member.base_version,
+                stats,
+                norm,
+                id,
+                paths: Vec::new(),
+            }),
+            Err(refusal) => refused.push((index as u32, refusal)),
+        }
     }
-    if sum_norm > bound * (1.0 + 1e-4) + 1e-6 {
+    let count = members.len() + refused.len();
+    if sum_norm > bound * (1.0 + sum_slack(count, codec)) + 1e-6 {
         return refuse(format!(
-            "a sum of norm {sum_norm:.6e} from {} gradients whose clipped norms add up to {bound:.6e}",
-            members.len()
+            "a sum of norm {sum_norm:.6e} from {count} gradients whose clipped norms add up to {bound:.6e}"
         ));
+    }
+    if !refused.is_empty() {
+        return Err(Refusal::Members(refused));
     }
     Ok(members)
 }
@@ -512,18 +560,89 @@ mod tests {
         assert_eq!(accepted.base_version, 3, "the oldest member's");
         assert_eq!(accepted.stats.agent_steps, 320, "the members' totals");
         let ids: Vec<_> = accepted.relayed.iter().map(|m| m.id.clone().unwrap().client).collect();
-        assert_eq!(ids, [super::super::dedup::RELAYED; 2], "members are keyed as relayed gradients");
+        assert_eq!(ids, ["", ""], "members are keyed by the client that sent them, which the service knows");
         // Longer than the members' norms clipped (40 each) add up to: gradients the relay did not add.
         let long = sum(1.0, &[("a", 3, 50.0), ("b", 3, 50.0)]);
         assert_eq!(reason(long), Reason::Relayed);
         assert_eq!(reason(sum(1e-3, &[("a", 3, norm), ("a", 4, norm)])), Reason::Relayed, "one actor twice");
-        assert_eq!(reason(sum(1e-3, &[("a", 6, norm)])), Reason::FutureVersion, "a member from the future");
-        assert_eq!(reason(sum(1e-3, &[("a", 3, 2000.0)])), Reason::Norm, "a member over the norm limit");
         assert_eq!(reason(sum(1e-3, &[("a", 3, f64::NAN)])), Reason::Relayed);
         assert_eq!(reason(sum(1e-3, &[])), Reason::Relayed, "an empty sum");
         let squares = StatsBounds { relayed_sums: false, ..BOUNDS };
         let refusal = validate(sum(1e-3, &[("a", 3, norm)]), &fingerprint(Codec::F32Le), &LIMITS, &squares, b"", 5);
         assert_eq!(refusal.unwrap_err().reason(), Reason::Relayed, "a rule that needs each gradient's squares");
+    }
+
+    #[test]
+    fn members_are_refused_one_by_one_and_their_neighbours_are_not() {
+        let norm = (PARAMETER_COUNT as f64).sqrt() * 1e-3;
+        let members = [("a", 3, norm), ("future", 6, norm), ("b", 5, norm), ("huge", 3, 2000.0)];
+        let refusal = validate(sum(1e-3, &members), &fingerprint(Codec::F32Le), &LIMITS, &BOUNDS, b"", 5);
+        let Err(Refusal::Members(refused)) = refusal else { panic!("{refusal:?}") };
+        let reasons: Vec<(u32, Reason)> = refused.iter().map(|(index, r)| (*index, r.reason())).collect();
+        assert_eq!(reasons, [(1, Reason::FutureVersion), (3, Reason::Norm)], "a and b are not refused");
+        let codes: Vec<tonic::Code> = refused.iter().map(|(_, r)| r.status().code()).collect();
+        assert_eq!(codes, [tonic::Code::FailedPrecondition, tonic::Code::OutOfRange]);
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(16))]
+        /// A bf16 relay's honest sums pass the triangle check: heavy-tailed gradients, many at the clip, clipped
+        /// and summed in f32 as the relay does, then rounded to bf16 as it sends them.
+        #[test]
+        fn honest_bf16_sums_of_clipped_gradients_are_never_refused(
+            seed in 0u64..u64::MAX,
+            members in 1usize..24,
+            scale in 0.5f64..200.0,
+        ) {
+            use rand::{RngExt, SeedableRng};
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+            let clip = BOUNDS.max_grad_norm;
+            let mut total = vec![0f32; PARAMETER_COUNT];
+            let mut claims = Vec::new();
+            for m in 0..members {
+                // Cauchy-like tails: a few coordinates carry most of the norm.
+                let mut g: Vec<f32> = (0..PARAMETER_COUNT)
+                    .map(|_| {
+                        let u: f64 = rng.random_range(1e-6..1.0);
+                        let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
+                        (sign * scale * 1e-3 / u) as f32
+                    })
+                    .collect();
+                let norm = global_norm(&g);
+                vsn_common::optim::clip_to_norm(&mut g, norm, clip);
+                total.iter_mut().zip(&g).for_each(|(t, v)| *t += v);
+                claims.push((format!("actor-{m}"), norm));
+            }
+            let relayed = claims
+                .iter()
+                .enumerate()
+                .map(|(index, (actor, norm))| vsn_proto::v1::RelayedGradient {
+                    actor_id: actor.clone(),
+                    base_version: 0,
+                    stats: push(&[], 0).stats,
+                    norm: *norm,
+                    id: Some(vsn_proto::v1::PushId { session: b"s".to_vec().into(), sequence: index as u64 }),
+                })
+                .collect();
+            let push = GradientPush {
+                fingerprint: Some(fingerprint(Codec::Bf16Le)),
+                gradient: codec::encode(&total, Codec::Bf16Le).into(),
+                relayed: Some(vsn_proto::v1::RelayedSum { members: relayed }),
+                stats: None,
+                ..push(&[], 0)
+            };
+            let limits = PushLimits { refuse_norm_above: 0.0, ..LIMITS };
+            let checked = validate(push, &fingerprint(Codec::Bf16Le), &limits, &BOUNDS, b"", 5);
+            proptest::prop_assert!(checked.is_ok(), "{:?}", checked.err());
+        }
+    }
+
+    #[test]
+    fn the_slack_is_bf16s_rounding_for_bf16_sums_and_f32s_for_f32_sums() {
+        // A clipped gradient of norm 40 comes out of a bf16 relay at up to 40 · (1 + 2⁻⁸) ≈ 40.16.
+        assert!(sum_slack(1, Codec::Bf16Le as i32) > 40.05 / 40.0 - 1.0);
+        assert!(sum_slack(1, Codec::Bf16Le as i32) < 4e-3);
+        assert!(sum_slack(256, Codec::F32Le as i32) < 1e-4, "f32 sums keep a tight bound");
     }
 
     #[test]

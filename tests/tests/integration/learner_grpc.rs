@@ -64,7 +64,11 @@ fn wrong_fingerprints_and_bad_gradients_are_refused_and_change_nothing() {
         wrong.architecture = "rn-v0 g:60-64".into();
         wrong.parameter_count = 12;
         let refused = client
-            .register(RegisterRequest { actor_id: "old".into(), fingerprint: Some(wrong.clone()) })
+            .register(RegisterRequest {
+                actor_id: "old".into(),
+                fingerprint: Some(wrong.clone()),
+                ..Default::default()
+            })
             .await
             .unwrap_err();
         assert_eq!(refused.code(), Code::InvalidArgument);
@@ -206,7 +210,11 @@ fn a_reproducible_learner_gives_each_actor_id_a_slot_and_applies_nothing_before_
     let gradient = codec::encode(&vec![0.01; PARAMETER_COUNT], Codec::F32Le);
     runtime().block_on(async {
         let mut client = learner.client().await;
-        let register = |id: &str| RegisterRequest { actor_id: id.into(), fingerprint: Some(fingerprint(Codec::F32Le)) };
+        let register = |id: &str| RegisterRequest {
+            actor_id: id.into(),
+            fingerprint: Some(fingerprint(Codec::F32Le)),
+            ..Default::default()
+        };
         let a = client.register(register("a")).await.unwrap().into_inner().reproducible.expect("a slot");
         let b = client.register(register("b")).await.unwrap().into_inner().reproducible.expect("a slot");
         assert_eq!((a.slot, b.slot, a.slots), (0, 1, 2));

@@ -19,3 +19,4 @@ mod security_and_telemetry;
 mod sweep_cli;
 mod tls;
 mod train_cli;
+mod trust;

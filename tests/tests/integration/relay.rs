@@ -104,6 +104,37 @@ fn two_relays_and_a_direct_actor_use_every_gradient_once_counted_as_the_actors_p
     });
 }
 
+/// bf16 rounds every value of a sum by up to 2⁻⁸ of itself, which can make the sum a little longer than its
+/// members' clipped norms add up to: the learner's triangle check allows for the codec, so an honest relay's bf16
+/// sums are all taken.
+#[test]
+fn a_bf16_relays_honest_sums_are_all_taken() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_run_config(dir.path());
+    let args = ["--config", config.as_str(), "--max-push-rate", "0", "--metrics", "127.0.0.1:0", "--codec", "bf16"];
+    let learner = LearnerProcess::start(&dir.path().join("run"), &args);
+    let relay_args = ["--codec", "bf16", "--max-push-rate", "0", "--target-staleness", "0", "--sum-wait-ms", "1000"];
+    let relay = RelayProcess::start(&dir.path().join("relay"), &learner.uri(), &relay_args);
+    const PUSHES: u64 = 12;
+    let pushes = PUSHES.to_string();
+    let mut actors: Vec<_> = (0..3)
+        .map(|a| {
+            let (id, seed) = (format!("bf16-actor-{a}"), (20 + a).to_string());
+            start_actor(&relay.uri(), &["--id", &id, "--seed", &seed, "--max-pushes", &pushes, "--codec", "bf16"])
+        })
+        .collect();
+    wait_for_actors(&mut actors);
+
+    let status = learner.status();
+    assert_eq!(status.pushes_received, 3 * PUSHES, "{status:?}\n{}", learner.log_text());
+    assert_eq!(status.rejected, 0, "{}", learner.log_text());
+    let text = learner.scrape();
+    assert_eq!(metric(&text, "vsn_learner_rejected_total{reason=\"relayed\"}").unwrap_or(0.0), 0.0, "{text}");
+    let sums = relay_metric(&relay, "vsn_relay_sums_sent_total");
+    assert!(sums <= (3 * PUSHES / 2) as f64, "the relay's sums held 2 gradients or more on average: {sums}");
+    assert_eq!(relay_metric(&relay, "vsn_relay_sum_conflicts_total"), 0.0);
+}
+
 #[test]
 fn a_relay_killed_with_a_sum_in_flight_costs_nothing_twice_and_its_actors_go_on_to_the_learner() {
     relay_killed_with_a_sum_in_flight(false);
@@ -161,8 +192,11 @@ fn relay_killed_with_a_sum_in_flight(replace: bool) {
 
 /// Registers `actor` through `client`; the reply.
 async fn register(client: &mut LearnerClient<tonic::transport::Channel>, actor: &str) -> vsn_proto::v1::RegisterReply {
-    let request =
-        RegisterRequest { actor_id: actor.into(), fingerprint: Some(vsn_proto::convert::fingerprint(Codec::F32Le)) };
+    let request = RegisterRequest {
+        actor_id: actor.into(),
+        fingerprint: Some(vsn_proto::convert::fingerprint(Codec::F32Le)),
+        session: b"relay-test".to_vec().into(),
+    };
     client.register(request).await.unwrap().into_inner()
 }
 

@@ -28,7 +28,7 @@ fn with_a_token_every_learner_rpc_requires_it_and_health_stays_open() {
 
     runtime().block_on(async {
         let mut client = learner.client().await;
-        let register = RegisterRequest { actor_id: "x".into(), fingerprint: None };
+        let register = RegisterRequest { actor_id: "x".into(), ..Default::default() };
         let refused = client.register(register).await.unwrap_err();
         assert_eq!(refused.code(), Code::Unauthenticated, "{refused:?}");
         assert!(refused.message().contains("missing authorization token"), "{refused:?}");

@@ -90,6 +90,39 @@ pub(crate) struct Applier {
     /// turn), each with the replies of copies sent again while it was held: answered with its outcome when it is
     /// settled, never held as pushes of their own.
     pub(super) in_flight: HashMap<PushId, Vec<ReplyTo>>,
+    /// Members of relayed sums sent back because a neighbour was too stale: counted received already, so not
+    /// again when they come back in the relay's next sum.
+    pub(super) returned: Returned,
+}
+
+/// The identities of members sent back to their relay after they were counted received, oldest first; bounded
+/// (a relay that never sends them again leaves no lasting trace).
+#[derive(Debug, Default)]
+pub(crate) struct Returned {
+    ids: std::collections::HashSet<PushId>,
+    order: std::collections::VecDeque<PushId>,
+}
+
+impl Returned {
+    /// Identities remembered at most.
+    const MAX: usize = 4096;
+
+    /// Notes that `id` was sent back.
+    fn add(&mut self, id: PushId) {
+        if self.ids.insert(id.clone()) {
+            self.order.push_back(id);
+        }
+        while self.order.len() > Self::MAX {
+            if let Some(old) = self.order.pop_front() {
+                self.ids.remove(&old);
+            }
+        }
+    }
+
+    /// Whether `id` was sent back (and is no longer).
+    fn take(&mut self, id: &PushId) -> bool {
+        self.ids.remove(id)
+    }
 }
 
 /// Copies of one held push that wait for its outcome; more are refused.
@@ -130,6 +163,7 @@ impl Applier {
             checkpoint_due: false,
             noise: NoiseScale::default(),
             in_flight: HashMap::new(),
+            returned: Returned::default(),
         }
     }
 
@@ -161,18 +195,18 @@ impl Applier {
             self.pushers.arrived(&push.client, &member.actor_id, now);
         }
         let reply = self.reply_unless_settled(push, reply)?;
-        if let Some(id) = &push.id {
-            let key = if self.in_flight.contains_key(id) { Some(id.clone()) } else { self.held_as_relayed(id) };
-            if let Some(copies) = key.and_then(|key| self.in_flight.get_mut(&key)) {
-                self.counters.duplicate();
-                if copies.len() >= MAX_COPIES_WAITING {
-                    let refusal = "more copies of this push wait for its outcome than the learner keeps";
-                    let _ = reply.send(Err(Status::resource_exhausted(refusal)));
-                } else {
-                    copies.push(reply);
-                }
-                return None;
+        if let Some(id) = &push.id
+            && let Some(key) = self.held_key(id, &push.paths)
+            && let Some(copies) = self.in_flight.get_mut(&key)
+        {
+            self.counters.duplicate();
+            if copies.len() >= MAX_COPIES_WAITING {
+                let refusal = "more copies of this push wait for its outcome than the learner keeps";
+                let _ = reply.send(Err(Status::resource_exhausted(refusal)));
+            } else {
+                copies.push(reply);
             }
+            return None;
         }
         let conflicts = self.conflicts(push);
         if !conflicts.is_empty() {
@@ -188,11 +222,6 @@ impl Applier {
         }
         if let Some(id) = &push.id {
             self.in_flight.insert(id.clone(), Vec::new());
-            // An actor's own push is also held under the key of relayed gradients, so that a relay's sum holding
-            // a copy of it (sent through a relay before the actor came straight here) is sent back, not applied.
-            if push.relayed.is_empty() {
-                self.in_flight.insert(id.clone().relayed(), Vec::new());
-            }
         }
         for member in &push.relayed {
             if let Some(id) = &member.id {
@@ -203,16 +232,26 @@ impl Applier {
             self.counters.received(&push.stats);
         }
         for member in &push.relayed {
-            self.counters.received(&member.stats);
+            // Members sent back earlier for a stale neighbour were counted received then.
+            if !member.id.as_ref().is_some_and(|id| self.returned.take(id)) {
+                self.counters.received(&member.stats);
+            }
         }
         Some(reply)
     }
 
-    /// The key under which an actor's own push `id` is held as a relay's member (the actor sent it again
-    /// straight to the learner while a relay's sum holding it waits in a batch), if it is.
-    fn held_as_relayed(&self, id: &PushId) -> Option<PushId> {
-        let relayed = id.clone().relayed();
-        self.in_flight.contains_key(&relayed).then_some(relayed)
+    /// The key under which push `id` is held now: its own, or the same push as sent over one of its session's
+    /// other `paths` (a relay that died, the learner straight), if any.
+    fn held_key(&self, id: &PushId, paths: &[String]) -> Option<PushId> {
+        if self.in_flight.contains_key(id) {
+            return Some(id.clone());
+        }
+        paths.iter().map(|path| id.on(path)).find(|key| self.in_flight.contains_key(key))
+    }
+
+    /// The first outcome of push `id`, recorded under its own key or under one of its session's other `paths`.
+    fn settled_on(&self, id: &PushId, paths: &[String]) -> Option<Settled> {
+        self.settled.find(id).or_else(|| paths.iter().find_map(|path| self.settled.find(&id.on(path))))
     }
 
     /// The members of a relayed sum that the learner settled before or holds now, with what it knows of them.
@@ -220,11 +259,12 @@ impl Applier {
         let mut conflicts = Vec::new();
         for (index, member) in push.relayed.iter().enumerate() {
             let Some(id) = &member.id else { continue };
-            let member = index as u32;
-            if let Some(first) = self.settled.find(id) {
-                conflicts.push(MemberConflict { member, held: false, applied: first.applied, version: first.version });
-            } else if self.in_flight.contains_key(id) {
-                conflicts.push(MemberConflict { member, held: true, ..MemberConflict::default() });
+            let index = index as u32;
+            if let Some(first) = self.settled_on(id, &member.paths) {
+                let (applied, version) = (first.applied, first.version);
+                conflicts.push(MemberConflict { member: index, applied, version, ..MemberConflict::default() });
+            } else if self.held_key(id, &member.paths).is_some() {
+                conflicts.push(MemberConflict { member: index, held: true, ..MemberConflict::default() });
             }
         }
         conflicts
@@ -232,13 +272,7 @@ impl Applier {
 
     /// Remembers the outcome of the held push `id` and answers the copies that waited for it.
     fn settle(&mut self, id: PushId, settled: Settled) {
-        let mut copies = self.in_flight.remove(&id).unwrap_or_default();
-        // An actor's own push is remembered under the key of relayed gradients too (see `admit`).
-        let alias = id.clone().relayed();
-        if alias != id {
-            copies.extend(self.in_flight.remove(&alias).unwrap_or_default());
-            self.settled.record(alias, settled);
-        }
+        let copies = self.in_flight.remove(&id).unwrap_or_default();
         self.settled.record(id, settled);
         for copy in copies {
             let answer = PushReply {
@@ -256,7 +290,6 @@ impl Applier {
     pub(super) fn release(&mut self, id: Option<&PushId>) {
         if let Some(id) = id {
             self.in_flight.remove(id);
-            self.in_flight.remove(&id.clone().relayed());
         }
     }
 
@@ -298,23 +331,44 @@ impl Applier {
         self.state.version - push.base_version.min(self.state.version)
     }
 
-    /// A relayed sum's staleness for the bound beyond which gradients are dropped: its newest member's, so that
-    /// one late member never costs the others (an older member is down-weighted within the sum instead).
-    fn freshest_staleness(&self, push: &Accepted) -> u64 {
-        let base = push.relayed.iter().map(|m| m.base_version).max().unwrap_or(push.base_version);
-        self.state.version - base.min(self.state.version)
+    /// The members of a relayed sum beyond `max_staleness`, by index.
+    fn stale_members(&self, push: &Accepted) -> Vec<usize> {
+        let (version, max) = (self.state.version, self.settings.aggregation.max_staleness);
+        let stale = |m: &super::super::validate::RelayedMember| version - m.base_version.min(version) > max;
+        push.relayed.iter().enumerate().filter(|(_, m)| stale(m)).map(|(index, _)| index).collect()
+    }
+
+    /// A relayed sum some of whose members are too stale (`stale`, by index; not all): those are dropped (counted,
+    /// settled as not applied), and the sum goes back to its relay with them named, so that the others come
+    /// again in a sum of their own, whose weight is theirs alone.
+    fn send_back_stale(&mut self, mut push: Accepted, reply: ReplyTo, stale: &[usize]) {
+        let version = self.state.version;
+        let mut conflicts = Vec::with_capacity(stale.len());
+        self.release(push.id.take().as_ref());
+        for (index, member) in push.relayed.iter_mut().enumerate() {
+            let id = member.id.take();
+            if stale.contains(&index) {
+                self.counters.dropped(Dropped::Stale);
+                if let Some(id) = id {
+                    self.settle(id, Settled { applied: false, version });
+                }
+                let member = index as u32;
+                conflicts.push(MemberConflict { member, stale: true, version, ..MemberConflict::default() });
+            } else if let Some(id) = id {
+                self.release(Some(&id));
+                self.returned.add(id);
+            }
+        }
+        tracing::info!(relay = %push.actor_id, client = %push.client, stale = stale.len(), gradients = push.gradients(), "relayed sum sent back without its stale members");
+        let answer = PushReply { applied: false, version, conflicts, ..PushReply::default() };
+        let _ = reply.send(Ok(Outcome { reply: answer, snapshot: self.publish.borrow().clone() }));
     }
 
     /// Answers `push` with its first outcome when it was settled before (sent again after its reply was lost) and
     /// gives `None`; gives `reply` back, still to be answered, when it was not.
     pub(super) fn reply_unless_settled(&mut self, push: &Accepted, reply: ReplyTo) -> Option<ReplyTo> {
-        // An actor's push may have been settled as a relay's member (it went through a relay that died).
-        let find = |id: &PushId| {
-            self.settled
-                .find(id)
-                .or_else(|| push.relayed.is_empty().then(|| self.settled.find(&id.clone().relayed())).flatten())
-        };
-        let Some(first) = push.id.as_ref().and_then(find) else { return Some(reply) };
+        // An actor's push may have been settled over another path (a relay that died).
+        let Some(first) = push.id.as_ref().and_then(|id| self.settled_on(id, &push.paths)) else { return Some(reply) };
         self.counters.duplicate();
         let sequence = push.id.as_ref().map_or(0, |id| id.sequence);
         tracing::info!(actor = %push.actor_id, sequence, applied = first.applied, version = first.version, "duplicate push answered with its first outcome");
@@ -335,7 +389,13 @@ impl Applier {
     pub(super) fn offer(&mut self, push: Accepted, reply: ReplyTo, since: Instant, now: Instant) {
         let staleness = self.staleness(&push);
         let rule = self.settings.aggregation;
-        if self.freshest_staleness(&push) > rule.max_staleness {
+        // A relay's members are judged one by one: the stale ones are dropped and the others sent back.
+        let stale = self.stale_members(&push);
+        if !stale.is_empty() && stale.len() < push.relayed.len() {
+            self.send_back_stale(push, reply, &stale);
+            return;
+        }
+        if staleness > rule.max_staleness {
             let (base, max) = (push.base_version, rule.max_staleness);
             tracing::info!(actor = %push.actor_id, staleness, base, max, "stale gradient dropped");
             self.not_applied(push, reply, Dropped::Stale);

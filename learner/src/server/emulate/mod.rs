@@ -336,6 +336,7 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
                     base_version: weights.version,
                     stats: result.stats,
                     id: None,
+                    paths: Vec::new(),
                     slot: None,
                     relayed: Vec::new(),
                 };

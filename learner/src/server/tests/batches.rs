@@ -194,9 +194,9 @@ async fn every_schedule_counts_a_pushes_experience_in_pushes_of_the_configured_s
     assert_eq!(saved.schedule, 3.5, "and a resumed run starts from it");
 }
 
-/// A relay's sum from `relay` (its own push `sequence`) of `members` (actor, sequence of the actor's session),
-/// each a gradient of 0.01 in every parameter.
-fn relayed(relay: &str, sequence: u64, members: &[(&str, u64)]) -> GradientPush {
+/// A relay's sum from `relay` (its own push `sequence`) of `members` (actor, sequence of the actor's session,
+/// which is the actor id's bytes), each a gradient of 0.01 in every parameter.
+pub(super) fn relayed(relay: &str, sequence: u64, members: &[(&str, u64)]) -> GradientPush {
     let norm = 0.01 * (PARAMETER_COUNT as f64).sqrt();
     let stats = Some(vsn_proto::v1::RolloutStats { agent_steps: 160, ..Default::default() });
     let members = members
@@ -227,25 +227,38 @@ async fn a_relayed_sum_counts_as_its_members_and_one_holding_a_gradient_seen_bef
         fixed_batch: Some(4),
         ..AggregationRule::default()
     };
-    let (client, counters, stop, server, presence) = learner_with_actors(dir.path(), aggregation, 0).await;
+    let (address, _client, counters, stop, server, presence) = learner_at(dir.path(), aggregation, 0).await;
+    // Two relays (two addresses, the relay credential) and a client of actors' own pushes. actor-2 registered
+    // through relay a, then through relay b (it moved); actor-1 through relay a and straight to the learner.
+    let mut relay_a = relay_client(address, "127.0.0.2").await;
+    let mut relay_b = relay_client(address, "127.0.0.3").await;
+    let mut direct = client_from(address, "127.0.0.1", None).await;
+    for actor in ["actor-1", "actor-2"] {
+        register_through(&mut relay_a, actor, actor.as_bytes()).await;
+    }
+    for actor in ["actor-2", "actor-3", "actor-4", "actor-5"] {
+        register_through(&mut relay_b, actor, actor.as_bytes()).await;
+    }
+    register_through(&mut direct, "actor-1", b"actor-1").await;
     let taken = |n: u64| {
         let counters = counters.clone();
         move || counters.pushes_taken() == n
     };
     // Two gradients of four: the sum waits in the open batch.
-    let first = send(&client, relayed("relay-a", 1, &[("actor-1", 1), ("actor-2", 1)]));
+    let first = send_from(&relay_a, relayed("relay-a", 1, &[("actor-1", 1), ("actor-2", 1)]));
     eventually("the first sum", taken(1)).await;
     assert_eq!(counters.pushes_received.load(Ordering::SeqCst), 2, "a sum is its members");
     // actor-2's push sent again through another relay while the first sum holds it: the whole sum comes back,
     // nothing of it applied or counted received.
-    let back = send(&client, relayed("relay-b", 1, &[("actor-2", 1), ("actor-3", 1)])).await.unwrap().unwrap();
+    let back = send_from(&relay_b, relayed("relay-b", 1, &[("actor-2", 1), ("actor-3", 1)])).await.unwrap().unwrap();
     let back = back.into_inner();
     assert!(!back.applied);
-    assert_eq!(back.conflicts, [vsn_proto::v1::MemberConflict { member: 0, held: true, applied: false, version: 0 }]);
+    let held = vsn_proto::v1::MemberConflict { member: 0, held: true, ..Default::default() };
+    assert_eq!(back.conflicts, [held]);
     assert_eq!(counters.pushes_received.load(Ordering::SeqCst), 2);
     // actor-1's push sent again straight to the learner while the sum holds it waits for the sum's outcome.
-    let copy = send(
-        &client,
+    let copy = send_from(
+        &direct,
         GradientPush {
             id: Some(vsn_proto::v1::PushId { session: b"actor-1".to_vec().into(), sequence: 1 }),
             ..push_of("actor-1", 0, 0.01)
@@ -253,7 +266,7 @@ async fn a_relayed_sum_counts_as_its_members_and_one_holding_a_gradient_seen_bef
     );
     eventually("the copy", taken(3)).await;
     // The other relay's sum again, without actor-2's: the batch holds four gradients and is applied.
-    let second = send(&client, relayed("relay-b", 2, &[("actor-3", 1), ("actor-4", 1)]));
+    let second = send_from(&relay_b, relayed("relay-b", 2, &[("actor-3", 1), ("actor-4", 1)]));
     for reply in [first, second] {
         let reply = reply.await.unwrap().unwrap().into_inner();
         assert_eq!((reply.applied, reply.version, reply.duplicate), (true, 1, false), "{reply:?}");
@@ -261,9 +274,10 @@ async fn a_relayed_sum_counts_as_its_members_and_one_holding_a_gradient_seen_bef
     let copy = copy.await.unwrap().unwrap().into_inner();
     assert_eq!((copy.applied, copy.version, copy.duplicate), (true, 1, true), "the relayed gradient's outcome");
     // actor-2's gradient, settled now, in a later sum: its first outcome comes back for the relay to answer.
-    let late = send(&client, relayed("relay-b", 3, &[("actor-2", 1), ("actor-5", 1)])).await.unwrap().unwrap();
+    let late = send_from(&relay_b, relayed("relay-b", 3, &[("actor-2", 1), ("actor-5", 1)])).await.unwrap().unwrap();
     let late = late.into_inner();
-    assert_eq!(late.conflicts, [vsn_proto::v1::MemberConflict { member: 0, held: false, applied: true, version: 1 }]);
+    let settled = vsn_proto::v1::MemberConflict { member: 0, applied: true, version: 1, ..Default::default() };
+    assert_eq!(late.conflicts, [settled]);
 
     let record = counters.record(1.0, &mut CaptureMark::default());
     assert_eq!((record.pushes_received, record.pushes_applied, record.updates), (4, 4, 1), "{record:?}");
@@ -271,7 +285,7 @@ async fn a_relayed_sum_counts_as_its_members_and_one_holding_a_gradient_seen_bef
     assert_eq!(record.agent_steps_computed, 4 * 160);
     assert_eq!(record.vitals.batch_size, 4, "the update averaged four gradients");
     assert_eq!(counters.pushes_waiting(), 0);
-    drop((presence, client));
+    drop((presence, relay_a, relay_b, direct));
     let _ = stop.send(());
     server.await.unwrap().unwrap();
 }

@@ -112,7 +112,11 @@ async fn a_reproducible_round_says_which_slots_it_waits_for_and_health_shows_the
     let channel = Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
     let mut client = LearnerClient::new(channel);
     for actor in ["slot-0", "slot-1"] {
-        let register = RegisterRequest { actor_id: actor.into(), fingerprint: Some(fingerprint(Codec::F32Le)) };
+        let register = RegisterRequest {
+            actor_id: actor.into(),
+            fingerprint: Some(fingerprint(Codec::F32Le)),
+            ..Default::default()
+        };
         client.register(register).await.unwrap();
     }
     // Only slot 0 pushes: its push waits for its round, which waits for slot 1.

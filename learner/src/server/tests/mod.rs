@@ -1,6 +1,7 @@
 //! The server in this process on port 0, driven over real gRPC: what needs no separate process. This module holds
 //! the helpers; `serving` the paths of a healthy run (register, push, weights, duplicates, rate limits),
-//! `batches` how pushes become updates, `failures` what the learner does when something breaks.
+//! `batches` how pushes become updates, `failures` what the learner does when something breaks, `trust` what a
+//! relay may speak for.
 
 use tokio::sync::oneshot;
 use tonic::transport::Endpoint;
@@ -18,6 +19,10 @@ use std::time::Duration;
 mod batches;
 mod failures;
 mod serving;
+mod trust;
+
+/// The relays' credential of [`options`].
+pub(super) const RELAY_TOKEN: &str = "relay-secret";
 
 pub(super) fn options(run_dir: &std::path::Path) -> ServeOptions {
     ServeOptions {
@@ -33,6 +38,7 @@ pub(super) fn options(run_dir: &std::path::Path) -> ServeOptions {
         seed: 0,
         limits: PushLimits::default(),
         token: Some("secret".into()),
+        relay_token: Some(RELAY_TOKEN.into()),
         tls: None,
         reproducible: None,
         tensorboard: true,
@@ -77,7 +83,7 @@ pub(super) async fn health_turns(
     tokio::time::timeout(std::time::Duration::from_secs(60), turned).await.expect("the health status turns");
 }
 
-/// A learner of `aggregation` on port 0 with `actors` presence streams open; its address, counters, stop and
+/// A learner of `aggregation` on port 0 with `actors` presence streams open; its client, counters, stop and
 /// task, and the streams.
 pub(super) async fn learner_with_actors(
     dir: &std::path::Path,
@@ -90,10 +96,42 @@ pub(super) async fn learner_with_actors(
     tokio::task::JoinHandle<Result<Checkpoint>>,
     Vec<tonic::Streaming<vsn_proto::v1::Weights>>,
 ) {
+    let (_, client, counters, stop, server, presence) = learner_at(dir, aggregation, actors).await;
+    (client, counters, stop, server, presence)
+}
+
+/// [`learner_with_actors`], and the learner's address first.
+pub(super) async fn learner_at(
+    dir: &std::path::Path,
+    aggregation: AggregationRule,
+    actors: usize,
+) -> (
+    std::net::SocketAddr,
+    LearnerClient<tonic::transport::Channel>,
+    Arc<Counters>,
+    oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<Checkpoint>>,
+    Vec<tonic::Streaming<vsn_proto::v1::Weights>>,
+) {
+    learner_with(ServeOptions { token: None, aggregation, ..options(dir) }, actors).await
+}
+
+/// [`learner_at`] with `options`.
+pub(super) async fn learner_with(
+    options: ServeOptions,
+    actors: usize,
+) -> (
+    std::net::SocketAddr,
+    LearnerClient<tonic::transport::Channel>,
+    Arc<Counters>,
+    oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<Checkpoint>>,
+    Vec<tonic::Streaming<vsn_proto::v1::Weights>>,
+) {
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
     let (stop, stop_signal) = oneshot::channel::<()>();
-    let learner = prepare(ServeOptions { token: None, aggregation, ..options(dir) }).unwrap();
+    let learner = prepare(options).unwrap();
     let counters = learner.counters.clone();
     let server = tokio::spawn(learner.serve(listener, async {
         let _ = stop_signal.await;
@@ -107,7 +145,44 @@ pub(super) async fn learner_with_actors(
         presence.push(client.clone().subscribe_weights(request).await.unwrap().into_inner());
     }
     eventually("the actors connected", || counters.presence_streams.load(Ordering::Relaxed) == actors).await;
-    (client, counters, stop, server, presence)
+    (address, client, counters, stop, server, presence)
+}
+
+/// A client that may carry a token.
+pub(super) type TokenClient = LearnerClient<
+    tonic::service::interceptor::InterceptedService<tonic::transport::Channel, vsn_proto::transport::AuthToken>,
+>;
+
+/// A client of the learner at `address` carrying `token`, connected from loopback address `from` (127.0.0.2, …:
+/// the learner tells clients apart by their address).
+pub(super) async fn client_from(address: std::net::SocketAddr, from: &str, token: Option<&str>) -> TokenClient {
+    let endpoint = Endpoint::from_shared(format!("http://{address}")).unwrap();
+    let channel = endpoint.local_address(Some(from.parse().unwrap())).connect().await.unwrap();
+    LearnerClient::with_interceptor(channel, vsn_proto::transport::AuthToken::new(token).unwrap())
+}
+
+/// A client holding the relay credential ([`RELAY_TOKEN`]), connected from `from`.
+pub(super) async fn relay_client(address: std::net::SocketAddr, from: &str) -> TokenClient {
+    client_from(address, from, Some(RELAY_TOKEN)).await
+}
+
+/// Registers `actor` with push session `session` through `client` (a relay's, when it holds the credential).
+pub(super) async fn register_through(client: &mut TokenClient, actor: &str, session: &[u8]) {
+    let request = RegisterRequest {
+        actor_id: actor.into(),
+        fingerprint: Some(fingerprint(Codec::F32Le)),
+        session: session.to_vec().into(),
+    };
+    client.register(request).await.unwrap();
+}
+
+/// Sends `push` through `client` (asking for the weights) as a task of its own.
+pub(super) fn send_from(
+    client: &TokenClient,
+    push: GradientPush,
+) -> tokio::task::JoinHandle<std::result::Result<tonic::Response<vsn_proto::v1::PushReply>, tonic::Status>> {
+    let mut client = client.clone();
+    tokio::spawn(async move { client.push_gradients(GradientPush { reply_with_weights: true, ..push }).await })
 }
 
 /// Sends `push` (asking for the weights) as a task of its own.

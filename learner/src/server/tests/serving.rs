@@ -21,7 +21,11 @@ async fn a_learner_on_port_0_registers_applies_streams_drops_stale_and_checkpoin
         request.metadata_mut().insert("authorization", "Bearer secret".parse().unwrap());
         Ok(request)
     });
-    let register = RegisterRequest { actor_id: "in-process".into(), fingerprint: Some(fingerprint(Codec::F32Le)) };
+    let register = RegisterRequest {
+        actor_id: "in-process".into(),
+        fingerprint: Some(fingerprint(Codec::F32Le)),
+        ..Default::default()
+    };
     let registered = client.register(register).await.unwrap().into_inner();
     assert_eq!(registered.version, 0);
     assert_eq!(vsn_common::ScenarioConfig::from_toml_str(&registered.scenario_toml).unwrap(), Default::default());

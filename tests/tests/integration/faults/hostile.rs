@@ -199,6 +199,7 @@ fn a_gradient_from_weights_of_an_earlier_learner_start_is_refused_even_at_a_matc
             let request = vsn_proto::v1::RegisterRequest {
                 actor_id: "test".into(),
                 fingerprint: Some(vsn_proto::convert::fingerprint(Codec::F32Le)),
+                ..Default::default()
             };
             client.register(request).await.unwrap().into_inner()
         })
