@@ -147,21 +147,7 @@ pub(super) async fn run(
     rule: SumRule,
     stop: watch::Receiver<bool>,
 ) {
-    let codec = Codec::try_from(upstream.fingerprint.codec).unwrap_or(Codec::F32Le);
-    let mut summer = Summer {
-        upstream,
-        rule,
-        codec,
-        pending: Vec::new(),
-        later: VecDeque::new(),
-        parked: Vec::new(),
-        in_flight: InFlight::default(),
-        pushers: Pushers::default(),
-        clock: BatchClock::default(),
-        session: vsn_common::unique_bytes().into(),
-        sequence: 0,
-        stop: stop.clone(),
-    };
+    let mut summer = Summer::new(upstream, rule, stop.clone());
     let mut stopping = stop;
     loop {
         let now = Instant::now();
@@ -219,6 +205,25 @@ pub(super) async fn run(
 }
 
 impl Summer {
+    /// A summer with nothing pending, in the upstream's codec, with a push session of its own.
+    fn new(upstream: Arc<Upstream>, rule: SumRule, stop: watch::Receiver<bool>) -> Summer {
+        let codec = Codec::try_from(upstream.fingerprint.codec).unwrap_or(Codec::F32Le);
+        Summer {
+            upstream,
+            rule,
+            codec,
+            pending: Vec::new(),
+            later: VecDeque::new(),
+            parked: Vec::new(),
+            in_flight: InFlight::default(),
+            pushers: Pushers::default(),
+            clock: BatchClock::default(),
+            session: vsn_common::unique_bytes().into(),
+            sequence: 0,
+            stop,
+        }
+    }
+
     /// Gradients a sum aims at: the learner's batch rule for this relay's actors that push.
     fn target(&self, now: Instant) -> usize {
         let rule = AggregationRule { target_staleness: self.rule.target_staleness, ..AggregationRule::default() };
@@ -493,18 +498,8 @@ mod tests {
     fn summer() -> Summer {
         let (_stop_tx, stop) = watch::channel(false);
         Summer {
-            upstream: Upstream::unconnected(LINEAGE),
-            rule: SumRule::default(),
-            codec: Codec::F32Le,
-            pending: Vec::new(),
-            later: VecDeque::new(),
-            parked: Vec::new(),
-            in_flight: InFlight::default(),
-            pushers: Pushers::default(),
-            clock: BatchClock::default(),
             session: bytes::Bytes::from_static(b"relay-session"),
-            sequence: 0,
-            stop,
+            ..Summer::new(Upstream::unconnected(LINEAGE), SumRule::default(), stop)
         }
     }
 

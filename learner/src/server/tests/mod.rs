@@ -83,6 +83,17 @@ pub(super) async fn health_turns(
     tokio::time::timeout(std::time::Duration::from_secs(60), turned).await.expect("the health status turns");
 }
 
+/// A learner on port 0 as the tests hold it: its address, a client, its counters, its stop and task, and the
+/// actors' presence streams.
+pub(super) type LearnerUnderTest = (
+    std::net::SocketAddr,
+    LearnerClient<tonic::transport::Channel>,
+    Arc<Counters>,
+    oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<Checkpoint>>,
+    Vec<tonic::Streaming<vsn_proto::v1::Weights>>,
+);
+
 /// A learner of `aggregation` on port 0 with `actors` presence streams open; its client, counters, stop and
 /// task, and the streams.
 pub(super) async fn learner_with_actors(
@@ -101,33 +112,12 @@ pub(super) async fn learner_with_actors(
 }
 
 /// [`learner_with_actors`], and the learner's address first.
-pub(super) async fn learner_at(
-    dir: &std::path::Path,
-    aggregation: AggregationRule,
-    actors: usize,
-) -> (
-    std::net::SocketAddr,
-    LearnerClient<tonic::transport::Channel>,
-    Arc<Counters>,
-    oneshot::Sender<()>,
-    tokio::task::JoinHandle<Result<Checkpoint>>,
-    Vec<tonic::Streaming<vsn_proto::v1::Weights>>,
-) {
+pub(super) async fn learner_at(dir: &std::path::Path, aggregation: AggregationRule, actors: usize) -> LearnerUnderTest {
     learner_with(ServeOptions { token: None, aggregation, ..options(dir) }, actors).await
 }
 
 /// [`learner_at`] with `options`.
-pub(super) async fn learner_with(
-    options: ServeOptions,
-    actors: usize,
-) -> (
-    std::net::SocketAddr,
-    LearnerClient<tonic::transport::Channel>,
-    Arc<Counters>,
-    oneshot::Sender<()>,
-    tokio::task::JoinHandle<Result<Checkpoint>>,
-    Vec<tonic::Streaming<vsn_proto::v1::Weights>>,
-) {
+pub(super) async fn learner_with(options: ServeOptions, actors: usize) -> LearnerUnderTest {
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
     let (stop, stop_signal) = oneshot::channel::<()>();
