@@ -59,7 +59,8 @@ impl OptimizerState {
 
     /// Applies the mean of `gradients` gradients in place as one step. The running means decay once per gradient
     /// averaged (RMSProp's α and Adam's β₁, β₂ to the power `gradients`, Adam's step count by `gradients`), so
-    /// that their horizon is the same number of gradients whatever the batch; with `moment_horizon = "updates"`
+    /// that their horizon is the same number of gradients whatever the batch, up to the step batch
+    /// (`TrainingConfig::step_batch`: a larger batch decays them as that many); with `moment_horizon = "updates"`
     /// once per update (the power and the count 1), so that it is the same number of updates. The squared
     /// statistics take `mean_square` (the gradients' mean square, element by element: the scale of single
     /// gradients) when given, else the square of the mean. The learning rate is the caller's (`TrainingConfig::lr_for_batch`). One
@@ -80,7 +81,7 @@ impl OptimizerState {
         let square = |i: usize, d: f32| mean_square.map_or(d * d, |squares| squares[i]);
         let lr = lr as f32;
         let decays = match config.moment_horizon {
-            MomentHorizon::Gradients => gradients.max(1),
+            MomentHorizon::Gradients => config.step_batch(gradients),
             MomentHorizon::Updates => 1,
         };
         let power = i32::try_from(decays).unwrap_or(i32::MAX);
@@ -174,7 +175,13 @@ mod tests {
 
     #[test]
     fn the_running_means_decay_once_per_gradient_a_step_averages() {
-        let config = TrainingConfig { rmsprop_alpha: 0.5, rmsprop_eps: 1e-12, ..TrainingConfig::default() };
+        // At α = 0.5 one gradient already replaces half the statistics, so the derived step batch is 1; set here.
+        let config = TrainingConfig {
+            rmsprop_alpha: 0.5,
+            rmsprop_eps: 1e-12,
+            max_step_batch: Some(64),
+            ..TrainingConfig::default()
+        };
         let mut batched = OptimizerState::new(OptimizerKind::Rmsprop, 1);
         let mut params = vec![0.0f32];
         batched.apply_mean(&config, 0.1, &mut params, &[2.0], None, 4);
@@ -217,7 +224,12 @@ mod tests {
     fn a_batch_of_noise_and_one_of_agreement_step_as_their_single_gradients_would() {
         // Two gradients that cancel: their mean is 0, their mean square that of one; the statistics see single
         // gradients' scale and the step is 0.
-        let config = TrainingConfig { rmsprop_alpha: 0.5, rmsprop_eps: 1e-12, ..TrainingConfig::default() };
+        let config = TrainingConfig {
+            rmsprop_alpha: 0.5,
+            rmsprop_eps: 1e-12,
+            max_step_batch: Some(64),
+            ..TrainingConfig::default()
+        };
         let mut state = OptimizerState::new(OptimizerKind::Rmsprop, 1);
         let mut params = vec![1.0f32];
         state.apply_mean(&config, 0.1, &mut params, &[0.0], Some(&[4.0]), 2);
@@ -229,6 +241,83 @@ mod tests {
         fresh.apply_mean(&config, 0.2, &mut moved, &[2.0], Some(&[4.0]), 2);
         let expected = 0.2 * 2.0 / 3.0f32.sqrt();
         assert!((moved[0] + expected).abs() < 1e-6, "{moved:?} vs −{expected}");
+    }
+
+    /// The most one parameter can move in an update of the default rule after its warm-up, at schedule position
+    /// `schedule`, whatever the batch: the step batch B*'s rate over the root of the share of the statistics it
+    /// replaces, lr·√B*/√(1 − α^B*) (the mean's own square is at most what the statistics hold of it).
+    fn largest_move(config: &TrainingConfig, schedule: f64) -> f64 {
+        let cap = config.step_batch_cap() as f64;
+        config.lr_at(schedule) * cap.sqrt() / (1.0 - config.rmsprop_alpha.powf(cap)).sqrt()
+    }
+
+    /// One update of `batch` gradients of mean `mean` from statistics `square`: how far the parameter moves.
+    fn moved(config: &TrainingConfig, schedule: f64, batch: usize, square: f32, mean: f32) -> f64 {
+        let mut state = OptimizerState::Rmsprop { square_avg: vec![square] };
+        let mut params = vec![0.0f32];
+        let lr = config.batch_step(schedule, batch, batch as f64, None).lr;
+        state.apply_mean(config, lr, &mut params, &[mean], None, batch as u64);
+        f64::from(params[0]).abs()
+    }
+
+    proptest::proptest! {
+        /// The bound of the batch rule at any batch, 1 to 4,096 gradients: no update moves a parameter further
+        /// than the step batch's, from any statistics and any mean (the default RMSProp, after the warm-up).
+        #[test]
+        fn no_batch_moves_a_parameter_further_than_the_step_batch_allows(
+            batch in 1usize..=4096,
+            square in 0.0f32..1e2,
+            mean in -1e3f32..1e3,
+        ) {
+            let config = TrainingConfig::default();
+            let schedule = 2.0 * config.batch_lr_warmup as f64;
+            let bound = largest_move(&config, schedule);
+            let step = moved(&config, schedule, batch, square, mean);
+            proptest::prop_assert!(step <= bound * (1.0 + 1e-5), "batch {batch}: moved {step}, bound {bound}");
+        }
+    }
+
+    #[test]
+    fn the_step_batch_is_sixteen_at_the_default_decay_and_a_larger_batch_steps_as_sixteen() {
+        let config = TrainingConfig::default();
+        assert_eq!(config.step_batch_cap(), 16);
+        assert!(0.99f64.powi(16) >= 0.85 && 0.99f64.powi(17) < 0.85, "the largest B with α^B ≥ 0.85");
+        let adam = TrainingConfig { optimizer: OptimizerKind::Adam, ..TrainingConfig::default() };
+        assert_eq!(adam.step_batch_cap(), 162, "β₂ = 0.999");
+        assert_eq!(TrainingConfig { max_step_batch: Some(40), ..config.clone() }.step_batch_cap(), 40);
+        assert_eq!(TrainingConfig { rmsprop_alpha: 0.9, ..config.clone() }.step_batch_cap(), 1);
+        // Up to 16 the rule is what it was (every run of 32 machines or fewer, the main job's 2 actors); past it
+        // the rate and the statistics' decay are those of 16, from the same mean.
+        let schedule = 2.0 * config.batch_lr_warmup as f64;
+        for batch in [1, 2, 8, 16] {
+            let lr = config.batch_step(schedule, batch, batch as f64, None).lr;
+            assert!((lr - config.lr_at(schedule) * (batch as f64).sqrt()).abs() < 1e-15, "{batch}");
+        }
+        let at_16 = moved(&config, schedule, 16, 1e-4, 0.01);
+        for batch in [17, 116, 1024] {
+            assert_eq!(moved(&config, schedule, batch, 1e-4, 0.01), at_16, "{batch}");
+        }
+    }
+
+    #[test]
+    fn the_rule_without_a_step_batch_makes_sign_steps_past_the_bound_at_two_hundred_and_fifty_six_machines() {
+        // The rule before the step batch: the rate √B and the statistics decayed B times whatever B. 256 machines
+        // made batches of about 116 (α^116 = 0.31): an update moves a parameter whose statistics are quiet by
+        // lr·√116/√0.69 ≈ 13·lr whatever the size of its mean gradient, 1.25 times the bound, and at 1,024 machines
+        // (B ≈ 512) 2.2 times; with the step batch, no more than the bound.
+        let config = TrainingConfig::default();
+        let before = TrainingConfig { max_step_batch: Some(u64::MAX), ..config.clone() };
+        let schedule = 2.0 * config.batch_lr_warmup as f64;
+        let bound = largest_move(&config, schedule);
+        let lr = config.lr_at(schedule);
+        for mean in [0.1f32, 1.0] {
+            let sign_step = moved(&before, schedule, 116, 0.0, mean);
+            let expected = lr * 116f64.sqrt() / (1.0 - 0.99f64.powi(116)).sqrt();
+            assert!((sign_step / expected - 1.0).abs() < 0.01, "{sign_step} against {expected}");
+            assert!(sign_step > 1.2 * bound, "{sign_step} against {bound}");
+            assert!(moved(&before, schedule, 512, 0.0, mean) > 2.15 * bound);
+            assert!(moved(&config, schedule, 116, 0.0, mean) <= bound * (1.0 + 1e-5));
+        }
     }
 
     #[test]

@@ -232,6 +232,13 @@ pub struct TrainingConfig {
     /// Experience (in pushes of this config's size) over which that growth is reached, linearly from no growth
     /// (a warm-up after Goyal et al.); 0 for none.
     pub batch_lr_warmup: u64,
+    /// The most gradients one update's step is scaled for: a batch of more averages them all (a less noisy
+    /// mean) but steps as a batch of this many, in its rate factor and in how far the optimizer's running means
+    /// decay. `None` (the default): derived from the optimizer's decay ([`TrainingConfig::step_batch_cap`]), so
+    /// that no update replaces more than [`MAX_MEMORY_REPLACED`] of the squared statistics. Written only where
+    /// it is set.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_step_batch: Option<u64>,
     /// Entropy regularisation weight β (while imitating, and where the schedule starts).
     pub entropy_beta: f64,
     /// The entropy weight reached `entropy_anneal_updates` pushes' experience after imitation ends, linearly from
@@ -324,6 +331,18 @@ pub struct TrainingConfig {
 /// `prior_weight`'s default.
 pub const DEFAULT_PRIOR_WEIGHT: f64 = 2.0;
 
+/// The largest share of the optimizer's squared statistics (RMSProp's, Adam's second moment) that one update may
+/// replace when `max_step_batch` is not set: the step batch B* is the largest with decay^B* ≥ 1 − this, 16
+/// gradients at RMSProp's α = 0.99.
+///
+/// Why: the √B rule with the statistics decayed B times stands for B single-gradient steps only while B(1 − α)
+/// is small (the square-root scaling of adaptive optimizers, Malladi et al. 2022, holds while κ(1 − β₂) ≪ 1).
+/// Past it the statistics become the last mean's own square, and the update degenerates into a sign step of
+/// lr·√B in every parameter whatever its gradient says: 256 emulated machines (B ≈ 116, decay 0.31 an update)
+/// left a policy below random. The largest batch measured to learn well scaled by the rule, 16 at 32 machines
+/// (decay 0.85), sets the share (BENCHMARKS.md, "Past 32 machines").
+pub const MAX_MEMORY_REPLACED: f64 = 0.15;
+
 fn is_default_prior_weight(weight: &f64) -> bool {
     *weight == DEFAULT_PRIOR_WEIGHT
 }
@@ -340,6 +359,7 @@ impl Default for TrainingConfig {
             lr_anneal_updates: 30_000,
             batch_lr_scaling: BatchLrScaling::Sqrt,
             batch_lr_warmup: 1_000,
+            max_step_batch: None,
             entropy_beta: 0.01,
             entropy_beta_final: None,
             entropy_anneal_updates: 20_000,
@@ -428,6 +448,9 @@ impl TrainingConfig {
         if self.t_max == 0 {
             return Err(err("t_max", 0.0, "at least 1"));
         }
+        if self.max_step_batch == Some(0) {
+            return Err(err("max_step_batch", 0.0, "at least 1 (leave it out for the optimizer's own)"));
+        }
         if !(1..=MAX_ENVS_PER_ACTOR).contains(&self.envs_per_actor) {
             return Err(err("envs_per_actor", f64::from(self.envs_per_actor), "between 1 and 1024"));
         }
@@ -477,6 +500,29 @@ impl TrainingConfig {
         self.entropy_beta + (last - self.entropy_beta) * progress
     }
 
+    /// The most gradients one update's step is scaled for: `max_step_batch` where set, else the largest B with
+    /// decay^B ≥ 1 − [`MAX_MEMORY_REPLACED`], the decay being RMSProp's α or Adam's β₂ (at least 1).
+    pub fn step_batch_cap(&self) -> u64 {
+        if let Some(cap) = self.max_step_batch {
+            return cap.max(1);
+        }
+        let decay = match self.optimizer {
+            OptimizerKind::Rmsprop => self.rmsprop_alpha,
+            OptimizerKind::Adam => self.adam_beta2,
+        };
+        if !(decay > 0.0 && decay < 1.0) {
+            return 1;
+        }
+        // A hair of slack so that a decay whose power lands on the bound (in exact arithmetic) counts it.
+        let cap = ((1.0 - MAX_MEMORY_REPLACED).ln() / decay.ln() + 1e-9).floor();
+        (cap as u64).max(1)
+    }
+
+    /// The gradients an update of `batch` is stepped as: `batch`, at most [`TrainingConfig::step_batch_cap`].
+    pub fn step_batch(&self, batch: u64) -> u64 {
+        batch.clamp(1, self.step_batch_cap())
+    }
+
     /// The learning rate of an update that averages `batch` pushes of the configured size at schedule position
     /// `position`: the annealed rate times the batch's factor, reached over the warm-up. Every rule but AdaScale
     /// (which needs the noise scale: [`TrainingConfig::batch_step`]).
@@ -490,7 +536,8 @@ impl TrainingConfig {
     /// gain times the batch's mean experience a gradient. The others: the rate at the position times the batch's
     /// factor, reached over the warm-up, advancing the schedule by the batch's experience.
     pub fn batch_step(&self, schedule: f64, batch: usize, experience: f64, noise_scale: Option<f64>) -> BatchStep {
-        let full = self.batch_lr_scaling.factor(batch, noise_scale);
+        let stepped = usize::try_from(self.step_batch(batch as u64)).unwrap_or(usize::MAX);
+        let full = self.batch_lr_scaling.factor(stepped, noise_scale);
         if self.batch_lr_scaling == BatchLrScaling::AdaScale {
             return BatchStep { lr: self.lr_at(schedule) * full, advance: full * experience / batch.max(1) as f64 };
         }
@@ -511,6 +558,16 @@ impl TrainingConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_step_batch_of_zero_is_refused_naming_it_and_one_set_is_read_and_written() {
+        let error = TrainingConfig::from_toml_str("max_step_batch = 0").unwrap_err().to_string();
+        assert!(error.contains("training.max_step_batch") && error.contains("at least 1"), "{error}");
+        let set = TrainingConfig::from_toml_str("max_step_batch = 40").unwrap();
+        assert_eq!((set.max_step_batch, set.step_batch(100), set.step_batch(0)), (Some(40), 40, 1));
+        let text = toml::to_string(&TrainingConfig::default()).unwrap();
+        assert!(!text.contains("max_step_batch"), "not written where not set: actors of earlier builds read it");
+    }
 
     #[test]
     fn lr_anneals_linearly() {

@@ -6,6 +6,9 @@
 //!   old when updates average B pushes. [`AggregationRule::batch_size`] picks B = ⌈2N / (s + 1)⌉ for the target
 //!   staleness s (3 by default) and the N actors whose pushes keep arriving (`pushers`; never the weight streams
 //!   held open), so staleness stays near s whatever N is; at 2 actors B is 1, the learner of earlier builds.
+//! - **The line first.** When more pushes have been received and wait to be taken than B, a full batch takes them
+//!   before it is applied, up to 4B (`Applier::ready`): each update made while they wait would make every one of
+//!   them a version staler, and they were computed from the same weights.
 //! - **A quorum, not a barrier.** A batch is applied once it holds B pushes, or once its first push has waited
 //!   [`BatchClock::deadline`] (twice the time B pushes take to arrive at the recent rate), so an update never
 //!   waits for stragglers or for actors that went away. The rate is of pushes arriving freely: the time a batch
@@ -17,8 +20,10 @@
 //!   however fast, can fill an update with its own pushes.
 //! - **Staleness.** A gradient up to `staleness_tolerance` versions old counts fully; an older one is weighted by
 //!   tolerance / staleness (Zhang et al. 2016's learning rate divided by staleness, past the staleness the
-//!   pipeline itself makes); beyond `max_staleness` it is dropped. The step is Σ wᵢ·gᵢ / n over the n pushes of the
-//!   batch, so stale pushes shrink it.
+//!   pipeline itself makes); beyond `max_staleness` it is dropped. The mean is Σ wᵢ·gᵢ / n over the n pushes of
+//!   the batch, and the optimizer steps along Σ wᵢ·gᵢ / Σ wᵢ at the rate times the mean weight Σ wᵢ / n
+//!   (`Taken::mean_weight`), so stale pushes shrink the step itself, not only a gradient the optimizer's
+//!   normalisation would scale back up.
 
 use std::time::{Duration, Instant};
 
@@ -98,6 +103,8 @@ pub struct Batch<T> {
     members: Vec<Member<T>>,
     /// Gradients in the sum: one a push, a relay's members for its sum.
     gradients: usize,
+    /// The sum of those gradients' weights.
+    weights: f64,
     /// The actor ids of those gradients (a relay's sum adds its members', not the relay's).
     actors: std::collections::HashSet<String>,
     opened: Option<Instant>,
@@ -111,6 +118,8 @@ pub struct Taken<T> {
     pub mean: Vec<f32>,
     /// The scale of its single gradients, for the optimizer's statistics; `None` unless the batch keeps squares.
     pub mean_square: Option<Vec<f32>>,
+    /// The mean of its gradients' staleness weights (1 when none was past the tolerance).
+    pub mean_weight: f64,
     /// The pushes, in the order they joined.
     pub members: Vec<Member<T>>,
 }
@@ -123,6 +132,7 @@ impl<T> Batch<T> {
             squares: squares.then(Vec::new),
             members: Vec::new(),
             gradients: 0,
+            weights: 0.0,
             actors: Default::default(),
             opened: None,
         }
@@ -176,6 +186,7 @@ impl<T> Batch<T> {
         assert!(count == 1 || self.squares.is_none(), "a sum of gradients carries no squares of its own");
         self.gradients += count;
         let weight = member.weight;
+        self.weights += f64::from(weight) * count as f64;
         if self.members.is_empty() {
             self.sum.clear();
             self.sum.extend(gradient.iter().map(|&g| weight * g));
@@ -202,7 +213,9 @@ impl<T> Batch<T> {
 
     /// Ends the batch: its mean and mean square (in place of the sums, whose buffers it hands over) and its pushes.
     pub fn take(&mut self) -> Taken<T> {
-        let n = std::mem::take(&mut self.gradients).max(1) as f32;
+        let gradients = std::mem::take(&mut self.gradients).max(1);
+        let n = gradients as f32;
+        let mean_weight = std::mem::take(&mut self.weights) / gradients as f64;
         let mut mean = std::mem::take(&mut self.sum);
         let mut mean_square = self.squares.as_mut().map(std::mem::take);
         if n > 1.0 {
@@ -211,7 +224,7 @@ impl<T> Batch<T> {
         }
         self.opened = None;
         self.actors.clear();
-        Taken { mean, mean_square, members: std::mem::take(&mut self.members) }
+        Taken { mean, mean_square, mean_weight, members: std::mem::take(&mut self.members) }
     }
 }
 
@@ -404,8 +417,9 @@ mod tests {
         batch.add(member("a", 0, 1.0), &[2.0, 4.0]);
         assert!(batch.opened().is_some() && batch.has("a") && !batch.has("b"));
         batch.add(member("b", 16, 0.5), &[4.0, 0.0]);
-        let Taken { mean, mean_square, members } = batch.take();
+        let Taken { mean, mean_square, mean_weight, members } = batch.take();
         assert_eq!(mean, [2.0, 2.0], "(2 + 0.5·4) / 2, (4 + 0) / 2");
+        assert_eq!(mean_weight, 0.75, "(1 + 0.5) / 2: the step's share of the rate");
         assert_eq!(mean_square, Some(vec![4.0, 8.0]), "(2² + 2²) / 2, (4² + 0²) / 2");
         assert_eq!(members.iter().map(|m| m.actor_id.as_str()).collect::<Vec<_>>(), ["a", "b"]);
         assert!(batch.is_empty() && batch.opened().is_none());
@@ -421,6 +435,7 @@ mod tests {
         plain.add(member("e", 0, 1.0), &[4.0]);
         let taken = plain.take();
         assert_eq!((taken.mean, taken.mean_square), (vec![3.0], None), "no squares unless kept");
+        assert_eq!(taken.mean_weight, 1.0);
     }
 
     #[test]

@@ -9,6 +9,13 @@
 //! - its last push arrived within [`PERIODS`] of its own mean period between pushes, and never longer ago than
 //!   [`MAX_QUIET`] (nor sooner than [`MIN_QUIET`], so that one slow rollout does not drop it).
 //!
+//! And a client that has shown one id, once, within [`MIN_QUIET`], counts that id as pushing from its first push (a
+//! client that shows a second id, as one rotating ids does, gets nothing of the kind). Without it, N machines
+//! starting together counted none of their first round, so the first updates were batches of one while the rest
+//! of the round, computed from the first weights, waited in line: at 256 emulated machines about 30 updates of
+//! single gradients with the optimizer's statistics still empty, and the value head diverged (BENCHMARKS.md,
+//! "Past 32 machines"). Counted from its first push, the first round's batches grow as it arrives.
+//!
 //! A frozen actor (a paused VM, a stopped process) stops counting a few of its periods after its last push; a
 //! client counts as many actors as it keeps pushing, each at an actor's pace, so a client's count is bounded by
 //! the pushes it sends (and those by its per-client push limit). The table is bounded: at most
@@ -124,8 +131,14 @@ impl Pushers {
     }
 }
 
-/// Actors of `client` pushing at `now`.
+/// Actors of `client` pushing at `now`: its ids that count, or its only id, pushed once within [`MIN_QUIET`].
 fn pushing(client: &Client, now: Instant) -> usize {
+    let mut ids = client.ids.values();
+    if let (Some(only), None) = (ids.next(), ids.next())
+        && only.pushes == 1
+    {
+        return usize::from(now.saturating_duration_since(only.last) <= MIN_QUIET);
+    }
     client.ids.values().filter(|seen| seen.pushing(now)).count()
 }
 
@@ -143,7 +156,12 @@ mod tests {
     fn an_actor_counts_from_its_second_push_until_it_falls_silent() {
         let (mut pushers, start) = (Pushers::default(), Instant::now());
         pushers.arrived("host a", "a", start);
-        assert_eq!(pushers.count(start), 0, "one push is no actor yet");
+        assert_eq!(pushers.count(start), 1, "a client's only id counts from its first push");
+        assert_eq!(pushers.count(start + MIN_QUIET + Duration::from_millis(1)), 0, "and not once it is quiet");
+        let mut two = Pushers::default();
+        two.arrived("host z", "y", start);
+        two.arrived("host z", "z", start);
+        assert_eq!(two.count(start), 0, "a client showing two ids, once each, is no actor yet");
         for n in 1..20 {
             pushers.arrived("host a", "a", at(start, 100 * n));
         }
@@ -181,8 +199,9 @@ mod tests {
         assert_eq!(pushers.of_client("host flood", now), 0);
         assert!(pushers.clients["host flood"].ids.len() <= MAX_IDS_PER_CLIENT);
         assert_eq!(pushers.by_client(now), [("host real".to_owned(), 1)]);
-        // A new honest actor of another client still counts.
+        // A new honest actor of another client counts from its first push.
         pushers.arrived("host new", "n", at(start, 410));
+        assert_eq!(pushers.count(at(start, 415)), 2);
         pushers.arrived("host new", "n", at(start, 420));
         assert_eq!(pushers.count(at(start, 430)), 2);
     }
@@ -202,7 +221,7 @@ mod tests {
 
     proptest! {
         /// However ids and clients arrive, the count is the sum over clients and never more than the ids that
-        /// pushed twice.
+        /// pushed twice and one for each client besides.
         #[test]
         fn the_count_is_the_sum_of_the_clients(pushes in proptest::collection::vec((0u8..3, 0u8..6, 0u64..300), 0..200)) {
             let (mut pushers, start) = (Pushers::default(), Instant::now());
@@ -217,7 +236,13 @@ mod tests {
             let by_client: usize = pushers.by_client(now).iter().map(|(_, n)| n).sum();
             prop_assert_eq!(pushers.count(now), by_client);
             let twice = times.values().filter(|&&n| n >= 2).count();
-            prop_assert!(pushers.count(now) <= twice);
+            let clients: std::collections::HashSet<u8> = times.keys().map(|&(client, _)| client).collect();
+            // (An id silent past MAX_QUIET is forgotten, so a client's table may come to hold a single id.)
+            prop_assert!(pushers.count(now) <= twice + clients.len());
+            for client in &clients {
+                let ids = times.iter().filter(|((c, _), n)| c == client && **n >= 2).count();
+                prop_assert!(pushers.of_client(&client.to_string(), now) <= ids.max(1));
+            }
         }
     }
 }

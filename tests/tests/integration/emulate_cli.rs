@@ -53,9 +53,11 @@ fn an_emulated_cluster_is_the_same_for_its_seed_batches_as_the_rule_says_and_lea
     };
     assert!(newest(&a) == newest(&b), "two runs of one seed end with the same checkpoint");
     assert_eq!(first["virtual_s"], second["virtual_s"]);
-    // 16 machines pushing: ⌈2·16 / 4⌉ = 8 pushes an update, staleness near the target of 3.
+    // 16 machines pushing: ⌈2·16 / 4⌉ = 8 pushes an update, staleness near the target of 3. The tiny scenario's
+    // rollouts outrun the learner's 0.75 ms a push, so a line forms and an update takes it first, up to 4 × 8
+    // (`Applier::ready`): the mean batch is above the target (10.08 for this seed) and never above 32.
     let (batch, staleness) = (first["mean_batch"].as_f64().unwrap(), first["mean_staleness"].as_f64().unwrap());
-    assert!((7.0..=8.0).contains(&batch), "mean batch {batch}: {first}");
+    assert!(batch > 8.0 && batch <= 32.0, "mean batch {batch}: {first}");
     assert!((2.0..=4.5).contains(&staleness), "mean staleness {staleness}: {first}");
     // It stops at the first update that reaches the gradients asked for.
     let gradients = first["gradients"].as_u64().unwrap();
@@ -112,4 +114,48 @@ fn emulate_refuses_bad_options_naming_them() {
         assert!(!output.status.success(), "{args:?} was accepted");
         assert!(stderr(&output).contains(expected), "{args:?}: {}", stderr(&output));
     }
+}
+
+/// Issue 48: many machines starting together. On the rule before (an actor counted from its second push, a full
+/// batch applied with a longer line of pushes waiting, staleness weights that the optimizer's normalisation
+/// scaled back up), 128 emulated machines made about 30 updates of single gradients in their first 0.2 virtual
+/// seconds while the rest of the first round, computed from the first weights, waited: 299 gradients past the
+/// staleness tolerance and a value loss of 1,624 at 0.4 s (the 256-machine run's was 107,733; its policy ended
+/// below random). Now the first round's batches grow as it arrives and take the line first.
+#[test]
+fn a_hundred_and_twenty_eight_machines_starting_together_make_no_stale_burst_and_the_value_head_holds() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let run_dir = run_dir.to_str().unwrap();
+    let args = [
+        "emulate",
+        "--run-dir",
+        run_dir,
+        "--machines",
+        "128",
+        "--envs",
+        "2",
+        "--minutes",
+        "0.02",
+        "--row-us",
+        "4.2107",
+        "--record-every",
+        "0.2",
+        "--eval-episodes",
+        "0",
+        "--seed",
+        "1",
+        "--json",
+        "--no-tensorboard",
+    ];
+    let output = run("learner", &args);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let metrics = std::fs::read_to_string(std::path::Path::new(run_dir).join("metrics.jsonl")).unwrap();
+    let records: Vec<serde_json::Value> = metrics.lines().map(|line| serde_json::from_str(line).unwrap()).collect();
+    assert!(records.len() >= 6, "a record every 0.2 virtual s for 1.2 s: {metrics}");
+    let last = records.last().unwrap();
+    assert_eq!(last["actors_pushing"], 128, "{last}");
+    assert_eq!(last["downweighted"], 0, "no gradient past the staleness tolerance: {last}");
+    let worst = records.iter().filter_map(|r| r["value_loss"].as_f64()).fold(0.0, f64::max);
+    assert!(worst < 100.0, "the value loss peaked at {worst} (1,624 on the rule before):\n{metrics}");
 }

@@ -128,6 +128,16 @@ impl Returned {
 /// Copies of one held push that wait for its outcome; more are refused.
 const MAX_COPIES_WAITING: usize = 4;
 
+/// The most pushes an update takes from the line of those waiting, in multiples of its target
+/// ([`Applier::ready`]).
+pub(crate) const MAX_TAKEN_WAITING: usize = 4;
+
+/// [`Applier::ready`] for a batch of `gathered` gradients.
+fn ready(gathered: usize, target: usize, waiting: usize) -> bool {
+    let most = MAX_TAKEN_WAITING.saturating_mul(target.max(1));
+    gathered > 0 && gathered >= target && (waiting <= target || gathered >= most)
+}
+
 /// Why the apply thread wakes without a message, in the order of arrival: the open batch's deadline, or the
 /// longest a push over its client's share may wait.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -532,7 +542,7 @@ impl Applier {
         }
         // Gradients, not pushes: a relay's sum counts its members.
         let n = self.batch.len();
-        let Taken { mean, mean_square, members } = self.batch.take();
+        let Taken { mean, mean_square, mean_weight, members } = self.batch.take();
         let training = &self.settings.training;
         let state = &mut self.state;
         // The noise scale measured before this batch: AdaScale's gain is fixed before the step is taken.
@@ -540,7 +550,23 @@ impl Applier {
         let experience = training.experience(members.iter().map(|m| m.item.stats.agent_steps).sum());
         let step = training.batch_step(state.schedule, n, experience, self.noise.estimate());
         let lr = step.lr;
-        state.optimizer.apply_mean(training, lr, &mut state.params, &mean, mean_square.as_deref(), n as u64);
+        // Stale gradients' weights scale the step, not the gradient: RMSProp and Adam normalise a gradient's size
+        // away (wholly while their statistics are young), so weighting the sum alone left a batch of gradients 32
+        // versions old stepping as far as a fresh one. The optimizer sees the weighted mean direction Σwg/Σw and
+        // steps at the rate times the batch's mean weight: the rate divided by staleness, as the rule says.
+        // (The noise scale below is measured on the weighted mean, as before.)
+        let (step_lr, direction, direction_square) = if mean_weight > 0.0 && mean_weight < 1.0 {
+            let scale = (1.0 / mean_weight) as f32;
+            let direction: Vec<f32> = mean.iter().map(|g| g * scale).collect();
+            let square = mean_square.as_ref().map(|q| q.iter().map(|q| q * scale * scale).collect::<Vec<f32>>());
+            (lr * mean_weight, Some(direction), square)
+        } else {
+            (lr, None, None)
+        };
+        let gradient = direction.as_deref().unwrap_or(&mean);
+        let squares = direction_square.as_deref().or(mean_square.as_deref());
+        state.optimizer.apply_mean(training, step_lr, &mut state.params, gradient, squares, n as u64);
+        drop((direction, direction_square));
         // Never published or saved: the batch's pushes are told why, and the newest checkpoint stays finite.
         let non_finite = if !state.params.iter().all(|p| p.is_finite()) {
             Some("the parameters")
@@ -647,9 +673,15 @@ impl Applier {
         self.settings.writer.take_failure().map(ApplyError::from)
     }
 
-    /// Pushes in the open batch.
-    pub(crate) fn batch_len(&self) -> usize {
-        self.batch.len()
+    /// Whether the open batch is to be applied now, aiming at `target`, with `waiting` pushes received and not yet
+    /// taken: when it holds its target, unless more pushes wait than the target (then the update takes them
+    /// first, up to [`MAX_TAKEN_WAITING`] times its target). Applying with a longer line than a batch would make
+    /// every push in it a version staler for each update made before it is taken, all of them computed from the
+    /// same weights: a learner at its ceiling, or a round of machines that start together, turned its line into
+    /// updates of gradients ten versions old, and at 256 emulated machines the value head diverged
+    /// (BENCHMARKS.md, "Past 32 machines").
+    pub(crate) fn ready(&self, target: usize, waiting: usize) -> bool {
+        ready(self.batch.len(), target, waiting)
     }
 
     /// Applies what is gathered, and every push still waiting for a later batch, as at a stop (nothing waits for
@@ -679,5 +711,38 @@ impl Applier {
             None => tracing::info!(version, "final checkpoint written already, at the last interval"),
         }
         Ok(self.state)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    proptest::proptest! {
+        /// An update is never applied below its target nor empty; at its target it waits only while more pushes
+        /// wait than the target, and never past [`MAX_TAKEN_WAITING`] times it.
+        #[test]
+        fn an_update_takes_a_longer_line_than_its_target_first_and_never_grows_past_the_bound(
+            gathered in 0usize..600,
+            target in 1usize..150,
+            waiting in 0usize..600,
+        ) {
+            let applied = ready(gathered, target, waiting);
+            if gathered < target || gathered == 0 {
+                proptest::prop_assert!(!applied);
+            } else if waiting <= target || gathered >= MAX_TAKEN_WAITING * target {
+                proptest::prop_assert!(applied);
+            } else {
+                proptest::prop_assert!(!applied, "{gathered} of {target} with {waiting} waiting takes them first");
+            }
+        }
+    }
+
+    #[test]
+    fn the_reproducible_mode_target_never_applies_and_never_overflows() {
+        assert!(!ready(1_000_000, usize::MAX, 0));
+        assert!(!ready(1_000_000, usize::MAX, usize::MAX));
+        assert!(ready(1, 1, 1), "one push, one waiting: the line is no longer than a batch");
+        assert!(!ready(1, 1, 2) && ready(4, 1, 200), "two waiting are taken first, up to 4");
     }
 }

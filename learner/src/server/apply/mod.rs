@@ -230,7 +230,9 @@ fn apply_loop(
             Some(_) => usize::MAX,
             None => applier.target(Instant::now()),
         };
-        if applier.batch.len() >= target {
+        // The pushes already received and waiting in the channel: an update takes them first when more wait
+        // than its target (`Applier::ready`).
+        if applier.ready(target, requests.len()) {
             applier.apply_batch(Instant::now())?;
             continue;
         }

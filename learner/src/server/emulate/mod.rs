@@ -303,6 +303,8 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
     let mut next_record = options.record_every_s;
     let end = options.virtual_seconds.map(|s| nanos(Duration::from_secs_f64(s)));
     let mut now: Nanos = 0;
+    // Pushes that reached the learner and wait to be taken.
+    let mut line: usize = 0;
 
     while let Some(next) = schedule.peek_time() {
         if end.is_some_and(|end| next > end) {
@@ -349,7 +351,8 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
                 }
             }
             Event::PushArrives(push, m) => {
-                // The learner takes pushes one at a time.
+                // The learner takes pushes one at a time; those not yet taken are its line.
+                line += 1;
                 learner_free = learner_free.max(time) + nanos(Duration::from_secs_f64(cluster.learner_push_s));
                 schedule.at(learner_free, Event::LearnerTakes(push, m));
             }
@@ -357,8 +360,12 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
                 let (reply, answer) = oneshot::channel();
                 answers.push((m, answer));
                 let before = counters.updates_applied.load(Ordering::Relaxed);
+                line -= 1;
                 applier.arrive(*push, reply, at(time));
-                while applier.batch_len() >= applier.target(at(time)) && applier.batch_len() > 0 {
+                while {
+                    let target = applier.target(at(time));
+                    applier.ready(target, line)
+                } {
                     applier.apply_batch(at(time))?;
                 }
                 learner_free = charge_updates(&counters, before, time.max(learner_free), &cluster);
