@@ -132,6 +132,38 @@ const MAX_COPIES_WAITING: usize = 4;
 /// ([`Applier::ready`]).
 pub(crate) const MAX_TAKEN_WAITING: usize = 4;
 
+/// A batch's staleness-weighted mean Σ wᵢ·gᵢ / n, its mean square (when kept) and its mean weight Σ wᵢ / n.
+struct WeightedMean<'a> {
+    mean: &'a [f32],
+    mean_square: Option<&'a [f32]>,
+    mean_weight: f64,
+}
+
+impl WeightedMean<'_> {
+    /// One optimizer step at rate `lr` for `gradients` gradients. Stale gradients' weights scale the step, not the
+    /// gradient: RMSProp and Adam normalise a gradient's size away (wholly while their statistics are young), so
+    /// weighting the sum alone left a batch of gradients 32 versions old stepping as far as a fresh one. The
+    /// optimizer sees the weighted mean direction Σ wᵢ·gᵢ / Σ wᵢ and steps at the rate times the mean weight: the
+    /// rate divided by staleness, as the rule says. A batch of full weights steps exactly as before.
+    fn step(
+        &self,
+        optimizer: &mut vsn_common::optim::OptimizerState,
+        training: &vsn_common::config::TrainingConfig,
+        lr: f64,
+        params: &mut [f32],
+        gradients: u64,
+    ) {
+        if !(self.mean_weight > 0.0 && self.mean_weight < 1.0) {
+            optimizer.apply_mean(training, lr, params, self.mean, self.mean_square, gradients);
+            return;
+        }
+        let scale = (1.0 / self.mean_weight) as f32;
+        let direction: Vec<f32> = self.mean.iter().map(|g| g * scale).collect();
+        let squares: Option<Vec<f32>> = self.mean_square.map(|q| q.iter().map(|q| q * scale * scale).collect());
+        optimizer.apply_mean(training, lr * self.mean_weight, params, &direction, squares.as_deref(), gradients);
+    }
+}
+
 /// [`Applier::ready`] for a batch of `gathered` gradients.
 fn ready(gathered: usize, target: usize, waiting: usize) -> bool {
     let most = MAX_TAKEN_WAITING.saturating_mul(target.max(1));
@@ -550,23 +582,9 @@ impl Applier {
         let experience = training.experience(members.iter().map(|m| m.item.stats.agent_steps).sum());
         let step = training.batch_step(state.schedule, n, experience, self.noise.estimate());
         let lr = step.lr;
-        // Stale gradients' weights scale the step, not the gradient: RMSProp and Adam normalise a gradient's size
-        // away (wholly while their statistics are young), so weighting the sum alone left a batch of gradients 32
-        // versions old stepping as far as a fresh one. The optimizer sees the weighted mean direction Σwg/Σw and
-        // steps at the rate times the batch's mean weight: the rate divided by staleness, as the rule says.
         // (The noise scale below is measured on the weighted mean, as before.)
-        let (step_lr, direction, direction_square) = if mean_weight > 0.0 && mean_weight < 1.0 {
-            let scale = (1.0 / mean_weight) as f32;
-            let direction: Vec<f32> = mean.iter().map(|g| g * scale).collect();
-            let square = mean_square.as_ref().map(|q| q.iter().map(|q| q * scale * scale).collect::<Vec<f32>>());
-            (lr * mean_weight, Some(direction), square)
-        } else {
-            (lr, None, None)
-        };
-        let gradient = direction.as_deref().unwrap_or(&mean);
-        let squares = direction_square.as_deref().or(mean_square.as_deref());
-        state.optimizer.apply_mean(training, step_lr, &mut state.params, gradient, squares, n as u64);
-        drop((direction, direction_square));
+        let weighted = WeightedMean { mean: &mean, mean_square: mean_square.as_deref(), mean_weight };
+        weighted.step(&mut state.optimizer, training, lr, &mut state.params, n as u64);
         // Never published or saved: the batch's pushes are told why, and the newest checkpoint stays finite.
         let non_finite = if !state.params.iter().all(|p| p.is_finite()) {
             Some("the parameters")
@@ -736,6 +754,31 @@ mod tests {
                 proptest::prop_assert!(!applied, "{gathered} of {target} with {waiting} waiting takes them first");
             }
         }
+    }
+
+    #[test]
+    fn stale_weights_shrink_the_step_from_young_statistics_where_weighting_the_gradient_did_not() {
+        use vsn_common::config::{OptimizerKind, TrainingConfig};
+        use vsn_common::optim::OptimizerState;
+        let training = TrainingConfig::default();
+        let moved = |gradient: f32, weight: f64, as_step: bool| {
+            let mut state = OptimizerState::new(OptimizerKind::Rmsprop, 1);
+            let mut params = vec![0.0f32];
+            let mean = [gradient * weight as f32];
+            if as_step {
+                let batch = WeightedMean { mean: &mean, mean_square: None, mean_weight: weight };
+                batch.step(&mut state, &training, 1e-3, &mut params, 1);
+            } else {
+                state.apply_mean(&training, 1e-3, &mut params, &mean, None, 1);
+            }
+            f64::from(params[0]).abs()
+        };
+        let fresh = moved(5.0, 1.0, true);
+        // A gradient 32 versions old (weight 8/32): a quarter of the fresh step now.
+        assert!((moved(5.0, 0.25, true) / fresh - 0.25).abs() < 1e-3, "{} vs {fresh}", moved(5.0, 0.25, true));
+        // Weighting the gradient alone (the rule before): the normalisation gives back nearly all of it.
+        assert!(moved(5.0, 0.25, false) / fresh > 0.99, "{} vs {fresh}", moved(5.0, 0.25, false));
+        assert_eq!(moved(5.0, 1.0, false), fresh, "full weights step exactly as before");
     }
 
     #[test]
