@@ -1,7 +1,8 @@
 //! `learner train` end to end: a learner and two real actor processes on loopback, a bounded number of gradients
 //! on an easy scenario (one sensor, a few objects) with the paper's reward rule and the policy gradient alone (no
-//! imitation warm start), then the evaluation. Reproducible, the learned policy must beat random by 10 points;
-//! asynchronous, by the bound its measured spread allows; both fail when learning breaks. Then sixteen actors on
+//! imitation warm start), then the evaluation. Reproducible, the learned policy's most likely action must beat
+//! random by 10 points; asynchronous, its own distribution by the bound its measured spread allows; both fail
+//! when learning breaks. Then sixteen actors on
 //! the machine's cores: their gradients are aggregated, not wasted.
 
 use serde_json::Value;
@@ -32,8 +33,8 @@ fn train(run_dir: &std::path::Path, config: &std::path::Path, extra: &[&str]) ->
 }
 
 /// Trains the easy run with the policy gradient itself for 2,000 gradients (`extra` added), checks its run dir and
-/// metrics, and gives its held-out rl-deterministic and random capture %.
-fn learn_easy(extra: &[&str]) -> (f64, f64) {
+/// metrics, and gives its held-out rl-deterministic, rl-stochastic and random capture %.
+fn learn_easy(extra: &[&str]) -> (f64, f64, f64) {
     let dir = tempfile::tempdir().unwrap();
     let config = dir.path().join("easy.toml");
     std::fs::write(&config, EASY_RUN).unwrap();
@@ -59,14 +60,14 @@ fn learn_easy(extra: &[&str]) -> (f64, f64) {
     for key in ["entropy", "grad_norm", "live_g_fraction", "summed_feature_norm"] {
         assert!(last[key].as_f64().is_some(), "metrics lack {key}: {last}");
     }
-    (pct("rl-deterministic"), pct("random"))
+    (pct("rl-deterministic"), pct("rl-stochastic"), pct("random"))
 }
 
 #[test]
 fn short_training_on_an_easy_scenario_beats_random() {
     // Reproducible: the 2,000 gradients are applied in the same order whatever the machine's load, so the
     // outcome is one number, not a draw (34.6 points over random, BENCHMARKS.md "The learning tests' spread").
-    let (learned, random) = learn_easy(&["--reproducible", "--seed", "1"]);
+    let (learned, _, random) = learn_easy(&["--reproducible", "--seed", "1"]);
     assert!(learned > random + 10.0, "rl-deterministic {learned:.1}% does not beat random {random:.1}%");
 }
 
@@ -153,12 +154,14 @@ fn a_policy_trained_with_the_planner_prior_is_evaluated_with_the_prior_its_run_r
 
 #[test]
 fn short_asynchronous_training_on_an_easy_scenario_learns() {
-    // Asynchronous, as training runs: the order of pushes is the machine's, and so is the outcome. Over 20 runs
-    // beside a busy loop the learned policy beat random by 7.5 to 40.2 points (two runs in 20 under 12), and a
-    // policy that learns nothing (a rate of 1e-12) is 13.5 to 13.9 points below it (BENCHMARKS.md "The learning
-    // tests' spread"): beating random at all holds over the spread and still tells learning from none.
-    let (learned, random) = learn_easy(&[]);
-    assert!(learned > random, "rl-deterministic {learned:.1}% does not beat random {random:.1}%");
+    // Asynchronous, as training runs: the order of pushes is the machine's, and so is the outcome. The policy's
+    // own distribution is what learning moves and what the order moves least: over 44 runs, loaded and not, the
+    // learned rl-stochastic beat random by 14.3 to 34.8 points, and a policy that learns nothing (a rate of 1e-12)
+    // by −0.1 and 2.4 (BENCHMARKS.md "The learning tests' spread"). Its most likely action is the order's: 15 to
+    // 42 points over random in those runs, yet once in CI 1.3 under it, with rl-stochastic above it; the
+    // reproducible test above holds rl-deterministic to 10 points over random.
+    let (_, stochastic, random) = learn_easy(&[]);
+    assert!(stochastic > random + 7.0, "rl-stochastic {stochastic:.1}% is not 7 points over random {random:.1}%");
 }
 
 #[test]
