@@ -187,23 +187,3 @@ fn session_of(reply: &RegisterReply) -> Result<Session, Status> {
     }
     Ok(Session { lineage: reply.lineage.clone(), bounds, max_grad_norm })
 }
-
-#[cfg(test)]
-impl Upstream {
-    /// An upstream of lineage `lineage` whose channel never connects (nothing is sent in the tests that use it:
-    /// they drive the sum task's bookkeeping, not its pushes). Needs a Tokio runtime.
-    pub(super) fn unconnected(lineage: &'static [u8]) -> Arc<Self> {
-        let channel = Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
-        let client = LearnerClient::with_interceptor(channel, AuthToken::new(None).expect("no token"));
-        let bounds = StatsBounds::for_run(&RunConfig::default());
-        let session = Session { lineage: bytes::Bytes::from_static(lineage), bounds, max_grad_norm: 40.0 };
-        Arc::new(Self {
-            client,
-            relay_id: "relay-under-test".into(),
-            fingerprint: fingerprint(vsn_proto::v1::Codec::F32Le),
-            session: RwLock::new(Arc::new(session)),
-            version: AtomicU64::new(0),
-            weights: RwLock::new(None),
-        })
-    }
-}

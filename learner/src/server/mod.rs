@@ -53,6 +53,7 @@ pub mod rate;
 pub mod registrations;
 pub(crate) mod service;
 pub mod share;
+pub mod sums;
 pub mod validate;
 
 mod options;
