@@ -100,6 +100,9 @@ struct Row {
     round_trip_ms: f64,
     /// CPU time of the learner process (user and system) per gradient used.
     learner_cpu_ms_per_gradient: f64,
+    /// CPU time of the relay processes together per gradient received (0 without relays): what `learner emulate
+    /// --relay-push-ms` is calibrated from.
+    relay_cpu_ms_per_gradient: f64,
 }
 
 /// CPU seconds (user and system) process `pid` has used.
@@ -255,11 +258,14 @@ async fn measure(
     tokio::time::sleep(Duration::from_millis(500)).await;
     let before = read_counters(&learner);
     let cpu_before = cpu_seconds(learner.child.id());
+    let relays_cpu = || relays.iter().map(|relay| cpu_seconds(relay.child.id())).sum::<f64>();
+    let relay_cpu_before = relays_cpu();
     measuring.store(true, Ordering::Relaxed);
     let start = Instant::now();
     tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
     let after = read_counters(&learner);
     let cpu = cpu_seconds(learner.child.id()) - cpu_before;
+    let relay_cpu = relays_cpu() - relay_cpu_before;
     measuring.store(false, Ordering::Relaxed);
     let elapsed = start.elapsed().as_secs_f64();
     stop.store(true, Ordering::Relaxed);
@@ -283,6 +289,7 @@ async fn measure(
         mb_in_per_gradient: gradient_bytes / received / 1e6,
         round_trip_ms: 1e3 * trip_s / trips.max(1) as f64,
         learner_cpu_ms_per_gradient: 1e3 * cpu / used.max(1.0),
+        relay_cpu_ms_per_gradient: 1e3 * relay_cpu / received,
     }
 }
 
@@ -315,9 +322,9 @@ async fn main() {
         |list| list.split(',').map(|n| n.parse().expect("RELAYS is a comma-separated list of counts")).collect(),
     );
     println!(
-        "| actors | relays | delivery | gradients/s | gradients used/s | used | gradients an update | weight messages sent per gradient | weight MB sent per gradient | learner pushes/s | gradient MB in per gradient | round trip ms | learner CPU ms per gradient |"
+        "| actors | relays | delivery | gradients/s | gradients used/s | used | gradients an update | weight messages sent per gradient | weight MB sent per gradient | learner pushes/s | gradient MB in per gradient | round trip ms | learner CPU ms per gradient | relay CPU ms per gradient |"
     );
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for &actors in &counts {
         for &relays in &relay_counts {
             for delivery in [Delivery::Stream, Delivery::Reply] {
@@ -328,7 +335,7 @@ async fn main() {
                 }
                 let row = measure(seconds, actors, relays, delivery, &gradients).await;
                 println!(
-                    "| {actors} | {relays} | {} | {:.0} | {:.0} | {:.1}% | {:.1} | {:.2} | {:.2} | {:.0} | {:.2} | {:.1} | {:.3} |",
+                    "| {actors} | {relays} | {} | {:.0} | {:.0} | {:.1}% | {:.1} | {:.2} | {:.2} | {:.0} | {:.2} | {:.1} | {:.3} | {:.3} |",
                     format!("{delivery:?}").to_lowercase(),
                     row.pushes_per_s,
                     row.used_per_s,
@@ -339,7 +346,8 @@ async fn main() {
                     row.learner_pushes_per_s,
                     row.mb_in_per_gradient,
                     row.round_trip_ms,
-                    row.learner_cpu_ms_per_gradient
+                    row.learner_cpu_ms_per_gradient,
+                    row.relay_cpu_ms_per_gradient
                 );
             }
         }

@@ -13,6 +13,7 @@ use vsn_common::config::TrainingConfig;
 use super::learner_args::LearnerArgs;
 use super::tables::write_summaries;
 use crate::server::emulate::{self, ClusterModel, EmulateOptions};
+use crate::server::sums::SumRule;
 
 /// Options of `learner emulate`.
 #[derive(Debug, Args)]
@@ -24,6 +25,10 @@ pub struct EmulateArgs {
     /// Machines, each one actor with a core of its own.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
     pub machines: u32,
+    /// Hosts the machines are spread over (machine m on host m mod H), each with a relay its machines push to
+    /// (0: no relays, every machine pushes to the learner).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=4096))]
+    pub hosts: u32,
     /// Virtual minutes to train for.
     #[arg(long)]
     pub minutes: Option<f64>,
@@ -60,6 +65,26 @@ pub struct EmulateArgs {
     /// The learner's time to apply one update (optimizer step and weight snapshot), in milliseconds.
     #[arg(long, default_value_t = 1.0)]
     pub learner_update_ms: f64,
+    /// The learner's time for each gradient a relay's sum names, beyond the sum's own --learner-push-ms, in
+    /// milliseconds.
+    #[arg(long, default_value_t = 0.05)]
+    pub learner_member_ms: f64,
+    /// A relay's time to take one of its machines' pushes (receive, decode, check, clip, add), in milliseconds.
+    #[arg(long, default_value_t = 0.4)]
+    pub relay_push_ms: f64,
+    /// One-way latency between a machine and its host's relay, in milliseconds.
+    #[arg(long, default_value_t = 0.05)]
+    pub host_latency_ms: f64,
+    /// Bandwidth between a machine and its host's relay, Gbit/s each way.
+    #[arg(long, default_value_t = 40.0)]
+    pub host_gbit: f64,
+    /// The longest the first gradient of a relay's sum waits for the others, in milliseconds (`learner relay
+    /// --max-sum-wait-ms`).
+    #[arg(long, default_value_t = SumRule::default().max_wait.as_millis() as u64)]
+    pub max_sum_wait_ms: u64,
+    /// Sums a relay may have unanswered at once (`learner relay --sums-in-flight`).
+    #[arg(long, default_value_t = SumRule::default().in_flight as u32, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub sums_in_flight: u32,
     /// Virtual seconds between two lines of metrics.jsonl.
     #[arg(long, default_value_t = 2.0)]
     pub record_every: f64,
@@ -109,6 +134,10 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
         link_bytes_per_s: args.link_gbit * 1e9 / 8.0,
         learner_push_s: args.learner_push_ms / 1e3,
         learner_update_s: args.learner_update_ms / 1e3,
+        learner_member_s: args.learner_member_ms / 1e3,
+        relay_push_s: args.relay_push_ms / 1e3,
+        host_latency_s: args.host_latency_ms / 1e3,
+        host_bytes_per_s: args.host_gbit * 1e9 / 8.0,
     };
     let serve = args.learner.serve_options(&args.run_dir, config.clone(), None);
     let options = EmulateOptions {
@@ -117,6 +146,14 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
         aggregation: serve.aggregation,
         seed: args.learner.seed,
         machines: args.machines as usize,
+        hosts: args.hosts as usize,
+        // The relays aim at the learner's own target staleness, as `learner relay --target-staleness` does by default.
+        sum_rule: SumRule {
+            target_staleness: serve.aggregation.target_staleness,
+            max_wait: std::time::Duration::from_millis(args.max_sum_wait_ms),
+            fixed_wait: None,
+            in_flight: args.sums_in_flight as usize,
+        },
         envs: args.envs,
         pushes_in_flight: args.pushes_in_flight as usize,
         cluster,
@@ -128,9 +165,15 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
         tensorboard: !args.learner.no_tensorboard,
     };
     let (trained, summary) = emulate::run(&options)?;
+    let relays = if summary.hosts == 0 {
+        String::new()
+    } else {
+        let mean = summary.relay_gradients as f64 / summary.relay_sums.max(1) as f64;
+        format!(" on {} hosts ({} sums of {mean:.1} gradients)", summary.hosts, summary.relay_sums)
+    };
     eprintln!(
-        "emulated {} machines for {:.1} virtual s in {:.1} wall s: {} gradients in {} updates (mean batch {:.2}, \
-         mean staleness {:.2}, {} at the deadline)",
+        "emulated {} machines{relays} for {:.1} virtual s in {:.1} wall s: {} gradients in {} updates (mean batch \
+         {:.2}, mean staleness {:.2}, {} at the deadline; learner {:.0}% busy)",
         summary.machines,
         summary.virtual_s,
         summary.wall_s,
@@ -138,7 +181,8 @@ pub fn run(args: &EmulateArgs, out: &mut dyn std::io::Write) -> Result<()> {
         summary.updates,
         summary.mean_batch,
         summary.mean_staleness,
-        summary.batches_at_deadline
+        summary.batches_at_deadline,
+        100.0 * summary.learner_utilisation
     );
     if args.eval_episodes == 0 {
         return Ok(());

@@ -204,6 +204,19 @@ pub struct Accepted {
     pub relayed: Vec<RelayedMember>,
 }
 
+/// What a relay's sum saw: its members' agent steps, episodes, captures and appearances added up (the
+/// statistics of a rollout that are counts; the others are each member's own).
+pub fn member_totals(members: &[RelayedMember]) -> RolloutStats {
+    let mut stats = RolloutStats::default();
+    for member in members {
+        stats.agent_steps += member.stats.agent_steps;
+        stats.episodes += member.stats.episodes;
+        stats.captured += member.stats.captured;
+        stats.appeared += member.stats.appeared;
+    }
+    stats
+}
+
 /// One actor's gradient in a relay's sum, as validated: what the apply thread would have known of its push.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RelayedMember {
@@ -335,13 +348,7 @@ pub fn validate(
     if let Some(sum) = push.relayed {
         let relayed = validate_members(sum, norm, fingerprint.codec, limits, bounds, current)?;
         let base_version = relayed.iter().map(|m| m.base_version).min().unwrap_or(0);
-        let mut stats = RolloutStats::default();
-        for member in &relayed {
-            stats.agent_steps += member.stats.agent_steps;
-            stats.episodes += member.stats.episodes;
-            stats.captured += member.stats.captured;
-            stats.appeared += member.stats.appeared;
-        }
+        let stats = member_totals(&relayed);
         let actor_id = push.actor_id;
         return Ok(Accepted {
             actor_id,

@@ -3,29 +3,19 @@
 
 use vsn_tests::{run, small_run_config, stderr, stdout};
 
+/// `learner emulate` of 16 machines for 4,000 gradients with a final evaluation of 100 episodes (`extra` added).
 fn emulate(dir: &std::path::Path, config: &str, extra: &[&str]) -> serde_json::Value {
+    let sixteen = ["--machines", "16", "--updates", "4000", "--eval-episodes", "100"];
+    emulate_with(dir, config, &[&sixteen[..], extra].concat())
+}
+
+/// `learner emulate --run-dir DIR --config CONFIG --seed 3 --row-us 20 ARGS…`: its `emulation.json`.
+fn emulate_with(dir: &std::path::Path, config: &str, args: &[&str]) -> serde_json::Value {
     let dir = dir.to_str().unwrap();
-    let mut args = vec![
-        "emulate",
-        "--run-dir",
-        dir,
-        "--config",
-        config,
-        "--machines",
-        "16",
-        "--updates",
-        "4000",
-        "--seed",
-        "3",
-        "--row-us",
-        "20",
-        "--eval-episodes",
-        "100",
-        "--json",
-        "--no-tensorboard",
-    ];
-    args.extend_from_slice(extra);
-    let output = run("learner", &args);
+    let mut all = vec!["emulate", "--run-dir", dir, "--config", config, "--seed", "3", "--row-us", "20"];
+    all.extend_from_slice(&["--json", "--no-tensorboard"]);
+    all.extend_from_slice(args);
+    let output = run("learner", &all);
     assert!(output.status.success(), "{}", stderr(&output));
     let summary = std::fs::read_to_string(std::path::Path::new(dir).join("emulation.json")).unwrap();
     serde_json::from_str(&summary).unwrap()
@@ -89,6 +79,43 @@ fn an_emulated_cluster_is_the_same_for_its_seed_batches_as_the_rule_says_and_lea
     let png = dir.path().join("curves.png");
     let plot = run("learner", &["plot", a_dir, "--out", png.to_str().unwrap()]);
     assert!(plot.status.success() && png.exists(), "{}", stderr(&plot));
+}
+
+#[test]
+fn an_emulated_cluster_behind_relays_sums_as_the_relays_rule_says_and_the_learner_counts_every_member() {
+    // 32 machines on 4 hosts, each host's 8 pushing to its relay: the relays' code (`server::sums`) at virtual
+    // instants. A relay's sum aims at ⌈2·8 / 4⌉ = 4 gradients, the learner's batch at ⌈2·32 / 4⌉ = 16.
+    let dir = tempfile::tempdir().unwrap();
+    let config = small_run_config(dir.path());
+    let relayed = ["--machines", "32", "--hosts", "4", "--updates", "1500", "--eval-episodes", "0"];
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let first = emulate_with(&a, &config, &relayed);
+    let second = emulate_with(&b, &config, &relayed);
+    let newest = |run: &std::path::Path| {
+        let mut files: Vec<_> =
+            std::fs::read_dir(run.join("checkpoints")).unwrap().map(|e| e.unwrap().path()).collect();
+        files.sort();
+        std::fs::read(files.last().unwrap()).unwrap()
+    };
+    assert!(newest(&a) == newest(&b), "two runs of one seed behind relays end with the same checkpoint");
+    assert_eq!((&first["virtual_s"], &first["relay_sums"]), (&second["virtual_s"], &second["relay_sums"]));
+    let count = |key: &str| first[key].as_u64().unwrap_or_else(|| panic!("{key} in {first}"));
+    assert_eq!(count("hosts"), 4);
+    // Every gradient came in a relay's sum, and the learner counted each member as a gradient, not a sum as one.
+    assert_eq!(count("pushes"), count("relay_gradients"), "{first}");
+    let mean_sum = count("relay_gradients") as f64 / count("relay_sums") as f64;
+    assert!(mean_sum > 2.0 && mean_sum <= 4.5, "mean sum {mean_sum}: {first}");
+    let (batch, staleness) = (first["mean_batch"].as_f64().unwrap(), first["mean_staleness"].as_f64().unwrap());
+    assert!(batch > 8.0 && batch <= 64.0, "mean batch {batch}: {first}");
+    assert!((2.0..=5.0).contains(&staleness), "mean staleness {staleness}: {first}");
+    let (learner, relay) =
+        (first["learner_utilisation"].as_f64().unwrap(), first["relay_utilisation"].as_f64().unwrap());
+    assert!(learner > 0.0 && learner < 1.0 && relay > 0.0 && relay < 1.0, "{first}");
+    // Hosts need machines.
+    let run_dir = dir.path().join("refused");
+    let args = ["emulate", "--machines", "2", "--hosts", "3", "--updates", "5", "--row-us", "20", "--run-dir"];
+    let output = run("learner", &[&args[..], &[run_dir.to_str().unwrap()]].concat());
+    assert!(!output.status.success() && stderr(&output).contains("3 hosts for 2 machines"), "{}", stderr(&output));
 }
 
 #[test]

@@ -15,9 +15,17 @@
 //! weights, the optimizer, checkpoints), driven at virtual instants instead of the wall clock: no copy of the
 //! rule exists here, so each gradient has the staleness and the batch that N machines would give it.
 //!
+//! With `hosts`, the machines are spread over that many hosts (machine m on host m mod H), each host's machines
+//! push to its relay over the host's own link, and the relay sums them with [`Sums`], the relay's own state and
+//! code (`server::sums`: the batch rule for its actors, its deadline, one gradient an actor a sum, sums in flight),
+//! driven at virtual instants: it takes pushes one at a time at its own cost a push on a core of its own, clips
+//! each to the run's `max_grad_norm` as a relay does, and sends each sum over its link to the learner, which
+//! takes it at its cost a push and a relayed gradient, and answers every member from the reply with the newest
+//! weights the relay holds.
+//!
 //! What it does not model: the learner's own CPU shared with anything (it is a single server of fixed costs), the
-//! network's congestion beyond each link's own bandwidth (every machine has its own link to the learner, and the
-//! learner's card is not shared among them), losses and reconnections, and how a real machine's speed varies with
+//! network's congestion beyond each link's own bandwidth (every machine, and every relay, has its own link to the
+//! learner, and the learner's card is not shared among them), losses and reconnections, and how a real machine's speed varies with
 //! what else runs on it beyond the jitter. The rollouts under way are acted and their gradients computed in
 //! parallel on this machine's cores, whenever one is needed (each worker draws its episodes, actions and
 //! dropout masks from generators of its own), so a run's results depend only on its seed and settings.
@@ -35,7 +43,7 @@ use rayon::prelude::*;
 use tokio::sync::{oneshot, watch};
 use vsn_common::a3c::{A3cWorker, Acted, RolloutGradient};
 use vsn_common::config::RunConfig;
-use vsn_common::optim::global_norm;
+use vsn_common::optim::{clip_to_norm, global_norm};
 
 pub use model::{ClusterModel, ModelError, machine_rng};
 
@@ -43,7 +51,8 @@ use super::aggregate::AggregationRule;
 use super::apply::{Applier, ApplySettings, Due, Outcome};
 use super::counters::{CaptureMark, Counters, MetricsRecord};
 use super::run_files::METRICS_FILE;
-use super::validate::Accepted;
+use super::sums::{SumRule, Sums};
+use super::validate::{Accepted, RelayedMember, member_totals};
 use super::weights::WeightSnapshot;
 use super::writer;
 use vsn_artifacts::checkpoint::{self, Checkpoint};
@@ -60,8 +69,12 @@ pub struct EmulateOptions {
     pub aggregation: AggregationRule,
     /// Seed of the initial weights and of every machine's episodes, draws and jitter.
     pub seed: u64,
-    /// Machines to emulate, one actor and one link to the learner each.
+    /// Machines to emulate, one actor and one link to the learner (or to its host's relay) each.
     pub machines: usize,
+    /// Hosts the machines are spread over, one relay each (0: no relays, every machine pushes to the learner).
+    pub hosts: usize,
+    /// When a relay sends its sum (the relay's own rule; unused without hosts).
+    pub sum_rule: SumRule,
     /// Environments each machine's actor runs (the run config's `envs_per_actor` when `None`).
     pub envs: Option<u32>,
     /// Pushes a machine keeps unanswered while its next rollout runs (the actor's default is 1).
@@ -87,6 +100,16 @@ pub struct EmulateOptions {
 pub struct EmulateSummary {
     /// Machines emulated, one actor each.
     pub machines: usize,
+    /// Hosts, one relay each (0: none).
+    pub hosts: usize,
+    /// Relays' sums the learner took.
+    pub relay_sums: u64,
+    /// The gradients those sums named.
+    pub relay_gradients: u64,
+    /// The share of the virtual time the learner was busy taking pushes and applying updates.
+    pub learner_utilisation: f64,
+    /// The mean share of the virtual time a relay was busy taking its machines' pushes.
+    pub relay_utilisation: f64,
     /// Virtual seconds trained.
     pub virtual_s: f64,
     /// Wall seconds the emulation took.
@@ -119,13 +142,46 @@ enum Event {
     /// A machine's rollout is done: it pushes.
     RolloutDone(usize),
     /// A push reaches the learner's queue.
-    PushArrives(Box<Accepted>, usize),
+    PushArrives(Box<Accepted>, Origin),
     /// The learner has taken a push off its queue.
-    LearnerTakes(Box<Accepted>, usize),
+    LearnerTakes(Box<Accepted>, Origin),
     /// The apply thread's due time (deadline or share wait), if still the one it had.
     Due(Nanos, Due),
     /// A reply reaches its machine.
     ReplyArrives(usize, Arc<WeightSnapshot>),
+    /// A machine's push reaches its host's relay (relay, push, machine).
+    RelayArrives(usize, Box<Accepted>, usize),
+    /// The relay has taken it off its queue.
+    RelayTakes(usize, Box<Accepted>, usize),
+    /// A relay's due time (its sum's deadline, a parked gradient's pause), if still the one it had.
+    RelayDue(usize, Nanos),
+    /// The learner's reply to a relay's sum reaches the relay (relay, the sum's sequence, the reply, the weights).
+    SumAnswered(usize, u64, vsn_proto::v1::PushReply, Arc<WeightSnapshot>),
+}
+
+/// Who sent a push the learner takes: a machine, or a relay's sum of that sequence.
+#[derive(Debug, Clone, Copy)]
+enum Origin {
+    Machine(usize),
+    Relay(usize, u64),
+}
+
+/// One emulated host's relay.
+struct Relay {
+    index: usize,
+    sums: Sums<usize>,
+    actor_id: String,
+    client: String,
+    /// When its core is free.
+    free: Nanos,
+    /// Virtual time its core was busy.
+    busy: Nanos,
+    /// The newest weights it holds.
+    weights: Arc<WeightSnapshot>,
+    /// Its wake time as last scheduled.
+    due: Option<Nanos>,
+    /// Sums the learner took, and the gradients they named.
+    carried: (u64, u64),
 }
 
 /// One emulated machine: its actor's worker and protocol state.
@@ -217,6 +273,9 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
     if options.machines == 0 {
         bail!("an emulated cluster needs at least one machine");
     }
+    if options.hosts > options.machines {
+        bail!("{} hosts for {} machines: every host needs a machine", options.hosts, options.machines);
+    }
     if options.virtual_seconds.is_none() && options.gradients.is_none() {
         bail!("give the virtual time or the gradients to train for");
     }
@@ -237,6 +296,7 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
     let initial = checkpoint::resume(&checkpoints, true, options.seed, options.config.training.optimizer)?;
     let counters = Arc::new(Counters::default());
     let lineage = bytes::Bytes::from_static(b"emulated");
+    let max_grad_norm = options.config.training.max_grad_norm;
     let first = Arc::new(WeightSnapshot::new(&initial, lineage.clone()));
     let (publish, _weights) = watch::channel(first.clone());
     // The writer leaves its failure for the apply thread: here, looked for after every event.
@@ -248,7 +308,7 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
         aggregation: options.aggregation,
         writer,
         checkpoint_every: options.checkpoint_every,
-        lineage,
+        lineage: lineage.clone(),
         reproducible: None,
         stall_limit: Duration::from_secs(30),
     };
@@ -263,7 +323,7 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
         .map(|m| Machine {
             worker: A3cWorker::new(options.config.scenario.clone(), training.clone(), actor_seed(options.seed, m)),
             actor_id: format!("machine-{m}"),
-            // Every machine is a host of its own, as on a real network.
+            // Every machine is a host of its own, as on a real network (behind a relay, its relay is the client).
             client: format!("emulated host {m}"),
             rng: machine_rng(options.seed, m),
             weights: first.clone(),
@@ -275,6 +335,20 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
         })
         .collect();
 
+    let mut relays: Vec<Relay> = (0..options.hosts)
+        .map(|h| Relay {
+            index: h,
+            sums: Sums::new(options.sum_rule),
+            actor_id: format!("relay-{h}"),
+            client: format!("emulated relay {h}"),
+            free: 0,
+            busy: 0,
+            weights: first.clone(),
+            due: None,
+            carried: (0, 0),
+        })
+        .collect();
+    let mut learner_busy: Nanos = 0;
     let base = Instant::now();
     let at = |time: Nanos| base + Duration::from_nanos(time);
     let push_bytes = 4 * vsn_common::model::PARAMETER_COUNT;
@@ -291,7 +365,7 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
         schedule.at(nanos(cluster.rollout(rows, &mut machine.rng)), Event::RolloutDone(m));
     }
     let mut learner_free: Nanos = 0;
-    let mut answers: Vec<(usize, oneshot::Receiver<Result<Outcome, tonic::Status>>)> = Vec::new();
+    let mut answers: Vec<(Origin, oneshot::Receiver<Result<Outcome, tonic::Status>>)> = Vec::new();
     let mut due: Option<(Nanos, Due)> = None;
     let board = options.tensorboard.then(|| {
         let _ = super::run_files::set_aside_events(&dir.join(super::TENSORBOARD_DIR));
@@ -343,22 +417,34 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
                     relayed: Vec::new(),
                 };
                 machine.in_flight += 1;
-                schedule.at(time + nanos(cluster.transfer(push_bytes)), Event::PushArrives(Box::new(push), m));
+                if options.hosts == 0 {
+                    let arrives = time + nanos(cluster.transfer(push_bytes));
+                    schedule.at(arrives, Event::PushArrives(Box::new(push), Origin::Machine(m)));
+                } else {
+                    let arrives = time + nanos(cluster.host_transfer(push_bytes));
+                    schedule.at(arrives, Event::RelayArrives(m % options.hosts, Box::new(push), m));
+                }
                 if machine.in_flight > options.pushes_in_flight {
                     machine.waiting = true;
                 } else {
                     start_rollout(machine, m, time, agent_steps, &cluster, &mut schedule);
                 }
             }
-            Event::PushArrives(push, m) => {
+            Event::PushArrives(push, from) => {
                 // The learner takes pushes one at a time; those not yet taken are its line.
                 line += 1;
-                learner_free = learner_free.max(time) + nanos(Duration::from_secs_f64(cluster.learner_push_s));
-                schedule.at(learner_free, Event::LearnerTakes(push, m));
+                let cost = nanos(cluster.learner_take(push.relayed.len()));
+                learner_busy += cost;
+                learner_free = learner_free.max(time) + cost;
+                schedule.at(learner_free, Event::LearnerTakes(push, from));
             }
-            Event::LearnerTakes(push, m) => {
+            Event::LearnerTakes(push, from) => {
+                if let Origin::Relay(r, _) = from {
+                    relays[r].carried.0 += 1;
+                    relays[r].carried.1 += push.relayed.len() as u64;
+                }
                 let (reply, answer) = oneshot::channel();
-                answers.push((m, answer));
+                answers.push((from, answer));
                 let before = counters.updates_applied.load(Ordering::Relaxed);
                 line -= 1;
                 applier.arrive(*push, reply, at(time));
@@ -368,7 +454,7 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
                 } {
                     applier.apply_batch(at(time))?;
                 }
-                learner_free = charge_updates(&counters, before, time.max(learner_free), &cluster);
+                learner_free = charge_updates(&counters, before, time.max(learner_free), &cluster, &mut learner_busy);
             }
             Event::Due(when, why) => {
                 if due != Some((when, why)) {
@@ -376,7 +462,43 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
                 }
                 let before = counters.updates_applied.load(Ordering::Relaxed);
                 applier.act_on(why, at(time))?;
-                learner_free = charge_updates(&counters, before, time.max(learner_free), &cluster);
+                learner_free = charge_updates(&counters, before, time.max(learner_free), &cluster, &mut learner_busy);
+            }
+            Event::RelayArrives(r, push, m) => {
+                let relay = &mut relays[r];
+                let cost = nanos(Duration::from_secs_f64(cluster.relay_push_s));
+                relay.busy += cost;
+                relay.free = relay.free.max(time) + cost;
+                schedule.at(relay.free, Event::RelayTakes(r, push, m));
+            }
+            Event::RelayTakes(r, mut push, m) => {
+                // Clipped as the relay clips each gradient before it adds it to a sum.
+                clip_to_norm(&mut push.gradient, push.norm, max_grad_norm);
+                if let Err((_, status)) = relays[r].sums.add(*push, lineage.clone(), m, at(time)) {
+                    bail!("the emulated relay {r} refused machine {m}'s push: {status}");
+                }
+                send_sums(&mut relays[r], time, base, &lineage, &cluster, push_bytes, &mut schedule)?;
+            }
+            Event::RelayDue(r, when) => {
+                if relays[r].due != Some(when) {
+                    continue;
+                }
+                relays[r].due = None;
+                send_sums(&mut relays[r], time, base, &lineage, &cluster, push_bytes, &mut schedule)?;
+            }
+            Event::SumAnswered(r, sequence, reply, weights) => {
+                let relay = &mut relays[r];
+                if weights.version > relay.weights.version {
+                    relay.weights = weights;
+                }
+                for (m, answer) in relay.sums.answered(sequence, Ok(reply), at(time)) {
+                    if let Err(status) = answer {
+                        bail!("the emulated relay {r} refused machine {m}'s push: {status}");
+                    }
+                    let arrives = time + nanos(cluster.host_transfer(reply_bytes));
+                    schedule.at(arrives, Event::ReplyArrives(m, relay.weights.clone()));
+                }
+                send_sums(relay, time, base, &lineage, &cluster, push_bytes, &mut schedule)?;
             }
             Event::ReplyArrives(m, weights) => {
                 let machine = &mut machines[m];
@@ -394,10 +516,14 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
             return Err(failed.into());
         }
         // Answers leave when the learner is done with the update that made them.
-        answers.retain_mut(|(m, answer)| match answer.try_recv() {
+        answers.retain_mut(|(from, answer)| match answer.try_recv() {
             Ok(Ok(outcome)) => {
                 let arrives = learner_free.max(time) + nanos(cluster.transfer(reply_bytes));
-                schedule.at(arrives, Event::ReplyArrives(*m, outcome.snapshot));
+                let event = match *from {
+                    Origin::Machine(m) => Event::ReplyArrives(m, outcome.snapshot),
+                    Origin::Relay(r, sequence) => Event::SumAnswered(r, sequence, outcome.reply, outcome.snapshot),
+                };
+                schedule.at(arrives, event);
                 false
             }
             Ok(Err(status)) => panic!("the emulated learner refused a push: {status}"),
@@ -421,8 +547,17 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
     let state = applier.finish()?;
     let record = counters.record(virtual_s, &mut CaptureMark::default());
     let updates = record.updates.max(1);
+    let share = |busy: Nanos| if now > 0 { busy as f64 / now as f64 } else { 0.0 };
+    let relay_busy = relays.iter().map(|relay| share(relay.busy)).sum::<f64>() / relays.len().max(1) as f64;
+    let (relay_sums, relay_gradients) =
+        relays.iter().fold((0, 0), |(s, g), relay| (s + relay.carried.0, g + relay.carried.1));
     let summary = EmulateSummary {
         machines: options.machines,
+        hosts: options.hosts,
+        relay_sums,
+        relay_gradients,
+        learner_utilisation: share(learner_busy),
+        relay_utilisation: relay_busy,
         virtual_s,
         wall_s: wall.elapsed().as_secs_f64(),
         gradients: record.pushes_applied,
@@ -459,10 +594,70 @@ fn start_rollout(
     schedule.at(time + nanos(cluster.rollout(rows, &mut machine.rng)), Event::RolloutDone(m));
 }
 
-/// The learner's time after the updates applied since `before` (counted in `counters`), starting at `from`.
-fn charge_updates(counters: &Counters, before: u64, from: Nanos, cluster: &ClusterModel) -> Nanos {
+/// The learner's time after the updates applied since `before` (counted in `counters`), starting at `from`; the
+/// time is added to `busy`.
+fn charge_updates(counters: &Counters, before: u64, from: Nanos, cluster: &ClusterModel, busy: &mut Nanos) -> Nanos {
     let applied = counters.updates_applied.load(Ordering::Relaxed) - before;
-    from + nanos(Duration::from_secs_f64(cluster.learner_update_s * applied as f64))
+    let cost = nanos(Duration::from_secs_f64(cluster.learner_update_s * applied as f64));
+    *busy += cost;
+    from + cost
+}
+
+/// Sends every sum relay `r` is ready to send at `time` (as the relay's task would on waking), each over its link
+/// to the learner as one push that names its members, and schedules the relay's next wake.
+fn send_sums(
+    relay: &mut Relay,
+    time: Nanos,
+    base: Instant,
+    lineage: &[u8],
+    cluster: &ClusterModel,
+    push_bytes: usize,
+    schedule: &mut Schedule,
+) -> Result<()> {
+    let (now, r) = (base + Duration::from_nanos(time), relay.index);
+    relay.sums.unpark(now);
+    while relay.sums.ready(now) {
+        let mut refused = Vec::new();
+        let sum = relay.sums.take(lineage, &mut refused);
+        if let Some((m, Err(status))) = refused.pop() {
+            bail!("the emulated relay {r} refused machine {m}'s push: {status}");
+        }
+        let Some(sum) = sum else { continue };
+        let relayed: Vec<RelayedMember> = relay
+            .sums
+            .members(sum.sequence)
+            .map(|member| RelayedMember {
+                actor_id: member.actor_id.clone(),
+                base_version: member.base_version,
+                stats: member.stats.clone(),
+                norm: member.norm,
+                id: None,
+                paths: Vec::new(),
+            })
+            .collect();
+        let push = Accepted {
+            actor_id: relay.actor_id.clone(),
+            client: relay.client.clone(),
+            norm: global_norm(&sum.gradient),
+            gradient: sum.gradient,
+            base_version: sum.base_version,
+            stats: member_totals(&relayed),
+            id: None,
+            paths: Vec::new(),
+            slot: None,
+            relayed,
+        };
+        let arrives = time + nanos(cluster.transfer(push_bytes));
+        schedule.at(arrives, Event::PushArrives(Box::new(push), Origin::Relay(r, sum.sequence)));
+    }
+    let wake = relay.sums.wake(now).map(|at| nanos(at.saturating_duration_since(base)).max(time));
+    if wake != relay.due {
+        relay.due = wake;
+        if let Some(when) = wake {
+            schedule.at(when, Event::RelayDue(r, when));
+        }
+    }
+    Ok(())
 }
 
 /// `metrics.jsonl` of an emulated run: the learner's records at virtual seconds, with the wall seconds beside;

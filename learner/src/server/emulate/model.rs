@@ -1,6 +1,7 @@
 //! What an emulated cluster's time is made of: the cost of a rollout on a machine of a stated speed (with a
-//! seeded straggler jitter), the link between a machine and the learner, and the learner's own cost per push and
-//! per update. Only time is modelled; every gradient is computed for real.
+//! seeded straggler jitter), the link between a machine and the learner (or its host's relay, and the relay's to
+//! the learner), a relay's cost per gradient, and the learner's own cost per push, per relayed gradient and per
+//! update. Only time is modelled; every gradient is computed for real.
 
 use std::time::Duration;
 
@@ -42,13 +43,37 @@ pub struct ClusterModel {
     pub learner_push_s: f64,
     /// The learner's time to apply one update (the optimizer step, the snapshot of the new weights).
     pub learner_update_s: f64,
+    /// The learner's time for each gradient a relay's sum names, beyond the sum's own `learner_push_s` (its
+    /// member checks, counts and replies' bookkeeping).
+    #[serde(default)]
+    pub learner_member_s: f64,
+    /// A relay's time to take one actor's push (receive, decode, check, clip, add to its sum), pushes taken one at
+    /// a time on the relay's core.
+    #[serde(default)]
+    pub relay_push_s: f64,
+    /// One-way latency between a machine and its host's relay.
+    #[serde(default)]
+    pub host_latency_s: f64,
+    /// The bandwidth between a machine and its host's relay, bytes a second each way.
+    #[serde(default = "default_host_bytes_per_s")]
+    pub host_bytes_per_s: f64,
+}
+
+/// 40 Gbit/s: a relay on its host's loopback.
+fn default_host_bytes_per_s() -> f64 {
+    5e9
 }
 
 impl ClusterModel {
     /// Checks every setting: times finite and not negative, speed and bandwidth positive.
     pub fn check(&self) -> Result<(), ModelError> {
-        let positive = [("the time a relation row", self.row_s), ("the machine speed", self.machine_speed)];
-        for (what, value) in positive.into_iter().chain([("the link bandwidth", self.link_bytes_per_s)]) {
+        let positive = [
+            ("the time a relation row", self.row_s),
+            ("the machine speed", self.machine_speed),
+            ("the link bandwidth", self.link_bytes_per_s),
+            ("the host's bandwidth to its relay", self.host_bytes_per_s),
+        ];
+        for (what, value) in positive {
             if !(value > 0.0 && value.is_finite()) {
                 return Err(ModelError { what, expected: "positive and finite", value });
             }
@@ -58,6 +83,9 @@ impl ClusterModel {
             ("the link latency", self.link_latency_s),
             ("the learner's time a push", self.learner_push_s),
             ("the learner's time an update", self.learner_update_s),
+            ("the learner's time a relayed gradient", self.learner_member_s),
+            ("the relay's time a push", self.relay_push_s),
+            ("the latency to the host's relay", self.host_latency_s),
         ] {
             if !(value >= 0.0 && value.is_finite()) {
                 return Err(ModelError { what, expected: "zero or more, and finite", value });
@@ -76,6 +104,16 @@ impl ClusterModel {
     /// The time `bytes` take over the link, latency included.
     pub fn transfer(&self, bytes: usize) -> Duration {
         Duration::from_secs_f64(self.link_latency_s + bytes as f64 / self.link_bytes_per_s)
+    }
+
+    /// The time `bytes` take between a machine and its host's relay, latency included.
+    pub fn host_transfer(&self, bytes: usize) -> Duration {
+        Duration::from_secs_f64(self.host_latency_s + bytes as f64 / self.host_bytes_per_s)
+    }
+
+    /// The learner's time to take a push that names `relayed` gradients (0: an actor's own; more: a relay's sum).
+    pub fn learner_take(&self, relayed: usize) -> Duration {
+        Duration::from_secs_f64(self.learner_push_s + relayed as f64 * self.learner_member_s)
     }
 }
 
@@ -100,6 +138,10 @@ mod tests {
             link_bytes_per_s: 1.25e9,
             learner_push_s: 0.0008,
             learner_update_s: 0.001,
+            learner_member_s: 0.00005,
+            relay_push_s: 0.0004,
+            host_latency_s: 0.00005,
+            host_bytes_per_s: 5e9,
         }
     }
 
@@ -111,6 +153,11 @@ mod tests {
         assert_eq!(half.rollout(160, &mut rng), Duration::from_secs_f64(0.032));
         let transfer = model().transfer(1_250_000).as_secs_f64();
         assert!((transfer - 0.002).abs() < 1e-12, "1 ms and 1 ms of bytes: {transfer}");
+        let host = model().host_transfer(5_000_000).as_secs_f64();
+        assert!((host - 0.00105).abs() < 1e-12, "50 µs and 1 ms of bytes: {host}");
+        assert_eq!(model().learner_take(0), Duration::from_secs_f64(0.0008), "a push of its own");
+        let sum = model().learner_take(16).as_secs_f64();
+        assert!((sum - 0.0016).abs() < 1e-12, "a sum of 16: the push and 16 members: {sum}");
     }
 
     #[test]
@@ -134,6 +181,10 @@ mod tests {
         assert_eq!(error.to_string(), "emulated cluster: the machine speed must be positive and finite, not 0");
         let error = ClusterModel { link_latency_s: -1.0, ..model() }.check().unwrap_err();
         assert!(error.to_string().contains("the link latency must be zero or more"), "{error}");
+        let error = ClusterModel { relay_push_s: f64::NAN, ..model() }.check().unwrap_err();
+        assert!(error.to_string().contains("the relay's time a push must be zero or more"), "{error}");
+        let error = ClusterModel { host_bytes_per_s: 0.0, ..model() }.check().unwrap_err();
+        assert!(error.to_string().contains("the host's bandwidth to its relay must be positive"), "{error}");
         assert!(model().check().is_ok());
     }
 }
