@@ -67,10 +67,11 @@ pub struct EmulateArgs {
     pub learner_update_ms: f64,
     /// The learner's time for each gradient a relay's sum names, beyond the sum's own --learner-push-ms, in
     /// milliseconds.
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = 0.04)]
     pub learner_member_ms: f64,
-    /// A relay's time to take one of its machines' pushes (receive, decode, check, clip, add), in milliseconds.
-    #[arg(long, default_value_t = 0.4)]
+    /// A relay's time to take one of its machines' pushes (receive, decode, check, clip, add, answer with the
+    /// weights), in milliseconds.
+    #[arg(long, default_value_t = 0.9)]
     pub relay_push_ms: f64,
     /// One-way latency between a machine and its host's relay, in milliseconds.
     #[arg(long, default_value_t = 0.05)]

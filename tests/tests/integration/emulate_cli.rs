@@ -110,7 +110,8 @@ fn an_emulated_cluster_behind_relays_sums_as_the_relays_rule_says_and_the_learne
     assert!((2.0..=5.0).contains(&staleness), "mean staleness {staleness}: {first}");
     let (learner, relay) =
         (first["learner_utilisation"].as_f64().unwrap(), first["relay_utilisation"].as_f64().unwrap());
-    assert!(learner > 0.0 && learner < 1.0 && relay > 0.0 && relay < 1.0, "{first}");
+    // Shares of the virtual time: the tiny scenario's rollouts keep the learner about busy all the time.
+    assert!(learner > 0.5 && learner <= 1.0 && relay > 0.0 && relay < learner, "{first}");
     // Hosts need machines.
     let run_dir = dir.path().join("refused");
     let args = ["emulate", "--machines", "2", "--hosts", "3", "--updates", "5", "--row-us", "20", "--run-dir"];

@@ -547,8 +547,12 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
     let state = applier.finish()?;
     let record = counters.record(virtual_s, &mut CaptureMark::default());
     let updates = record.updates.max(1);
-    let share = |busy: Nanos| if now > 0 { busy as f64 / now as f64 } else { 0.0 };
-    let relay_busy = relays.iter().map(|relay| share(relay.busy)).sum::<f64>() / relays.len().max(1) as f64;
+    // Busy time is charged as work is queued: what is queued past the end is not the run's.
+    let share = |busy: Nanos, free: Nanos| match now {
+        0 => 0.0,
+        _ => busy.saturating_sub(free.saturating_sub(now)) as f64 / now as f64,
+    };
+    let relay_busy = relays.iter().map(|relay| share(relay.busy, relay.free)).sum::<f64>() / relays.len().max(1) as f64;
     let (relay_sums, relay_gradients) =
         relays.iter().fold((0, 0), |(s, g), relay| (s + relay.carried.0, g + relay.carried.1));
     let summary = EmulateSummary {
@@ -556,7 +560,7 @@ pub fn run(options: &EmulateOptions) -> Result<(Checkpoint, EmulateSummary)> {
         hosts: options.hosts,
         relay_sums,
         relay_gradients,
-        learner_utilisation: share(learner_busy),
+        learner_utilisation: share(learner_busy, learner_free),
         relay_utilisation: relay_busy,
         virtual_s,
         wall_s: wall.elapsed().as_secs_f64(),
@@ -642,7 +646,13 @@ fn send_sums(
             gradient: sum.gradient,
             base_version: sum.base_version,
             stats: member_totals(&relayed),
-            id: None,
+            // A sum carries the relay's own push identity, as `learner relay`'s do: the learner keys a deferred
+            // sum by it, so that every waiting sum is offered to the next batch, not one a relay a batch.
+            id: Some(super::dedup::PushId {
+                client: relay.client.clone(),
+                session: relay.actor_id.as_bytes().to_vec(),
+                sequence: sum.sequence,
+            }),
             paths: Vec::new(),
             slot: None,
             relayed,
