@@ -633,7 +633,7 @@ fn send_sums(
             .map(|member| RelayedMember {
                 actor_id: member.actor_id.clone(),
                 base_version: member.base_version,
-                stats: member.stats.clone(),
+                stats: member.stats,
                 norm: member.norm,
                 id: None,
                 paths: Vec::new(),
