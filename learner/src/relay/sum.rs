@@ -140,6 +140,7 @@ impl Summer {
                 id: accepted.id.as_ref().map(|id| PushId { session: id.session.clone().into(), sequence: id.sequence }),
             })
             .collect();
+        let members = relayed.len();
         let push = GradientPush {
             actor_id: self.upstream.relay_id.clone(),
             fingerprint: Some(self.upstream.fingerprint.clone()),
@@ -152,8 +153,7 @@ impl Summer {
             relayed: Some(RelayedSum { members: relayed }),
         };
         metrics::counter!("vsn_relay_sums_sent_total").increment(1);
-        metrics::histogram!("vsn_relay_sum_gradients")
-            .record(push.relayed.as_ref().map_or(0, |r| r.members.len()) as f64);
+        metrics::histogram!("vsn_relay_sum_gradients").record(members as f64);
         let (upstream, stop, sequence) = (self.upstream.clone(), self.stop.clone(), sum.sequence);
         self.tasks.spawn(async move { (sequence, push_sum(upstream, push, stop).await) });
     }

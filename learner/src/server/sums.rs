@@ -231,15 +231,16 @@ impl<R> Sums<R> {
                 )),
             ));
         }
-        let actor = accepted.actor_id.clone();
-        let entry = Held { accepted, lineage, replies: vec![reply], since: now };
-        if !self.has_actor(&actor) {
-            self.pending.push(entry);
-        } else if self.later.iter().filter(|held| held.accepted.actor_id == actor).count() >= MAX_LATER_PER_ACTOR {
+        let actor = &accepted.actor_id;
+        let in_next = self.has_actor(actor);
+        if in_next && self.later.iter().filter(|held| &held.accepted.actor_id == actor).count() >= MAX_LATER_PER_ACTOR {
             let refusal = format!("actor {actor:?} has {MAX_LATER_PER_ACTOR} pushes waiting at the relay already");
-            return Err((entry.replies.into_iter().next().expect("one reply"), Status::resource_exhausted(refusal)));
-        } else {
-            self.later.push_back(entry);
+            return Err((reply, Status::resource_exhausted(refusal)));
+        }
+        let entry = Held { accepted, lineage, replies: vec![reply], since: now };
+        match in_next {
+            false => self.pending.push(entry),
+            true => self.later.push_back(entry),
         }
         Ok(())
     }

@@ -21,6 +21,13 @@ fn emulate_with(dir: &std::path::Path, config: &str, args: &[&str]) -> serde_jso
     serde_json::from_str(&summary).unwrap()
 }
 
+/// The bytes of run dir `run`'s newest checkpoint.
+fn newest(run: &std::path::Path) -> Vec<u8> {
+    let mut files: Vec<_> = std::fs::read_dir(run.join("checkpoints")).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    std::fs::read(files.last().unwrap()).unwrap()
+}
+
 fn capture(eval: &serde_json::Value, policy: &str) -> f64 {
     let rows = eval.as_array().unwrap();
     let row = rows.iter().find(|row| row["policy"] == policy).unwrap_or_else(|| panic!("{policy} in {eval}"));
@@ -35,12 +42,6 @@ fn an_emulated_cluster_is_the_same_for_its_seed_batches_as_the_rule_says_and_lea
     let first = emulate(&a, &config, &[]);
     let second = emulate(&b, &config, &[]);
     // The same seed: the same parameters, bit for bit, and the same virtual time.
-    let newest = |run: &std::path::Path| {
-        let mut files: Vec<_> =
-            std::fs::read_dir(run.join("checkpoints")).unwrap().map(|e| e.unwrap().path()).collect();
-        files.sort();
-        std::fs::read(files.last().unwrap()).unwrap()
-    };
     assert!(newest(&a) == newest(&b), "two runs of one seed end with the same checkpoint");
     assert_eq!(first["virtual_s"], second["virtual_s"]);
     // 16 machines pushing: ⌈2·16 / 4⌉ = 8 pushes an update, staleness near the target of 3. The tiny scenario's
@@ -91,12 +92,6 @@ fn an_emulated_cluster_behind_relays_sums_as_the_relays_rule_says_and_the_learne
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     let first = emulate_with(&a, &config, &relayed);
     let second = emulate_with(&b, &config, &relayed);
-    let newest = |run: &std::path::Path| {
-        let mut files: Vec<_> =
-            std::fs::read_dir(run.join("checkpoints")).unwrap().map(|e| e.unwrap().path()).collect();
-        files.sort();
-        std::fs::read(files.last().unwrap()).unwrap()
-    };
     assert!(newest(&a) == newest(&b), "two runs of one seed behind relays end with the same checkpoint");
     assert_eq!((&first["virtual_s"], &first["relay_sums"]), (&second["virtual_s"], &second["relay_sums"]));
     let count = |key: &str| first[key].as_u64().unwrap_or_else(|| panic!("{key} in {first}"));
